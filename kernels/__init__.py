@@ -1,0 +1,50 @@
+"""Warp kernels of nmr6d (Warp only: this package never imports torch or nmr6d).
+
+Modules
+-------
+``project``  transform model vertices by (R0, omega, t) and project with per-view intrinsics.
+``soft``     SoftRas-style soft silhouette by per-face scatter, with the deep-interior skip.
+``hard``     z-buffer rasteriser: depth, face id and instance id for many instances at once.
+``iou``      soft IoU between soft silhouettes and target masks, per view.
+
+Every kernel family exists for float32 (speed) and float64 (gradient checks): use
+``project.kernels(wp.float32)`` etc. Kernels are built once at import time, never per call.
+Call :func:`init` before the first launch to put Warp's kernel cache in a known folder.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import warp as wp
+
+_DEFAULT_CACHE = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "nmr6d" / "warp"
+
+
+def cache_dir() -> Path:
+    """The kernel cache folder: ``$NMR6D_WARP_CACHE``, else ``$WARP_CACHE_PATH``, else
+    ``~/.cache/nmr6d/warp``."""
+    env = os.environ.get("NMR6D_WARP_CACHE") or os.environ.get("WARP_CACHE_PATH")
+    return Path(env) if env else _DEFAULT_CACHE
+
+
+_initialised = False
+
+
+def init(quiet: bool = True) -> None:
+    """Initialise Warp once, with the kernel cache in :func:`cache_dir`.
+
+    The cache folder must be set before ``wp.init()`` (setting it afterwards misplaces it), so
+    this is the one place nmr6d initialises Warp. Safe to call many times.
+    """
+    global _initialised
+    if _initialised:
+        return
+    path = cache_dir()
+    path.mkdir(parents=True, exist_ok=True)
+    wp.config.kernel_cache_dir = str(path)
+    if quiet:
+        wp.config.log_level = wp.LOG_WARNING  # no banner or per-module compile lines
+    wp.init()
+    _initialised = True

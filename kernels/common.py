@@ -1,0 +1,77 @@
+"""Per-pixel triangle geometry shared by the soft and hard rasterisers (Warp functions).
+
+Image coordinates are pixels, corner-origin: pixel (i, j) has its centre at (i + 0.5, j + 0.5).
+Triangles are tested without regard to orientation (no back-face culling).
+"""
+
+
+from types import SimpleNamespace
+
+import warp as wp
+
+
+def _make(scalar):
+    vec2 = wp.types.vector(2, scalar)
+
+    @wp.func
+    def cross2(a: vec2, b: vec2) -> scalar:
+        return a[0] * b[1] - a[1] * b[0]
+
+    @wp.func
+    def seg_d2(p: vec2, a: vec2, b: vec2) -> scalar:
+        """Squared distance from p to the segment a-b (a != b)."""
+        e = b - a
+        s = wp.clamp(wp.dot(p - a, e) / wp.dot(e, e), scalar(0.0), scalar(1.0))
+        q = p - a - s * e
+        return wp.dot(q, q)
+
+    @wp.func
+    def tri_d2(p: vec2, p0: vec2, p1: vec2, p2: vec2) -> scalar:
+        """Squared distance from p to the triangle's boundary (its three edges)."""
+        return wp.min(wp.min(seg_d2(p, p0, p1), seg_d2(p, p1, p2)), seg_d2(p, p2, p0))
+
+    @wp.func
+    def tri_inside(p: vec2, p0: vec2, p1: vec2, p2: vec2) -> bool:
+        """True when p is inside or on the triangle, whatever its winding."""
+        c0 = cross2(p1 - p0, p - p0)
+        c1 = cross2(p2 - p1, p - p1)
+        c2 = cross2(p0 - p2, p - p2)
+        zero = scalar(0.0)
+        pos = c0 >= zero and c1 >= zero and c2 >= zero
+        neg = c0 <= zero and c1 <= zero and c2 <= zero
+        return pos or neg
+
+    @wp.func
+    def face_active(z0: scalar, z1: scalar, z2: scalar, p0: vec2, p1: vec2, p2: vec2,
+                    znear: scalar, area_eps: scalar) -> bool:
+        """A face counts when all its depths exceed znear (faces crossing the near plane are
+        dropped) and its doubled screen area exceeds area_eps (degenerate faces are dropped)."""
+        front = z0 > znear and z1 > znear and z2 > znear
+        return front and wp.abs(cross2(p1 - p0, p2 - p0)) > area_eps
+
+    @wp.func
+    def softplus(x: scalar) -> scalar:
+        """log(1 + exp(x)) without overflow; exp's argument is clamped at -80 so it never
+        makes denormals (which slow a CPU backward 1.5-2x); the change is below e^-80."""
+        return wp.max(x, scalar(0.0)) + wp.log(scalar(1.0) + wp.exp(wp.max(-wp.abs(x), scalar(-80.0))))
+
+    @wp.func
+    def pixel_range(lo: scalar, hi: scalar, n: wp.int32) -> wp.vec2i:
+        """Pixels whose centres c = i + 0.5 satisfy lo <= c <= hi, clipped to [0, n - 1]
+        (empty when x > y). Bounds are clamped first so huge coordinates cannot overflow."""
+        big = scalar(n + 1)
+        i0 = wp.int32(wp.ceil(wp.clamp(lo - scalar(0.5), scalar(-1.0), big)))
+        i1 = wp.int32(wp.floor(wp.clamp(hi - scalar(0.5), scalar(-1.0), big)))
+        return wp.vec2i(wp.max(i0, 0), wp.min(i1, n - 1))
+
+    @wp.func
+    def first_row(j0: wp.int32, band: wp.int32, nbands: wp.int32) -> wp.int32:
+        """The first row >= j0 of band ``band``: rows j with j % nbands == band belong to it."""
+        return j0 + ((band - j0) % nbands + nbands) % nbands
+
+    return SimpleNamespace(vec2=vec2, cross2=cross2, seg_d2=seg_d2, tri_d2=tri_d2,
+                           tri_inside=tri_inside, face_active=face_active, softplus=softplus, pixel_range=pixel_range,
+                           first_row=first_row)
+
+
+FUNCS = {wp.float32: _make(wp.float32), wp.float64: _make(wp.float64)}

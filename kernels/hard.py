@@ -1,0 +1,102 @@
+"""Hard z-buffer rasteriser (Warp): depth, face id and instance id per pixel.
+
+Many instances render into the same view at once, so cars occlude each other. A pixel centre is
+covered by an active face when it lies inside or on it (no back-face culling); its depth is the
+perspective-correct ``1 / z = sum_k l_k / z_k`` with ``l_k`` the screen barycentrics. The smallest
+depth wins; ties go to the smaller face index. Two passes (depth by ``atomic_min``, then the face
+id of the winning depth) keep this deterministic. As in ``soft``, a launch takes one band of rows
+so concurrent launches write disjoint pixels. Not differentiable (it is for masks and IoU).
+"""
+
+
+from types import SimpleNamespace
+
+import warp as wp
+
+from .common import FUNCS
+
+NO_FACE = 2147483647  # fid before resolution: larger than any face index
+
+
+def _make(scalar):
+    fn = FUNCS[scalar]
+    vec2 = fn.vec2
+
+    @wp.func
+    def pixel_depth(p: vec2, p0: vec2, p1: vec2, p2: vec2, z0: scalar, z1: scalar,
+                    z2: scalar) -> scalar:
+        area = fn.cross2(p1 - p0, p2 - p0)
+        l0 = fn.cross2(p1 - p, p2 - p) / area
+        l1 = fn.cross2(p2 - p, p0 - p) / area
+        l2 = scalar(1.0) - l0 - l1
+        return scalar(1.0) / (l0 / z0 + l1 / z1 + l2 / z2)
+
+    @wp.kernel(enable_backward=False)
+    def zpass(
+        uv: wp.array(dtype=vec2),
+        depth: wp.array(dtype=scalar),
+        faces: wp.array(dtype=wp.vec3i),
+        face_view: wp.array(dtype=wp.int32),
+        view_w: wp.array(dtype=wp.int32),
+        view_h: wp.array(dtype=wp.int32),
+        view_off: wp.array(dtype=wp.int32),
+        znear: scalar,
+        area_eps: scalar,
+        band: wp.int32,
+        nbands: wp.int32,
+        resolve: wp.int32,
+        zbuf: wp.array(dtype=scalar),
+        fid: wp.array(dtype=wp.int32),
+    ):
+        """resolve == 0: zbuf = min depth. resolve == 1: fid = min face index at that depth."""
+        f = wp.tid()
+        idx = faces[f]
+        p0 = uv[idx[0]]
+        p1 = uv[idx[1]]
+        p2 = uv[idx[2]]
+        z0 = depth[idx[0]]
+        z1 = depth[idx[1]]
+        z2 = depth[idx[2]]
+        if not fn.face_active(z0, z1, z2, p0, p1, p2, znear, area_eps):
+            return
+        k = face_view[f]
+        w = view_w[k]
+        off = view_off[k]
+        ir = fn.pixel_range(wp.min(wp.min(p0[0], p1[0]), p2[0]),
+                            wp.max(wp.max(p0[0], p1[0]), p2[0]), w)
+        jr = fn.pixel_range(wp.min(wp.min(p0[1], p1[1]), p2[1]),
+                            wp.max(wp.max(p0[1], p1[1]), p2[1]), view_h[k])
+        for j in range(fn.first_row(jr[0], band, nbands), jr[1] + 1, nbands):
+            py = scalar(j) + scalar(0.5)
+            for i in range(ir[0], ir[1] + 1):
+                p = vec2(scalar(i) + scalar(0.5), py)
+                if fn.tri_inside(p, p0, p1, p2):
+                    pix = off + j * w + i
+                    zp = pixel_depth(p, p0, p1, p2, z0, z1, z2)
+                    if resolve == 0:
+                        wp.atomic_min(zbuf, pix, zp)
+                    elif zp == zbuf[pix]:
+                        wp.atomic_min(fid, pix, f)
+
+    @wp.kernel(enable_backward=False)
+    def finish(fid: wp.array(dtype=wp.int32), face_inst: wp.array(dtype=wp.int32),
+               zbuf: wp.array(dtype=scalar), inst: wp.array(dtype=wp.int32)):
+        """Empty pixels: fid = inst = -1, depth = +inf; else inst = face_inst[fid]."""
+        p = wp.tid()
+        f = fid[p]
+        if f == NO_FACE:
+            fid[p] = -1
+            inst[p] = -1
+            zbuf[p] = scalar(wp.inf)
+        else:
+            inst[p] = face_inst[f]
+
+    return SimpleNamespace(scalar=scalar, zpass=zpass, finish=finish, pixel_depth=pixel_depth)
+
+
+_KERNELS = {wp.float32: _make(wp.float32), wp.float64: _make(wp.float64)}
+
+
+def kernels(scalar=wp.float32) -> SimpleNamespace:
+    """The hard-rasteriser kernel family for ``scalar`` (wp.float32 or wp.float64)."""
+    return _KERNELS[scalar]

@@ -1,0 +1,70 @@
+"""Transform and project model vertices (Warp).
+
+For vertex v of instance b seen in view k = inst_view[b]:
+``P = so3_exp(omega[b]) @ R0[b] @ v + t[b]`` (metres, camera frame: x right, y down, z forward),
+``u = fx * P_x / P_z + cx``, ``v = fy * P_y / P_z + cy`` (pixels, corner-origin: pixel (i, j) has its
+centre at (i + 0.5, j + 0.5)), ``depth = P_z`` with ``(fx, fy, cx, cy) = K[k]``.
+``omega`` is a rotation vector (radians) applied on the left, so ``omega = 0`` gives ``R0``: the
+3-vector rotation parameter for so(3) updates. Differentiable in ``t`` and ``omega``.
+
+The launch is 2-D, (copies, V): it writes ``copies`` identical rows of ``uv`` so that each
+rasterising thread owns one row and its gradient (no two threads add into one ``.grad``).
+"""
+
+
+from types import SimpleNamespace
+
+import warp as wp
+
+
+def _make(scalar):
+    vec2 = wp.types.vector(2, scalar)
+    vec3 = wp.types.vector(3, scalar)
+    vec4 = wp.types.vector(4, scalar)
+    mat33 = wp.types.matrix((3, 3), scalar)
+
+    @wp.func
+    def so3_exp(w: vec3) -> mat33:
+        th2 = wp.dot(w, w)
+        a = scalar(1.0) - th2 / scalar(6.0)
+        b = scalar(0.5) - th2 / scalar(24.0)
+        if th2 > scalar(1.0e-8):  # Taylor below: sqrt(0) has no derivative
+            th = wp.sqrt(th2)
+            a = wp.sin(th) / th
+            b = (scalar(1.0) - wp.cos(th)) / th2
+        k = mat33(scalar(0.0), -w[2], w[1], w[2], scalar(0.0), -w[0], -w[1], w[0], scalar(0.0))
+        return wp.identity(3, dtype=scalar) + a * k + b * (k * k)
+
+    @wp.kernel
+    def project(
+        verts: wp.array(dtype=vec3),
+        vert_inst: wp.array(dtype=wp.int32),
+        inst_view: wp.array(dtype=wp.int32),
+        R0: wp.array(dtype=mat33),
+        omega: wp.array(dtype=vec3),
+        t: wp.array(dtype=vec3),
+        K: wp.array(dtype=vec4),
+        uv: wp.array2d(dtype=vec2),
+        depth: wp.array(dtype=scalar),
+    ):
+        c, v = wp.tid()
+        b = vert_inst[v]
+        k = K[inst_view[b]]
+        p = so3_exp(omega[b]) * R0[b] * verts[v] + t[b]
+        # A vertex at or behind the camera gets a finite (meaningless) uv; its faces are
+        # inactive (depth <= znear), and the floor keeps 0 * inf out of the backward.
+        zc = wp.max(p[2], scalar(1.0e-4))
+        uv[c, v] = vec2(k[0] * p[0] / zc + k[2], k[1] * p[1] / zc + k[3])
+        if c == 0:
+            depth[v] = p[2]
+
+    return SimpleNamespace(scalar=scalar, vec2=vec2, vec3=vec3, vec4=vec4, mat33=mat33,
+                           so3_exp=so3_exp, project=project)
+
+
+_KERNELS = {wp.float32: _make(wp.float32), wp.float64: _make(wp.float64)}
+
+
+def kernels(scalar=wp.float32) -> SimpleNamespace:
+    """The projection kernel family for ``scalar`` (wp.float32 or wp.float64)."""
+    return _KERNELS[scalar]

@@ -1,0 +1,199 @@
+"""Soft silhouette (SoftRas-style) by per-face scatter (Warp).
+
+For pixel centre p and an active face f (see ``common.face_active``):
+``d2 = squared distance from p to f's boundary``, ``x = +d2 / sigma`` inside, ``-d2 / sigma``
+outside (sigma in px^2), ``D_f = sigmoid(x)``, and
+``A(p) = 1 - prod_f (1 - D_f) = 1 - exp(logsum(p))``, ``logsum(p) = sum_f -softplus(x_f)``.
+The sum is accumulated with ``+=`` only (no running product: the tape's adjoint of a dynamic loop
+sees no loop-carried state); the exponential is taken in a later kernel.
+
+Work is bounded two ways, both exact to within the cut-off ``eps``:
+* an outside pair whose ``D_f < eps`` (``d2 > r2 = sigma * ln((1 - eps) / eps)``) is dropped, so
+  a face visits only the pixels of its box grown by ``r = sqrt(r2)``;
+* the deep-interior skip: a cheap forward-only pass sums, per pixel, the inside faces' terms
+  alone (``insum``). Every term is <= 0, so ``logsum <= insum``; where ``insum < ln(eps)`` the
+  pixel has ``1 - A < eps`` and a gradient of the same order, so it is marked saturated
+  (``A = 1``) and the soft pass skips it; a face whose grown box holds only saturated pixels is
+  skipped whole in O(1) through a summed-area table of the unsaturated pixels.
+
+Threads: a launch takes the rows of one band (``j % nbands == band``), so launches of different
+bands write disjoint pixels and can run concurrently (Warp releases the GIL during a launch).
+
+Pixel buffers are flat: view k occupies ``[view_off[k], view_off[k] + view_h[k] * view_w[k])``,
+row-major. Summed-area tables are flat too, ``(h + 1) * (w + 1)`` ints at ``sat_off[k]``.
+"""
+
+
+from types import SimpleNamespace
+
+import warp as wp
+
+from .common import FUNCS
+
+
+def _make(scalar):
+    fn = FUNCS[scalar]
+    vec2 = fn.vec2
+
+    @wp.func
+    def pair_term(p: vec2, p0: vec2, p1: vec2, p2: vec2, inv_sigma: scalar,
+                  r2: scalar) -> scalar:
+        """log(1 - D_f) at p, or exactly 0 for a dropped (outside, beyond r2) pair."""
+        d2 = fn.tri_d2(p, p0, p1, p2)
+        term = scalar(0.0)
+        if fn.tri_inside(p, p0, p1, p2):
+            term = -fn.softplus(d2 * inv_sigma)
+        elif d2 <= r2:
+            term = -fn.softplus(-d2 * inv_sigma)
+        return term
+
+    @wp.kernel
+    def scatter(
+        uv: wp.array(dtype=vec2),
+        depth: wp.array(dtype=scalar),
+        faces: wp.array(dtype=wp.vec3i),
+        face_view: wp.array(dtype=wp.int32),
+        view_w: wp.array(dtype=wp.int32),
+        view_h: wp.array(dtype=wp.int32),
+        view_off: wp.array(dtype=wp.int32),
+        sat: wp.array(dtype=wp.int32),
+        satsum: wp.array(dtype=wp.int32),
+        sat_off: wp.array(dtype=wp.int32),
+        use_skip: wp.int32,
+        inv_sigma: scalar,
+        r2: scalar,
+        znear: scalar,
+        area_eps: scalar,
+        band: wp.int32,
+        nbands: wp.int32,
+        logsum: wp.array(dtype=scalar),
+    ):
+        f = wp.tid()
+        idx = faces[f]
+        p0 = uv[idx[0]]
+        p1 = uv[idx[1]]
+        p2 = uv[idx[2]]
+        if not fn.face_active(depth[idx[0]], depth[idx[1]], depth[idx[2]], p0, p1, p2,
+                              znear, area_eps):
+            return
+        k = face_view[f]
+        w = view_w[k]
+        off = view_off[k]
+        r = wp.sqrt(r2)
+        ir = fn.pixel_range(wp.min(wp.min(p0[0], p1[0]), p2[0]) - r,
+                            wp.max(wp.max(p0[0], p1[0]), p2[0]) + r, w)
+        jr = fn.pixel_range(wp.min(wp.min(p0[1], p1[1]), p2[1]) - r,
+                            wp.max(wp.max(p0[1], p1[1]), p2[1]) + r, view_h[k])
+        if ir[0] > ir[1] or jr[0] > jr[1]:
+            return
+        if use_skip != 0:
+            so = sat_off[k]
+            w1 = w + 1
+            n_open = (satsum[so + (jr[1] + 1) * w1 + ir[1] + 1] - satsum[so + jr[0] * w1 + ir[1] + 1]
+                      - satsum[so + (jr[1] + 1) * w1 + ir[0]] + satsum[so + jr[0] * w1 + ir[0]])
+            if n_open == 0:
+                return
+        for j in range(fn.first_row(jr[0], band, nbands), jr[1] + 1, nbands):
+            row = off + j * w
+            py = scalar(j) + scalar(0.5)
+            for i in range(ir[0], ir[1] + 1):
+                pix = row + i
+                if sat[pix] == 0:
+                    term = pair_term(vec2(scalar(i) + scalar(0.5), py), p0, p1, p2, inv_sigma, r2)
+                    if term < scalar(0.0):
+                        logsum[pix] += term
+
+    @wp.kernel(enable_backward=False)
+    def inside_sum(
+        uv: wp.array(dtype=vec2),
+        depth: wp.array(dtype=scalar),
+        faces: wp.array(dtype=wp.vec3i),
+        face_view: wp.array(dtype=wp.int32),
+        view_w: wp.array(dtype=wp.int32),
+        view_h: wp.array(dtype=wp.int32),
+        view_off: wp.array(dtype=wp.int32),
+        inv_sigma: scalar,
+        znear: scalar,
+        area_eps: scalar,
+        band: wp.int32,
+        nbands: wp.int32,
+        insum: wp.array(dtype=scalar),
+    ):
+        """insum(p) += -softplus(d2 / sigma) for every active face that contains p."""
+        f = wp.tid()
+        idx = faces[f]
+        p0 = uv[idx[0]]
+        p1 = uv[idx[1]]
+        p2 = uv[idx[2]]
+        if not fn.face_active(depth[idx[0]], depth[idx[1]], depth[idx[2]], p0, p1, p2,
+                              znear, area_eps):
+            return
+        k = face_view[f]
+        w = view_w[k]
+        off = view_off[k]
+        ir = fn.pixel_range(wp.min(wp.min(p0[0], p1[0]), p2[0]),
+                            wp.max(wp.max(p0[0], p1[0]), p2[0]), w)
+        jr = fn.pixel_range(wp.min(wp.min(p0[1], p1[1]), p2[1]),
+                            wp.max(wp.max(p0[1], p1[1]), p2[1]), view_h[k])
+        for j in range(fn.first_row(jr[0], band, nbands), jr[1] + 1, nbands):
+            row = off + j * w
+            py = scalar(j) + scalar(0.5)
+            for i in range(ir[0], ir[1] + 1):
+                p = vec2(scalar(i) + scalar(0.5), py)
+                if fn.tri_inside(p, p0, p1, p2):
+                    insum[row + i] += -fn.softplus(fn.tri_d2(p, p0, p1, p2) * inv_sigma)
+
+    @wp.kernel(enable_backward=False)
+    def mark_saturated(insum: wp.array(dtype=scalar), log_eps: scalar,
+                       sat: wp.array(dtype=wp.int32)):
+        p = wp.tid()
+        sat[p] = wp.where(insum[p] < log_eps, 1, 0)
+
+    @wp.kernel(enable_backward=False)
+    def sat_rows(sat: wp.array(dtype=wp.int32), view_w: wp.array(dtype=wp.int32),
+                 view_h: wp.array(dtype=wp.int32), view_off: wp.array(dtype=wp.int32),
+                 sat_off: wp.array(dtype=wp.int32), satsum: wp.array(dtype=wp.int32)):
+        """Row prefix sums of unsaturated pixels (launch: views x max height)."""
+        k, j = wp.tid()
+        w = view_w[k]
+        if j >= view_h[k]:
+            return
+        base = sat_off[k] + (j + 1) * (w + 1)
+        run = int(0)
+        for i in range(w):
+            run += 1 - sat[view_off[k] + j * w + i]
+            satsum[base + i + 1] = run
+
+    @wp.kernel(enable_backward=False)
+    def sat_cols(view_w: wp.array(dtype=wp.int32), view_h: wp.array(dtype=wp.int32),
+                 sat_off: wp.array(dtype=wp.int32), satsum: wp.array(dtype=wp.int32)):
+        """Column prefix sums over the row sums (launch: views x max width)."""
+        k, i = wp.tid()
+        w = view_w[k]
+        if i >= w:
+            return
+        for j in range(1, view_h[k]):
+            a = sat_off[k] + (j + 1) * (w + 1) + i + 1
+            satsum[a] = satsum[a] + satsum[a - (w + 1)]
+
+    @wp.kernel
+    def alpha(logsum: wp.array(dtype=scalar), sat: wp.array(dtype=wp.int32),
+              A: wp.array(dtype=scalar)):
+        """A = 1 - exp(logsum); saturated pixels are 1 (exact to within the cut-off)."""
+        p = wp.tid()
+        a = scalar(1.0)
+        if sat[p] == 0:
+            a = scalar(1.0) - wp.exp(wp.max(logsum[p], scalar(-80.0)))  # no denormals
+        A[p] = a
+
+    return SimpleNamespace(scalar=scalar, vec2=vec2, pair_term=pair_term, scatter=scatter,
+                           inside_sum=inside_sum, mark_saturated=mark_saturated,
+                           sat_rows=sat_rows, sat_cols=sat_cols, alpha=alpha)
+
+
+_KERNELS = {wp.float32: _make(wp.float32), wp.float64: _make(wp.float64)}
+
+
+def kernels(scalar=wp.float32) -> SimpleNamespace:
+    """The soft-silhouette kernel family for ``scalar`` (wp.float32 or wp.float64)."""
+    return _KERNELS[scalar]

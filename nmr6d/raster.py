@@ -1,0 +1,537 @@
+"""Front end of the Warp rasterisers: packing, validation, launches, tapes and threads.
+
+Shapes and conventions
+----------------------
+* A :class:`MeshBatch` packs B instance meshes: vertices (V, 3) metres in each model's pose frame
+  (Kaggle meshes after :func:`nmr6d.geometry.stored_to_pose_frame`), faces (F, 3) zero-based.
+* A pose per instance: base rotation ``R0`` (B, 3, 3), rotation parameter ``omega`` (B, 3) radians
+  (a left so(3) increment, ``R = so3_exp(omega) @ R0``), translation ``t`` (B, 3) metres, camera
+  frame (OpenCV: x right, y down, z forward).
+* A :class:`ViewSet` holds one or more views (images or ROI windows) with their own
+  :class:`~nmr6d.geometry.Intrinsics`; ``inst_view`` (B,) says which view each instance renders
+  into. The soft silhouette of a view is a flat float buffer (sum of h * w over views); use
+  :meth:`ViewSet.split` to get (h, w) images.
+
+Gradients come from Warp's autodiff tape: the projection, the soft scatter (one tape per row band
+/ thread) and the final ``A = 1 - exp(logsum)`` are recorded on tapes whose ``backward`` is run in
+reverse order. Nothing here hand-derives a gradient.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+import kernels
+from kernels import hard as khard
+from kernels import iou as kiou
+from kernels import project as kproject
+from kernels import soft as ksoft
+
+from .geometry import Intrinsics
+
+_DTYPES = {"float32": wp.float32, "float64": wp.float64}
+_NP = {"float32": np.float32, "float64": np.float64}
+
+
+def _finite(name: str, a: np.ndarray) -> None:
+    if not np.all(np.isfinite(a)):
+        bad = np.argwhere(~np.isfinite(a))[0]
+        raise ValueError(f"{name} holds a non-finite value (NaN or inf) at index {tuple(bad)}")
+
+
+@dataclass(frozen=True)
+class RasterSettings:
+    """Soft-rasteriser settings.
+
+    sigma: sharpness in px^2 (D = sigmoid(+-d^2 / sigma)); eps: cut-off, outside pairs with
+    D < eps are dropped and pixels with 1 - A < eps are saturated; znear: metres, faces with a
+    vertex at depth <= znear are dropped; area_eps: px^2, faces with a smaller doubled screen
+    area are dropped; threads: row bands rasterised concurrently; interior_skip: use the
+    deep-interior skip; dtype: "float32" or "float64"; device: Warp device ("cpu", "cuda").
+    """
+
+    sigma: float = 0.5
+    eps: float = 1e-4
+    znear: float = 0.1
+    area_eps: float = 1e-8
+    threads: int = 1
+    interior_skip: bool = True
+    dtype: str = "float32"
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.sigma) and self.sigma > 0):
+            raise ValueError(f"sigma must be positive and finite (px^2), got {self.sigma!r}")
+        if not (0.0 < self.eps < 0.5):
+            raise ValueError(f"eps (cut-off) must lie in (0, 0.5), got {self.eps!r}")
+        if not (math.isfinite(self.znear) and self.znear > 0):
+            raise ValueError(f"znear must be positive (metres), got {self.znear!r}")
+        if not (self.area_eps >= 0):
+            raise ValueError(f"area_eps must be >= 0, got {self.area_eps!r}")
+        if int(self.threads) < 1:
+            raise ValueError(f"threads must be >= 1, got {self.threads!r}")
+        if self.dtype not in _DTYPES:
+            raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+
+    @property
+    def r2(self) -> float:
+        """Squared cut-off radius (px^2): an outside pair beyond it has D < eps."""
+        return self.sigma * math.log((1.0 - self.eps) / self.eps)
+
+
+@dataclass
+class MeshBatch:
+    """B meshes packed for one launch. vertices (V, 3) metres (pose frame), faces (F, 3) int32
+    global vertex indices, vert_inst (V,) and face_inst (F,) the instance of each."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    vert_inst: np.ndarray
+    face_inst: np.ndarray
+    n_instances: int
+    face_offsets: np.ndarray = field(repr=False, default=None)
+
+    @staticmethod
+    def pack(meshes: list[tuple[np.ndarray, np.ndarray]]) -> MeshBatch:
+        """Pack [(vertices (Ni, 3), faces (Mi, 3) zero-based), ...], validating each mesh."""
+        if len(meshes) == 0:
+            raise ValueError("meshes: need at least one mesh")
+        vs, fs, vi, fi, foff = [], [], [], [], [0]
+        base = 0
+        for b, (v, f) in enumerate(meshes):
+            v = np.asarray(v, dtype=np.float64)
+            f = np.asarray(f)
+            if v.ndim != 2 or v.shape[1] != 3 or v.shape[0] == 0:
+                raise ValueError(f"meshes[{b}].vertices must be a non-empty (N, 3) array, "
+                                 f"got shape {v.shape}")
+            if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] == 0:
+                raise ValueError(f"meshes[{b}].faces must be a non-empty (M, 3) array, "
+                                 f"got shape {f.shape}")
+            if not np.issubdtype(f.dtype, np.integer):
+                raise ValueError(f"meshes[{b}].faces must be integers, got {f.dtype}")
+            _finite(f"meshes[{b}].vertices", v)
+            if f.min() < 0 or f.max() >= len(v):
+                row = int(np.argwhere((f < 0) | (f >= len(v)))[0][0])
+                raise ValueError(f"meshes[{b}].faces row {row} = {f[row].tolist()} is out of range "
+                                 f"0..{len(v) - 1}")
+            vs.append(v)
+            fs.append(f.astype(np.int64) + base)
+            vi.append(np.full(len(v), b, np.int32))
+            fi.append(np.full(len(f), b, np.int32))
+            foff.append(foff[-1] + len(f))
+            base += len(v)
+        return MeshBatch(np.concatenate(vs), np.concatenate(fs).astype(np.int32),
+                         np.concatenate(vi), np.concatenate(fi), len(meshes),
+                         np.asarray(foff, np.int64))
+
+
+@dataclass
+class ViewSet:
+    """Views (images or ROI windows), each with its intrinsics; pixels packed view after view."""
+
+    intrinsics: list[Intrinsics]
+
+    def __post_init__(self) -> None:
+        if len(self.intrinsics) == 0:
+            raise ValueError("views: need at least one view")
+        for k, K in enumerate(self.intrinsics):
+            if not isinstance(K, Intrinsics):
+                raise ValueError(f"views[{k}] must be an Intrinsics, got {type(K).__name__}")
+        self.w = np.array([K.width for K in self.intrinsics], np.int32)
+        self.h = np.array([K.height for K in self.intrinsics], np.int32)
+        sizes = self.w.astype(np.int64) * self.h
+        self.off = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int32)
+        self.n_pixels = int(sizes.sum())
+        self.K = np.stack([K.as_array() for K in self.intrinsics])
+        self.sat_off = np.concatenate(
+            [[0], np.cumsum((self.w.astype(np.int64) + 1) * (self.h + 1))[:-1]]).astype(np.int32)
+        self.n_sat = int(((self.w.astype(np.int64) + 1) * (self.h + 1)).sum())
+
+    def __len__(self) -> int:
+        return len(self.intrinsics)
+
+    def pix_view(self) -> np.ndarray:
+        """(n_pixels,) int32: the view of each packed pixel."""
+        return np.repeat(np.arange(len(self), dtype=np.int32), self.w.astype(np.int64) * self.h)
+
+    def split(self, flat: np.ndarray) -> list[np.ndarray]:
+        """Flat per-pixel buffer (n_pixels, ...) -> list of (h, w, ...) images, one per view."""
+        flat = np.asarray(flat)
+        return [flat[o:o + h * w].reshape((h, w) + flat.shape[1:])
+                for o, h, w in zip(self.off, self.h, self.w, strict=True)]
+
+    def pack(self, images: list[np.ndarray], name: str = "images") -> np.ndarray:
+        """List of (h, w) images, one per view -> flat (n_pixels,) buffer."""
+        if len(images) != len(self):
+            raise ValueError(f"{name}: need {len(self)} images, got {len(images)}")
+        out = []
+        for k, im in enumerate(images):
+            im = np.asarray(im)
+            if im.shape[:2] != (self.h[k], self.w[k]):
+                raise ValueError(f"{name}[{k}] has shape {im.shape}, view {k} is "
+                                 f"{self.h[k]}x{self.w[k]} (h x w)")
+            out.append(im.reshape(-1))
+        return np.concatenate(out)
+
+
+def _check_poses(B: int, R0, omega, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    R0 = np.asarray(R0, dtype=np.float64).reshape(-1, 3, 3)
+    omega = np.zeros((B, 3)) if omega is None else np.asarray(omega, np.float64).reshape(-1, 3)
+    t = np.asarray(t, dtype=np.float64).reshape(-1, 3)
+    for name, a in (("R0", R0), ("omega", omega), ("t", t)):
+        if len(a) != B:
+            raise ValueError(f"{name}: need one per instance ({B}), got {len(a)}")
+        _finite(name, a)
+    return R0, omega, t
+
+
+def _check_inst_view(B: int, inst_view, views: ViewSet) -> np.ndarray:
+    iv = np.zeros(B, np.int32) if inst_view is None else np.asarray(inst_view).reshape(-1)
+    if len(iv) != B or (B and (iv.min() < 0 or iv.max() >= len(views))):
+        raise ValueError(f"inst_view must hold {B} view indices in 0..{len(views) - 1}, "
+                         f"got {iv.tolist()}")
+    return iv.astype(np.int32)
+
+
+class _Pool:
+    """Threads that each launch one row band; each flushes denormals to zero."""
+
+    _lock = threading.Lock()
+    _pools: dict[int, ThreadPoolExecutor] = {}
+
+    @classmethod
+    def get(cls, n: int) -> ThreadPoolExecutor:
+        with cls._lock:
+            if n not in cls._pools:
+                cls._pools[n] = ThreadPoolExecutor(n, thread_name_prefix="nmr6d-band",
+                                                   initializer=_flush_denormals)
+            return cls._pools[n]
+
+
+def _flush_denormals() -> None:
+    try:
+        import torch
+
+        torch.set_flush_denormal(True)
+    except Exception:  # noqa: BLE001 - an optimisation only
+        pass
+
+
+def record(tape: wp.Tape, kernel, dim, inputs: list, outputs: list, device) -> None:
+    """Launch ``kernel`` and record it on ``tape`` explicitly.
+
+    ``with tape:`` uses one global active tape, so threads launching at once cannot each record
+    on their own; recording by hand gives each band its own tape, whose backward can then run
+    concurrently with the others'."""
+    wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=device, record_tape=False)
+    tape.record_launch(kernel, dim, 0, inputs, outputs, device)
+
+
+def run_bands(n: int, fn) -> None:
+    """Run fn(band) for band in 0..n-1, concurrently when n > 1 (Warp releases the GIL)."""
+    if n == 1:
+        fn(0)
+        return
+    list(_Pool.get(n).map(fn, range(n)))
+
+
+class SoftRasterizer:
+    """Differentiable soft silhouettes of a :class:`MeshBatch` (Warp kernels + tapes).
+
+    Usage::
+
+        rast = SoftRasterizer(MeshBatch.pack([(v, f)]), RasterSettings())
+        A = rast.forward(R0, omega, t, ViewSet([K]))   # flat (n_pixels,) Warp array
+        rast.backward(grad_A)                          # fills rast.t.grad, rast.omega.grad
+
+    ``forward`` accepts numpy arrays, or Warp arrays of the right dtype for ``omega`` and ``t``
+    (used as they are, zero-copy: the torch bridge passes DLPack views of torch tensors).
+    One forward/backward pair at a time: a new forward invalidates the previous one.
+    """
+
+    def __init__(self, mesh: MeshBatch, settings: RasterSettings | None = None):
+        kernels.init()
+        self.mesh = mesh
+        self.s = settings or RasterSettings()
+        self.scalar = _DTYPES[self.s.dtype]
+        self.np_dtype = _NP[self.s.dtype]
+        self.kp = kproject.kernels(self.scalar)
+        self.ks = ksoft.kernels(self.scalar)
+        self.ki = kiou.kernels(self.scalar)
+        self.device = wp.get_device(self.s.device)
+        d = self.device
+        self.nb = int(self.s.threads)
+        self.verts = wp.array(mesh.vertices.astype(self.np_dtype), dtype=self.kp.vec3, device=d)
+        self.faces = wp.array(mesh.faces, dtype=wp.vec3i, device=d)
+        self.vert_inst = wp.array(mesh.vert_inst, dtype=wp.int32, device=d)
+        self.uv = wp.zeros((self.nb, len(mesh.vertices)), dtype=self.kp.vec2, device=d,
+                           requires_grad=True)
+        self.depth = wp.zeros(len(mesh.vertices), dtype=self.scalar, device=d)
+        self._pix_cap = -1
+        self._generation = 0
+        self._fwd_generation = -1
+        self.last_pairs_bound = 0
+
+    # -- buffers ---------------------------------------------------------------------------
+    def _ensure_pixels(self, views: ViewSet) -> None:
+        n, ns = views.n_pixels, views.n_sat
+        if n == self._pix_cap and ns == getattr(self, "_sat_cap", -1):
+            return
+        d, sc = self.device, self.scalar
+        self.logsum = wp.zeros(n, dtype=sc, device=d, requires_grad=True)
+        self.A = wp.zeros(n, dtype=sc, device=d, requires_grad=True)
+        self.insum = wp.zeros(n, dtype=sc, device=d)
+        self.sat = wp.zeros(n, dtype=wp.int32, device=d)
+        self.satsum = wp.zeros(ns, dtype=wp.int32, device=d)
+        self._pix_cap, self._sat_cap = n, ns
+
+    def _upload_views(self, views: ViewSet, inst_view: np.ndarray) -> None:
+        d = self.device
+        self.views = views
+        self.K = wp.array(views.K.astype(self.np_dtype), dtype=self.kp.vec4, device=d)
+        self.view_w = wp.array(views.w, dtype=wp.int32, device=d)
+        self.view_h = wp.array(views.h, dtype=wp.int32, device=d)
+        self.view_off = wp.array(views.off, dtype=wp.int32, device=d)
+        self.sat_off = wp.array(views.sat_off, dtype=wp.int32, device=d)
+        self.inst_view = wp.array(inst_view, dtype=wp.int32, device=d)
+        self.face_view = wp.array(inst_view[self.mesh.face_inst], dtype=wp.int32, device=d)
+
+    def _pose_array(self, a, dtype, name: str, requires_grad: bool):
+        if isinstance(a, wp.array):
+            if a.dtype != dtype or a.shape != (self.mesh.n_instances,):
+                raise ValueError(f"{name}: Warp array must be ({self.mesh.n_instances},) of "
+                                 f"{dtype}, got {a.shape} of {a.dtype}")
+            if requires_grad and a.grad is None:
+                a.requires_grad = True
+            return a
+        return wp.array(np.asarray(a, dtype=self.np_dtype), dtype=dtype, device=self.device,
+                        requires_grad=requires_grad)
+
+    # -- forward / backward ----------------------------------------------------------------
+    def forward(self, R0, omega, t, views: ViewSet, inst_view=None,
+                requires_grad: bool = True) -> wp.array:
+        """Soft silhouettes of all views, flat (views.n_pixels,), in [0, 1].
+
+        R0 (B, 3, 3) rotation, omega (B, 3) radians, t (B, 3) metres (camera frame); views and
+        inst_view (B,) as in the module docstring (default: every instance in view 0).
+        """
+        B = self.mesh.n_instances
+        if not isinstance(views, ViewSet):
+            raise ValueError("views must be a ViewSet")
+        if not isinstance(omega, wp.array) and not isinstance(t, wp.array):
+            R0, omega, t = _check_poses(B, R0, omega, t)
+        else:
+            R0 = _check_poses(B, R0, np.zeros((B, 3)), np.zeros((B, 3)))[0]
+            for name, a in (("omega", omega), ("t", t)):
+                if not isinstance(a, wp.array):
+                    _finite(name, np.asarray(a, np.float64))
+                elif not np.all(np.isfinite(a.numpy())):
+                    raise ValueError(f"{name} holds a non-finite value (NaN or inf)")
+        iv = _check_inst_view(B, inst_view, views)
+        self._ensure_pixels(views)
+        self._upload_views(views, iv)
+        d, kp, ks, s = self.device, self.kp, self.ks, self.s
+        sc = self.scalar
+        self.R0 = wp.array(R0.astype(self.np_dtype), dtype=kp.mat33, device=d)
+        self.omega = self._pose_array(omega, kp.vec3, "omega", requires_grad)
+        self.t = self._pose_array(t, kp.vec3, "t", requires_grad)
+        self._generation += 1
+        self._fwd_generation = self._generation
+
+        with wp.ScopedDevice(d):
+            self.tape_proj = wp.Tape()
+            record(self.tape_proj, kp.project, (self.nb, len(self.mesh.vertices)),
+                   [self.verts, self.vert_inst, self.inst_view, self.R0, self.omega, self.t,
+                    self.K], [self.uv, self.depth], d)
+            inv_sigma, r2 = sc(1.0 / s.sigma), sc(s.r2)
+            znear, area_eps = sc(s.znear), sc(s.area_eps)
+            geo = [self.faces, self.face_view, self.view_w, self.view_h, self.view_off]
+            self.sat.zero_()
+            if s.interior_skip:
+                self.insum.zero_()
+                self.satsum.zero_()
+
+                def inside(k: int) -> None:
+                    wp.launch(ks.inside_sum, dim=len(self.mesh.faces),
+                              inputs=[self.uv[k], self.depth, *geo, inv_sigma, znear, area_eps,
+                                      k, self.nb], outputs=[self.insum], record_tape=False)
+                    wp.synchronize_device(d)
+
+                run_bands(self.nb, inside)
+                wp.launch(ks.mark_saturated, dim=views.n_pixels,
+                          inputs=[self.insum, sc(math.log(s.eps))], outputs=[self.sat],
+                          record_tape=False)
+                wp.launch(ks.sat_rows, dim=(len(views), int(views.h.max())),
+                          inputs=[self.sat, self.view_w, self.view_h, self.view_off,
+                                  self.sat_off], outputs=[self.satsum], record_tape=False)
+                wp.launch(ks.sat_cols, dim=(len(views), int(views.w.max())),
+                          inputs=[self.view_w, self.view_h, self.sat_off],
+                          outputs=[self.satsum], record_tape=False)
+            self.logsum.zero_()
+            self.tapes_band = [wp.Tape() for _ in range(self.nb)]
+
+            def scatter(k: int) -> None:
+                record(self.tapes_band[k], ks.scatter, len(self.mesh.faces),
+                       [self.uv[k], self.depth, *geo, self.sat, self.satsum, self.sat_off,
+                        int(s.interior_skip), inv_sigma, r2, znear, area_eps, k, self.nb],
+                       [self.logsum], d)
+                wp.synchronize_device(d)
+
+            run_bands(self.nb, scatter)
+            self.tape_alpha = wp.Tape()
+            record(self.tape_alpha, ks.alpha, views.n_pixels, [self.logsum, self.sat], [self.A], d)
+        return self.A
+
+    def backward(self, grad_A=None) -> tuple[wp.array, wp.array]:
+        """Back-propagate dL/dA (flat (n_pixels,), numpy or Warp; None: use ``self.A.grad``
+        as already filled) through the tapes. Returns (t.grad, omega.grad), (B,) vec3 arrays:
+        dL/dt per metre and dL/domega per radian."""
+        if self._fwd_generation != self._generation or not hasattr(self, "tape_alpha"):
+            raise RuntimeError("backward() needs the forward() it belongs to")
+        if grad_A is not None:
+            g = grad_A if isinstance(grad_A, wp.array) else wp.array(
+                np.asarray(grad_A, dtype=self.np_dtype), dtype=self.scalar, device=self.device)
+            if g.shape != self.A.shape:
+                raise ValueError(f"grad_A must have shape {self.A.shape}, got {g.shape}")
+            wp.copy(self.A.grad, g)
+        self.logsum.grad.zero_()
+        self.uv.grad.zero_()
+        self.t.grad.zero_()
+        self.omega.grad.zero_()
+        with wp.ScopedDevice(self.device):
+            self.tape_alpha.backward()
+
+            def back(k: int) -> None:
+                self.tapes_band[k].backward()
+                wp.synchronize_device(self.device)
+
+            run_bands(self.nb, back)
+            self.tape_proj.backward()
+        self._fwd_generation = -1  # tapes are spent
+        return self.t.grad, self.omega.grad
+
+    # -- soft IoU --------------------------------------------------------------------------
+    def iou_forward(self, mask, weight=None) -> wp.array:
+        """Soft IoU per view between the last forward's A and ``mask`` (flat (n_pixels,),
+        values in [0, 1]); ``weight`` (flat, default ones) leaves pixels out with 0."""
+        n = self.views.n_pixels
+        M = self._flat(mask, "mask", n)
+        W = self._flat(np.ones(n) if weight is None else weight, "weight", n)
+        d = self.device
+        nv = len(self.views)
+        self.inter = wp.zeros(nv, dtype=self.scalar, device=d, requires_grad=True)
+        self.union = wp.zeros(nv, dtype=self.scalar, device=d, requires_grad=True)
+        self.iou = wp.zeros(nv, dtype=self.scalar, device=d, requires_grad=True)
+        pv = wp.array(self.views.pix_view(), dtype=wp.int32, device=d)
+        self.tape_iou = wp.Tape()
+        record(self.tape_iou, self.ki.sums, n, [self.A, M, W, pv], [self.inter, self.union], d)
+        record(self.tape_iou, self.ki.ratio, nv, [self.inter, self.union], [self.iou], d)
+        return self.iou
+
+    def iou_backward(self, grad_iou) -> tuple[wp.array, wp.array]:
+        """dL/dIoU per view (nv,) -> back through the IoU and the silhouette; returns
+        (t.grad, omega.grad) as :meth:`backward`."""
+        g = np.asarray(grad_iou, dtype=self.np_dtype).reshape(-1)
+        self.A.grad.zero_()
+        self.inter.grad.zero_()
+        self.union.grad.zero_()
+        self.iou.grad.assign(wp.array(g, dtype=self.scalar, device=self.device))
+        with wp.ScopedDevice(self.device):
+            self.tape_iou.backward()
+        return self.backward(None)
+
+    def _flat(self, a, name: str, n: int) -> wp.array:
+        if isinstance(a, wp.array):
+            if a.shape != (n,) or a.dtype != self.scalar:
+                raise ValueError(f"{name}: need a flat ({n},) {self.s.dtype} array, got {a.shape}")
+            return a
+        a = np.asarray(a, dtype=self.np_dtype).reshape(-1)
+        if a.shape != (n,):
+            raise ValueError(f"{name}: need {n} pixels, got {a.size}")
+        _finite(name, a)
+        return wp.array(a, dtype=self.scalar, device=self.device)
+
+    def loss_and_grad(self, R0, omega, t, views: ViewSet, mask, weight=None, inst_view=None):
+        """Loss = -sum over views of soft IoU. Returns (iou (nv,), dL/dt (B, 3), dL/domega
+        (B, 3)) as numpy; poses as in :meth:`forward`."""
+        self.forward(R0, omega, t, views, inst_view)
+        iou = self.iou_forward(mask, weight).numpy().copy()
+        gt, go = self.iou_backward(-np.ones(len(views)))
+        return iou, gt.numpy().astype(np.float64), go.numpy().astype(np.float64)
+
+
+def soft_silhouette(vertices, faces, R, t, K: Intrinsics, settings: RasterSettings | None = None,
+                    omega=None) -> np.ndarray:
+    """Convenience: soft silhouette (K.height, K.width) of one mesh at pose (R, t).
+
+    vertices (N, 3) metres in the pose frame, faces (M, 3), R (3, 3), t (3,) metres camera frame,
+    omega (3,) radians (left increment, default 0)."""
+    rast = SoftRasterizer(MeshBatch.pack([(vertices, faces)]), settings)
+    views = ViewSet([K])
+    A = rast.forward([R], None if omega is None else [omega], [t], views, requires_grad=False)
+    return views.split(A.numpy())[0].astype(np.float64)
+
+
+@dataclass
+class HardRaster:
+    """Hard z-buffer output per view: depth (h, w) metres (inf where empty), face (h, w) int32
+    (global face index into the MeshBatch, -1 empty), instance (h, w) int32 (-1 empty)."""
+
+    depth: list[np.ndarray]
+    face: list[np.ndarray]
+    instance: list[np.ndarray]
+
+
+def hard_rasterize(mesh: MeshBatch, R, t, views: ViewSet, inst_view=None, *, znear: float = 0.1,
+                   area_eps: float = 1e-8, threads: int = 1, dtype: str = "float32",
+                   device: str = "cpu") -> HardRaster:
+    """Z-buffer render of every instance of ``mesh`` at its pose (R (B, 3, 3), t (B, 3) metres,
+    camera frame) into its view (``inst_view``, default all into view 0: cars occlude each
+    other). See :mod:`kernels.hard` for the coverage and depth rules."""
+    kernels.init()
+    if dtype not in _DTYPES:
+        raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
+    if not (math.isfinite(znear) and znear > 0):
+        raise ValueError(f"znear must be positive (metres), got {znear!r}")
+    B = mesh.n_instances
+    R, _, t = _check_poses(B, R, None, t)
+    iv = _check_inst_view(B, inst_view, views)
+    sc, npd = _DTYPES[dtype], _NP[dtype]
+    kp, kh = kproject.kernels(sc), khard.kernels(sc)
+    d = wp.get_device(device)
+    nb = int(threads)
+    with wp.ScopedDevice(d):
+        verts = wp.array(mesh.vertices.astype(npd), dtype=kp.vec3)
+        uv = wp.zeros((nb, len(mesh.vertices)), dtype=kp.vec2)
+        depth = wp.zeros(len(mesh.vertices), dtype=sc)
+        wp.launch(kp.project, dim=(nb, len(mesh.vertices)),
+                  inputs=[verts, wp.array(mesh.vert_inst, dtype=wp.int32),
+                          wp.array(iv, dtype=wp.int32), wp.array(R.astype(npd), dtype=kp.mat33),
+                          wp.zeros(B, dtype=kp.vec3), wp.array(t.astype(npd), dtype=kp.vec3),
+                          wp.array(views.K.astype(npd), dtype=kp.vec4)],
+                  outputs=[uv, depth], record_tape=False)
+        geo = [wp.array(mesh.faces, dtype=wp.vec3i), wp.array(iv[mesh.face_inst], dtype=wp.int32),
+               wp.array(views.w, dtype=wp.int32), wp.array(views.h, dtype=wp.int32),
+               wp.array(views.off, dtype=wp.int32)]
+        zbuf = wp.full(views.n_pixels, value=np.inf, dtype=sc)
+        fid = wp.full(views.n_pixels, value=khard.NO_FACE, dtype=wp.int32)
+        for resolve in (0, 1):
+            def one(k: int, resolve: int = resolve) -> None:
+                wp.launch(kh.zpass, dim=len(mesh.faces),
+                          inputs=[uv[k], depth, *geo, sc(znear), sc(area_eps), k, nb, resolve],
+                          outputs=[zbuf, fid], record_tape=False)
+                wp.synchronize_device(d)
+
+            run_bands(nb, one)
+        inst = wp.zeros(views.n_pixels, dtype=wp.int32)
+        wp.launch(kh.finish, dim=views.n_pixels,
+                  inputs=[fid, wp.array(mesh.face_inst, dtype=wp.int32), zbuf], outputs=[inst],
+                  record_tape=False)
+    return HardRaster(views.split(zbuf.numpy().astype(np.float64)), views.split(fid.numpy()),
+                      views.split(inst.numpy()))
