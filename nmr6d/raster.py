@@ -252,7 +252,8 @@ class SoftRasterizer:
 
     ``forward`` accepts numpy arrays, or Warp arrays of the right dtype for ``omega`` and ``t``
     (used as they are, zero-copy: the torch bridge passes DLPack views of torch tensors).
-    One forward/backward pair at a time: a new forward invalidates the previous one.
+    ``backward`` belongs to the latest ``forward`` (it may run more than once: every gradient
+    buffer is reset first).
     """
 
     def __init__(self, mesh: MeshBatch, settings: RasterSettings | None = None):
@@ -275,7 +276,6 @@ class SoftRasterizer:
         self.depth = wp.zeros(len(mesh.vertices), dtype=self.scalar, device=d)
         self._pix_cap = -1
         self._generation = 0
-        self._fwd_generation = -1
         self.last_pairs_bound = 0
 
     # -- buffers ---------------------------------------------------------------------------
@@ -315,11 +315,13 @@ class SoftRasterizer:
 
     # -- forward / backward ----------------------------------------------------------------
     def forward(self, R0, omega, t, views: ViewSet, inst_view=None,
-                requires_grad: bool = True) -> wp.array:
+                requires_grad: bool = True, fresh_output: bool = False) -> wp.array:
         """Soft silhouettes of all views, flat (views.n_pixels,), in [0, 1].
 
         R0 (B, 3, 3) rotation, omega (B, 3) radians, t (B, 3) metres (camera frame); views and
         inst_view (B,) as in the module docstring (default: every instance in view 0).
+        The result is a buffer the next forward overwrites, unless ``fresh_output`` (a new
+        array each call, as the torch bridge needs for the tensors it hands out).
         """
         B = self.mesh.n_instances
         if not isinstance(views, ViewSet):
@@ -335,14 +337,16 @@ class SoftRasterizer:
                     raise ValueError(f"{name} holds a non-finite value (NaN or inf)")
         iv = _check_inst_view(B, inst_view, views)
         self._ensure_pixels(views)
+        if fresh_output:
+            self.A = wp.zeros(views.n_pixels, dtype=self.scalar, device=self.device,
+                              requires_grad=True)
         self._upload_views(views, iv)
         d, kp, ks, s = self.device, self.kp, self.ks, self.s
         sc = self.scalar
         self.R0 = wp.array(R0.astype(self.np_dtype), dtype=kp.mat33, device=d)
         self.omega = self._pose_array(omega, kp.vec3, "omega", requires_grad)
         self.t = self._pose_array(t, kp.vec3, "t", requires_grad)
-        self._generation += 1
-        self._fwd_generation = self._generation
+        self._generation += 1  # lets the torch bridge tell whether its forward is current
 
         with wp.ScopedDevice(d):
             self.tape_proj = wp.Tape()
@@ -392,8 +396,8 @@ class SoftRasterizer:
         """Back-propagate dL/dA (flat (n_pixels,), numpy or Warp; None: use ``self.A.grad``
         as already filled) through the tapes. Returns (t.grad, omega.grad), (B,) vec3 arrays:
         dL/dt per metre and dL/domega per radian."""
-        if self._fwd_generation != self._generation or not hasattr(self, "tape_alpha"):
-            raise RuntimeError("backward() needs the forward() it belongs to")
+        if not hasattr(self, "tape_alpha"):
+            raise RuntimeError("backward() needs a forward() first")
         if grad_A is not None:
             g = grad_A if isinstance(grad_A, wp.array) else wp.array(
                 np.asarray(grad_A, dtype=self.np_dtype), dtype=self.scalar, device=self.device)
@@ -413,7 +417,6 @@ class SoftRasterizer:
 
             run_bands(self.nb, back)
             self.tape_proj.backward()
-        self._fwd_generation = -1  # tapes are spent
         return self.t.grad, self.omega.grad
 
     # -- soft IoU --------------------------------------------------------------------------
