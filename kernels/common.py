@@ -12,6 +12,7 @@ import warp as wp
 
 def _make(scalar):
     vec2 = wp.types.vector(2, scalar)
+    vec3 = wp.types.vector(3, scalar)
 
     @wp.func
     def cross2(a: vec2, b: vec2) -> scalar:
@@ -29,6 +30,27 @@ def _make(scalar):
     def tri_d2(p: vec2, p0: vec2, p1: vec2, p2: vec2) -> scalar:
         """Squared distance from p to the triangle's boundary (its three edges)."""
         return wp.min(wp.min(seg_d2(p, p0, p1), seg_d2(p, p1, p2)), seg_d2(p, p2, p0))
+
+    @wp.func
+    def seg_d2_inv(p: vec2, a: vec2, b: vec2, inv_ee: scalar) -> scalar:
+        """seg_d2 with 1 / |b - a|^2 precomputed per face."""
+        e = b - a
+        s = wp.clamp(wp.dot(p - a, e) * inv_ee, scalar(0.0), scalar(1.0))
+        q = p - a - s * e
+        return wp.dot(q, q)
+
+    @wp.func
+    def tri_d2_inv(p: vec2, p0: vec2, p1: vec2, p2: vec2, ie: vec3) -> scalar:
+        """tri_d2 with the inverse squared edge lengths (edges 0-1, 1-2, 2-0) precomputed."""
+        return wp.min(wp.min(seg_d2_inv(p, p0, p1, ie[0]), seg_d2_inv(p, p1, p2, ie[1])),
+                      seg_d2_inv(p, p2, p0, ie[2]))
+
+    @wp.func
+    def inv_edge_lengths(p0: vec2, p1: vec2, p2: vec2) -> vec3:
+        """1 / |edge|^2 for edges 0-1, 1-2, 2-0 (an active face has no zero-length edge)."""
+        one = scalar(1.0)
+        return vec3(one / wp.dot(p1 - p0, p1 - p0), one / wp.dot(p2 - p1, p2 - p1),
+                    one / wp.dot(p0 - p2, p0 - p2))
 
     @wp.func
     def tri_inside(p: vec2, p0: vec2, p1: vec2, p2: vec2) -> bool:
@@ -65,12 +87,54 @@ def _make(scalar):
         return wp.vec2i(wp.max(i0, 0), wp.min(i1, n - 1))
 
     @wp.func
+    def edge_xrange(a: vec2, b: vec2, ylo: scalar, yhi: scalar, xr: vec2) -> vec2:
+        """Grow the x-range xr = (min, max) by the part of segment a-b with ylo <= y <= yhi."""
+        t0 = scalar(0.0)
+        t1 = scalar(1.0)
+        dy = b[1] - a[1]
+        out = xr
+        if dy != scalar(0.0):
+            ta = (ylo - a[1]) / dy
+            tb = (yhi - a[1]) / dy
+            t0 = wp.max(t0, wp.min(ta, tb))
+            t1 = wp.min(t1, wp.max(ta, tb))
+            if t0 <= t1:
+                xa = a[0] + t0 * (b[0] - a[0])
+                xb = a[0] + t1 * (b[0] - a[0])
+                out = vec2(wp.min(out[0], wp.min(xa, xb)), wp.max(out[1], wp.max(xa, xb)))
+        elif a[1] >= ylo and a[1] <= yhi:
+            out = vec2(wp.min(out[0], wp.min(a[0], b[0])), wp.max(out[1], wp.max(a[0], b[0])))
+        return out
+
+    @wp.func
+    def strip_xrange(p0: vec2, p1: vec2, p2: vec2, ylo: scalar, yhi: scalar) -> vec2:
+        """x-range (min, max) of the triangle's part within ylo <= y <= yhi (min > max when the
+        strip misses it). A triangle meets a strip where its boundary does, or it contains the
+        whole strip width, which needs a boundary crossing too: the edges suffice."""
+        xr = vec2(scalar(1.0e30), scalar(-1.0e30))
+        xr = edge_xrange(p0, p1, ylo, yhi, xr)
+        xr = edge_xrange(p1, p2, ylo, yhi, xr)
+        return edge_xrange(p2, p0, ylo, yhi, xr)
+
+    # Bounds only pick which pixels a face visits (integers downstream): give them empty
+    # adjoints so the backward does not differentiate them for every row.
+    @wp.func_grad(pixel_range)
+    def pixel_range_grad(lo: scalar, hi: scalar, n: wp.int32, adj_ret: wp.vec2i):
+        pass
+
+    @wp.func_grad(strip_xrange)
+    def strip_xrange_grad(p0: vec2, p1: vec2, p2: vec2, ylo: scalar, yhi: scalar, adj_ret: vec2):
+        pass
+
+    @wp.func
     def first_row(j0: wp.int32, band: wp.int32, nbands: wp.int32) -> wp.int32:
         """The first row >= j0 of band ``band``: rows j with j % nbands == band belong to it."""
         return j0 + ((band - j0) % nbands + nbands) % nbands
 
-    return SimpleNamespace(vec2=vec2, cross2=cross2, seg_d2=seg_d2, tri_d2=tri_d2,
+    return SimpleNamespace(vec2=vec2, vec3=vec3, cross2=cross2, seg_d2=seg_d2, tri_d2=tri_d2, tri_d2_inv=tri_d2_inv,
+                           inv_edge_lengths=inv_edge_lengths,
                            tri_inside=tri_inside, face_active=face_active, softplus=softplus, pixel_range=pixel_range,
+                           strip_xrange=strip_xrange,
                            first_row=first_row)
 
 

@@ -68,7 +68,9 @@ def _make(scalar):
                             wp.max(wp.max(p0[1], p1[1]), p2[1]), view_h[k])
         for j in range(fn.first_row(jr[0], band, nbands), jr[1] + 1, nbands):
             py = scalar(j) + scalar(0.5)
-            for i in range(ir[0], ir[1] + 1):
+            xs = fn.strip_xrange(p0, p1, p2, py, py)  # the triangle's own span on this row
+            span = fn.pixel_range(xs[0], xs[1], w)
+            for i in range(span[0], span[1] + 1):
                 p = vec2(scalar(i) + scalar(0.5), py)
                 if fn.tri_inside(p, p0, p1, p2):
                     pix = off + j * w + i

@@ -34,18 +34,89 @@ from .common import FUNCS
 def _make(scalar):
     fn = FUNCS[scalar]
     vec2 = fn.vec2
+    vec3 = wp.types.vector(3, scalar)
 
     @wp.func
-    def pair_term(p: vec2, p0: vec2, p1: vec2, p2: vec2, inv_sigma: scalar,
+    def pair_term(p: vec2, p0: vec2, p1: vec2, p2: vec2, ie: vec3, inv_sigma: scalar,
                   r2: scalar) -> scalar:
-        """log(1 - D_f) at p, or exactly 0 for a dropped (outside, beyond r2) pair."""
-        d2 = fn.tri_d2(p, p0, p1, p2)
+        """log(1 - D_f) at p, or exactly 0 for a dropped (outside, beyond r2) pair.
+        ie: the face's inverse squared edge lengths."""
+        d2 = fn.tri_d2_inv(p, p0, p1, p2, ie)
         term = scalar(0.0)
         if fn.tri_inside(p, p0, p1, p2):
             term = -fn.softplus(d2 * inv_sigma)
         elif d2 <= r2:
             term = -fn.softplus(-d2 * inv_sigma)
         return term
+
+    @wp.func
+    def pair_add(logsum: wp.array(dtype=scalar), pix: wp.int32, p: vec2, p0: vec2, p1: vec2,
+                 p2: vec2, ie: vec3, inv_sigma: scalar, r2: scalar):
+        """logsum[pix] += log(1 - D_f) for a kept pair (custom adjoint below)."""
+        term = pair_term(p, p0, p1, p2, ie, inv_sigma, r2)
+        if term < scalar(0.0):
+            wp.atomic_add(logsum, pix, term)
+
+    @wp.func_replay(pair_add)
+    def pair_add_replay(logsum: wp.array(dtype=scalar), pix: wp.int32, p: vec2, p0: vec2,
+                        p1: vec2, p2: vec2, ie: vec3, inv_sigma: scalar, r2: scalar):
+        # The backward's forward sweep needs nothing from this call: skip the recomputation
+        # (and the second add) the generated replay would do.
+        pass
+
+    @wp.func_grad(pair_add)
+    def pair_add_grad(logsum: wp.array(dtype=scalar), pix: wp.int32, p: vec2, p0: vec2,
+                      p1: vec2, p2: vec2, ie: vec3, inv_sigma: scalar, r2: scalar):
+        """Adjoint of pair_add w.r.t. the vertices, in one evaluation per pair.
+
+        d2 = min over edges and over s in [0, 1] of |p - a - s (b - a)|^2; at the minimiser
+        (edge a-b, s*) the envelope theorem gives dd2/da = -2 q (1 - s*), dd2/db = -2 q s*
+        with q = p - a - s* (b - a). d term / d d2 = -sigmoid(x) * sign / sigma. These are
+        total derivatives, so ``ie`` (a function of the vertices) gets no adjoint of its own.
+        Held equal to the generated adjoint (``scatter_generated``) and to finite differences
+        by the tests.
+        """
+        g = wp.adjoint[logsum][pix]
+        if g != scalar(0.0):
+            inside = fn.tri_inside(p, p0, p1, p2)
+            e0 = p1 - p0
+            e1 = p2 - p1
+            e2 = p0 - p2
+            s0 = wp.clamp(wp.dot(p - p0, e0) * ie[0], scalar(0.0), scalar(1.0))
+            s1 = wp.clamp(wp.dot(p - p1, e1) * ie[1], scalar(0.0), scalar(1.0))
+            s2 = wp.clamp(wp.dot(p - p2, e2) * ie[2], scalar(0.0), scalar(1.0))
+            q0 = p - p0 - s0 * e0
+            q1 = p - p1 - s1 * e1
+            q2 = p - p2 - s2 * e2
+            d0 = wp.dot(q0, q0)
+            d1 = wp.dot(q1, q1)
+            d2 = wp.dot(q2, q2)
+            # the same argmin as wp.min(wp.min(d0, d1), d2) in tri_d2
+            k = int(0)
+            dm = d0
+            if d1 < dm:
+                k = 1
+                dm = d1
+            if d2 < dm:
+                k = 2
+                dm = d2
+            sign = scalar(1.0)
+            if not inside:
+                sign = scalar(-1.0)
+            if inside or dm <= r2:
+                x = sign * dm * inv_sigma
+                sig = scalar(1.0) / (scalar(1.0) + wp.exp(wp.clamp(-x, scalar(-80.0),
+                                                                   scalar(80.0))))
+                c = g * (-sig * sign * inv_sigma) * scalar(-2.0)
+                if k == 0:
+                    wp.adjoint[p0] += c * (scalar(1.0) - s0) * q0
+                    wp.adjoint[p1] += c * s0 * q0
+                elif k == 1:
+                    wp.adjoint[p1] += c * (scalar(1.0) - s1) * q1
+                    wp.adjoint[p2] += c * s1 * q1
+                else:
+                    wp.adjoint[p2] += c * (scalar(1.0) - s2) * q2
+                    wp.adjoint[p0] += c * s2 * q2
 
     @wp.kernel
     def scatter(
@@ -93,13 +164,76 @@ def _make(scalar):
                       - satsum[so + (jr[1] + 1) * w1 + ir[0]] + satsum[so + jr[0] * w1 + ir[0]])
             if n_open == 0:
                 return
+        ie = fn.inv_edge_lengths(p0, p1, p2)
         for j in range(fn.first_row(jr[0], band, nbands), jr[1] + 1, nbands):
             row = off + j * w
             py = scalar(j) + scalar(0.5)
-            for i in range(ir[0], ir[1] + 1):
+            # only pixels within r of the triangle's part in the strip |y - py| <= r
+            xs = fn.strip_xrange(p0, p1, p2, py - r, py + r)
+            span = fn.pixel_range(xs[0] - r, xs[1] + r, w)
+            for i in range(wp.max(span[0], ir[0]), wp.min(span[1], ir[1]) + 1):
                 pix = row + i
                 if sat[pix] == 0:
-                    term = pair_term(vec2(scalar(i) + scalar(0.5), py), p0, p1, p2, inv_sigma, r2)
+                    pair_add(logsum, pix, vec2(scalar(i) + scalar(0.5), py), p0, p1, p2, ie,
+                             inv_sigma, r2)
+
+    @wp.kernel
+    def scatter_generated(
+        uv: wp.array(dtype=vec2),
+        depth: wp.array(dtype=scalar),
+        faces: wp.array(dtype=wp.vec3i),
+        face_view: wp.array(dtype=wp.int32),
+        view_w: wp.array(dtype=wp.int32),
+        view_h: wp.array(dtype=wp.int32),
+        view_off: wp.array(dtype=wp.int32),
+        sat: wp.array(dtype=wp.int32),
+        satsum: wp.array(dtype=wp.int32),
+        sat_off: wp.array(dtype=wp.int32),
+        use_skip: wp.int32,
+        inv_sigma: scalar,
+        r2: scalar,
+        znear: scalar,
+        area_eps: scalar,
+        band: wp.int32,
+        nbands: wp.int32,
+        logsum: wp.array(dtype=scalar),
+    ):
+        f = wp.tid()
+        idx = faces[f]
+        p0 = uv[idx[0]]
+        p1 = uv[idx[1]]
+        p2 = uv[idx[2]]
+        if not fn.face_active(depth[idx[0]], depth[idx[1]], depth[idx[2]], p0, p1, p2,
+                              znear, area_eps):
+            return
+        k = face_view[f]
+        w = view_w[k]
+        off = view_off[k]
+        r = wp.sqrt(r2)
+        ir = fn.pixel_range(wp.min(wp.min(p0[0], p1[0]), p2[0]) - r,
+                            wp.max(wp.max(p0[0], p1[0]), p2[0]) + r, w)
+        jr = fn.pixel_range(wp.min(wp.min(p0[1], p1[1]), p2[1]) - r,
+                            wp.max(wp.max(p0[1], p1[1]), p2[1]) + r, view_h[k])
+        if ir[0] > ir[1] or jr[0] > jr[1]:
+            return
+        if use_skip != 0:
+            so = sat_off[k]
+            w1 = w + 1
+            n_open = (satsum[so + (jr[1] + 1) * w1 + ir[1] + 1] - satsum[so + jr[0] * w1 + ir[1] + 1]
+                      - satsum[so + (jr[1] + 1) * w1 + ir[0]] + satsum[so + jr[0] * w1 + ir[0]])
+            if n_open == 0:
+                return
+        ie = fn.inv_edge_lengths(p0, p1, p2)
+        for j in range(fn.first_row(jr[0], band, nbands), jr[1] + 1, nbands):
+            row = off + j * w
+            py = scalar(j) + scalar(0.5)
+            xs = fn.strip_xrange(p0, p1, p2, py - r, py + r)
+            span = fn.pixel_range(xs[0] - r, xs[1] + r, w)
+            for i in range(wp.max(span[0], ir[0]), wp.min(span[1], ir[1]) + 1):
+                pix = row + i
+                if sat[pix] == 0:
+                    term = pair_term(vec2(scalar(i) + scalar(0.5), py), p0, p1, p2, ie,
+                                     inv_sigma, r2)
                     if term < scalar(0.0):
                         logsum[pix] += term
 
@@ -138,7 +272,9 @@ def _make(scalar):
         for j in range(fn.first_row(jr[0], band, nbands), jr[1] + 1, nbands):
             row = off + j * w
             py = scalar(j) + scalar(0.5)
-            for i in range(ir[0], ir[1] + 1):
+            xs = fn.strip_xrange(p0, p1, p2, py, py)  # the triangle's own span on this row
+            span = fn.pixel_range(xs[0], xs[1], w)
+            for i in range(span[0], span[1] + 1):
                 p = vec2(scalar(i) + scalar(0.5), py)
                 if fn.tri_inside(p, p0, p1, p2):
                     insum[row + i] += -fn.softplus(fn.tri_d2(p, p0, p1, p2) * inv_sigma)
@@ -187,6 +323,7 @@ def _make(scalar):
         A[p] = a
 
     return SimpleNamespace(scalar=scalar, vec2=vec2, pair_term=pair_term, scatter=scatter,
+                           scatter_generated=scatter_generated,
                            inside_sum=inside_sum, mark_saturated=mark_saturated,
                            sat_rows=sat_rows, sat_cols=sat_cols, alpha=alpha)
 
