@@ -4,7 +4,6 @@ Image coordinates are pixels, corner-origin: pixel (i, j) has its centre at (i +
 Triangles are tested without regard to orientation (no back-face culling).
 """
 
-
 from types import SimpleNamespace
 
 import warp as wp
@@ -42,15 +41,20 @@ def _make(scalar):
     @wp.func
     def tri_d2_inv(p: vec2, p0: vec2, p1: vec2, p2: vec2, ie: vec3) -> scalar:
         """tri_d2 with the inverse squared edge lengths (edges 0-1, 1-2, 2-0) precomputed."""
-        return wp.min(wp.min(seg_d2_inv(p, p0, p1, ie[0]), seg_d2_inv(p, p1, p2, ie[1])),
-                      seg_d2_inv(p, p2, p0, ie[2]))
+        return wp.min(
+            wp.min(seg_d2_inv(p, p0, p1, ie[0]), seg_d2_inv(p, p1, p2, ie[1])),
+            seg_d2_inv(p, p2, p0, ie[2]),
+        )
 
     @wp.func
     def inv_edge_lengths(p0: vec2, p1: vec2, p2: vec2) -> vec3:
         """1 / |edge|^2 for edges 0-1, 1-2, 2-0 (an active face has no zero-length edge)."""
         one = scalar(1.0)
-        return vec3(one / wp.dot(p1 - p0, p1 - p0), one / wp.dot(p2 - p1, p2 - p1),
-                    one / wp.dot(p0 - p2, p0 - p2))
+        return vec3(
+            one / wp.dot(p1 - p0, p1 - p0),
+            one / wp.dot(p2 - p1, p2 - p1),
+            one / wp.dot(p0 - p2, p0 - p2),
+        )
 
     @wp.func
     def tri_inside(p: vec2, p0: vec2, p1: vec2, p2: vec2) -> bool:
@@ -64,8 +68,16 @@ def _make(scalar):
         return pos or neg
 
     @wp.func
-    def face_active(z0: scalar, z1: scalar, z2: scalar, p0: vec2, p1: vec2, p2: vec2,
-                    znear: scalar, area_eps: scalar) -> bool:
+    def face_active(
+        z0: scalar,
+        z1: scalar,
+        z2: scalar,
+        p0: vec2,
+        p1: vec2,
+        p2: vec2,
+        znear: scalar,
+        area_eps: scalar,
+    ) -> bool:
         """A face counts when all its depths exceed znear (faces crossing the near plane are
         dropped) and its doubled screen area exceeds area_eps (degenerate faces are dropped)."""
         front = z0 > znear and z1 > znear and z2 > znear
@@ -75,7 +87,9 @@ def _make(scalar):
     def softplus(x: scalar) -> scalar:
         """log(1 + exp(x)) without overflow; exp's argument is clamped at -80 so it never
         makes denormals (which slow a CPU backward 1.5-2x); the change is below e^-80."""
-        return wp.max(x, scalar(0.0)) + wp.log(scalar(1.0) + wp.exp(wp.max(-wp.abs(x), scalar(-80.0))))
+        return wp.max(x, scalar(0.0)) + wp.log(
+            scalar(1.0) + wp.exp(wp.max(-wp.abs(x), scalar(-80.0)))
+        )
 
     @wp.func
     def pixel_range(lo: scalar, hi: scalar, n: wp.int32) -> wp.vec2i:
@@ -131,11 +145,22 @@ def _make(scalar):
         """The first row >= j0 of band ``band``: rows j with j % nbands == band belong to it."""
         return j0 + ((band - j0) % nbands + nbands) % nbands
 
-    return SimpleNamespace(vec2=vec2, vec3=vec3, cross2=cross2, seg_d2=seg_d2, tri_d2=tri_d2, tri_d2_inv=tri_d2_inv,
-                           inv_edge_lengths=inv_edge_lengths,
-                           tri_inside=tri_inside, face_active=face_active, softplus=softplus, pixel_range=pixel_range,
-                           strip_xrange=strip_xrange,
-                           first_row=first_row)
+    return SimpleNamespace(
+        vec2=vec2,
+        vec3=vec3,
+        cross2=cross2,
+        seg_d2=seg_d2,
+        tri_d2=tri_d2,
+        tri_d2_inv=tri_d2_inv,
+        seg_d2_inv=seg_d2_inv,
+        inv_edge_lengths=inv_edge_lengths,
+        tri_inside=tri_inside,
+        face_active=face_active,
+        softplus=softplus,
+        pixel_range=pixel_range,
+        strip_xrange=strip_xrange,
+        first_row=first_row,
+    )
 
 
 FUNCS = {wp.float32: _make(wp.float32), wp.float64: _make(wp.float64)}

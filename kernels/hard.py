@@ -8,7 +8,6 @@ id of the winning depth) keep this deterministic. As in ``soft``, a launch takes
 so concurrent launches write disjoint pixels. Not differentiable (it is for masks and IoU).
 """
 
-
 from types import SimpleNamespace
 
 import warp as wp
@@ -23,8 +22,9 @@ def _make(scalar):
     vec2 = fn.vec2
 
     @wp.func
-    def pixel_depth(p: vec2, p0: vec2, p1: vec2, p2: vec2, z0: scalar, z1: scalar,
-                    z2: scalar) -> scalar:
+    def pixel_depth(
+        p: vec2, p0: vec2, p1: vec2, p2: vec2, z0: scalar, z1: scalar, z2: scalar
+    ) -> scalar:
         area = fn.cross2(p1 - p0, p2 - p0)
         l0 = fn.cross2(p1 - p, p2 - p) / area
         l1 = fn.cross2(p2 - p, p0 - p) / area
@@ -62,10 +62,9 @@ def _make(scalar):
         k = face_view[f]
         w = view_w[k]
         off = view_off[k]
-        ir = fn.pixel_range(wp.min(wp.min(p0[0], p1[0]), p2[0]),
-                            wp.max(wp.max(p0[0], p1[0]), p2[0]), w)
-        jr = fn.pixel_range(wp.min(wp.min(p0[1], p1[1]), p2[1]),
-                            wp.max(wp.max(p0[1], p1[1]), p2[1]), view_h[k])
+        jr = fn.pixel_range(
+            wp.min(wp.min(p0[1], p1[1]), p2[1]), wp.max(wp.max(p0[1], p1[1]), p2[1]), view_h[k]
+        )
         for j in range(fn.first_row(jr[0], band, nbands), jr[1] + 1, nbands):
             py = scalar(j) + scalar(0.5)
             xs = fn.strip_xrange(p0, p1, p2, py, py)  # the triangle's own span on this row
@@ -81,8 +80,12 @@ def _make(scalar):
                         wp.atomic_min(fid, pix, f)
 
     @wp.kernel(enable_backward=False)
-    def finish(fid: wp.array(dtype=wp.int32), face_inst: wp.array(dtype=wp.int32),
-               zbuf: wp.array(dtype=scalar), inst: wp.array(dtype=wp.int32)):
+    def finish(
+        fid: wp.array(dtype=wp.int32),
+        face_inst: wp.array(dtype=wp.int32),
+        zbuf: wp.array(dtype=scalar),
+        inst: wp.array(dtype=wp.int32),
+    ):
         """Empty pixels: fid = inst = -1, depth = +inf; else inst = face_inst[fid]."""
         p = wp.tid()
         f = fid[p]

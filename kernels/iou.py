@@ -6,7 +6,6 @@ view k, ``IoU_k = inter_k / union_k`` (0 when union_k = 0). ``M`` is the target 
 Differentiable in A.
 """
 
-
 from types import SimpleNamespace
 
 import warp as wp
@@ -14,9 +13,14 @@ import warp as wp
 
 def _make(scalar):
     @wp.kernel
-    def sums(A: wp.array(dtype=scalar), M: wp.array(dtype=scalar), W: wp.array(dtype=scalar),
-             pix_view: wp.array(dtype=wp.int32), inter: wp.array(dtype=scalar),
-             union: wp.array(dtype=scalar)):
+    def sums(
+        A: wp.array(dtype=scalar),
+        M: wp.array(dtype=scalar),
+        W: wp.array(dtype=scalar),
+        pix_view: wp.array(dtype=wp.int32),
+        inter: wp.array(dtype=scalar),
+        union: wp.array(dtype=scalar),
+    ):
         p = wp.tid()
         k = pix_view[p]
         a = A[p]
@@ -25,8 +29,9 @@ def _make(scalar):
         union[k] += W[p] * (a + m - a * m)
 
     @wp.kernel
-    def ratio(inter: wp.array(dtype=scalar), union: wp.array(dtype=scalar),
-              iou: wp.array(dtype=scalar)):
+    def ratio(
+        inter: wp.array(dtype=scalar), union: wp.array(dtype=scalar), iou: wp.array(dtype=scalar)
+    ):
         k = wp.tid()
         u = union[k]
         v = scalar(0.0)

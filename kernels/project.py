@@ -2,15 +2,14 @@
 
 For vertex v of instance b seen in view k = inst_view[b]:
 ``P = so3_exp(omega[b]) @ R0[b] @ v + t[b]`` (metres, camera frame: x right, y down, z forward),
-``u = fx * P_x / P_z + cx``, ``v = fy * P_y / P_z + cy`` (pixels, corner-origin: pixel (i, j) has its
-centre at (i + 0.5, j + 0.5)), ``depth = P_z`` with ``(fx, fy, cx, cy) = K[k]``.
+``u = fx * P_x / P_z + cx``, ``v = fy * P_y / P_z + cy`` (pixels, corner-origin: pixel (i, j)
+has its centre at (i + 0.5, j + 0.5)), ``depth = P_z`` with ``(fx, fy, cx, cy) = K[k]``.
 ``omega`` is a rotation vector (radians) applied on the left, so ``omega = 0`` gives ``R0``: the
 3-vector rotation parameter for so(3) updates. Differentiable in ``t`` and ``omega``.
 
 The launch is 2-D, (copies, V): it writes ``copies`` identical rows of ``uv`` so that each
 rasterising thread owns one row and its gradient (no two threads add into one ``.grad``).
 """
-
 
 from types import SimpleNamespace
 
@@ -58,8 +57,15 @@ def _make(scalar):
         if c == 0:
             depth[v] = p[2]
 
-    return SimpleNamespace(scalar=scalar, vec2=vec2, vec3=vec3, vec4=vec4, mat33=mat33,
-                           so3_exp=so3_exp, project=project)
+    return SimpleNamespace(
+        scalar=scalar,
+        vec2=vec2,
+        vec3=vec3,
+        vec4=vec4,
+        mat33=mat33,
+        so3_exp=so3_exp,
+        project=project,
+    )
 
 
 _KERNELS = {wp.float32: _make(wp.float32), wp.float64: _make(wp.float64)}

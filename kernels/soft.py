@@ -23,7 +23,6 @@ Pixel buffers are flat: view k occupies ``[view_off[k], view_off[k] + view_h[k] 
 row-major. Summed-area tables are flat too, ``(h + 1) * (w + 1)`` ints at ``sat_off[k]``.
 """
 
-
 from types import SimpleNamespace
 
 import warp as wp
@@ -37,62 +36,128 @@ def _make(scalar):
     vec3 = wp.types.vector(3, scalar)
 
     @wp.func
-    def pair_term(p: vec2, p0: vec2, p1: vec2, p2: vec2, ie: vec3, inv_sigma: scalar,
-                  r2: scalar) -> scalar:
+    def pair_term(
+        p: vec2, p0: vec2, p1: vec2, p2: vec2, ie: vec3, o: scalar, inv_sigma: scalar, r2: scalar
+    ) -> scalar:
         """log(1 - D_f) at p, or exactly 0 for a dropped (outside, beyond r2) pair.
-        ie: the face's inverse squared edge lengths."""
-        d2 = fn.tri_d2_inv(p, p0, p1, p2, ie)
-        term = scalar(0.0)
-        if fn.tri_inside(p, p0, p1, p2):
+
+        ie: the face's inverse squared edge lengths; o: its winding (+1 or -1), so that the
+        edge functions o * c_k are all >= 0 exactly inside. The squared distance to the
+        boundary is computed with the least work that gives it exactly: inside a triangle it
+        is the smallest squared distance to an edge *line* (c_k^2 / |e_k|^2); outside, the
+        nearest point lies on an edge whose line separates p from the triangle (o * c_k < 0),
+        so only those edges' segments are measured.
+        """
+        c0 = o * fn.cross2(p1 - p0, p - p0)
+        c1 = o * fn.cross2(p2 - p1, p - p1)
+        c2 = o * fn.cross2(p0 - p2, p - p2)
+        zero = scalar(0.0)
+        term = zero
+        if c0 >= zero and c1 >= zero and c2 >= zero:
+            d2 = wp.min(wp.min(c0 * c0 * ie[0], c1 * c1 * ie[1]), c2 * c2 * ie[2])
             term = -fn.softplus(d2 * inv_sigma)
-        elif d2 <= r2:
-            term = -fn.softplus(-d2 * inv_sigma)
+        else:
+            d2 = scalar(1.0e30)
+            if c0 < zero:
+                d2 = wp.min(d2, fn.seg_d2_inv(p, p0, p1, ie[0]))
+            if c1 < zero:
+                d2 = wp.min(d2, fn.seg_d2_inv(p, p1, p2, ie[1]))
+            if c2 < zero:
+                d2 = wp.min(d2, fn.seg_d2_inv(p, p2, p0, ie[2]))
+            if d2 <= r2:
+                term = -fn.softplus(-d2 * inv_sigma)
         return term
 
     @wp.func
-    def pair_add(logsum: wp.array(dtype=scalar), pix: wp.int32, p: vec2, p0: vec2, p1: vec2,
-                 p2: vec2, ie: vec3, inv_sigma: scalar, r2: scalar):
+    def pair_add(
+        logsum: wp.array(dtype=scalar),
+        pix: wp.int32,
+        p: vec2,
+        p0: vec2,
+        p1: vec2,
+        p2: vec2,
+        ie: vec3,
+        o: scalar,
+        inv_sigma: scalar,
+        r2: scalar,
+    ):
         """logsum[pix] += log(1 - D_f) for a kept pair (custom adjoint below)."""
-        term = pair_term(p, p0, p1, p2, ie, inv_sigma, r2)
+        term = pair_term(p, p0, p1, p2, ie, o, inv_sigma, r2)
         if term < scalar(0.0):
             wp.atomic_add(logsum, pix, term)
 
     @wp.func_replay(pair_add)
-    def pair_add_replay(logsum: wp.array(dtype=scalar), pix: wp.int32, p: vec2, p0: vec2,
-                        p1: vec2, p2: vec2, ie: vec3, inv_sigma: scalar, r2: scalar):
+    def pair_add_replay(
+        logsum: wp.array(dtype=scalar),
+        pix: wp.int32,
+        p: vec2,
+        p0: vec2,
+        p1: vec2,
+        p2: vec2,
+        ie: vec3,
+        o: scalar,
+        inv_sigma: scalar,
+        r2: scalar,
+    ):
         # The backward's forward sweep needs nothing from this call: skip the recomputation
         # (and the second add) the generated replay would do.
         pass
 
+    @wp.func
+    def edge_foot(p: vec2, a: vec2, b: vec2, iee: scalar) -> vec3:
+        """(s*, q) for segment a-b: s* the clamped foot parameter, q = p - a - s* (b - a)."""
+        e = b - a
+        sf = wp.clamp(wp.dot(p - a, e) * iee, scalar(0.0), scalar(1.0))
+        q = p - a - sf * e
+        return vec3(sf, q[0], q[1])
+
     @wp.func_grad(pair_add)
-    def pair_add_grad(logsum: wp.array(dtype=scalar), pix: wp.int32, p: vec2, p0: vec2,
-                      p1: vec2, p2: vec2, ie: vec3, inv_sigma: scalar, r2: scalar):
+    def pair_add_grad(
+        logsum: wp.array(dtype=scalar),
+        pix: wp.int32,
+        p: vec2,
+        p0: vec2,
+        p1: vec2,
+        p2: vec2,
+        ie: vec3,
+        o: scalar,
+        inv_sigma: scalar,
+        r2: scalar,
+    ):
         """Adjoint of pair_add w.r.t. the vertices, in one evaluation per pair.
 
         d2 = min over edges and over s in [0, 1] of |p - a - s (b - a)|^2; at the minimiser
         (edge a-b, s*) the envelope theorem gives dd2/da = -2 q (1 - s*), dd2/db = -2 q s*
-        with q = p - a - s* (b - a). d term / d d2 = -sigmoid(x) * sign / sigma. These are
-        total derivatives, so ``ie`` (a function of the vertices) gets no adjoint of its own.
-        Held equal to the generated adjoint (``scatter_generated``) and to finite differences
-        by the tests.
+        with q = p - a - s* (b - a) (inside, the nearest edge line's foot lies on its
+        segment, so the same formula holds). d term / d d2 = -sigmoid(x) * sign / sigma.
+        These are total derivatives, so ``ie`` and ``o`` (functions of the vertices) get no
+        adjoint of their own. Held equal to the generated adjoint (``scatter_generated``)
+        and to finite differences by the tests.
         """
         g = wp.adjoint[logsum][pix]
         if g != scalar(0.0):
-            inside = fn.tri_inside(p, p0, p1, p2)
-            e0 = p1 - p0
-            e1 = p2 - p1
-            e2 = p0 - p2
-            s0 = wp.clamp(wp.dot(p - p0, e0) * ie[0], scalar(0.0), scalar(1.0))
-            s1 = wp.clamp(wp.dot(p - p1, e1) * ie[1], scalar(0.0), scalar(1.0))
-            s2 = wp.clamp(wp.dot(p - p2, e2) * ie[2], scalar(0.0), scalar(1.0))
-            q0 = p - p0 - s0 * e0
-            q1 = p - p1 - s1 * e1
-            q2 = p - p2 - s2 * e2
-            d0 = wp.dot(q0, q0)
-            d1 = wp.dot(q1, q1)
-            d2 = wp.dot(q2, q2)
-            # the same argmin as wp.min(wp.min(d0, d1), d2) in tri_d2
-            k = int(0)
+            zero = scalar(0.0)
+            c0 = o * fn.cross2(p1 - p0, p - p0)
+            c1 = o * fn.cross2(p2 - p1, p - p1)
+            c2 = o * fn.cross2(p0 - p2, p - p2)
+            inside = c0 >= zero and c1 >= zero and c2 >= zero
+            big = scalar(1.0e30)
+            # the same per-edge measures, and the same first-minimum, as pair_term
+            d0 = big
+            d1 = big
+            d2 = big
+            if inside:
+                d0 = c0 * c0 * ie[0]
+                d1 = c1 * c1 * ie[1]
+                d2 = c2 * c2 * ie[2]
+            else:
+                if c0 < zero:
+                    d0 = fn.seg_d2_inv(p, p0, p1, ie[0])
+                if c1 < zero:
+                    d1 = fn.seg_d2_inv(p, p1, p2, ie[1])
+                if c2 < zero:
+                    d2 = fn.seg_d2_inv(p, p2, p0, ie[2])
+            k = 0
             dm = d0
             if d1 < dm:
                 k = 1
@@ -100,23 +165,30 @@ def _make(scalar):
             if d2 < dm:
                 k = 2
                 dm = d2
-            sign = scalar(1.0)
-            if not inside:
-                sign = scalar(-1.0)
             if inside or dm <= r2:
+                sign = scalar(1.0)
+                if not inside:
+                    sign = scalar(-1.0)
                 x = sign * dm * inv_sigma
-                sig = scalar(1.0) / (scalar(1.0) + wp.exp(wp.clamp(-x, scalar(-80.0),
-                                                                   scalar(80.0))))
+                sig = scalar(1.0) / (
+                    scalar(1.0) + wp.exp(wp.clamp(-x, scalar(-80.0), scalar(80.0)))
+                )
                 c = g * (-sig * sign * inv_sigma) * scalar(-2.0)
                 if k == 0:
-                    wp.adjoint[p0] += c * (scalar(1.0) - s0) * q0
-                    wp.adjoint[p1] += c * s0 * q0
+                    f = edge_foot(p, p0, p1, ie[0])
+                    q = vec2(f[1], f[2])
+                    wp.adjoint[p0] += c * (scalar(1.0) - f[0]) * q
+                    wp.adjoint[p1] += c * f[0] * q
                 elif k == 1:
-                    wp.adjoint[p1] += c * (scalar(1.0) - s1) * q1
-                    wp.adjoint[p2] += c * s1 * q1
+                    f = edge_foot(p, p1, p2, ie[1])
+                    q = vec2(f[1], f[2])
+                    wp.adjoint[p1] += c * (scalar(1.0) - f[0]) * q
+                    wp.adjoint[p2] += c * f[0] * q
                 else:
-                    wp.adjoint[p2] += c * (scalar(1.0) - s2) * q2
-                    wp.adjoint[p0] += c * s2 * q2
+                    f = edge_foot(p, p2, p0, ie[2])
+                    q = vec2(f[1], f[2])
+                    wp.adjoint[p2] += c * (scalar(1.0) - f[0]) * q
+                    wp.adjoint[p0] += c * f[0] * q
 
     @wp.kernel
     def scatter(
@@ -144,27 +216,37 @@ def _make(scalar):
         p0 = uv[idx[0]]
         p1 = uv[idx[1]]
         p2 = uv[idx[2]]
-        if not fn.face_active(depth[idx[0]], depth[idx[1]], depth[idx[2]], p0, p1, p2,
-                              znear, area_eps):
+        if not fn.face_active(
+            depth[idx[0]], depth[idx[1]], depth[idx[2]], p0, p1, p2, znear, area_eps
+        ):
             return
         k = face_view[f]
         w = view_w[k]
         off = view_off[k]
         r = wp.sqrt(r2)
-        ir = fn.pixel_range(wp.min(wp.min(p0[0], p1[0]), p2[0]) - r,
-                            wp.max(wp.max(p0[0], p1[0]), p2[0]) + r, w)
-        jr = fn.pixel_range(wp.min(wp.min(p0[1], p1[1]), p2[1]) - r,
-                            wp.max(wp.max(p0[1], p1[1]), p2[1]) + r, view_h[k])
+        ir = fn.pixel_range(
+            wp.min(wp.min(p0[0], p1[0]), p2[0]) - r, wp.max(wp.max(p0[0], p1[0]), p2[0]) + r, w
+        )
+        jr = fn.pixel_range(
+            wp.min(wp.min(p0[1], p1[1]), p2[1]) - r,
+            wp.max(wp.max(p0[1], p1[1]), p2[1]) + r,
+            view_h[k],
+        )
         if ir[0] > ir[1] or jr[0] > jr[1]:
             return
         if use_skip != 0:
             so = sat_off[k]
             w1 = w + 1
-            n_open = (satsum[so + (jr[1] + 1) * w1 + ir[1] + 1] - satsum[so + jr[0] * w1 + ir[1] + 1]
-                      - satsum[so + (jr[1] + 1) * w1 + ir[0]] + satsum[so + jr[0] * w1 + ir[0]])
+            n_open = (
+                satsum[so + (jr[1] + 1) * w1 + ir[1] + 1]
+                - satsum[so + jr[0] * w1 + ir[1] + 1]
+                - satsum[so + (jr[1] + 1) * w1 + ir[0]]
+                + satsum[so + jr[0] * w1 + ir[0]]
+            )
             if n_open == 0:
                 return
         ie = fn.inv_edge_lengths(p0, p1, p2)
+        o = wp.sign(fn.cross2(p1 - p0, p2 - p0))  # winding, +-1 (active faces have area)
         for j in range(fn.first_row(jr[0], band, nbands), jr[1] + 1, nbands):
             row = off + j * w
             py = scalar(j) + scalar(0.5)
@@ -174,8 +256,18 @@ def _make(scalar):
             for i in range(wp.max(span[0], ir[0]), wp.min(span[1], ir[1]) + 1):
                 pix = row + i
                 if sat[pix] == 0:
-                    pair_add(logsum, pix, vec2(scalar(i) + scalar(0.5), py), p0, p1, p2, ie,
-                             inv_sigma, r2)
+                    pair_add(
+                        logsum,
+                        pix,
+                        vec2(scalar(i) + scalar(0.5), py),
+                        p0,
+                        p1,
+                        p2,
+                        ie,
+                        o,
+                        inv_sigma,
+                        r2,
+                    )
 
     @wp.kernel
     def scatter_generated(
@@ -203,27 +295,37 @@ def _make(scalar):
         p0 = uv[idx[0]]
         p1 = uv[idx[1]]
         p2 = uv[idx[2]]
-        if not fn.face_active(depth[idx[0]], depth[idx[1]], depth[idx[2]], p0, p1, p2,
-                              znear, area_eps):
+        if not fn.face_active(
+            depth[idx[0]], depth[idx[1]], depth[idx[2]], p0, p1, p2, znear, area_eps
+        ):
             return
         k = face_view[f]
         w = view_w[k]
         off = view_off[k]
         r = wp.sqrt(r2)
-        ir = fn.pixel_range(wp.min(wp.min(p0[0], p1[0]), p2[0]) - r,
-                            wp.max(wp.max(p0[0], p1[0]), p2[0]) + r, w)
-        jr = fn.pixel_range(wp.min(wp.min(p0[1], p1[1]), p2[1]) - r,
-                            wp.max(wp.max(p0[1], p1[1]), p2[1]) + r, view_h[k])
+        ir = fn.pixel_range(
+            wp.min(wp.min(p0[0], p1[0]), p2[0]) - r, wp.max(wp.max(p0[0], p1[0]), p2[0]) + r, w
+        )
+        jr = fn.pixel_range(
+            wp.min(wp.min(p0[1], p1[1]), p2[1]) - r,
+            wp.max(wp.max(p0[1], p1[1]), p2[1]) + r,
+            view_h[k],
+        )
         if ir[0] > ir[1] or jr[0] > jr[1]:
             return
         if use_skip != 0:
             so = sat_off[k]
             w1 = w + 1
-            n_open = (satsum[so + (jr[1] + 1) * w1 + ir[1] + 1] - satsum[so + jr[0] * w1 + ir[1] + 1]
-                      - satsum[so + (jr[1] + 1) * w1 + ir[0]] + satsum[so + jr[0] * w1 + ir[0]])
+            n_open = (
+                satsum[so + (jr[1] + 1) * w1 + ir[1] + 1]
+                - satsum[so + jr[0] * w1 + ir[1] + 1]
+                - satsum[so + (jr[1] + 1) * w1 + ir[0]]
+                + satsum[so + jr[0] * w1 + ir[0]]
+            )
             if n_open == 0:
                 return
         ie = fn.inv_edge_lengths(p0, p1, p2)
+        o = wp.sign(fn.cross2(p1 - p0, p2 - p0))  # winding, +-1 (active faces have area)
         for j in range(fn.first_row(jr[0], band, nbands), jr[1] + 1, nbands):
             row = off + j * w
             py = scalar(j) + scalar(0.5)
@@ -232,8 +334,9 @@ def _make(scalar):
             for i in range(wp.max(span[0], ir[0]), wp.min(span[1], ir[1]) + 1):
                 pix = row + i
                 if sat[pix] == 0:
-                    term = pair_term(vec2(scalar(i) + scalar(0.5), py), p0, p1, p2, ie,
-                                     inv_sigma, r2)
+                    term = pair_term(
+                        vec2(scalar(i) + scalar(0.5), py), p0, p1, p2, ie, o, inv_sigma, r2
+                    )
                     if term < scalar(0.0):
                         logsum[pix] += term
 
@@ -259,16 +362,16 @@ def _make(scalar):
         p0 = uv[idx[0]]
         p1 = uv[idx[1]]
         p2 = uv[idx[2]]
-        if not fn.face_active(depth[idx[0]], depth[idx[1]], depth[idx[2]], p0, p1, p2,
-                              znear, area_eps):
+        if not fn.face_active(
+            depth[idx[0]], depth[idx[1]], depth[idx[2]], p0, p1, p2, znear, area_eps
+        ):
             return
         k = face_view[f]
         w = view_w[k]
         off = view_off[k]
-        ir = fn.pixel_range(wp.min(wp.min(p0[0], p1[0]), p2[0]),
-                            wp.max(wp.max(p0[0], p1[0]), p2[0]), w)
-        jr = fn.pixel_range(wp.min(wp.min(p0[1], p1[1]), p2[1]),
-                            wp.max(wp.max(p0[1], p1[1]), p2[1]), view_h[k])
+        jr = fn.pixel_range(
+            wp.min(wp.min(p0[1], p1[1]), p2[1]), wp.max(wp.max(p0[1], p1[1]), p2[1]), view_h[k]
+        )
         for j in range(fn.first_row(jr[0], band, nbands), jr[1] + 1, nbands):
             row = off + j * w
             py = scalar(j) + scalar(0.5)
@@ -280,29 +383,39 @@ def _make(scalar):
                     insum[row + i] += -fn.softplus(fn.tri_d2(p, p0, p1, p2) * inv_sigma)
 
     @wp.kernel(enable_backward=False)
-    def mark_saturated(insum: wp.array(dtype=scalar), log_eps: scalar,
-                       sat: wp.array(dtype=wp.int32)):
+    def mark_saturated(
+        insum: wp.array(dtype=scalar), log_eps: scalar, sat: wp.array(dtype=wp.int32)
+    ):
         p = wp.tid()
         sat[p] = wp.where(insum[p] < log_eps, 1, 0)
 
     @wp.kernel(enable_backward=False)
-    def sat_rows(sat: wp.array(dtype=wp.int32), view_w: wp.array(dtype=wp.int32),
-                 view_h: wp.array(dtype=wp.int32), view_off: wp.array(dtype=wp.int32),
-                 sat_off: wp.array(dtype=wp.int32), satsum: wp.array(dtype=wp.int32)):
+    def sat_rows(
+        sat: wp.array(dtype=wp.int32),
+        view_w: wp.array(dtype=wp.int32),
+        view_h: wp.array(dtype=wp.int32),
+        view_off: wp.array(dtype=wp.int32),
+        sat_off: wp.array(dtype=wp.int32),
+        satsum: wp.array(dtype=wp.int32),
+    ):
         """Row prefix sums of unsaturated pixels (launch: views x max height)."""
         k, j = wp.tid()
         w = view_w[k]
         if j >= view_h[k]:
             return
         base = sat_off[k] + (j + 1) * (w + 1)
-        run = int(0)
+        run = 0
         for i in range(w):
             run += 1 - sat[view_off[k] + j * w + i]
             satsum[base + i + 1] = run
 
     @wp.kernel(enable_backward=False)
-    def sat_cols(view_w: wp.array(dtype=wp.int32), view_h: wp.array(dtype=wp.int32),
-                 sat_off: wp.array(dtype=wp.int32), satsum: wp.array(dtype=wp.int32)):
+    def sat_cols(
+        view_w: wp.array(dtype=wp.int32),
+        view_h: wp.array(dtype=wp.int32),
+        sat_off: wp.array(dtype=wp.int32),
+        satsum: wp.array(dtype=wp.int32),
+    ):
         """Column prefix sums over the row sums (launch: views x max width)."""
         k, i = wp.tid()
         w = view_w[k]
@@ -313,8 +426,9 @@ def _make(scalar):
             satsum[a] = satsum[a] + satsum[a - (w + 1)]
 
     @wp.kernel
-    def alpha(logsum: wp.array(dtype=scalar), sat: wp.array(dtype=wp.int32),
-              A: wp.array(dtype=scalar)):
+    def alpha(
+        logsum: wp.array(dtype=scalar), sat: wp.array(dtype=wp.int32), A: wp.array(dtype=scalar)
+    ):
         """A = 1 - exp(logsum); saturated pixels are 1 (exact to within the cut-off)."""
         p = wp.tid()
         a = scalar(1.0)
@@ -322,10 +436,18 @@ def _make(scalar):
             a = scalar(1.0) - wp.exp(wp.max(logsum[p], scalar(-80.0)))  # no denormals
         A[p] = a
 
-    return SimpleNamespace(scalar=scalar, vec2=vec2, pair_term=pair_term, scatter=scatter,
-                           scatter_generated=scatter_generated,
-                           inside_sum=inside_sum, mark_saturated=mark_saturated,
-                           sat_rows=sat_rows, sat_cols=sat_cols, alpha=alpha)
+    return SimpleNamespace(
+        scalar=scalar,
+        vec2=vec2,
+        pair_term=pair_term,
+        scatter=scatter,
+        scatter_generated=scatter_generated,
+        inside_sum=inside_sum,
+        mark_saturated=mark_saturated,
+        sat_rows=sat_rows,
+        sat_cols=sat_cols,
+        alpha=alpha,
+    )
 
 
 _KERNELS = {wp.float32: _make(wp.float32), wp.float64: _make(wp.float64)}

@@ -39,8 +39,10 @@ class _SoftSilhouette(torch.autograd.Function):
     def forward(ctx, t, omega, rast: SoftRasterizer, R0, views: ViewSet, inst_view):
         want = _TORCH_DTYPE[rast.s.dtype]
         if t.dtype != want or omega.dtype != want:
-            raise ValueError(f"t and omega must be {want} for a {rast.s.dtype} rasteriser, "
-                             f"got {t.dtype} and {omega.dtype}")
+            raise ValueError(
+                f"t and omega must be {want} for a {rast.s.dtype} rasteriser, "
+                f"got {t.dtype} and {omega.dtype}"
+            )
         vec3 = rast.kp.vec3
         t_c, o_c = t.detach().contiguous(), omega.detach().contiguous()
         wt, wo = to_warp(t_c, vec3), to_warp(o_c, vec3)
@@ -70,8 +72,14 @@ class _SoftSilhouette(torch.autograd.Function):
         return gt, go, None, None, None, None
 
 
-def soft_silhouette(rast: SoftRasterizer, t: torch.Tensor, R0, views: ViewSet,
-                    omega: torch.Tensor | None = None, inst_view=None) -> torch.Tensor:
+def soft_silhouette(
+    rast: SoftRasterizer,
+    t: torch.Tensor,
+    R0,
+    views: ViewSet,
+    omega: torch.Tensor | None = None,
+    inst_view=None,
+) -> torch.Tensor:
     """Differentiable soft silhouettes, flat (views.n_pixels,) tensor in [0, 1].
 
     t (B, 3) metres and omega (B, 3) radians (default zeros) are differentiable; R0 (B, 3, 3)
@@ -83,19 +91,23 @@ def soft_silhouette(rast: SoftRasterizer, t: torch.Tensor, R0, views: ViewSet,
     return _SoftSilhouette.apply(t, omega, rast, R0, views, inst_view)
 
 
-def soft_iou(A: torch.Tensor, mask: torch.Tensor, views: ViewSet,
-             weight: torch.Tensor | None = None) -> torch.Tensor:
+def soft_iou(
+    A: torch.Tensor, mask: torch.Tensor, views: ViewSet, weight: torch.Tensor | None = None
+) -> torch.Tensor:
     """Soft IoU per view (nv,) in torch, the formula of :mod:`kernels.iou`:
     sum(w A M) / sum(w (A + M - A M)), 0 where the union is 0. A, mask, weight flat (n_pixels,)."""
     pv = torch.from_numpy(views.pix_view().astype(np.int64))
     w = torch.ones_like(A) if weight is None else weight
     inter = torch.zeros(len(views), dtype=A.dtype).index_add_(0, pv, w * A * mask)
     union = torch.zeros(len(views), dtype=A.dtype).index_add_(0, pv, w * (A + mask - A * mask))
-    return torch.where(union > 0, inter / union.clamp_min(torch.finfo(A.dtype).tiny),
-                       torch.zeros_like(union))
+    return torch.where(
+        union > 0, inter / union.clamp_min(torch.finfo(A.dtype).tiny), torch.zeros_like(union)
+    )
 
 
 def split_views(flat: torch.Tensor, views: ViewSet) -> list[torch.Tensor]:
     """Flat (n_pixels,) tensor -> list of (h, w) views (views of the same memory)."""
-    return [flat[o:o + h * w].view(int(h), int(w))
-            for o, h, w in zip(views.off, views.h, views.w, strict=True)]
+    return [
+        flat[o : o + h * w].view(int(h), int(w))
+        for o, h, w in zip(views.off, views.h, views.w, strict=True)
+    ]

@@ -10,7 +10,8 @@ Frames and units
   extrinsic x then y then z); a about the camera x axis (small tilt), b about y (heading),
   c about z (close to +-pi for upright cars). t = (x, y, z) in metres, camera frame.
 * Kaggle meshes are stored with the roof at -y and the front at +z; the labels assume that frame
-  turned by pi about z, so ``v_cam = R @ (diag(-1, -1, 1) @ v_stored) + t`` (:func:`stored_to_pose_frame`).
+  turned by pi about z, so ``v_cam = R @ (diag(-1, -1, 1) @ v_stored) + t``
+  (:func:`stored_to_pose_frame`).
 * Quaternions are unit, scalar first (w, x, y, z), with w >= 0 (canonical sign).
 """
 
@@ -53,7 +54,9 @@ class Intrinsics:
             if not np.isfinite(v):
                 raise ValueError(f"Intrinsics.{name} must be finite, got {v!r}")
         if self.fx <= 0 or self.fy <= 0:
-            raise ValueError(f"Intrinsics focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
+            raise ValueError(
+                f"Intrinsics focal lengths must be positive, got fx={self.fx}, fy={self.fy}"
+            )
         if int(self.width) <= 0 or int(self.height) <= 0:
             raise ValueError(f"Intrinsics size must be positive, got {self.width}x{self.height}")
 
@@ -69,8 +72,14 @@ class Intrinsics:
         """Intrinsics of the image resized by factor ``s`` (size rounded to whole pixels)."""
         if not (np.isfinite(s) and s > 0):
             raise ValueError(f"scale must be positive and finite, got {s!r}")
-        return Intrinsics(self.fx * s, self.fy * s, self.cx * s, self.cy * s,
-                          max(1, int(round(self.width * s))), max(1, int(round(self.height * s))))
+        return Intrinsics(
+            self.fx * s,
+            self.fy * s,
+            self.cx * s,
+            self.cy * s,
+            max(1, int(round(self.width * s))),
+            max(1, int(round(self.height * s))),
+        )
 
     def crop(self, u0: float, v0: float, width: int, height: int) -> Intrinsics:
         """Intrinsics of the sub-window whose top-left corner is (u0, v0) px, same resolution."""
@@ -87,8 +96,14 @@ class Intrinsics:
         if out_w <= 0 or out_h <= 0:
             raise ValueError(f"ROI output size must be positive, got {out_w}x{out_h}")
         sx, sy = out_w / (u1 - u0), out_h / (v1 - v0)
-        return Intrinsics(self.fx * sx, self.fy * sy, (self.cx - u0) * sx, (self.cy - v0) * sy,
-                          int(out_w), int(out_h))
+        return Intrinsics(
+            self.fx * sx,
+            self.fy * sy,
+            (self.cx - u0) * sx,
+            (self.cy - v0) * sy,
+            int(out_w),
+            int(out_h),
+        )
 
     def with_size(self, width: int, height: int) -> Intrinsics:
         return replace(self, width=int(width), height=int(height))
@@ -105,19 +120,25 @@ class Intrinsics:
 def _rx(a: np.ndarray) -> np.ndarray:
     c, s = np.cos(a), np.sin(a)
     o, z = np.ones_like(a), np.zeros_like(a)
-    return np.stack([np.stack([o, z, z], -1), np.stack([z, c, -s], -1), np.stack([z, s, c], -1)], -2)
+    return np.stack(
+        [np.stack([o, z, z], -1), np.stack([z, c, -s], -1), np.stack([z, s, c], -1)], -2
+    )
 
 
 def _ry(b: np.ndarray) -> np.ndarray:
     c, s = np.cos(b), np.sin(b)
     o, z = np.ones_like(b), np.zeros_like(b)
-    return np.stack([np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2)
+    return np.stack(
+        [np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2
+    )
 
 
 def _rz(c_: np.ndarray) -> np.ndarray:
     c, s = np.cos(c_), np.sin(c_)
     o, z = np.ones_like(c_), np.zeros_like(c_)
-    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
+    return np.stack(
+        [np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2
+    )
 
 
 def euler_to_matrix(abc: np.ndarray) -> np.ndarray:
@@ -132,7 +153,7 @@ def euler_to_matrix(abc: np.ndarray) -> np.ndarray:
 
 
 def matrix_to_euler(R: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) -> Euler (a, b, c) in radians, inverse of :func:`euler_to_matrix`.
+    """Rotation matrices (..., 3, 3) -> Euler (a, b, c) radians, inverse of :func:`euler_to_matrix`.
 
     b is returned in [-pi/2, pi/2]; a and c in (-pi, pi]. At gimbal lock (|b| = pi/2) a is set to 0.
     """
@@ -142,7 +163,9 @@ def matrix_to_euler(R: np.ndarray) -> np.ndarray:
     cb = np.sqrt(R[..., 2, 1] ** 2 + R[..., 2, 2] ** 2)
     lock = cb < 1e-9
     a = np.where(lock, 0.0, np.arctan2(R[..., 2, 1], R[..., 2, 2]))
-    c = np.where(lock, np.arctan2(-R[..., 0, 1], R[..., 1, 1]), np.arctan2(R[..., 1, 0], R[..., 0, 0]))
+    c = np.where(
+        lock, np.arctan2(-R[..., 0, 1], R[..., 1, 1]), np.arctan2(R[..., 1, 0], R[..., 0, 0])
+    )
     return np.stack([a, b, c], -1)
 
 
@@ -162,20 +185,48 @@ def matrix_to_quat(R: np.ndarray) -> np.ndarray:
         r = m[sel]
         if i == 0:
             s = np.sqrt(1.0 + tr[sel]) * 2
-            q[sel] = np.stack([0.25 * s, (r[:, 2, 1] - r[:, 1, 2]) / s, (r[:, 0, 2] - r[:, 2, 0]) / s,
-                               (r[:, 1, 0] - r[:, 0, 1]) / s], 1)
+            q[sel] = np.stack(
+                [
+                    0.25 * s,
+                    (r[:, 2, 1] - r[:, 1, 2]) / s,
+                    (r[:, 0, 2] - r[:, 2, 0]) / s,
+                    (r[:, 1, 0] - r[:, 0, 1]) / s,
+                ],
+                1,
+            )
         elif i == 1:
             s = np.sqrt(1.0 + r[:, 0, 0] - r[:, 1, 1] - r[:, 2, 2]) * 2
-            q[sel] = np.stack([(r[:, 2, 1] - r[:, 1, 2]) / s, 0.25 * s, (r[:, 0, 1] + r[:, 1, 0]) / s,
-                               (r[:, 0, 2] + r[:, 2, 0]) / s], 1)
+            q[sel] = np.stack(
+                [
+                    (r[:, 2, 1] - r[:, 1, 2]) / s,
+                    0.25 * s,
+                    (r[:, 0, 1] + r[:, 1, 0]) / s,
+                    (r[:, 0, 2] + r[:, 2, 0]) / s,
+                ],
+                1,
+            )
         elif i == 2:
             s = np.sqrt(1.0 + r[:, 1, 1] - r[:, 0, 0] - r[:, 2, 2]) * 2
-            q[sel] = np.stack([(r[:, 0, 2] - r[:, 2, 0]) / s, (r[:, 0, 1] + r[:, 1, 0]) / s, 0.25 * s,
-                               (r[:, 1, 2] + r[:, 2, 1]) / s], 1)
+            q[sel] = np.stack(
+                [
+                    (r[:, 0, 2] - r[:, 2, 0]) / s,
+                    (r[:, 0, 1] + r[:, 1, 0]) / s,
+                    0.25 * s,
+                    (r[:, 1, 2] + r[:, 2, 1]) / s,
+                ],
+                1,
+            )
         else:
             s = np.sqrt(1.0 + r[:, 2, 2] - r[:, 0, 0] - r[:, 1, 1]) * 2
-            q[sel] = np.stack([(r[:, 1, 0] - r[:, 0, 1]) / s, (r[:, 0, 2] + r[:, 2, 0]) / s,
-                               (r[:, 1, 2] + r[:, 2, 1]) / s, 0.25 * s], 1)
+            q[sel] = np.stack(
+                [
+                    (r[:, 1, 0] - r[:, 0, 1]) / s,
+                    (r[:, 0, 2] + r[:, 2, 0]) / s,
+                    (r[:, 1, 2] + r[:, 2, 1]) / s,
+                    0.25 * s,
+                ],
+                1,
+            )
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     q[q[:, 0] < 0] *= -1.0
     return q.reshape(R.shape[:-2] + (4,))
@@ -188,11 +239,14 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     if np.any(n < 1e-12) or not np.all(np.isfinite(q)):
         raise ValueError("quaternion must be finite and non-zero")
     w, x, y, z = np.moveaxis(q / n, -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
 
 
 def euler_to_quat(abc: np.ndarray) -> np.ndarray:
@@ -233,7 +287,9 @@ def stored_to_pose_frame(vertices: np.ndarray) -> np.ndarray:
 
 def transform(vertices: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Model-frame vertices (N, 3) m -> camera frame: R @ v + t (R (3, 3), t (3,) metres)."""
-    return np.asarray(vertices, dtype=np.float64) @ np.asarray(R, dtype=np.float64).T + np.asarray(t)
+    return np.asarray(vertices, dtype=np.float64) @ np.asarray(R, dtype=np.float64).T + np.asarray(
+        t
+    )
 
 
 def project(points_cam: np.ndarray, K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:

@@ -53,7 +53,9 @@ class RasterSettings:
     D < eps are dropped and pixels with 1 - A < eps are saturated; znear: metres, faces with a
     vertex at depth <= znear are dropped; area_eps: px^2, faces with a smaller doubled screen
     area are dropped; threads: row bands rasterised concurrently; interior_skip: use the
-    deep-interior skip; dtype: "float32" or "float64"; device: Warp device ("cpu", "cuda").
+    deep-interior skip; adjoint: "custom" (the per-pair ``@wp.func_grad`` adjoint, no forward
+    replay) or "generated" (Warp's generated adjoint of the same kernel, about 3.5x the
+    forward); dtype: "float32" or "float64"; device: Warp device ("cpu", "cuda").
     """
 
     sigma: float = 0.5
@@ -62,6 +64,7 @@ class RasterSettings:
     area_eps: float = 1e-8
     threads: int = 1
     interior_skip: bool = True
+    adjoint: str = "custom"
     dtype: str = "float32"
     device: str = "cpu"
 
@@ -76,6 +79,8 @@ class RasterSettings:
             raise ValueError(f"area_eps must be >= 0, got {self.area_eps!r}")
         if int(self.threads) < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads!r}")
+        if self.adjoint not in ("custom", "generated"):
+            raise ValueError(f"adjoint must be 'custom' or 'generated', got {self.adjoint!r}")
         if self.dtype not in _DTYPES:
             raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
 
@@ -108,27 +113,36 @@ class MeshBatch:
             v = np.asarray(v, dtype=np.float64)
             f = np.asarray(f)
             if v.ndim != 2 or v.shape[1] != 3 or v.shape[0] == 0:
-                raise ValueError(f"meshes[{b}].vertices must be a non-empty (N, 3) array, "
-                                 f"got shape {v.shape}")
+                raise ValueError(
+                    f"meshes[{b}].vertices must be a non-empty (N, 3) array, got shape {v.shape}"
+                )
             if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] == 0:
-                raise ValueError(f"meshes[{b}].faces must be a non-empty (M, 3) array, "
-                                 f"got shape {f.shape}")
+                raise ValueError(
+                    f"meshes[{b}].faces must be a non-empty (M, 3) array, got shape {f.shape}"
+                )
             if not np.issubdtype(f.dtype, np.integer):
                 raise ValueError(f"meshes[{b}].faces must be integers, got {f.dtype}")
             _finite(f"meshes[{b}].vertices", v)
             if f.min() < 0 or f.max() >= len(v):
                 row = int(np.argwhere((f < 0) | (f >= len(v)))[0][0])
-                raise ValueError(f"meshes[{b}].faces row {row} = {f[row].tolist()} is out of range "
-                                 f"0..{len(v) - 1}")
+                raise ValueError(
+                    f"meshes[{b}].faces row {row} = {f[row].tolist()} is out of range "
+                    f"0..{len(v) - 1}"
+                )
             vs.append(v)
             fs.append(f.astype(np.int64) + base)
             vi.append(np.full(len(v), b, np.int32))
             fi.append(np.full(len(f), b, np.int32))
             foff.append(foff[-1] + len(f))
             base += len(v)
-        return MeshBatch(np.concatenate(vs), np.concatenate(fs).astype(np.int32),
-                         np.concatenate(vi), np.concatenate(fi), len(meshes),
-                         np.asarray(foff, np.int64))
+        return MeshBatch(
+            np.concatenate(vs),
+            np.concatenate(fs).astype(np.int32),
+            np.concatenate(vi),
+            np.concatenate(fi),
+            len(meshes),
+            np.asarray(foff, np.int64),
+        )
 
 
 @dataclass
@@ -150,7 +164,8 @@ class ViewSet:
         self.n_pixels = int(sizes.sum())
         self.K = np.stack([K.as_array() for K in self.intrinsics])
         self.sat_off = np.concatenate(
-            [[0], np.cumsum((self.w.astype(np.int64) + 1) * (self.h + 1))[:-1]]).astype(np.int32)
+            [[0], np.cumsum((self.w.astype(np.int64) + 1) * (self.h + 1))[:-1]]
+        ).astype(np.int32)
         self.n_sat = int(((self.w.astype(np.int64) + 1) * (self.h + 1)).sum())
 
     def __len__(self) -> int:
@@ -163,8 +178,10 @@ class ViewSet:
     def split(self, flat: np.ndarray) -> list[np.ndarray]:
         """Flat per-pixel buffer (n_pixels, ...) -> list of (h, w, ...) images, one per view."""
         flat = np.asarray(flat)
-        return [flat[o:o + h * w].reshape((h, w) + flat.shape[1:])
-                for o, h, w in zip(self.off, self.h, self.w, strict=True)]
+        return [
+            flat[o : o + h * w].reshape((h, w) + flat.shape[1:])
+            for o, h, w in zip(self.off, self.h, self.w, strict=True)
+        ]
 
     def pack(self, images: list[np.ndarray], name: str = "images") -> np.ndarray:
         """List of (h, w) images, one per view -> flat (n_pixels,) buffer."""
@@ -174,8 +191,9 @@ class ViewSet:
         for k, im in enumerate(images):
             im = np.asarray(im)
             if im.shape[:2] != (self.h[k], self.w[k]):
-                raise ValueError(f"{name}[{k}] has shape {im.shape}, view {k} is "
-                                 f"{self.h[k]}x{self.w[k]} (h x w)")
+                raise ValueError(
+                    f"{name}[{k}] has shape {im.shape}, view {k} is {self.h[k]}x{self.w[k]} (h x w)"
+                )
             out.append(im.reshape(-1))
         return np.concatenate(out)
 
@@ -194,8 +212,9 @@ def _check_poses(B: int, R0, omega, t) -> tuple[np.ndarray, np.ndarray, np.ndarr
 def _check_inst_view(B: int, inst_view, views: ViewSet) -> np.ndarray:
     iv = np.zeros(B, np.int32) if inst_view is None else np.asarray(inst_view).reshape(-1)
     if len(iv) != B or (B and (iv.min() < 0 or iv.max() >= len(views))):
-        raise ValueError(f"inst_view must hold {B} view indices in 0..{len(views) - 1}, "
-                         f"got {iv.tolist()}")
+        raise ValueError(
+            f"inst_view must hold {B} view indices in 0..{len(views) - 1}, got {iv.tolist()}"
+        )
     return iv.astype(np.int32)
 
 
@@ -209,8 +228,9 @@ class _Pool:
     def get(cls, n: int) -> ThreadPoolExecutor:
         with cls._lock:
             if n not in cls._pools:
-                cls._pools[n] = ThreadPoolExecutor(n, thread_name_prefix="nmr6d-band",
-                                                   initializer=_flush_denormals)
+                cls._pools[n] = ThreadPoolExecutor(
+                    n, thread_name_prefix="nmr6d-band", initializer=_flush_denormals
+                )
             return cls._pools[n]
 
 
@@ -271,8 +291,9 @@ class SoftRasterizer:
         self.verts = wp.array(mesh.vertices.astype(self.np_dtype), dtype=self.kp.vec3, device=d)
         self.faces = wp.array(mesh.faces, dtype=wp.vec3i, device=d)
         self.vert_inst = wp.array(mesh.vert_inst, dtype=wp.int32, device=d)
-        self.uv = wp.zeros((self.nb, len(mesh.vertices)), dtype=self.kp.vec2, device=d,
-                           requires_grad=True)
+        self.uv = wp.zeros(
+            (self.nb, len(mesh.vertices)), dtype=self.kp.vec2, device=d, requires_grad=True
+        )
         self.depth = wp.zeros(len(mesh.vertices), dtype=self.scalar, device=d)
         self._pix_cap = -1
         self._generation = 0
@@ -305,17 +326,31 @@ class SoftRasterizer:
     def _pose_array(self, a, dtype, name: str, requires_grad: bool):
         if isinstance(a, wp.array):
             if a.dtype != dtype or a.shape != (self.mesh.n_instances,):
-                raise ValueError(f"{name}: Warp array must be ({self.mesh.n_instances},) of "
-                                 f"{dtype}, got {a.shape} of {a.dtype}")
+                raise ValueError(
+                    f"{name}: Warp array must be ({self.mesh.n_instances},) of "
+                    f"{dtype}, got {a.shape} of {a.dtype}"
+                )
             if requires_grad and a.grad is None:
                 a.requires_grad = True
             return a
-        return wp.array(np.asarray(a, dtype=self.np_dtype), dtype=dtype, device=self.device,
-                        requires_grad=requires_grad)
+        return wp.array(
+            np.asarray(a, dtype=self.np_dtype),
+            dtype=dtype,
+            device=self.device,
+            requires_grad=requires_grad,
+        )
 
     # -- forward / backward ----------------------------------------------------------------
-    def forward(self, R0, omega, t, views: ViewSet, inst_view=None,
-                requires_grad: bool = True, fresh_output: bool = False) -> wp.array:
+    def forward(
+        self,
+        R0,
+        omega,
+        t,
+        views: ViewSet,
+        inst_view=None,
+        requires_grad: bool = True,
+        fresh_output: bool = False,
+    ) -> wp.array:
         """Soft silhouettes of all views, flat (views.n_pixels,), in [0, 1].
 
         R0 (B, 3, 3) rotation, omega (B, 3) radians, t (B, 3) metres (camera frame); views and
@@ -338,8 +373,9 @@ class SoftRasterizer:
         iv = _check_inst_view(B, inst_view, views)
         self._ensure_pixels(views)
         if fresh_output:
-            self.A = wp.zeros(views.n_pixels, dtype=self.scalar, device=self.device,
-                              requires_grad=True)
+            self.A = wp.zeros(
+                views.n_pixels, dtype=self.scalar, device=self.device, requires_grad=True
+            )
         self._upload_views(views, iv)
         d, kp, ks, s = self.device, self.kp, self.ks, self.s
         sc = self.scalar
@@ -350,9 +386,14 @@ class SoftRasterizer:
 
         with wp.ScopedDevice(d):
             self.tape_proj = wp.Tape()
-            record(self.tape_proj, kp.project, (self.nb, len(self.mesh.vertices)),
-                   [self.verts, self.vert_inst, self.inst_view, self.R0, self.omega, self.t,
-                    self.K], [self.uv, self.depth], d)
+            record(
+                self.tape_proj,
+                kp.project,
+                (self.nb, len(self.mesh.vertices)),
+                [self.verts, self.vert_inst, self.inst_view, self.R0, self.omega, self.t, self.K],
+                [self.uv, self.depth],
+                d,
+            )
             inv_sigma, r2 = sc(1.0 / s.sigma), sc(s.r2)
             znear, area_eps = sc(s.znear), sc(s.area_eps)
             geo = [self.faces, self.face_view, self.view_w, self.view_h, self.view_off]
@@ -362,29 +403,73 @@ class SoftRasterizer:
                 self.satsum.zero_()
 
                 def inside(k: int) -> None:
-                    wp.launch(ks.inside_sum, dim=len(self.mesh.faces),
-                              inputs=[self.uv[k], self.depth, *geo, inv_sigma, znear, area_eps,
-                                      k, self.nb], outputs=[self.insum], record_tape=False)
+                    wp.launch(
+                        ks.inside_sum,
+                        dim=len(self.mesh.faces),
+                        inputs=[
+                            self.uv[k],
+                            self.depth,
+                            *geo,
+                            inv_sigma,
+                            znear,
+                            area_eps,
+                            k,
+                            self.nb,
+                        ],
+                        outputs=[self.insum],
+                        record_tape=False,
+                    )
                     wp.synchronize_device(d)
 
                 run_bands(self.nb, inside)
-                wp.launch(ks.mark_saturated, dim=views.n_pixels,
-                          inputs=[self.insum, sc(math.log(s.eps))], outputs=[self.sat],
-                          record_tape=False)
-                wp.launch(ks.sat_rows, dim=(len(views), int(views.h.max())),
-                          inputs=[self.sat, self.view_w, self.view_h, self.view_off,
-                                  self.sat_off], outputs=[self.satsum], record_tape=False)
-                wp.launch(ks.sat_cols, dim=(len(views), int(views.w.max())),
-                          inputs=[self.view_w, self.view_h, self.sat_off],
-                          outputs=[self.satsum], record_tape=False)
+                wp.launch(
+                    ks.mark_saturated,
+                    dim=views.n_pixels,
+                    inputs=[self.insum, sc(math.log(s.eps))],
+                    outputs=[self.sat],
+                    record_tape=False,
+                )
+                wp.launch(
+                    ks.sat_rows,
+                    dim=(len(views), int(views.h.max())),
+                    inputs=[self.sat, self.view_w, self.view_h, self.view_off, self.sat_off],
+                    outputs=[self.satsum],
+                    record_tape=False,
+                )
+                wp.launch(
+                    ks.sat_cols,
+                    dim=(len(views), int(views.w.max())),
+                    inputs=[self.view_w, self.view_h, self.sat_off],
+                    outputs=[self.satsum],
+                    record_tape=False,
+                )
             self.logsum.zero_()
             self.tapes_band = [wp.Tape() for _ in range(self.nb)]
+            scatter_kernel = ks.scatter if s.adjoint == "custom" else ks.scatter_generated
 
             def scatter(k: int) -> None:
-                record(self.tapes_band[k], ks.scatter, len(self.mesh.faces),
-                       [self.uv[k], self.depth, *geo, self.sat, self.satsum, self.sat_off,
-                        int(s.interior_skip), inv_sigma, r2, znear, area_eps, k, self.nb],
-                       [self.logsum], d)
+                record(
+                    self.tapes_band[k],
+                    scatter_kernel,
+                    len(self.mesh.faces),
+                    [
+                        self.uv[k],
+                        self.depth,
+                        *geo,
+                        self.sat,
+                        self.satsum,
+                        self.sat_off,
+                        int(s.interior_skip),
+                        inv_sigma,
+                        r2,
+                        znear,
+                        area_eps,
+                        k,
+                        self.nb,
+                    ],
+                    [self.logsum],
+                    d,
+                )
                 wp.synchronize_device(d)
 
             run_bands(self.nb, scatter)
@@ -399,8 +484,13 @@ class SoftRasterizer:
         if not hasattr(self, "tape_alpha"):
             raise RuntimeError("backward() needs a forward() first")
         if grad_A is not None:
-            g = grad_A if isinstance(grad_A, wp.array) else wp.array(
-                np.asarray(grad_A, dtype=self.np_dtype), dtype=self.scalar, device=self.device)
+            g = (
+                grad_A
+                if isinstance(grad_A, wp.array)
+                else wp.array(
+                    np.asarray(grad_A, dtype=self.np_dtype), dtype=self.scalar, device=self.device
+                )
+            )
             if g.shape != self.A.shape:
                 raise ValueError(f"grad_A must have shape {self.A.shape}, got {g.shape}")
             wp.copy(self.A.grad, g)
@@ -469,8 +559,9 @@ class SoftRasterizer:
         return iou, gt.numpy().astype(np.float64), go.numpy().astype(np.float64)
 
 
-def soft_silhouette(vertices, faces, R, t, K: Intrinsics, settings: RasterSettings | None = None,
-                    omega=None) -> np.ndarray:
+def soft_silhouette(
+    vertices, faces, R, t, K: Intrinsics, settings: RasterSettings | None = None, omega=None
+) -> np.ndarray:
     """Convenience: soft silhouette (K.height, K.width) of one mesh at pose (R, t).
 
     vertices (N, 3) metres in the pose frame, faces (M, 3), R (3, 3), t (3,) metres camera frame,
@@ -491,9 +582,19 @@ class HardRaster:
     instance: list[np.ndarray]
 
 
-def hard_rasterize(mesh: MeshBatch, R, t, views: ViewSet, inst_view=None, *, znear: float = 0.1,
-                   area_eps: float = 1e-8, threads: int = 1, dtype: str = "float32",
-                   device: str = "cpu") -> HardRaster:
+def hard_rasterize(
+    mesh: MeshBatch,
+    R,
+    t,
+    views: ViewSet,
+    inst_view=None,
+    *,
+    znear: float = 0.1,
+    area_eps: float = 1e-8,
+    threads: int = 1,
+    dtype: str = "float32",
+    device: str = "cpu",
+) -> HardRaster:
     """Z-buffer render of every instance of ``mesh`` at its pose (R (B, 3, 3), t (B, 3) metres,
     camera frame) into its view (``inst_view``, default all into view 0: cars occlude each
     other). See :mod:`kernels.hard` for the coverage and depth rules."""
@@ -513,28 +614,53 @@ def hard_rasterize(mesh: MeshBatch, R, t, views: ViewSet, inst_view=None, *, zne
         verts = wp.array(mesh.vertices.astype(npd), dtype=kp.vec3)
         uv = wp.zeros((nb, len(mesh.vertices)), dtype=kp.vec2)
         depth = wp.zeros(len(mesh.vertices), dtype=sc)
-        wp.launch(kp.project, dim=(nb, len(mesh.vertices)),
-                  inputs=[verts, wp.array(mesh.vert_inst, dtype=wp.int32),
-                          wp.array(iv, dtype=wp.int32), wp.array(R.astype(npd), dtype=kp.mat33),
-                          wp.zeros(B, dtype=kp.vec3), wp.array(t.astype(npd), dtype=kp.vec3),
-                          wp.array(views.K.astype(npd), dtype=kp.vec4)],
-                  outputs=[uv, depth], record_tape=False)
-        geo = [wp.array(mesh.faces, dtype=wp.vec3i), wp.array(iv[mesh.face_inst], dtype=wp.int32),
-               wp.array(views.w, dtype=wp.int32), wp.array(views.h, dtype=wp.int32),
-               wp.array(views.off, dtype=wp.int32)]
+        wp.launch(
+            kp.project,
+            dim=(nb, len(mesh.vertices)),
+            inputs=[
+                verts,
+                wp.array(mesh.vert_inst, dtype=wp.int32),
+                wp.array(iv, dtype=wp.int32),
+                wp.array(R.astype(npd), dtype=kp.mat33),
+                wp.zeros(B, dtype=kp.vec3),
+                wp.array(t.astype(npd), dtype=kp.vec3),
+                wp.array(views.K.astype(npd), dtype=kp.vec4),
+            ],
+            outputs=[uv, depth],
+            record_tape=False,
+        )
+        geo = [
+            wp.array(mesh.faces, dtype=wp.vec3i),
+            wp.array(iv[mesh.face_inst], dtype=wp.int32),
+            wp.array(views.w, dtype=wp.int32),
+            wp.array(views.h, dtype=wp.int32),
+            wp.array(views.off, dtype=wp.int32),
+        ]
         zbuf = wp.full(views.n_pixels, value=np.inf, dtype=sc)
         fid = wp.full(views.n_pixels, value=khard.NO_FACE, dtype=wp.int32)
         for resolve in (0, 1):
+
             def one(k: int, resolve: int = resolve) -> None:
-                wp.launch(kh.zpass, dim=len(mesh.faces),
-                          inputs=[uv[k], depth, *geo, sc(znear), sc(area_eps), k, nb, resolve],
-                          outputs=[zbuf, fid], record_tape=False)
+                wp.launch(
+                    kh.zpass,
+                    dim=len(mesh.faces),
+                    inputs=[uv[k], depth, *geo, sc(znear), sc(area_eps), k, nb, resolve],
+                    outputs=[zbuf, fid],
+                    record_tape=False,
+                )
                 wp.synchronize_device(d)
 
             run_bands(nb, one)
         inst = wp.zeros(views.n_pixels, dtype=wp.int32)
-        wp.launch(kh.finish, dim=views.n_pixels,
-                  inputs=[fid, wp.array(mesh.face_inst, dtype=wp.int32), zbuf], outputs=[inst],
-                  record_tape=False)
-    return HardRaster(views.split(zbuf.numpy().astype(np.float64)), views.split(fid.numpy()),
-                      views.split(inst.numpy()))
+        wp.launch(
+            kh.finish,
+            dim=views.n_pixels,
+            inputs=[fid, wp.array(mesh.face_inst, dtype=wp.int32), zbuf],
+            outputs=[inst],
+            record_tape=False,
+        )
+    return HardRaster(
+        views.split(zbuf.numpy().astype(np.float64)),
+        views.split(fid.numpy()),
+        views.split(inst.numpy()),
+    )
