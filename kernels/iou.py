@@ -19,21 +19,21 @@ def _make(scalar):
         W: wp.array(dtype=scalar),
         pix_view: wp.array(dtype=wp.int32),
         inter: wp.array(dtype=scalar),
-        union: wp.array(dtype=scalar),
+        union_: wp.array(dtype=scalar),
     ):
         p = wp.tid()
         k = pix_view[p]
         a = A[p]
         m = M[p]
         inter[k] += W[p] * a * m
-        union[k] += W[p] * (a + m - a * m)
+        union_[k] += W[p] * (a + m - a * m)
 
     @wp.kernel
     def ratio(
-        inter: wp.array(dtype=scalar), union: wp.array(dtype=scalar), iou: wp.array(dtype=scalar)
+        inter: wp.array(dtype=scalar), union_: wp.array(dtype=scalar), iou: wp.array(dtype=scalar)
     ):
         k = wp.tid()
-        u = union[k]
+        u = union_[k]
         v = scalar(0.0)
         if u > scalar(0.0):
             v = inter[k] / u

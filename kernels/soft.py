@@ -157,7 +157,7 @@ def _make(scalar):
                     d1 = fn.seg_d2_inv(p, p1, p2, ie[1])
                 if c2 < zero:
                     d2 = fn.seg_d2_inv(p, p2, p0, ie[2])
-            k = 0
+            k = int(0)
             dm = d0
             if d1 < dm:
                 k = 1
@@ -404,7 +404,7 @@ def _make(scalar):
         if j >= view_h[k]:
             return
         base = sat_off[k] + (j + 1) * (w + 1)
-        run = 0
+        run = int(0)
         for i in range(w):
             run += 1 - sat[view_off[k] + j * w + i]
             satsum[base + i + 1] = run

@@ -88,11 +88,13 @@ class Intrinsics:
     def roi(self, box: tuple[float, float, float, float], out_w: int, out_h: int) -> Intrinsics:
         """Intrinsics of an ROI window: box (u0, v0, u1, v1) px resampled to out_w x out_h pixels.
 
-        The window may extend beyond the image; it must have positive size.
+        The window may extend beyond the image, but must overlap it and have positive size.
         """
         u0, v0, u1, v1 = (float(x) for x in box)
         if not all(np.isfinite([u0, v0, u1, v1])) or u1 <= u0 or v1 <= v0:
             raise ValueError(f"ROI box must be finite with u1 > u0 and v1 > v0, got {box!r}")
+        if u1 <= 0 or v1 <= 0 or u0 >= self.width or v0 >= self.height:
+            raise ValueError(f"ROI box {box!r} lies outside the {self.width}x{self.height} image")
         if out_w <= 0 or out_h <= 0:
             raise ValueError(f"ROI output size must be positive, got {out_w}x{out_h}")
         sx, sy = out_w / (u1 - u0), out_h / (v1 - v0)

@@ -291,8 +291,14 @@ class SoftRasterizer:
         self.verts = wp.array(mesh.vertices.astype(self.np_dtype), dtype=self.kp.vec3, device=d)
         self.faces = wp.array(mesh.faces, dtype=wp.vec3i, device=d)
         self.vert_inst = wp.array(mesh.vert_inst, dtype=wp.int32, device=d)
+        # retain_grad: keep dL/duv readable after the projection's adjoint (one write per
+        # element, and every backward zeroes it first)
         self.uv = wp.zeros(
-            (self.nb, len(mesh.vertices)), dtype=self.kp.vec2, device=d, requires_grad=True
+            (self.nb, len(mesh.vertices)),
+            dtype=self.kp.vec2,
+            device=d,
+            requires_grad=True,
+            retain_grad=True,
         )
         self.depth = wp.zeros(len(mesh.vertices), dtype=self.scalar, device=d)
         self._pix_cap = -1

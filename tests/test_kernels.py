@@ -1,0 +1,388 @@
+"""Warp kernels against the numpy reference and finite differences.
+
+Forward checks are in float32 against the float64 reference (to 1e-5); gradient checks run
+the float64 kernels against central finite differences of the float64 reference with the
+cut-off made negligible (eps = 1e-12: the cut-off itself makes the loss jump by about eps).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nmr6d import reference as ref
+from nmr6d.corpus import generate_model
+from nmr6d.geometry import Intrinsics, euler_to_matrix, so3_exp
+from nmr6d.raster import (
+    MeshBatch,
+    RasterSettings,
+    SoftRasterizer,
+    ViewSet,
+    hard_rasterize,
+    soft_silhouette,
+)
+
+
+def random_mesh(seed: int, n_verts: int = 40, n_faces: int = 30, spread: float = 0.6):
+    rng = np.random.default_rng(seed)
+    v = rng.normal(size=(n_verts, 3)) * spread
+    f = rng.integers(0, n_verts, size=(n_faces * 2, 3))
+    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])][:n_faces]
+    return v, f.astype(np.int32)
+
+
+def car_mesh(model_id: int = 20):
+    m = generate_model(model_id)
+    return m.pose_vertices(), m.faces
+
+
+CAR_R = euler_to_matrix(np.array([0.15, 0.5, np.pi]))
+CAR_T = np.array([0.1, 0.3, 9.0])
+SMALL_K = Intrinsics(60.0, 60.0, 24.0, 20.0, 48, 40)
+CAR_K = Intrinsics(230.0, 230.0, 24.0, 16.0, 48, 32)
+
+
+def warp_silhouette(v, f, R, t, K, omega=None, **kw) -> np.ndarray:
+    return soft_silhouette(v, f, R, t, K, RasterSettings(**kw), omega=omega)
+
+
+def ref_silhouette(v, f, R, t, K, omega=None, eps=1e-4, sigma=0.5) -> np.ndarray:
+    om = np.zeros(3) if omega is None else np.asarray(omega)
+    return ref.render_soft_ref(v, f, R, om, t, K, sigma=sigma, eps=eps)
+
+
+# --- forward ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("skip", [False, True])
+def test_forward_matches_reference_random(seed, skip):
+    v, f = random_mesh(seed)
+    t = np.array([0.05, -0.1, 5.0])
+    # eps 1e-6: the deep-interior skip is exact to within eps
+    A = warp_silhouette(v, f, np.eye(3), t, SMALL_K, eps=1e-6, interior_skip=skip)
+    R = ref_silhouette(v, f, np.eye(3), t, SMALL_K, eps=1e-6)
+    assert R.max() > 0.9 and R.min() < 0.1  # a real silhouette, not an empty image
+    np.testing.assert_allclose(A, R, atol=1e-5, rtol=0)
+
+
+def test_forward_matches_reference_car():
+    v, f = car_mesh()
+    A = warp_silhouette(v, f, CAR_R, CAR_T, CAR_K, eps=1e-6)
+    R = ref_silhouette(v, f, CAR_R, CAR_T, CAR_K, eps=1e-6)
+    assert (R > 0.5).mean() > 0.2
+    np.testing.assert_allclose(A, R, atol=1e-5, rtol=0)
+
+
+def test_forward_default_cutoff_within_eps():
+    """With the default cut-off the kernel equals the reference with the same cut-off."""
+    v, f = random_mesh(3)
+    t = np.array([0.0, 0.0, 4.0])
+    A = warp_silhouette(v, f, np.eye(3), t, SMALL_K, interior_skip=True)
+    R = ref_silhouette(v, f, np.eye(3), t, SMALL_K, eps=1e-4)
+    np.testing.assert_allclose(A, R, atol=1e-4 + 1e-5, rtol=0)
+
+
+def test_threads_give_identical_results():
+    v, f = car_mesh(50)
+    rs = []
+    for th in (1, 2, 3):
+        rast = SoftRasterizer(MeshBatch.pack([(v, f)]), RasterSettings(threads=th))
+        views = ViewSet([CAR_K])
+        A = rast.forward([CAR_R], None, [CAR_T], views).numpy().copy()
+        gt, go = rast.backward(np.linspace(-1, 1, views.n_pixels))
+        rs.append((A, gt.numpy().copy(), go.numpy().copy()))
+    for A, gt, go in rs[1:]:
+        np.testing.assert_array_equal(A, rs[0][0])  # each pixel is summed by one band, in order
+        np.testing.assert_allclose(gt, rs[0][1], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(go, rs[0][2], rtol=1e-5, atol=1e-6)
+
+
+def test_interior_skip_saturates_big_faces():
+    """Two layers of large triangles: the deep interior is saturated and skipped, exactly to
+    within the cut-off, value and gradient."""
+    quad = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], float)
+    v = np.concatenate([quad, quad + [0, 0, 0.3]])
+    f = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]], np.int32)
+    K = Intrinsics(40.0, 40.0, 32.0, 32.0, 64, 64)
+    t = np.array([0.0, 0.0, 3.0])
+    out = {}
+    for skip in (False, True):
+        settings = RasterSettings(interior_skip=skip, eps=1e-4)
+        rast = SoftRasterizer(MeshBatch.pack([(v, f)]), settings)
+        views = ViewSet([K])
+        A = rast.forward([np.eye(3)], None, [t], views).numpy().copy()
+        gt, _ = rast.backward(np.ones(views.n_pixels))
+        out[skip] = (A, gt.numpy().copy(), rast.sat.numpy().sum() / (A > 0.5).sum())
+    assert out[True][2] > 0.5  # most of the silhouette was skipped
+    np.testing.assert_allclose(out[True][0], out[False][0], atol=1e-4)
+    np.testing.assert_allclose(out[True][1], out[False][1], rtol=1e-3, atol=1e-3)
+
+
+def test_batched_views_equal_separate_launches():
+    meshes = [car_mesh(20), car_mesh(50), random_mesh(4)]
+    Rs = [CAR_R, euler_to_matrix([0.1, -0.7, np.pi]), np.eye(3)]
+    ts = [CAR_T, np.array([-0.2, 0.2, 10.0]), np.array([0.0, 0.0, 5.0])]
+    Ks = [CAR_K, Intrinsics(200.0, 210.0, 30.0, 18.0, 64, 40), SMALL_K]
+    rast = SoftRasterizer(MeshBatch.pack(meshes), RasterSettings())
+    views = ViewSet(Ks)
+    A = views.split(rast.forward(Rs, None, ts, views, inst_view=[0, 1, 2]).numpy())
+    for b in range(3):
+        single = warp_silhouette(*meshes[b], Rs[b], ts[b], Ks[b])
+        np.testing.assert_allclose(A[b], single, atol=1e-6)
+
+
+# --- gradients -------------------------------------------------------------------------------
+
+
+def _fd(fun, x: np.ndarray, h: float = 1e-6) -> np.ndarray:
+    g = np.zeros_like(x)
+    for i in np.ndindex(x.shape):
+        xp, xm = x.copy(), x.copy()
+        xp[i] += h
+        xm[i] -= h
+        g[i] = (fun(xp) - fun(xm)) / (2 * h)
+    return g
+
+
+def _rel(a, b) -> float:
+    return float(np.linalg.norm(np.ravel(a) - np.ravel(b)) / max(np.linalg.norm(b), 1e-30))
+
+
+@pytest.mark.parametrize("adjoint", ["custom", "generated"])
+@pytest.mark.parametrize("case", ["random", "car"])
+def test_gradient_matches_finite_differences(adjoint, case):
+    if case == "random":
+        v, f = random_mesh(5)
+        R, t, K = np.eye(3), np.array([0.05, -0.1, 5.0]), SMALL_K
+    else:
+        v, f = car_mesh()
+        R, t, K = CAR_R, CAR_T, CAR_K
+    omega = np.array([0.02, -0.03, 0.01])
+    mask = (ref_silhouette(v, f, R, t + [0.05, 0.02, 0.3], K) > 0.5).astype(float)
+    settings = RasterSettings(dtype="float64", eps=1e-12, adjoint=adjoint)
+    rast = SoftRasterizer(MeshBatch.pack([(v, f)]), settings)
+    views = ViewSet([K])
+    iou, gt, go = rast.loss_and_grad([R], [omega], [t], views, mask.ravel())
+
+    def loss(tt, oo):
+        A = ref.render_soft_ref(v, f, R, oo, tt, K, eps=1e-12)
+        return -ref.soft_iou_ref(A, mask)
+
+    fd_t = _fd(lambda x: loss(x, omega), t)
+    fd_o = _fd(lambda x: loss(t, x), omega)
+    assert np.linalg.norm(fd_t) > 1e-3
+    assert _rel(gt[0], fd_t) < 1e-4
+    assert _rel(go[0], fd_o) < 1e-4
+    assert iou[0] == pytest.approx(-loss(t, omega), abs=1e-12)
+
+
+def test_custom_adjoint_equals_generated_adjoint():
+    v, f = car_mesh(60)
+    views = ViewSet([CAR_K])
+    g = np.random.default_rng(0).normal(size=views.n_pixels)
+    grads = {}
+    for adjoint in ("custom", "generated"):
+        rast = SoftRasterizer(MeshBatch.pack([(v, f)]),
+                              RasterSettings(dtype="float64", adjoint=adjoint))
+        rast.forward([CAR_R], [[0.01, 0.02, 0.03]], [CAR_T], views)
+        rast.backward(g)
+        grads[adjoint] = rast.uv.grad.numpy()[0].copy()
+    assert np.abs(grads["generated"]).max() > 1.0
+    np.testing.assert_allclose(grads["custom"], grads["generated"], rtol=1e-9, atol=1e-9)
+
+
+def test_uv_gradient_matches_reference_vjp():
+    v, f = random_mesh(7)
+    t = np.array([0.0, 0.1, 4.5])
+    rast = SoftRasterizer(MeshBatch.pack([(v, f)]), RasterSettings(dtype="float64", eps=1e-12))
+    views = ViewSet([SMALL_K])
+    rast.forward([np.eye(3)], None, [t], views)
+    g = np.random.default_rng(1).normal(size=views.n_pixels)
+    rast.backward(g)
+    uv, z = ref.project_ref(v, np.eye(3), np.zeros(3), t, SMALL_K)
+    want = ref.soft_silhouette_ref_vjp(uv, z, f, SMALL_K.width, SMALL_K.height,
+                                       g.reshape(SMALL_K.height, SMALL_K.width), 0.5, 1e-12,
+                                       0.1, 1e-8)
+    np.testing.assert_allclose(rast.uv.grad.numpy()[0], want, rtol=1e-8, atol=1e-8)
+
+
+def test_soft_iou_kernel_matches_reference():
+    v, f = car_mesh()
+    rng = np.random.default_rng(2)
+    mask = rng.random((CAR_K.height, CAR_K.width))
+    weight = (rng.random(mask.shape) > 0.2).astype(float)
+    rast = SoftRasterizer(MeshBatch.pack([(v, f)]), RasterSettings(dtype="float64"))
+    views = ViewSet([CAR_K])
+    A = rast.forward([CAR_R], None, [CAR_T], views).numpy().reshape(mask.shape).copy()
+    iou = rast.iou_forward(mask.ravel(), weight.ravel()).numpy()[0]
+    assert iou == pytest.approx(ref.soft_iou_ref(A, mask, weight), abs=1e-12)
+    rast.iou_backward([1.0])
+    # the IoU adjoint reached A (then the silhouette): compare dIoU/dA with the reference
+    rast.forward([CAR_R], None, [CAR_T], views)
+    rast.iou_forward(mask.ravel(), weight.ravel())
+    rast.A.grad.zero_()
+    rast.inter.grad.zero_()
+    rast.union.grad.zero_()
+    rast.iou.grad.fill_(1.0)
+    rast.tape_iou.backward()
+    np.testing.assert_allclose(rast.A.grad.numpy().reshape(mask.shape),
+                               ref.soft_iou_ref_grad(A, mask, weight), atol=1e-12)
+
+
+# --- edge cases ------------------------------------------------------------------------------
+
+
+def _grad_checked(v, f, R, t, K, **kw):
+    rast = SoftRasterizer(MeshBatch.pack([(v, f)]), RasterSettings(dtype="float64", **kw))
+    views = ViewSet([K])
+    A = rast.forward([R], None, [t], views).numpy().reshape(K.height, K.width).copy()
+    gt, go = rast.backward(np.ones(views.n_pixels))
+    return A, gt.numpy()[0].copy(), go.numpy()[0].copy()
+
+
+def test_mesh_behind_camera_is_empty_with_zero_gradient():
+    v, f = car_mesh()
+    A, gt, go = _grad_checked(v, f, CAR_R, np.array([0.0, 0.0, -8.0]), CAR_K)
+    assert np.all(A == 0) and np.all(gt == 0) and np.all(go == 0)
+    assert np.all(np.isfinite(A))
+
+
+def test_face_crossing_near_plane_is_dropped():
+    v = np.array([[0.0, 0.0, 0.05], [0.3, 0.0, 1.0], [0.0, 0.3, 1.0]])
+    f = np.array([[0, 1, 2]], np.int32)
+    A, gt, go = _grad_checked(v, f, np.eye(3), np.zeros(3), SMALL_K)
+    assert np.all(A == 0) and np.all(np.isfinite(gt)) and np.all(gt == 0)
+
+
+def test_degenerate_faces_are_harmless():
+    v, f = random_mesh(8)
+    extra_v = np.array([[0.0, 0.0, 0.0], [0.2, 0.2, 0.0]])
+    v2 = np.concatenate([v, extra_v])
+    n = len(v)
+    degenerate = np.array([[n, n, n + 1], [n, n + 1, n + 1], [n, n, n]], np.int32)
+    t = np.array([0.0, 0.0, 5.0])
+    A1 = warp_silhouette(v, f, np.eye(3), t, SMALL_K)
+    A2 = warp_silhouette(v2, np.concatenate([f, degenerate]), np.eye(3), t, SMALL_K)
+    np.testing.assert_array_equal(A1, A2)
+
+
+def test_partly_offscreen_and_subpixel_faces():
+    # a big triangle hanging off the top-left corner and a tiny one (0.02 px^2)
+    v = np.array([[-2.0, -2.0, 4.0], [0.5, -2.0, 4.0], [-2.0, 0.2, 4.0],
+                  [0.3, 0.3, 4.0], [0.301, 0.3, 4.0], [0.3, 0.303, 4.0]])
+    f = np.array([[0, 1, 2], [3, 4, 5]], np.int32)
+    A = warp_silhouette(v, f, np.eye(3), np.zeros(3), SMALL_K, eps=1e-6)
+    R = ref_silhouette(v, f, np.eye(3), np.zeros(3), SMALL_K, eps=1e-6)
+    np.testing.assert_allclose(A, R, atol=1e-5)
+    assert A[0, 0] > 0.99  # covered corner
+    tiny = A[int(0.3 * 60 / 4 + 20), int(0.3 * 60 / 4 + 24)]
+    assert 0 < tiny < 0.6  # a sub-pixel face still shows, softly
+
+
+def test_pixel_at_cutoff_radius():
+    """A pixel exactly at distance r outside an edge is kept (D = eps); beyond it, dropped."""
+    eps = 1e-4
+    r2 = 0.5 * np.log((1 - eps) / eps)
+    r = np.sqrt(r2)
+    # a vertical edge at u = 10.5 + r (in pixels), so pixel centre u = 10.5 is at distance r
+    K = Intrinsics(1.0, 1.0, 0.0, 0.0, 32, 8)
+    u0 = 10.5 + r
+    v = np.array([[u0, -100.0, 1.0], [u0 + 20, -100.0, 1.0], [u0, 100.0, 1.0]])
+    f = np.array([[0, 1, 2]], np.int32)
+    A = warp_silhouette(v, f, np.eye(3), np.zeros(3), K, dtype="float64", eps=eps)
+    assert A[4, 10] == pytest.approx(eps, rel=1e-6)
+    assert A[4, 9] == 0.0
+
+
+# --- hard rasteriser -------------------------------------------------------------------------
+
+
+def test_hard_raster_matches_reference():
+    meshes = [car_mesh(20), car_mesh(70)]
+    Rs = [CAR_R, euler_to_matrix([0.1, 1.2, np.pi])]
+    ts = [np.array([-0.8, 0.3, 9.0]), np.array([0.9, 0.5, 12.0])]
+    K = Intrinsics(110.0, 110.0, 32.0, 16.0, 64, 36)
+    mesh = MeshBatch.pack(meshes)
+    out = hard_rasterize(mesh, Rs, ts, ViewSet([K]), dtype="float64", threads=2)
+    depth, fid, inst = ref.hard_raster_ref(
+        [(v, f, R, t) for (v, f), R, t in zip(meshes, Rs, ts, strict=True)], K)
+    assert (inst == 0).sum() > 100 and (inst == 1).sum() > 100  # both visible, overlapping
+    np.testing.assert_array_equal(out.instance[0], inst)
+    agree = (out.face[0] == fid).mean()
+    assert agree > 0.995  # exact ties between coplanar faces may differ in rounding
+    finite = np.isfinite(depth)
+    np.testing.assert_array_equal(np.isfinite(out.depth[0]), finite)
+    np.testing.assert_allclose(out.depth[0][finite], depth[finite], rtol=1e-9)
+
+
+def test_hard_raster_nearer_car_occludes():
+    v, f = car_mesh(20)
+    mesh = MeshBatch.pack([(v, f), (v, f)])
+    K = Intrinsics(200.0, 200.0, 32.0, 20.0, 64, 40)
+    ts = [np.array([0.3, 0.2, 12.0]), np.array([0.0, 0.2, 8.0])]
+    out = hard_rasterize(mesh, [CAR_R, CAR_R], ts, ViewSet([K]))
+    far_alone = hard_rasterize(MeshBatch.pack([(v, f)]), [CAR_R], [ts[0]], ViewSet([K]))
+    overlap = (far_alone.instance[0] == 0) & (out.instance[0] >= 0)
+    assert overlap.sum() > 50
+    assert np.all(out.instance[0][overlap] == 1)  # the nearer car wins everywhere it overlaps
+
+
+# --- bad input -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda v, f: ([(v * np.nan, f)], {}), "vertices"),
+        (lambda v, f: ([(v[:0], f)], {}), "vertices"),
+        (lambda v, f: ([(v, f[:0])], {}), "faces"),
+        (lambda v, f: ([(v, f + len(v))], {}), "faces"),
+    ],
+)
+def test_bad_meshes(make, match):
+    v, f = random_mesh(0)
+    meshes, _ = make(v, f)
+    with pytest.raises(ValueError, match=match):
+        MeshBatch.pack(meshes)
+
+
+def test_bad_settings_and_poses():
+    with pytest.raises(ValueError, match="sigma"):
+        RasterSettings(sigma=0.0)
+    with pytest.raises(ValueError, match="sigma"):
+        RasterSettings(sigma=-1.0)
+    with pytest.raises(ValueError, match="eps"):
+        RasterSettings(eps=0.0)
+    with pytest.raises(ValueError, match="fx"):
+        Intrinsics(-1.0, 10.0, 0.0, 0.0, 8, 8)
+    with pytest.raises(ValueError, match="fy"):
+        Intrinsics(1.0, 0.0, 0.0, 0.0, 8, 8)
+    v, f = random_mesh(0)
+    rast = SoftRasterizer(MeshBatch.pack([(v, f)]))
+    views = ViewSet([SMALL_K])
+    with pytest.raises(ValueError, match="^t "):
+        rast.forward([np.eye(3)], None, [[0.0, np.inf, 5.0]], views)
+    with pytest.raises(ValueError, match="omega"):
+        rast.forward([np.eye(3)], [[np.nan, 0, 0]], [[0.0, 0.0, 5.0]], views)
+    with pytest.raises(ValueError, match="R0"):
+        rast.forward([np.eye(3) * np.nan], None, [[0.0, 0.0, 5.0]], views)
+    with pytest.raises(ValueError, match="inst_view"):
+        rast.forward([np.eye(3)], None, [[0.0, 0.0, 5.0]], views, inst_view=[3])
+
+
+def test_roi_outside_image_is_an_error():
+    K = Intrinsics.kaggle(0.25)
+    with pytest.raises(ValueError, match="ROI"):
+        K.roi((5000.0, 10.0, 5100.0, 60.0), 32, 32)
+    with pytest.raises(ValueError, match="ROI"):
+        K.roi((10.0, 10.0, 5.0, 60.0), 32, 32)
+
+
+def test_so3_kernel_matches_numpy():
+    v, f = random_mesh(9)
+    omega = np.array([0.3, -0.2, 0.5])
+    R0 = euler_to_matrix([0.1, 0.2, 0.3])
+    A1 = warp_silhouette(v, f, R0, [0, 0, 5.0], SMALL_K, omega=omega, dtype="float64")
+    A2 = warp_silhouette(v, f, so3_exp(omega) @ R0, [0, 0, 5.0], SMALL_K, dtype="float64")
+    np.testing.assert_allclose(A1, A2, atol=1e-12)
