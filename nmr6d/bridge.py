@@ -18,6 +18,8 @@ import numpy as np
 import torch
 import warp as wp
 
+import kernels
+
 from .raster import SoftRasterizer, ViewSet
 
 _TORCH_DTYPE = {"float32": torch.float32, "float64": torch.float64}
@@ -26,6 +28,7 @@ _TORCH_DTYPE = {"float32": torch.float32, "float64": torch.float64}
 def to_warp(x: torch.Tensor, dtype) -> wp.array:
     """Zero-copy Warp view of a contiguous torch tensor through DLPack (int64 must be cast to
     int32 by the caller: Warp's kernels take int32 indices)."""
+    kernels.init()
     return wp.from_dlpack(torch.utils.dlpack.to_dlpack(x), dtype=dtype)
 
 
