@@ -131,7 +131,7 @@ def _make(scalar):
         with q = p - a - s* (b - a) (inside, the nearest edge line's foot lies on its
         segment, so the same formula holds). d term / d d2 = -sigmoid(x) * sign / sigma.
         These are total derivatives, so ``ie`` and ``o`` (functions of the vertices) get no
-        adjoint of their own. Held equal to the generated adjoint (``scatter_generated``)
+        adjoint of their own. Held equal to the generated adjoint (the "generated" scatter)
         and to finite differences by the tests.
         """
         g = wp.adjoint[logsum][pix]
@@ -190,155 +190,114 @@ def _make(scalar):
                     wp.adjoint[p2] += c * (scalar(1.0) - f[0]) * q
                     wp.adjoint[p0] += c * f[0] * q
 
-    @wp.kernel
-    def scatter(
-        uv: wp.array(dtype=vec2),
-        depth: wp.array(dtype=scalar),
-        faces: wp.array(dtype=wp.vec3i),
-        face_view: wp.array(dtype=wp.int32),
-        view_w: wp.array(dtype=wp.int32),
-        view_h: wp.array(dtype=wp.int32),
-        view_off: wp.array(dtype=wp.int32),
-        sat: wp.array(dtype=wp.int32),
-        satsum: wp.array(dtype=wp.int32),
-        sat_off: wp.array(dtype=wp.int32),
-        use_skip: wp.int32,
-        inv_sigma: scalar,
-        r2: scalar,
-        znear: scalar,
-        area_eps: scalar,
-        band: wp.int32,
-        nbands: wp.int32,
-        logsum: wp.array(dtype=scalar),
-    ):
-        f = wp.tid()
-        idx = faces[f]
-        p0 = uv[idx[0]]
-        p1 = uv[idx[1]]
-        p2 = uv[idx[2]]
-        if not fn.face_active(
-            depth[idx[0]], depth[idx[1]], depth[idx[2]], p0, p1, p2, znear, area_eps
-        ):
-            return
-        k = face_view[f]
-        w = view_w[k]
-        off = view_off[k]
-        r = wp.sqrt(r2)
-        ir = fn.pixel_range(
-            wp.min(wp.min(p0[0], p1[0]), p2[0]) - r, wp.max(wp.max(p0[0], p1[0]), p2[0]) + r, w
-        )
-        jr = fn.pixel_range(
-            wp.min(wp.min(p0[1], p1[1]), p2[1]) - r,
-            wp.max(wp.max(p0[1], p1[1]), p2[1]) + r,
-            view_h[k],
-        )
-        if ir[0] > ir[1] or jr[0] > jr[1]:
-            return
-        if use_skip != 0:
-            so = sat_off[k]
-            w1 = w + 1
-            n_open = (
-                satsum[so + (jr[1] + 1) * w1 + ir[1] + 1]
-                - satsum[so + jr[0] * w1 + ir[1] + 1]
-                - satsum[so + (jr[1] + 1) * w1 + ir[0]]
-                + satsum[so + jr[0] * w1 + ir[0]]
-            )
-            if n_open == 0:
-                return
-        ie = fn.inv_edge_lengths(p0, p1, p2)
-        o = wp.sign(fn.cross2(p1 - p0, p2 - p0))  # winding, +-1 (active faces have area)
-        for j in range(fn.first_row(jr[0], band, nbands), jr[1] + 1, nbands):
-            row = off + j * w
-            py = scalar(j) + scalar(0.5)
-            # only pixels within r of the triangle's part in the strip |y - py| <= r
-            xs = fn.strip_xrange(p0, p1, p2, py - r, py + r)
-            span = fn.pixel_range(xs[0] - r, xs[1] + r, w)
-            for i in range(wp.max(span[0], ir[0]), wp.min(span[1], ir[1]) + 1):
-                pix = row + i
-                if sat[pix] == 0:
-                    pair_add(
-                        logsum,
-                        pix,
-                        vec2(scalar(i) + scalar(0.5), py),
-                        p0,
-                        p1,
-                        p2,
-                        ie,
-                        o,
-                        inv_sigma,
-                        r2,
-                    )
+    @wp.func
+    def pair_term_plain(
+        p: vec2, p0: vec2, p1: vec2, p2: vec2, inv_sigma: scalar, r2: scalar
+    ) -> scalar:
+        """The formula written the plain way (3 segment distances and an inside test for every
+        pair): the internal baseline, not used by default."""
+        d2 = fn.tri_d2(p, p0, p1, p2)
+        term = scalar(0.0)
+        if fn.tri_inside(p, p0, p1, p2):
+            term = -fn.softplus(d2 * inv_sigma)
+        elif d2 <= r2:
+            term = -fn.softplus(-d2 * inv_sigma)
+        return term
 
-    @wp.kernel
-    def scatter_generated(
-        uv: wp.array(dtype=vec2),
-        depth: wp.array(dtype=scalar),
-        faces: wp.array(dtype=wp.vec3i),
-        face_view: wp.array(dtype=wp.int32),
-        view_w: wp.array(dtype=wp.int32),
-        view_h: wp.array(dtype=wp.int32),
-        view_off: wp.array(dtype=wp.int32),
-        sat: wp.array(dtype=wp.int32),
-        satsum: wp.array(dtype=wp.int32),
-        sat_off: wp.array(dtype=wp.int32),
-        use_skip: wp.int32,
-        inv_sigma: scalar,
-        r2: scalar,
-        znear: scalar,
-        area_eps: scalar,
-        band: wp.int32,
-        nbands: wp.int32,
-        logsum: wp.array(dtype=scalar),
-    ):
-        f = wp.tid()
-        idx = faces[f]
-        p0 = uv[idx[0]]
-        p1 = uv[idx[1]]
-        p2 = uv[idx[2]]
-        if not fn.face_active(
-            depth[idx[0]], depth[idx[1]], depth[idx[2]], p0, p1, p2, znear, area_eps
+    def make_scatter(variant: str):
+        """The per-face scatter kernel. ``variant`` is fixed at code generation (wp.static):
+
+        * "custom": row spans, exact distance shortcuts, per-pair ``@wp.func_grad`` adjoint;
+        * "generated": the same forward, Warp's generated adjoint (replays each iteration);
+        * "plain": the whole grown box, plain per-pair formula, generated adjoint (baseline).
+        """
+
+        @wp.kernel
+        def scatter(
+            uv: wp.array(dtype=vec2),
+            depth: wp.array(dtype=scalar),
+            faces: wp.array(dtype=wp.vec3i),
+            face_view: wp.array(dtype=wp.int32),
+            view_w: wp.array(dtype=wp.int32),
+            view_h: wp.array(dtype=wp.int32),
+            view_off: wp.array(dtype=wp.int32),
+            sat: wp.array(dtype=wp.int32),
+            satsum: wp.array(dtype=wp.int32),
+            sat_off: wp.array(dtype=wp.int32),
+            use_skip: wp.int32,
+            inv_sigma: scalar,
+            r2: scalar,
+            znear: scalar,
+            area_eps: scalar,
+            band: wp.int32,
+            nbands: wp.int32,
+            logsum: wp.array(dtype=scalar),
         ):
-            return
-        k = face_view[f]
-        w = view_w[k]
-        off = view_off[k]
-        r = wp.sqrt(r2)
-        ir = fn.pixel_range(
-            wp.min(wp.min(p0[0], p1[0]), p2[0]) - r, wp.max(wp.max(p0[0], p1[0]), p2[0]) + r, w
-        )
-        jr = fn.pixel_range(
-            wp.min(wp.min(p0[1], p1[1]), p2[1]) - r,
-            wp.max(wp.max(p0[1], p1[1]), p2[1]) + r,
-            view_h[k],
-        )
-        if ir[0] > ir[1] or jr[0] > jr[1]:
-            return
-        if use_skip != 0:
-            so = sat_off[k]
-            w1 = w + 1
-            n_open = (
-                satsum[so + (jr[1] + 1) * w1 + ir[1] + 1]
-                - satsum[so + jr[0] * w1 + ir[1] + 1]
-                - satsum[so + (jr[1] + 1) * w1 + ir[0]]
-                + satsum[so + jr[0] * w1 + ir[0]]
-            )
-            if n_open == 0:
+            f = wp.tid()
+            idx = faces[f]
+            p0 = uv[idx[0]]
+            p1 = uv[idx[1]]
+            p2 = uv[idx[2]]
+            if not fn.face_active(
+                depth[idx[0]], depth[idx[1]], depth[idx[2]], p0, p1, p2, znear, area_eps
+            ):
                 return
-        ie = fn.inv_edge_lengths(p0, p1, p2)
-        o = wp.sign(fn.cross2(p1 - p0, p2 - p0))  # winding, +-1 (active faces have area)
-        for j in range(fn.first_row(jr[0], band, nbands), jr[1] + 1, nbands):
-            row = off + j * w
-            py = scalar(j) + scalar(0.5)
-            xs = fn.strip_xrange(p0, p1, p2, py - r, py + r)
-            span = fn.pixel_range(xs[0] - r, xs[1] + r, w)
-            for i in range(wp.max(span[0], ir[0]), wp.min(span[1], ir[1]) + 1):
-                pix = row + i
-                if sat[pix] == 0:
-                    term = pair_term(
-                        vec2(scalar(i) + scalar(0.5), py), p0, p1, p2, ie, o, inv_sigma, r2
-                    )
-                    if term < scalar(0.0):
-                        logsum[pix] += term
+            k = face_view[f]
+            w = view_w[k]
+            off = view_off[k]
+            r = wp.sqrt(r2)
+            ir = fn.pixel_range(
+                wp.min(wp.min(p0[0], p1[0]), p2[0]) - r,
+                wp.max(wp.max(p0[0], p1[0]), p2[0]) + r,
+                w,
+            )
+            jr = fn.pixel_range(
+                wp.min(wp.min(p0[1], p1[1]), p2[1]) - r,
+                wp.max(wp.max(p0[1], p1[1]), p2[1]) + r,
+                view_h[k],
+            )
+            if ir[0] > ir[1] or jr[0] > jr[1]:
+                return
+            if use_skip != 0:
+                # summed-area table: no unsaturated pixel in the grown box -> nothing to do
+                so = sat_off[k]
+                w1 = w + 1
+                n_open = (
+                    satsum[so + (jr[1] + 1) * w1 + ir[1] + 1]
+                    - satsum[so + jr[0] * w1 + ir[1] + 1]
+                    - satsum[so + (jr[1] + 1) * w1 + ir[0]]
+                    + satsum[so + jr[0] * w1 + ir[0]]
+                )
+                if n_open == 0:
+                    return
+            ie = fn.inv_edge_lengths(p0, p1, p2)
+            o = wp.sign(fn.cross2(p1 - p0, p2 - p0))  # winding, +-1 (active faces have area)
+            for j in range(fn.first_row(jr[0], band, nbands), jr[1] + 1, nbands):
+                row = off + j * w
+                py = scalar(j) + scalar(0.5)
+                span = ir
+                if wp.static(variant != "plain"):
+                    # only pixels within r of the triangle's part in the strip |y - py| <= r
+                    xs = fn.strip_xrange(p0, p1, p2, py - r, py + r)
+                    span = fn.pixel_range(xs[0] - r, xs[1] + r, w)
+                for i in range(wp.max(span[0], ir[0]), wp.min(span[1], ir[1]) + 1):
+                    pix = row + i
+                    if sat[pix] == 0:
+                        p = vec2(scalar(i) + scalar(0.5), py)
+                        if wp.static(variant == "custom"):
+                            pair_add(logsum, pix, p, p0, p1, p2, ie, o, inv_sigma, r2)
+                        else:
+                            term = scalar(0.0)
+                            if wp.static(variant == "generated"):
+                                term = pair_term(p, p0, p1, p2, ie, o, inv_sigma, r2)
+                            else:
+                                term = pair_term_plain(p, p0, p1, p2, inv_sigma, r2)
+                            if term < scalar(0.0):
+                                logsum[pix] += term
+
+        return scatter
+
+    scatter = {v: make_scatter(v) for v in ("custom", "generated", "plain")}
 
     @wp.kernel(enable_backward=False)
     def inside_sum(
@@ -441,7 +400,6 @@ def _make(scalar):
         vec2=vec2,
         pair_term=pair_term,
         scatter=scatter,
-        scatter_generated=scatter_generated,
         inside_sum=inside_sum,
         mark_saturated=mark_saturated,
         sat_rows=sat_rows,

@@ -53,9 +53,11 @@ class RasterSettings:
     D < eps are dropped and pixels with 1 - A < eps are saturated; znear: metres, faces with a
     vertex at depth <= znear are dropped; area_eps: px^2, faces with a smaller doubled screen
     area are dropped; threads: row bands rasterised concurrently; interior_skip: use the
-    deep-interior skip; adjoint: "custom" (the per-pair ``@wp.func_grad`` adjoint, no forward
-    replay) or "generated" (Warp's generated adjoint of the same kernel, about 3.5x the
-    forward); dtype: "float32" or "float64"; device: Warp device ("cpu", "cuda").
+    deep-interior skip; kernel: "custom" (row spans, exact distance shortcuts and the per-pair
+    ``@wp.func_grad`` adjoint: no forward replay), "generated" (the same forward with Warp's
+    generated adjoint, which replays every iteration) or "plain" (every pixel of each face's
+    grown box, the plain formula, generated adjoint: the baseline the others are measured
+    against); dtype: "float32" or "float64"; device: Warp device ("cpu", "cuda").
     """
 
     sigma: float = 0.5
@@ -64,7 +66,7 @@ class RasterSettings:
     area_eps: float = 1e-8
     threads: int = 1
     interior_skip: bool = True
-    adjoint: str = "custom"
+    kernel: str = "custom"
     dtype: str = "float32"
     device: str = "cpu"
 
@@ -79,8 +81,10 @@ class RasterSettings:
             raise ValueError(f"area_eps must be >= 0, got {self.area_eps!r}")
         if int(self.threads) < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads!r}")
-        if self.adjoint not in ("custom", "generated"):
-            raise ValueError(f"adjoint must be 'custom' or 'generated', got {self.adjoint!r}")
+        if self.kernel not in ("custom", "generated", "plain"):
+            raise ValueError(
+                f"kernel must be 'custom', 'generated' or 'plain', got {self.kernel!r}"
+            )
         if self.dtype not in _DTYPES:
             raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
 
@@ -451,7 +455,7 @@ class SoftRasterizer:
                 )
             self.logsum.zero_()
             self.tapes_band = [wp.Tape() for _ in range(self.nb)]
-            scatter_kernel = ks.scatter if s.adjoint == "custom" else ks.scatter_generated
+            scatter_kernel = ks.scatter[s.kernel]
 
             def scatter(k: int) -> None:
                 record(

@@ -149,9 +149,9 @@ def _rel(a, b) -> float:
     return float(np.linalg.norm(np.ravel(a) - np.ravel(b)) / max(np.linalg.norm(b), 1e-30))
 
 
-@pytest.mark.parametrize("adjoint", ["custom", "generated"])
+@pytest.mark.parametrize("kernel", ["custom", "generated", "plain"])
 @pytest.mark.parametrize("case", ["random", "car"])
-def test_gradient_matches_finite_differences(adjoint, case):
+def test_gradient_matches_finite_differences(kernel, case):
     if case == "random":
         v, f = random_mesh(5)
         R, t, K = np.eye(3), np.array([0.05, -0.1, 5.0]), SMALL_K
@@ -160,7 +160,7 @@ def test_gradient_matches_finite_differences(adjoint, case):
         R, t, K = CAR_R, CAR_T, CAR_K
     omega = np.array([0.02, -0.03, 0.01])
     mask = (ref_silhouette(v, f, R, t + [0.05, 0.02, 0.3], K) > 0.5).astype(float)
-    settings = RasterSettings(dtype="float64", eps=1e-12, adjoint=adjoint)
+    settings = RasterSettings(dtype="float64", eps=1e-12, kernel=kernel)
     rast = SoftRasterizer(MeshBatch.pack([(v, f)]), settings)
     views = ViewSet([K])
     iou, gt, go = rast.loss_and_grad([R], [omega], [t], views, mask.ravel())
@@ -177,19 +177,23 @@ def test_gradient_matches_finite_differences(adjoint, case):
     assert iou[0] == pytest.approx(-loss(t, omega), abs=1e-12)
 
 
-def test_custom_adjoint_equals_generated_adjoint():
+def test_kernel_variants_agree():
+    """The custom adjoint equals Warp's generated adjoint (and the plain baseline)."""
     v, f = car_mesh(60)
     views = ViewSet([CAR_K])
     g = np.random.default_rng(0).normal(size=views.n_pixels)
     grads = {}
-    for adjoint in ("custom", "generated"):
-        rast = SoftRasterizer(MeshBatch.pack([(v, f)]),
-                              RasterSettings(dtype="float64", adjoint=adjoint))
+    for kernel in ("custom", "generated", "plain"):
+        rast = SoftRasterizer(
+            MeshBatch.pack([(v, f)]), RasterSettings(dtype="float64", kernel=kernel)
+        )
         rast.forward([CAR_R], [[0.01, 0.02, 0.03]], [CAR_T], views)
         rast.backward(g)
-        grads[adjoint] = rast.uv.grad.numpy()[0].copy()
-    assert np.abs(grads["generated"]).max() > 1.0
-    np.testing.assert_allclose(grads["custom"], grads["generated"], rtol=1e-9, atol=1e-9)
+        grads[kernel] = (rast.A.numpy().copy(), rast.uv.grad.numpy()[0].copy())
+    assert np.abs(grads["generated"][1]).max() > 1.0
+    for kernel in ("custom", "plain"):
+        np.testing.assert_allclose(grads[kernel][0], grads["generated"][0], atol=1e-12)
+        np.testing.assert_allclose(grads[kernel][1], grads["generated"][1], rtol=1e-9, atol=1e-9)
 
 
 def test_uv_gradient_matches_reference_vjp():
@@ -201,9 +205,18 @@ def test_uv_gradient_matches_reference_vjp():
     g = np.random.default_rng(1).normal(size=views.n_pixels)
     rast.backward(g)
     uv, z = ref.project_ref(v, np.eye(3), np.zeros(3), t, SMALL_K)
-    want = ref.soft_silhouette_ref_vjp(uv, z, f, SMALL_K.width, SMALL_K.height,
-                                       g.reshape(SMALL_K.height, SMALL_K.width), 0.5, 1e-12,
-                                       0.1, 1e-8)
+    want = ref.soft_silhouette_ref_vjp(
+        uv,
+        z,
+        f,
+        SMALL_K.width,
+        SMALL_K.height,
+        g.reshape(SMALL_K.height, SMALL_K.width),
+        0.5,
+        1e-12,
+        0.1,
+        1e-8,
+    )
     np.testing.assert_allclose(rast.uv.grad.numpy()[0], want, rtol=1e-8, atol=1e-8)
 
 
@@ -226,8 +239,9 @@ def test_soft_iou_kernel_matches_reference():
     rast.union.grad.zero_()
     rast.iou.grad.fill_(1.0)
     rast.tape_iou.backward()
-    np.testing.assert_allclose(rast.A.grad.numpy().reshape(mask.shape),
-                               ref.soft_iou_ref_grad(A, mask, weight), atol=1e-12)
+    np.testing.assert_allclose(
+        rast.A.grad.numpy().reshape(mask.shape), ref.soft_iou_ref_grad(A, mask, weight), atol=1e-12
+    )
 
 
 # --- edge cases ------------------------------------------------------------------------------
@@ -269,8 +283,16 @@ def test_degenerate_faces_are_harmless():
 
 def test_partly_offscreen_and_subpixel_faces():
     # a big triangle hanging off the top-left corner and a tiny one (0.02 px^2)
-    v = np.array([[-2.0, -2.0, 4.0], [0.5, -2.0, 4.0], [-2.0, 0.2, 4.0],
-                  [0.3, 0.3, 4.0], [0.301, 0.3, 4.0], [0.3, 0.303, 4.0]])
+    v = np.array(
+        [
+            [-2.0, -2.0, 4.0],
+            [0.5, -2.0, 4.0],
+            [-2.0, 0.2, 4.0],
+            [0.3, 0.3, 4.0],
+            [0.301, 0.3, 4.0],
+            [0.3, 0.303, 4.0],
+        ]
+    )
     f = np.array([[0, 1, 2], [3, 4, 5]], np.int32)
     A = warp_silhouette(v, f, np.eye(3), np.zeros(3), SMALL_K, eps=1e-6)
     R = ref_silhouette(v, f, np.eye(3), np.zeros(3), SMALL_K, eps=1e-6)
@@ -306,7 +328,8 @@ def test_hard_raster_matches_reference():
     mesh = MeshBatch.pack(meshes)
     out = hard_rasterize(mesh, Rs, ts, ViewSet([K]), dtype="float64", threads=2)
     depth, fid, inst = ref.hard_raster_ref(
-        [(v, f, R, t) for (v, f), R, t in zip(meshes, Rs, ts, strict=True)], K)
+        [(v, f, R, t) for (v, f), R, t in zip(meshes, Rs, ts, strict=True)], K
+    )
     assert (inst == 0).sum() > 100 and (inst == 1).sum() > 100  # both visible, overlapping
     np.testing.assert_array_equal(out.instance[0], inst)
     agree = (out.face[0] == fid).mean()
