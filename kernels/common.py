@@ -101,34 +101,47 @@ def _make(scalar):
         return wp.vec2i(wp.max(i0, 0), wp.min(i1, n - 1))
 
     @wp.func
-    def edge_xrange(a: vec2, b: vec2, ylo: scalar, yhi: scalar, xr: vec2) -> vec2:
+    def edge_slopes(p0: vec2, p1: vec2, p2: vec2) -> vec3:
+        """dx/dy of edges 0-1, 1-2, 2-0 (0 for a horizontal edge), once per face."""
+        zero = scalar(0.0)
+        d0 = p1[1] - p0[1]
+        d1 = p2[1] - p1[1]
+        d2 = p0[1] - p2[1]
+        s0 = zero
+        s1 = zero
+        s2 = zero
+        if d0 != zero:
+            s0 = (p1[0] - p0[0]) / d0
+        if d1 != zero:
+            s1 = (p2[0] - p1[0]) / d1
+        if d2 != zero:
+            s2 = (p0[0] - p2[0]) / d2
+        return vec3(s0, s1, s2)
+
+    @wp.func
+    def edge_xrange(a: vec2, b: vec2, slope: scalar, ylo: scalar, yhi: scalar, xr: vec2) -> vec2:
         """Grow the x-range xr = (min, max) by the part of segment a-b with ylo <= y <= yhi."""
-        t0 = scalar(0.0)
-        t1 = scalar(1.0)
-        dy = b[1] - a[1]
+        y0 = wp.max(wp.min(a[1], b[1]), ylo)
+        y1 = wp.min(wp.max(a[1], b[1]), yhi)
         out = xr
-        if dy != scalar(0.0):
-            ta = (ylo - a[1]) / dy
-            tb = (yhi - a[1]) / dy
-            t0 = wp.max(t0, wp.min(ta, tb))
-            t1 = wp.min(t1, wp.max(ta, tb))
-            if t0 <= t1:
-                xa = a[0] + t0 * (b[0] - a[0])
-                xb = a[0] + t1 * (b[0] - a[0])
-                out = vec2(wp.min(out[0], wp.min(xa, xb)), wp.max(out[1], wp.max(xa, xb)))
-        elif a[1] >= ylo and a[1] <= yhi:
-            out = vec2(wp.min(out[0], wp.min(a[0], b[0])), wp.max(out[1], wp.max(a[0], b[0])))
+        if y0 <= y1:
+            xa = a[0]
+            xb = b[0]
+            if a[1] != b[1]:
+                xa = a[0] + (y0 - a[1]) * slope
+                xb = a[0] + (y1 - a[1]) * slope
+            out = vec2(wp.min(out[0], wp.min(xa, xb)), wp.max(out[1], wp.max(xa, xb)))
         return out
 
     @wp.func
-    def strip_xrange(p0: vec2, p1: vec2, p2: vec2, ylo: scalar, yhi: scalar) -> vec2:
+    def strip_xrange(p0: vec2, p1: vec2, p2: vec2, sl: vec3, ylo: scalar, yhi: scalar) -> vec2:
         """x-range (min, max) of the triangle's part within ylo <= y <= yhi (min > max when the
-        strip misses it). A triangle meets a strip where its boundary does, or it contains the
-        whole strip width, which needs a boundary crossing too: the edges suffice."""
+        strip misses it); sl: :func:`edge_slopes`. The part is a convex polygon whose corners
+        all lie on the triangle's edges, so clipping the three edges to the strip suffices."""
         xr = vec2(scalar(1.0e30), scalar(-1.0e30))
-        xr = edge_xrange(p0, p1, ylo, yhi, xr)
-        xr = edge_xrange(p1, p2, ylo, yhi, xr)
-        return edge_xrange(p2, p0, ylo, yhi, xr)
+        xr = edge_xrange(p0, p1, sl[0], ylo, yhi, xr)
+        xr = edge_xrange(p1, p2, sl[1], ylo, yhi, xr)
+        return edge_xrange(p2, p0, sl[2], ylo, yhi, xr)
 
     # Bounds only pick which pixels a face visits (integers downstream): give them empty
     # adjoints so the backward does not differentiate them for every row.
@@ -137,7 +150,13 @@ def _make(scalar):
         pass
 
     @wp.func_grad(strip_xrange)
-    def strip_xrange_grad(p0: vec2, p1: vec2, p2: vec2, ylo: scalar, yhi: scalar, adj_ret: vec2):
+    def strip_xrange_grad(
+        p0: vec2, p1: vec2, p2: vec2, sl: vec3, ylo: scalar, yhi: scalar, adj_ret: vec2
+    ):
+        pass
+
+    @wp.func_grad(edge_slopes)
+    def edge_slopes_grad(p0: vec2, p1: vec2, p2: vec2, adj_ret: vec3):
         pass
 
     @wp.func
@@ -159,6 +178,7 @@ def _make(scalar):
         softplus=softplus,
         pixel_range=pixel_range,
         strip_xrange=strip_xrange,
+        edge_slopes=edge_slopes,
         first_row=first_row,
     )
 

@@ -65,9 +65,10 @@ def _make(scalar):
         jr = fn.pixel_range(
             wp.min(wp.min(p0[1], p1[1]), p2[1]), wp.max(wp.max(p0[1], p1[1]), p2[1]), view_h[k]
         )
+        sl = fn.edge_slopes(p0, p1, p2)
         for j in range(fn.first_row(jr[0], band, nbands), jr[1] + 1, nbands):
             py = scalar(j) + scalar(0.5)
-            xs = fn.strip_xrange(p0, p1, p2, py, py)  # the triangle's own span on this row
+            xs = fn.strip_xrange(p0, p1, p2, sl, py, py)  # the triangle's own span on this row
             span = fn.pixel_range(xs[0], xs[1], w)
             for i in range(span[0], span[1] + 1):
                 p = vec2(scalar(i) + scalar(0.5), py)

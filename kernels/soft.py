@@ -272,13 +272,14 @@ def _make(scalar):
                     return
             ie = fn.inv_edge_lengths(p0, p1, p2)
             o = wp.sign(fn.cross2(p1 - p0, p2 - p0))  # winding, +-1 (active faces have area)
+            sl = fn.edge_slopes(p0, p1, p2)
             for j in range(fn.first_row(jr[0], band, nbands), jr[1] + 1, nbands):
                 row = off + j * w
                 py = scalar(j) + scalar(0.5)
                 span = ir
                 if wp.static(variant != "plain"):
                     # only pixels within r of the triangle's part in the strip |y - py| <= r
-                    xs = fn.strip_xrange(p0, p1, p2, py - r, py + r)
+                    xs = fn.strip_xrange(p0, p1, p2, sl, py - r, py + r)
                     span = fn.pixel_range(xs[0] - r, xs[1] + r, w)
                 for i in range(wp.max(span[0], ir[0]), wp.min(span[1], ir[1]) + 1):
                     pix = row + i
@@ -331,10 +332,11 @@ def _make(scalar):
         jr = fn.pixel_range(
             wp.min(wp.min(p0[1], p1[1]), p2[1]), wp.max(wp.max(p0[1], p1[1]), p2[1]), view_h[k]
         )
+        sl = fn.edge_slopes(p0, p1, p2)
         for j in range(fn.first_row(jr[0], band, nbands), jr[1] + 1, nbands):
             row = off + j * w
             py = scalar(j) + scalar(0.5)
-            xs = fn.strip_xrange(p0, p1, p2, py, py)  # the triangle's own span on this row
+            xs = fn.strip_xrange(p0, p1, p2, sl, py, py)  # the triangle's own span on this row
             span = fn.pixel_range(xs[0], xs[1], w)
             for i in range(span[0], span[1] + 1):
                 p = vec2(scalar(i) + scalar(0.5), py)

@@ -10,9 +10,11 @@ import argparse
 import importlib
 import sys
 
-# (module, what it adds), in the order they are listed in --help.
+# Stage modules, in the order --help lists them.
 STAGES = [
-    "nmr6d.demo",
+    "nmr6d.demo",  # demo: refine one built-in car
+    "nmr6d.synth",  # synth: synthetic Kaggle-format scenes
+    "nmr6d.evaluate",  # eval: A3DP-Abs / A3DP-Rel
 ]
 
 

@@ -1,0 +1,415 @@
+"""Data-set loaders: Kaggle PKU/Baidu folders (real or synthetic) and ApolloScape pose folders.
+
+Kaggle folder layout (see ../shared/REFERENCE.md and :mod:`nmr6d.synth`)
+------------------------------------------------------------------------
+::
+
+    train.csv                    ImageId,PredictionString (model_id a b c x y z per car)
+    train_images/<id>.jpg        RGB images
+    train_masks/<id>.jpg         ignore masks (white = ignored region); not every image has one
+    test_images/<id>.jpg         (real Kaggle only; ``load_kaggle(root, part="test")``)
+    car_models_json/<name>.json  car meshes (:func:`nmr6d.corpus.load_corpus`)
+    camera/camera_intrinsic.txt  intrinsics, see :func:`read_camera_file`
+    train_instances/<id>.png     synthetic extra: uint16 instance ids (0 background, k = k-th car
+                                 of the image's train.csv row)
+    train_meta/<id>.json         synthetic extra: per-car visible pixels / fraction, see synth
+
+Labels are :class:`nmr6d.formats.CarPose` (model id, pose ``a b c x y z``: radians with
+R = Rz(c) @ Ry(b) @ Rx(a), metres in the OpenCV camera frame, x right, y down, z forward).
+Images load as RGB uint8 (H, W, 3) through cv2. Pixels use the corner-origin convention of
+:mod:`nmr6d.geometry`.
+
+Intrinsics
+----------
+``camera/camera_intrinsic.txt`` holds Kaggle-style lines ``fx = 2304.5479;`` (keys fx, fy, cx, cy,
+case-insensitive, optional ``;``, ``=`` or ``:``, ``#`` comments; nmr6d also writes optional
+``width`` / ``height`` lines giving the frame those values refer to). The values refer to a frame
+of ``width x height`` pixels, or 3384 x 2710 (the Kaggle frame) when the file has no size. They
+are scaled by ``image width / frame width`` to the size of the images actually loaded. When the
+file is absent or cannot be parsed (a warning says why), :meth:`Intrinsics.kaggle` is used,
+scaled the same way.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import re
+import warnings
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from nmr6d import formats
+from nmr6d.formats import CarPose, PoseTable
+from nmr6d.geometry import KAGGLE_HEIGHT, KAGGLE_WIDTH, Intrinsics
+
+CAMERA_FILE = Path("camera") / "camera_intrinsic.txt"
+PathLike = str | os.PathLike
+
+# --------------------------------------------------------------------------------------------
+# camera/camera_intrinsic.txt
+# --------------------------------------------------------------------------------------------
+
+_CAM_LINE = re.compile(r"^\s*([A-Za-z_]+)\s*[=:]\s*([^;#]+?)\s*;?\s*(#.*)?$")
+_CAM_KEYS = ("fx", "fy", "cx", "cy")
+
+
+def read_camera_file(path: PathLike) -> tuple[Intrinsics, bool]:
+    """Parse a Kaggle ``camera_intrinsic.txt`` -> (intrinsics, size_given).
+
+    Lines ``key = value;`` with keys fx, fy, cx, cy (pixels; case-insensitive: Kaggle writes
+    ``Cx``) and optionally width, height (pixels, the frame the values refer to). Blank lines and
+    ``#`` comments are ignored; unknown keys are ignored. Without width / height the intrinsics
+    get the Kaggle frame size 3384 x 2710 and ``size_given`` is False.
+
+    Raises:
+        ValueError: naming the file and line for a line that is not ``key = number``, a value
+            that is not a finite number, a repeated key, or a missing fx / fy / cx / cy.
+    """
+    src = os.fspath(path)
+    vals: dict[str, float] = {}
+    with open(src, encoding="utf-8-sig") as fh:
+        lines = fh.read().splitlines()
+    for lineno, line in enumerate(lines, 1):
+        if not line.strip() or line.strip().startswith("#"):
+            continue
+        m = _CAM_LINE.match(line)
+        if not m:
+            raise ValueError(f"{src} line {lineno}: expected 'key = number;', got {line!r}")
+        key, tok = m.group(1).lower(), m.group(2).strip()
+        try:
+            v = float(tok)
+        except ValueError:
+            raise ValueError(f"{src} line {lineno}, field {key}: {tok!r} is not a number") from None
+        if not math.isfinite(v):
+            raise ValueError(f"{src} line {lineno}, field {key}: {tok!r} is not finite")
+        if key in vals:
+            raise ValueError(f"{src} line {lineno}, field {key}: given twice")
+        vals[key] = v
+    missing = [k for k in _CAM_KEYS if k not in vals]
+    if missing:
+        raise ValueError(f"{src}: missing field(s) {missing} (need fx, fy, cx, cy)")
+    size_given = "width" in vals and "height" in vals
+    w = vals.get("width", KAGGLE_WIDTH) if size_given else KAGGLE_WIDTH
+    h = vals.get("height", KAGGLE_HEIGHT) if size_given else KAGGLE_HEIGHT
+    if w != round(w) or h != round(h):
+        raise ValueError(f"{src}: width / height must be whole pixels, got {w} x {h}")
+    try:
+        K = Intrinsics(vals["fx"], vals["fy"], vals["cx"], vals["cy"], int(w), int(h))
+    except ValueError as e:
+        raise ValueError(f"{src}: {e}") from None
+    return K, size_given
+
+
+def format_camera_file(K: Intrinsics) -> str:
+    """Text of a ``camera_intrinsic.txt`` for ``K``: Kaggle's four lines plus width / height.
+
+    Values in pixels (corner-origin convention), written in round-trip ``repr`` form.
+    """
+    return (f"fx = {K.fx!r};\nfy = {K.fy!r};\nCx = {K.cx!r};\nCy = {K.cy!r};\n"
+            f"width = {int(K.width)};\nheight = {int(K.height)};\n")
+
+
+def write_camera_file(path: PathLike, K: Intrinsics) -> None:
+    """Write :func:`format_camera_file` atomically (folder created)."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    formats.atomic_write_text(path, format_camera_file(K))
+
+
+def intrinsics_for_size(frame: Intrinsics, width: int, height: int) -> Intrinsics:
+    """``frame`` (intrinsics of a ``frame.width x frame.height`` frame) scaled to an image of
+    ``width x height`` pixels: factor ``width / frame.width``. Warns when the aspect ratio does
+    not match (more than one pixel off in height)."""
+    s = width / frame.width
+    if abs(frame.height * s - height) > 1.0:
+        warnings.warn(f"image size {width}x{height} is not the camera frame "
+                      f"{frame.width}x{frame.height} scaled uniformly; scaling by {s:.6g}",
+                      stacklevel=2)
+    if s == 1.0 and height == frame.height:
+        return frame
+    return Intrinsics(frame.fx * s, frame.fy * s, frame.cx * s, frame.cy * s, int(width),
+                      int(height))
+
+
+# --------------------------------------------------------------------------------------------
+# Kaggle folders
+# --------------------------------------------------------------------------------------------
+
+
+def _csv_lines(path: Path) -> dict[str, int]:
+    """ImageId -> line number of its row in a CSV (first occurrence), best effort."""
+    out: dict[str, int] = {}
+    with open(path, newline="", encoding="utf-8-sig") as fh:
+        reader = csv.reader(io.StringIO(fh.read(), newline=""))
+        next(reader, None)
+        for row in reader:
+            if row and row[0].strip() and row[0].strip() not in out:
+                out[row[0].strip()] = reader.line_num
+    return out
+
+
+@dataclass
+class KaggleDataset:
+    """A Kaggle PKU/Baidu folder (real or synthetic): image ids, labels, images and extras.
+
+    Attributes:
+        root: the folder.
+        part: "train" or "test" (which ``<part>_images`` / ``<part>_masks`` folders are used).
+        image_ids: ids in file order (train.csv order; sorted file names for "test").
+        labels: ImageId -> cars (:class:`CarPose`; pose a b c x y z in radians / metres, camera
+            frame). Empty lists for "test".
+        skipped: bad rows skipped by a lenient (``strict=False``) load; ``errors`` their messages.
+    """
+
+    root: Path
+    part: str
+    image_ids: list[str]
+    labels: dict[str, list[CarPose]]
+    skipped: int = 0
+    errors: list[str] = field(default_factory=list)
+    _frame: Intrinsics | None = field(default=None, repr=False)
+    _size: tuple[int, int] | None = field(default=None, repr=False)
+
+    # -- construction ----------------------------------------------------------------------
+    @classmethod
+    def open(cls, root: PathLike, part: str = "train", strict: bool = True,
+             check_images: bool = True) -> KaggleDataset:
+        """Load ``root`` (see :func:`load_kaggle`)."""
+        return load_kaggle(root, part=part, strict=strict, check_images=check_images)
+
+    def subset(self, image_ids: Sequence[str]) -> KaggleDataset:
+        """A dataset over ``image_ids`` (each must belong to this one), same folder."""
+        unknown = [i for i in image_ids if i not in self.labels]
+        if unknown:
+            raise KeyError(f"image id(s) not in the data set: {unknown[:5]}")
+        return KaggleDataset(self.root, self.part, list(image_ids),
+                             {i: self.labels[i] for i in image_ids}, 0, [], self._frame,
+                             self._size)
+
+    def split(self, val_fraction: float = 0.1, seed: int = 0) -> tuple[KaggleDataset,
+                                                                       KaggleDataset]:
+        """Seeded train / validation split by image id -> (train, val).
+
+        The ids are sorted, shuffled by ``numpy.random.default_rng(seed)`` and the first
+        ``round(val_fraction * n)`` become the validation set (at least one when
+        ``0 < val_fraction`` and n >= 2). Both keep this data set's order. Deterministic for a
+        given (set of ids, val_fraction, seed), whatever the file order.
+        """
+        if not (0.0 <= val_fraction < 1.0):
+            raise ValueError(f"val_fraction must lie in [0, 1), got {val_fraction!r}")
+        ids = sorted(self.image_ids)
+        n_val = int(round(val_fraction * len(ids)))
+        if val_fraction > 0 and n_val == 0 and len(ids) >= 2:
+            n_val = 1
+        perm = np.random.default_rng(seed).permutation(len(ids))
+        val = {ids[k] for k in perm[:n_val]}
+        return (self.subset([i for i in self.image_ids if i not in val]),
+                self.subset([i for i in self.image_ids if i in val]))
+
+    # -- container -------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.image_ids)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.image_ids)
+
+    def __contains__(self, image_id: object) -> bool:
+        return image_id in self.labels
+
+    # -- labels ----------------------------------------------------------------------------
+    def cars(self, image_id: str) -> list[CarPose]:
+        """Cars of one image; with the synthetic meta present, ``area`` (visible pixels at full
+        Kaggle resolution) and ``visible_rate`` are filled in from it."""
+        cars = self.labels[image_id]
+        meta = self.meta(image_id)
+        if meta is None or len(meta.get("cars", [])) != len(cars):
+            return list(cars)
+        out = []
+        for c, m in zip(cars, meta["cars"], strict=True):
+            out.append(CarPose(c.model_id, c.pose, c.score, m.get("area"),
+                               m.get("visible_fraction")))
+        return out
+
+    def label_array(self, image_id: str) -> np.ndarray:
+        """(n, 7) float64 rows ``model_id a b c x y z`` (radians, metres, camera frame)."""
+        cars = self.labels[image_id]
+        if not cars:
+            return np.zeros((0, 7))
+        return np.array([[c.model_id, *c.pose] for c in cars], dtype=np.float64)
+
+    # -- files -----------------------------------------------------------------------------
+    def image_path(self, image_id: str) -> Path:
+        return self.root / f"{self.part}_images" / f"{image_id}.jpg"
+
+    def mask_path(self, image_id: str) -> Path:
+        return self.root / f"{self.part}_masks" / f"{image_id}.jpg"
+
+    def instance_path(self, image_id: str) -> Path:
+        return self.root / f"{self.part}_instances" / f"{image_id}.png"
+
+    def meta_path(self, image_id: str) -> Path:
+        return self.root / f"{self.part}_meta" / f"{image_id}.json"
+
+    def load_image(self, image_id: str) -> np.ndarray:
+        """RGB uint8 (H, W, 3). FileNotFoundError / ValueError naming the file."""
+        p = self.image_path(image_id)
+        if not p.is_file():
+            raise FileNotFoundError(f"{p}: image not found")
+        im = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        if im is None:
+            raise ValueError(f"{p}: cannot decode the image")
+        return cv2.cvtColor(im, cv2.COLOR_BGR2RGB)
+
+    def ignore_mask(self, image_id: str) -> np.ndarray | None:
+        """Ignore mask, bool (H, W), True = ignored (grey level > 127), or None if absent."""
+        p = self.mask_path(image_id)
+        if not p.is_file():
+            return None
+        m = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        if m is None:
+            raise ValueError(f"{p}: cannot decode the mask")
+        return m > 127
+
+    def instance_mask(self, image_id: str) -> np.ndarray | None:
+        """Synthetic instance ids, uint16 (H, W) (0 background, k = k-th car of the image's
+        row), or None when the folder has none for this image."""
+        p = self.instance_path(image_id)
+        if not p.is_file():
+            return None
+        m = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        if m is None or m.ndim != 2:
+            raise ValueError(f"{p}: not a single-channel PNG")
+        return m.astype(np.uint16)
+
+    def meta(self, image_id: str) -> dict[str, Any] | None:
+        """Synthetic per-image meta (see :mod:`nmr6d.synth`), or None when absent."""
+        p = self.meta_path(image_id)
+        if not p.is_file():
+            return None
+        try:
+            return json.loads(p.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{p} line {e.lineno}: invalid JSON ({e.msg})") from None
+
+    # -- camera ----------------------------------------------------------------------------
+    def camera_frame(self) -> Intrinsics:
+        """The intrinsics as the camera file gives them (its own frame size), or the full
+        Kaggle ones when the file is absent or unparseable (with a warning for the latter)."""
+        if self._frame is None:
+            p = self.root / CAMERA_FILE
+            frame = Intrinsics.kaggle()
+            if p.is_file():
+                try:
+                    frame = read_camera_file(p)[0]
+                except (ValueError, OSError) as e:
+                    warnings.warn(f"{e}; using the Kaggle intrinsics", stacklevel=2)
+            self._frame = frame
+        return self._frame
+
+    def image_size(self) -> tuple[int, int]:
+        """(width, height) px of the images, read from the first image (cached)."""
+        if self._size is None:
+            if not self.image_ids:
+                raise ValueError(f"{self.root}: no images to take the size from")
+            im = self.load_image(self.image_ids[0])
+            self._size = (im.shape[1], im.shape[0])
+        return self._size
+
+    def intrinsics(self, size: tuple[int, int] | None = None) -> Intrinsics:
+        """Intrinsics for images of ``size`` = (width, height) px (default: this set's image
+        size): the camera file's values scaled by width / frame width (see module docs)."""
+        w, h = self.image_size() if size is None else size
+        return intrinsics_for_size(self.camera_frame(), int(w), int(h))
+
+    # -- conversion ------------------------------------------------------------------------
+    def poses(self) -> PoseTable:
+        """All labels as a :class:`PoseTable` (with area / visible_rate from meta if present)."""
+        t = PoseTable()
+        for i in self.image_ids:
+            t[i] = self.cars(i)
+        return t
+
+    def write_train_csv(self, path: PathLike) -> None:
+        """Write the labels as a Kaggle train.csv (atomic; :func:`formats.write_train_csv`)."""
+        formats.write_train_csv(path, {i: self.labels[i] for i in self.image_ids})
+
+    def write_apollo(self, folder: PathLike) -> None:
+        """Write ApolloScape per-image JSON (:func:`formats.write_apollo_dir`)."""
+        formats.write_apollo_dir(folder, self.poses())
+
+
+def load_kaggle(root: PathLike, part: str = "train", strict: bool = True,
+                check_images: bool = True) -> KaggleDataset:
+    """Load a Kaggle folder -> :class:`KaggleDataset`.
+
+    ``part="train"`` reads ``train.csv`` through :func:`nmr6d.formats.read_train_csv` (bad rows
+    raise ValueError naming file, line and field; with ``strict=False`` they are skipped with a
+    warning and counted in ``skipped``). With ``check_images`` a row whose
+    ``train_images/<id>.jpg`` is missing is a bad row too (error names train.csv, the line and
+    field ImageId). ``part="test"`` lists ``test_images/*.jpg`` (no labels).
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: no such folder")
+    if part == "test":
+        folder = root / "test_images"
+        if not folder.is_dir():
+            raise FileNotFoundError(f"{folder}: no such folder")
+        ids = sorted(p.stem for p in folder.iterdir() if p.suffix.lower() == ".jpg")
+        return KaggleDataset(root, "test", ids, {i: [] for i in ids})
+    if part != "train":
+        raise ValueError(f"part must be 'train' or 'test', got {part!r}")
+    csv_path = root / "train.csv"
+    if not csv_path.is_file():
+        raise FileNotFoundError(f"{csv_path}: not found")
+    table = formats.read_train_csv(csv_path, strict=strict)
+    skipped, errors = table.skipped, list(table.errors)
+    ids = list(table.keys())
+    if check_images:
+        lines: dict[str, int] | None = None
+        keep = []
+        for i in ids:
+            img = root / "train_images" / f"{i}.jpg"
+            if img.is_file():
+                keep.append(i)
+                continue
+            if lines is None:
+                lines = _csv_lines(csv_path)
+            msg = (f"{csv_path} line {lines.get(i, '?')}, field ImageId: image {img} "
+                   "does not exist")
+            if strict:
+                raise ValueError(msg)
+            warnings.warn(f"skipped: {msg}", stacklevel=2)
+            skipped += 1
+            errors.append(msg)
+        ids = keep
+    return KaggleDataset(root, "train", ids, {i: table[i] for i in ids}, skipped, errors)
+
+
+# --------------------------------------------------------------------------------------------
+# ApolloScape
+# --------------------------------------------------------------------------------------------
+
+
+def load_apollo_poses(folder: PathLike, strict: bool = True) -> PoseTable:
+    """ApolloScape per-image JSON folder -> ImageId -> cars (:func:`formats.read_apollo_dir`).
+
+    Poses ``[a, b, c, x, y, z]`` = radians / metres, camera frame (same convention as Kaggle).
+    Errors name the file, car and field; ``strict=False`` skips bad files with a warning and
+    counts them in ``.skipped``.
+    """
+    return formats.read_apollo_dir(folder, strict=strict)
+
+
+__all__ = [
+    "CAMERA_FILE", "KaggleDataset", "format_camera_file", "intrinsics_for_size",
+    "load_apollo_poses", "load_kaggle", "read_camera_file", "write_camera_file",
+]

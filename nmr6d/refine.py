@@ -1,0 +1,615 @@
+"""Neural 6-DoF Mesh Refiner (paper Sec. "Neural 6-DoF Mesh Refiner"): refine each car's
+translation so that its rendered soft silhouette matches its 2-D mask (loss ``-IoU``).
+
+Frames and units
+----------------
+* Image frame: pixels, corner origin (pixel (col i, row j) has its centre at (i + 0.5, j + 0.5)),
+  the frame of the masks and of the image :class:`~nmr6d.geometry.Intrinsics` ``K``.
+* Vertices (N, 3) metres in each model's pose frame (:meth:`nmr6d.corpus.CarModel.pose_vertices`);
+  R (3, 3) and t (3,) metres map them to the camera frame (OpenCV, x right, y down, z forward):
+  ``v_cam = R @ v + t``. With ``rotation=True`` the rotation is ``so3_exp(omega) @ R0``
+  (omega radians, a left increment about the car's own origin, camera axes).
+
+What one step does (all cars of an image together)
+--------------------------------------------------
+1. ROI windows. Car i renders into its own window around the union of its mask box, its given
+   box and the box of its mesh projected at the *current* pose, grown by a margin
+   (``max(roi_margin_px, roi_margin * long side)``) and clipped to the image. The window is
+   re-derived at every step, so it follows t. Its corners are whole image pixels; its
+   resolution is ``s = min(1, roi_max_px / long side)`` window pixels per image pixel (never
+   upsampled; a 30 px car renders at 1:1, a 600 px car at 128 px on its long side by default);
+   ``K.roi`` gives the window's intrinsics (``sx = out_w / box_w`` exactly, ``sy`` likewise).
+   Pixels outside the image are never in a window (their mask is unknown, not "no car").
+2. Targets. The mask is resampled into the window by exact box (area) sampling: at s = 1 this
+   is exact cropping (the same numbers); at s < 1 ``cv2.resize(..., INTER_AREA)`` of the
+   integer-aligned crop, i.e. each window pixel holds the fraction of its footprint the mask
+   covers (a float in [0, 1]; the soft IoU takes fractional targets).
+   Occlusion (``occlusion=True``): the target weight is ``1 - min(1, sum_j c_j)`` where c_j is
+   the resampled coverage of the GIVEN mask of every other car j that is nearer (smaller
+   current t_z) -- pixels a nearer car is seen to cover say nothing about car i. Given masks
+   (not the other cars' rendered masks) are used: they are observations, they do not move
+   while the others are refined, and they do not inherit the other cars' pose errors.
+3. One batched ``SoftRasterizer.forward`` over all windows (one view per car, ``inst_view =
+   arange(B)``), the soft IoU and ``dIoU/dA`` per view in numpy, one ``backward`` -> dL/dt,
+   dL/domega per car (L = -IoU).
+4. One batched ``hard_rasterize`` in the same windows: the hard IoU of the pose at which the
+   gradient was taken. It drives keep-best and the stop rule (IoU > ``stop_iou``).
+5. The optimiser step (below). An iterate that is non-finite or has t_z <= znear stops the car
+   (reason ``invalid_pose``); its best pose so far is kept.
+
+Gradient scale and the learning rate (why no factor is applied)
+---------------------------------------------------------------
+The loss is a *ratio* of two pixel sums taken in the same window:
+``IoU = sum_p w A M / sum_p w (A + M - A M)``. Rendering the window at s window pixels per image
+pixel multiplies numerator and denominator alike by s^2 (each window pixel stands for 1 / s^2
+image pixels), so IoU(t) and hence dIoU/dt (units 1/m) do not depend on s, up to pixel
+quantisation and the soft edge (sigma is in window px^2, i.e. sigma / s^2 image px^2). A loss
+that *sums* pixels (sum (A - M)^2, or the intersection alone) would scale as s^2 and need
+dividing by s^2; for the IoU the correct normalisation factor is exactly 1, so lr = 0.05 is
+"0.05 m per unit of dIoU/dm" at any ROI size. ``tests/test_refine.py`` checks that the SGD
+displacement in metres of one car refined at 64 px and at 128 px agrees within 25 % in length
+(measured: 11 %) and 0.95 in direction cosine. Coarser windows do shrink the step somewhat
+(the soft edge and the area-resampled target round off the IoU's cone near its optimum); that
+is a change of the function, not a constant factor, so no factor could undo it.
+
+Optimisers (``RefineConfig.optimizer``)
+---------------------------------------
+* ``"sgd"`` (the paper): ``t -= lr * dL/dt`` with lr = 0.05 (m^2 per unit IoU); with
+  ``rotation=True`` also ``omega -= lr_rot * dL/domega``.
+* ``"rprop"`` (ours, recommended): sign-based steps with a per-coordinate step size
+  (iRprop-: x 1.2 while the gradient's sign holds, x 0.5 and no step on a sign change) in
+  image-aligned coordinates ``q = (u_c / S, v_c / S, ln z)``: (u_c, v_c) the projection of t in
+  the image (px), S the car's mask-box long side (px), z the depth (m). A step of 0.02 in q is
+  2 % of the car's size sideways or 2 % of its depth, the same for near and far cars; moving
+  ln z at fixed (u_c, v_c) scales the silhouette about its projected centre, so depth and
+  image position decouple (in metres, a depth change also shifts the car on the image). The
+  soft IoU is cone-like near its optimum, where sign steps with shrinking sizes converge
+  geometrically while gradient steps (whose size does not shrink) oscillate.
+* ``"adam"``: Adam (beta 0.9 / 0.999) in the same coordinates, lr ``adaptive_step``.
+For ``rprop`` / ``adam`` the rotation increment omega (rad) uses ``adaptive_step_rot``.
+
+Guarantees
+----------
+The result is the pose of the highest hard IoU seen (per-step IoU in the ROI window); a final
+check then renders the start and the chosen pose at the mask's native resolution (s = 1) in a
+window holding the mask and both projections, and returns the start pose unless the chosen one
+is strictly better there. So ``iou_best >= iou_start`` always (both native, occlusion-weighted
+when ``occlusion``), and iou_best is the car's hard IoU against its mask in the full frame.
+Cars with a mask under ``min_mask_pixels`` pixels (mask > 0.5, native) or with t_z <= znear are
+returned unchanged with the reason recorded; no NaN is ever returned.
+
+The soft IoU and dL/dA are computed here in numpy (a few thousand pixels per car) and passed to
+``SoftRasterizer.backward``; this agrees with ``SoftRasterizer.loss_and_grad`` to float32
+rounding (when this was written, ``kernels/iou.py`` did not compile on the CPU).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from .geometry import Intrinsics, project, so3_exp
+from .raster import MeshBatch, RasterSettings, SoftRasterizer, ViewSet, hard_rasterize
+
+OPTIMIZERS = ("sgd", "rprop", "adam")
+
+# Status and reason codes of a RefineResult.
+REFINED, UNCHANGED, SKIPPED = "refined", "unchanged", "skipped"
+R_STOP_IOU = "stop_iou"  # the hard IoU exceeded stop_iou
+R_MAX_ITER = "max_iterations"  # the iteration budget ran out
+R_INVALID = "invalid_pose"  # an iterate went non-finite or behind znear; stopped there
+R_NO_GAIN = "no_improvement"  # no pose beat the start in the native check
+R_SMALL_MASK = "mask_too_small"
+R_BEHIND = "behind_camera"
+
+
+@dataclass
+class CarInput:
+    """One car to refine.
+
+    vertices (N, 3) metres, pose frame (``CarModel.pose_vertices()``); faces (M, 3) int, zero-based;
+    R (3, 3) rotation and t (3,) metres: camera-frame pose (``v_cam = R @ v + t``);
+    mask (H, W) bool or float in [0, 1]: the car's 2-D mask in the image frame (pixel (row j,
+    col i) of the array is image pixel (i + mask_origin[0], j + mask_origin[1]); by default the
+    whole image, origin (0, 0)); box (u0, v0, u1, v1) px corner-origin, the detector's 2-D box
+    (None: the mask's bounding box); model_id: for bookkeeping only.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    mask: np.ndarray
+    box: tuple[float, float, float, float] | None = None
+    model_id: int | None = None
+    mask_origin: tuple[int, int] = (0, 0)
+
+    def __post_init__(self) -> None:
+        self.vertices = np.asarray(self.vertices, dtype=np.float64)
+        self.faces = np.asarray(self.faces)
+        self.R = np.asarray(self.R, dtype=np.float64).reshape(3, 3)
+        self.t = np.asarray(self.t, dtype=np.float64).reshape(3)
+        self.mask = np.asarray(self.mask)
+        if self.mask.ndim != 2:
+            raise ValueError(f"mask must be a 2-D (H, W) array, got shape {self.mask.shape}")
+        if not (np.all(np.isfinite(self.R)) and np.all(np.isfinite(self.t))):
+            raise ValueError("CarInput: R and t must be finite")
+        if self.box is not None:
+            b = tuple(float(x) for x in self.box)
+            if len(b) != 4 or not all(math.isfinite(x) for x in b) or b[2] < b[0] or b[3] < b[1]:
+                raise ValueError(f"box must be finite (u0, v0, u1, v1) with u1 >= u0, v1 >= v0, "
+                                 f"got {self.box!r}")
+            self.box = b
+        self.mask_origin = (int(self.mask_origin[0]), int(self.mask_origin[1]))
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Refiner settings (defaults: the paper's, see REFERENCE.md "The paper's own settings").
+
+    optimizer: "sgd" (paper) | "rprop" | "adam" (module docstring); lr: SGD step in metres per
+    unit of dIoU/dm; iterations: gradient steps at most; stop_iou: stop once the hard IoU
+    exceeds it; rotation: also optimise the so(3) increment omega (the paper's "NMR w. R");
+    lr_rot: SGD step for omega (rad per unit of dIoU/drad); adaptive_step: rprop's initial step
+    / Adam's lr in the image-aligned coordinates (fraction of the car's size / of its depth);
+    adaptive_step_rot: the same for omega (rad); roi_max_px: the window's long side cap (window
+    px); roi_margin: margin as a fraction of the union box's long side; roi_margin_px: at least
+    this margin (image px); min_mask_pixels: masks with fewer pixels (> 0.5) are skipped;
+    occlusion: leave out target pixels that nearer cars' given masks cover; znear (m), sigma
+    (window px^2), eps, threads, dtype, device: passed to the rasterisers.
+    """
+
+    optimizer: str = "sgd"
+    lr: float = 0.05
+    iterations: int = 20
+    stop_iou: float = 0.95
+    rotation: bool = False
+    lr_rot: float = 0.05
+    adaptive_step: float = 0.02
+    adaptive_step_rot: float = 0.01
+    roi_max_px: int = 128
+    roi_margin: float = 0.1
+    roi_margin_px: float = 4.0
+    min_mask_pixels: int = 20
+    occlusion: bool = False
+    znear: float = 0.1
+    sigma: float = 0.5
+    eps: float = 1e-4
+    threads: int = 1
+    dtype: str = "float32"
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
+        for name in ("lr", "lr_rot", "adaptive_step", "adaptive_step_rot", "znear"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be positive and finite, got {v!r}")
+        if self.iterations < 0:
+            raise ValueError(f"iterations must be >= 0, got {self.iterations}")
+        if self.roi_max_px < 8:
+            raise ValueError(f"roi_max_px must be >= 8, got {self.roi_max_px}")
+        if not (self.roi_margin >= 0 and self.roi_margin_px >= 0):
+            raise ValueError("roi margins must be >= 0")
+
+    def raster_settings(self) -> RasterSettings:
+        return RasterSettings(sigma=self.sigma, eps=self.eps, znear=self.znear,
+                              threads=self.threads, dtype=self.dtype, device=self.device)
+
+
+@dataclass
+class RefineResult:
+    """Outcome for one car.
+
+    t (3,) metres and R (3, 3): the returned camera-frame pose (R = so3_exp(omega) @ R0; equal
+    to R0 unless ``rotation``); omega (3,) rad; iou_start / iou_best: hard mask IoU of the start
+    and the returned pose at the mask's native resolution (occlusion-weighted when enabled);
+    iterations: gradient steps taken; history: hard IoU (in that step's ROI window) of the pose
+    before each step, then of the last iterate (len iterations + 1; empty when skipped);
+    t_history: the translations (3,) m at which ``history`` was measured; best_iteration:
+    index into history of the chosen pose (0 when the start is returned); status: "refined" |
+    "unchanged" | "skipped"; reason: why it stopped or was skipped (module constants R_*).
+    """
+
+    t: np.ndarray
+    R: np.ndarray
+    omega: np.ndarray
+    iou_start: float
+    iou_best: float
+    iterations: int
+    history: list[float] = field(default_factory=list)
+    t_history: list[np.ndarray] = field(default_factory=list)
+    best_iteration: int = 0
+    status: str = UNCHANGED
+    reason: str = ""
+
+
+# ------------------------------------------------------------------------------------------
+# Windows and masks
+# ------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Window:
+    """An ROI window: image pixels [u0, u1) x [v0, v1) (whole pixels, corner origin) rendered at
+    out_w x out_h window pixels; K its intrinsics (``K_image.roi``)."""
+
+    u0: int
+    v0: int
+    u1: int
+    v1: int
+    out_w: int
+    out_h: int
+    K: Intrinsics
+
+    @property
+    def native(self) -> bool:
+        """True when the window is a plain crop (one window pixel per image pixel)."""
+        return self.out_w == self.u1 - self.u0 and self.out_h == self.v1 - self.v0
+
+
+def mask_box(mask: np.ndarray,
+             origin: tuple[int, int] = (0, 0)) -> tuple[int, int, int, int] | None:
+    """Bounding box (u0, v0, u1, v1) image px (whole pixels, u1/v1 exclusive) of mask > 0.5;
+    None when empty."""
+    m = np.asarray(mask) > 0.5
+    rows, cols = np.flatnonzero(m.any(1)), np.flatnonzero(m.any(0))
+    if rows.size == 0:
+        return None
+    return (int(cols[0]) + origin[0], int(rows[0]) + origin[1],
+            int(cols[-1]) + 1 + origin[0], int(rows[-1]) + 1 + origin[1])
+
+
+def projected_box(vertices: np.ndarray, R: np.ndarray, t: np.ndarray, K: Intrinsics,
+                  znear: float = 0.1) -> tuple[float, float, float, float] | None:
+    """Image box (u0, v0, u1, v1) px of the vertices R @ v + t in front of znear (metres);
+    None when none is."""
+    pc = np.asarray(vertices) @ np.asarray(R).T + np.asarray(t)
+    pc = pc[pc[:, 2] > znear]
+    if len(pc) == 0:
+        return None
+    uv, _ = project(pc, K)
+    lo, hi = uv.min(0), uv.max(0)
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        return None
+    return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+
+
+def make_window(boxes: list[tuple[float, float, float, float] | None], K: Intrinsics,
+                max_px: int | None, margin: float = 0.1, margin_px: float = 4.0) -> Window:
+    """Window around the union of ``boxes`` (image px; None entries ignored), grown by
+    ``max(margin_px, margin * long side)``, rounded out to whole pixels, clipped to the image,
+    at ``s = min(1, max_px / long side)`` (``max_px=None``: s = 1). With no box at all (or an
+    empty clip) a 1 x 1 window at the image's top-left pixel is returned."""
+    bs = [b for b in boxes if b is not None]
+    if bs:
+        a = np.array(bs, dtype=np.float64)
+        a0, b0 = a[:, 0].min(), a[:, 1].min()
+        a1, b1 = a[:, 2].max(), a[:, 3].max()
+        m = max(margin_px, margin * max(a1 - a0, b1 - b0))
+        # Clip in float first: projected boxes of a car near the camera can be huge.
+        u0 = int(math.floor(min(max(a0 - m, 0.0), K.width)))
+        v0 = int(math.floor(min(max(b0 - m, 0.0), K.height)))
+        u1 = int(math.ceil(min(max(a1 + m, 0.0), K.width)))
+        v1 = int(math.ceil(min(max(b1 + m, 0.0), K.height)))
+    else:
+        u0 = v0 = u1 = v1 = 0
+    if u1 <= u0 or v1 <= v0:
+        u0, v0 = min(u0, K.width - 1), min(v0, K.height - 1)
+        u1, v1 = u0 + 1, v0 + 1
+    bw, bh = u1 - u0, v1 - v0
+    s = 1.0 if max_px is None else min(1.0, max_px / max(bw, bh))
+    out_w, out_h = max(1, int(round(bw * s))), max(1, int(round(bh * s)))
+    return Window(u0, v0, u1, v1, out_w, out_h, K.roi((u0, v0, u1, v1), out_w, out_h))
+
+
+def resample_to_window(mask: np.ndarray, win: Window,
+                       origin: tuple[int, int] = (0, 0)) -> np.ndarray:
+    """The mask (values in [0, 1]; pixel (j, i) is image pixel (i + origin[0], j + origin[1]))
+    in the window, (out_h, out_w) float32: the exact crop of image pixels [u0, u1) x [v0, v1)
+    (zero where the array does not reach), area-resampled (``cv2.INTER_AREA``: the fraction of
+    each window pixel's footprint that the mask covers) when the window is not native."""
+    crop = np.zeros((win.v1 - win.v0, win.u1 - win.u0), np.float32)
+    h, w = mask.shape
+    i0, j0 = win.u0 - origin[0], win.v0 - origin[1]
+    ia, ja = max(i0, 0), max(j0, 0)
+    ib, jb = min(i0 + crop.shape[1], w), min(j0 + crop.shape[0], h)
+    if ib > ia and jb > ja:
+        crop[ja - j0:jb - j0, ia - i0:ib - i0] = mask[ja:jb, ia:ib]
+    if win.native:
+        return crop
+    out = cv2.resize(crop, (win.out_w, win.out_h), interpolation=cv2.INTER_AREA)
+    return np.clip(out, 0.0, 1.0, out=out)  # INTER_AREA may round to 1 + 1e-7
+
+
+def _boxes_overlap(w: Window, b: tuple[float, float, float, float] | None) -> bool:
+    return b is not None and b[0] < w.u1 and b[2] > w.u0 and b[1] < w.v1 and b[3] > w.v0
+
+
+def _targets(cars: list[CarInput], wins: list[Window], z: np.ndarray, occlusion: bool,
+             mboxes: list) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Per car: target mask and weight in its window (see the module docstring, step 2)."""
+    masks, weights = [], []
+    for i, (car, win) in enumerate(zip(cars, wins, strict=True)):
+        masks.append(resample_to_window(car.mask, win, car.mask_origin))
+        wgt = np.ones((win.out_h, win.out_w), np.float32)
+        if occlusion:
+            cover = np.zeros_like(wgt)
+            for j, other in enumerate(cars):
+                if j != i and z[j] < z[i] and _boxes_overlap(win, mboxes[j]):
+                    cover += resample_to_window(other.mask, win, other.mask_origin)
+            wgt = 1.0 - np.minimum(cover, 1.0)
+        weights.append(wgt)
+    return masks, weights
+
+
+def _hard_ious(hard_inst: list[np.ndarray], masks: list[np.ndarray],
+               weights: list[np.ndarray]) -> np.ndarray:
+    """Weighted IoU per view of the hard silhouette (instance == view index) and the target."""
+    out = np.zeros(len(masks))
+    for i, (inst, m, w) in enumerate(zip(hard_inst, masks, weights, strict=True)):
+        h = (inst == i).astype(np.float64)
+        m64, w64 = m.astype(np.float64), w.astype(np.float64)
+        union = float((w64 * (h + m64 - h * m64)).sum())
+        out[i] = float((w64 * h * m64).sum()) / union if union > 0 else 0.0
+    return out
+
+
+def _rotations(R0: np.ndarray, omega: np.ndarray) -> np.ndarray:
+    return so3_exp(omega) @ R0
+
+
+def native_ious(cars: list[CarInput], K: Intrinsics, R: np.ndarray, t: np.ndarray,
+                mesh: MeshBatch | None = None, occlusion: bool = False,
+                z_order: np.ndarray | None = None, extra_boxes: list | None = None,
+                znear: float = 0.1, threads: int = 1, device: str = "cpu") -> np.ndarray:
+    """Hard mesh-mask IoU of every car at pose (R (B, 3, 3), t (B, 3) m) at the masks' native
+    resolution, in windows holding each mask and projection (equal to the full-frame IoU).
+    Each car is rendered alone (other cars do not occlude it); with ``occlusion`` the pixels
+    covered by the given masks of cars nearer by ``z_order`` (default t_z) are left out.
+    ``extra_boxes``: per car, more boxes the window must hold (to share windows between calls).
+    """
+    B = len(cars)
+    R = np.asarray(R, np.float64).reshape(B, 3, 3)
+    t = np.asarray(t, np.float64).reshape(B, 3)
+    mesh = mesh or MeshBatch.pack([(c.vertices, c.faces) for c in cars])
+    mboxes = [_union_mask_box(c) for c in cars]
+    wins = []
+    for i, c in enumerate(cars):
+        boxes = [mboxes[i], projected_box(c.vertices, R[i], t[i], K, znear)]
+        if extra_boxes is not None:
+            boxes += list(extra_boxes[i])
+        wins.append(make_window(boxes, K, None, 0.0, 2.0))
+    z = t[:, 2] if z_order is None else np.asarray(z_order)
+    masks, weights = _targets(cars, wins, z, occlusion, mboxes)
+    hr = hard_rasterize(mesh, R, t, ViewSet([w.K for w in wins]), np.arange(B), znear=znear,
+                        threads=threads, device=device)
+    return _hard_ious(hr.instance, masks, weights)
+
+
+def _union_mask_box(car: CarInput) -> tuple[float, float, float, float] | None:
+    mb = mask_box(car.mask, car.mask_origin)
+    if car.box is None:
+        return mb
+    if mb is None:
+        return car.box
+    return (min(mb[0], car.box[0]), min(mb[1], car.box[1]), max(mb[2], car.box[2]),
+            max(mb[3], car.box[3]))
+
+
+# ------------------------------------------------------------------------------------------
+# Optimisers
+# ------------------------------------------------------------------------------------------
+
+
+class _Stepper:
+    """One optimiser's state for B cars. ``step`` maps (t, omega, dL/dt, dL/domega, active) to
+    the next (t, omega); only active rows change."""
+
+    def __init__(self, cfg: RefineConfig, K: Intrinsics, sizes: np.ndarray, B: int):
+        self.cfg, self.K, self.S = cfg, K, np.maximum(sizes, 1.0)
+        self.k = 0
+        n = 6 if cfg.rotation else 3
+        self.m = np.zeros((B, n))
+        self.v = np.zeros((B, n))
+        self.prev_g = np.zeros((B, n))
+        base = [cfg.adaptive_step] * 3 + [cfg.adaptive_step_rot] * 3
+        self.delta = np.tile(np.array(base[:n]), (B, 1))
+        self.dmax = 5.0 * self.delta
+        self.dmin = 1e-4 * self.delta
+
+    # image-aligned coordinates q = (u_c / S, v_c / S, ln z) of a translation
+    def to_q(self, t: np.ndarray) -> np.ndarray:
+        K = self.K
+        z = np.where(t[:, 2] > 0, t[:, 2], 1.0)  # rows behind the camera are never active
+        u = K.fx * t[:, 0] / z + K.cx
+        v = K.fy * t[:, 1] / z + K.cy
+        return np.stack([u / self.S, v / self.S, np.log(z)], 1)
+
+    def from_q(self, q: np.ndarray) -> np.ndarray:
+        K = self.K
+        z = np.exp(q[:, 2])
+        return np.stack([z * (q[:, 0] * self.S - K.cx) / K.fx,
+                         z * (q[:, 1] * self.S - K.cy) / K.fy, z], 1)
+
+    def grad_q(self, t: np.ndarray, gt: np.ndarray) -> np.ndarray:
+        """dL/dq from dL/dt: dt/du = (z / fx, 0, 0), dt/dv = (0, z / fy, 0), dt/dln z = t."""
+        K, z = self.K, t[:, 2]
+        return np.stack([gt[:, 0] * z / K.fx * self.S, gt[:, 1] * z / K.fy * self.S,
+                         (gt * t).sum(1)], 1)
+
+    def step(self, t, omega, gt, go, active):
+        cfg = self.cfg
+        t, omega = t.copy(), omega.copy()
+        a = active
+        if cfg.optimizer == "sgd":
+            t[a] -= cfg.lr * gt[a]
+            if cfg.rotation:
+                omega[a] -= cfg.lr_rot * go[a]
+            return t, omega
+        g = self.grad_q(t, gt)
+        if cfg.rotation:
+            g = np.concatenate([g, go], 1)
+        if cfg.optimizer == "adam":
+            self.k += 1
+            b1, b2 = 0.9, 0.999
+            self.m[a] = b1 * self.m[a] + (1 - b1) * g[a]
+            self.v[a] = b2 * self.v[a] + (1 - b2) * g[a] ** 2
+            mh = self.m[a] / (1 - b1 ** self.k)
+            vh = self.v[a] / (1 - b2 ** self.k)
+            d = np.zeros_like(g)
+            d[a] = self.delta[a] * mh / (np.sqrt(vh) + 1e-12)
+        else:  # iRprop-
+            prod = g * self.prev_g
+            grow, shrink = prod > 0, prod < 0
+            dl = self.delta.copy()
+            dl[grow] = np.minimum(dl[grow] * 1.2, self.dmax[grow])
+            dl[shrink] = np.maximum(dl[shrink] * 0.5, self.dmin[shrink])
+            g = np.where(shrink, 0.0, g)
+            self.delta[a], self.prev_g[a] = dl[a], g[a]
+            d = np.zeros_like(g)
+            d[a] = np.sign(g[a]) * dl[a]
+        q = self.to_q(t) - d[:, :3]
+        t[a] = self.from_q(q)[a]
+        if cfg.rotation:
+            omega[a] -= d[a, 3:]
+        return t, omega
+
+
+# ------------------------------------------------------------------------------------------
+# The refiner
+# ------------------------------------------------------------------------------------------
+
+
+def _soft_iou_grad(A: np.ndarray, M: np.ndarray, W: np.ndarray) -> tuple[float, np.ndarray]:
+    """Soft IoU of one view and dL/dA for L = -IoU (A, M, W flat float64)."""
+    inter = float((W * A * M).sum())
+    union = float((W * (A + M - A * M)).sum())
+    if union <= 0:
+        return 0.0, np.zeros_like(A)
+    return inter / union, -W * (M * union - inter * (1.0 - M)) / union**2
+
+
+def refine_image(cars: list[CarInput], K: Intrinsics,
+                 config: RefineConfig | None = None) -> list[RefineResult]:
+    """Refine all cars of one image together (one batched soft render per step); see the
+    module docstring. K: the image's intrinsics (the masks' frame). Returns one
+    :class:`RefineResult` per car, in order."""
+    cfg = config or RefineConfig()
+    B = len(cars)
+    if B == 0:
+        return []
+    R0 = np.stack([c.R for c in cars])
+    t0 = np.stack([c.t for c in cars])
+    omega0 = np.zeros((B, 3))
+    mesh = MeshBatch.pack([(c.vertices, c.faces) for c in cars])
+    mboxes = [_union_mask_box(c) for c in cars]
+    npx = np.array([int((c.mask > 0.5).sum()) for c in cars])
+    sizes = np.array([max(b[2] - b[0], b[3] - b[1]) if b is not None else 1.0 for b in mboxes])
+
+    status = [""] * B
+    reason = [""] * B
+    active = np.ones(B, bool)
+    for i in range(B):
+        if t0[i, 2] <= cfg.znear:
+            status[i], reason[i], active[i] = SKIPPED, R_BEHIND, False
+        elif npx[i] < cfg.min_mask_pixels:
+            status[i], reason[i], active[i] = SKIPPED, R_SMALL_MASK, False
+    ran = active.copy()
+
+    t, omega = t0.copy(), omega0.copy()
+    best_t, best_omega = t0.copy(), omega0.copy()
+    best_iou = np.full(B, -np.inf)
+    best_it = np.zeros(B, int)
+    history: list[list[float]] = [[] for _ in range(B)]
+    t_hist: list[list[np.ndarray]] = [[] for _ in range(B)]
+    steps = np.zeros(B, int)
+    stepper = _Stepper(cfg, K, sizes, B)
+    rast = SoftRasterizer(mesh, cfg.raster_settings()) if active.any() else None
+    inst_view = np.arange(B)
+    dummy = make_window([], K, 1)
+
+    for it in range(cfg.iterations + 1):
+        if not active.any():
+            break
+        R = _rotations(R0, omega)
+        wins = [make_window([mboxes[i], projected_box(cars[i].vertices, R[i], t[i], K, cfg.znear)],
+                            K, cfg.roi_max_px, cfg.roi_margin, cfg.roi_margin_px)
+                if active[i] else dummy for i in range(B)]
+        views = ViewSet([w.K for w in wins])
+        masks, weights = _targets(cars, wins, t[:, 2], cfg.occlusion, mboxes)
+        for i in range(B):
+            if not active[i]:
+                masks[i][:] = 0.0
+                weights[i][:] = 0.0
+        hr = hard_rasterize(mesh, R, t, views, inst_view, znear=cfg.znear, threads=cfg.threads,
+                            device=cfg.device)
+        ious = _hard_ious(hr.instance, masks, weights)
+        for i in np.flatnonzero(active):
+            history[i].append(float(ious[i]))
+            t_hist[i].append(t[i].copy())
+            if ious[i] > best_iou[i]:
+                best_iou[i], best_it[i] = ious[i], it
+                best_t[i], best_omega[i] = t[i], omega[i]
+            if ious[i] > cfg.stop_iou:
+                active[i], reason[i] = False, R_STOP_IOU
+            elif it == cfg.iterations:
+                active[i], reason[i] = False, R_MAX_ITER
+        if not active.any():
+            break
+        A = rast.forward(R0, omega, t, views, inst_view)
+        A = A.numpy().astype(np.float64)
+        grad_A = np.zeros_like(A)
+        for i in np.flatnonzero(active):
+            o, n = int(views.off[i]), int(views.w[i]) * int(views.h[i])
+            _, grad_A[o:o + n] = _soft_iou_grad(A[o:o + n], masks[i].reshape(-1).astype(np.float64),
+                                                weights[i].reshape(-1).astype(np.float64))
+        gt, go = rast.backward(grad_A)
+        gt = gt.numpy().astype(np.float64)
+        go = go.numpy().astype(np.float64) if cfg.rotation else np.zeros((B, 3))
+        t_new, omega_new = stepper.step(t, omega, gt, go, active)
+        for i in np.flatnonzero(active):
+            steps[i] += 1
+            if not (np.all(np.isfinite(t_new[i])) and np.all(np.isfinite(omega_new[i]))
+                    and t_new[i, 2] > cfg.znear):
+                active[i], reason[i] = False, R_INVALID
+                t_new[i], omega_new[i] = t[i], omega[i]
+        t, omega = t_new, omega_new
+
+    # Final check at native resolution: the chosen pose must beat the start strictly.
+    R_start, R_best = R0, _rotations(R0, best_omega)
+    extra = [[projected_box(c.vertices, R_start[i], t0[i], K, cfg.znear),
+              projected_box(c.vertices, R_best[i], best_t[i], K, cfg.znear)]
+             for i, c in enumerate(cars)]
+    # Both poses in the same windows, occlusion weights by the start depths.
+    iou0 = native_ious(cars, K, R_start, t0, mesh, cfg.occlusion, t0[:, 2], extra, cfg.znear,
+                       cfg.threads, cfg.device)
+    changed = ran & np.any((best_t != t0) | (best_omega != 0), axis=1)
+    iou1 = iou0.copy()
+    if changed.any():
+        iou1 = native_ious(cars, K, R_best, best_t, mesh, cfg.occlusion, t0[:, 2], extra,
+                           cfg.znear, cfg.threads, cfg.device)
+    out = []
+    for i in range(B):
+        keep = bool(changed[i] and iou1[i] > iou0[i])
+        if ran[i]:
+            status[i] = REFINED if keep else UNCHANGED
+            if not keep and reason[i] not in (R_STOP_IOU, R_INVALID):
+                reason[i] = R_NO_GAIN
+        ti = best_t[i] if keep else t0[i]
+        oi = best_omega[i] if keep else omega0[i]
+        out.append(RefineResult(
+            t=ti.copy(), R=(R_best[i] if keep else R0[i]).copy(), omega=oi.copy(),
+            iou_start=float(iou0[i]), iou_best=float(iou1[i] if keep else iou0[i]),
+            iterations=int(steps[i]), history=history[i], t_history=t_hist[i],
+            best_iteration=int(best_it[i]) if keep else 0, status=status[i], reason=reason[i]))
+    return out
+
+
+def refine_car(car: CarInput, K: Intrinsics, config: RefineConfig | None = None) -> RefineResult:
+    """Refine one car alone (:func:`refine_image` with one car)."""
+    return refine_image([car], K, config)[0]

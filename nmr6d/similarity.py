@@ -1,0 +1,165 @@
+"""Shape similarity matrix of a car corpus, as ApolloScape's A3DP metric uses it.
+
+``sim[i, j]`` = mean over 10 views of the silhouette IoU of models i and j, each rendered alone
+with the same pose (see ../shared/REFERENCE.md, "A3DP-Abs"). Views: t = (0, 0, 5.5) m (camera
+frame, OpenCV), a = c = 0 and the heading b at ``np.linspace(0, pi, 10)`` radians, rotation
+R = Rz(c) @ Ry(b) @ Rx(a) = Ry(b) applied to :meth:`CarModel.pose_vertices` (the stored frame
+with x and y flipped, as every pose in nmr6d). With a = c = 0 the roof points to +y (image down):
+the car is upside down compared with a labelled pose (c ~ pi). That is what ApolloScape's
+similarity renderer does; it does not change any IoU: an upright render (c = pi) is the image
+turned by 180 degrees about the principal point, which for the symmetric window below maps the
+pixel grid onto itself, so both models' silhouettes turn together and every IoU is the same.
+
+Render window: 256 x 256 pixels, fx = fy = 160 px, cx = cy = 128 px (corner-origin pixels):
+the window spans +-0.8 in normalised image coordinates, enough for any car up to ~5.5 m long and
+2.2 m wide at 5.5 m (the near end sits at ~2.9 m). A model whose silhouette touches the window
+border raises a warning (its IoUs are then cropped). The hard z-buffer rasteriser
+(:func:`nmr6d.raster.hard_rasterize`) renders every model into its own view of a
+:class:`~nmr6d.raster.ViewSet` in one launch per heading.
+
+Caching: the matrix is stored as ``.npy`` with a ``.key`` text file beside it holding
+:func:`corpus_hash` of the models (and the render settings); a later call with the same models
+loads it. A cached file without a key (e.g. an official ``sim_mat.npy``) is trusted as is.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import warnings
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+
+from nmr6d.corpus import NUM_MODELS, CarModel, load_corpus
+from nmr6d.geometry import Intrinsics, euler_to_matrix
+from nmr6d.raster import MeshBatch, ViewSet, hard_rasterize
+
+#: Headings b (radians) of the 10 views.
+SIM_HEADINGS = np.linspace(0.0, np.pi, 10)
+#: Camera-frame translation (metres) of every car in the similarity views.
+SIM_TRANSLATION = np.array([0.0, 0.0, 5.5])
+#: The render window (pixels, corner-origin).
+SIM_INTRINSICS = Intrinsics(160.0, 160.0, 128.0, 128.0, 256, 256)
+SIM_FILE = "sim_mat.npy"
+_SETTINGS_TAG = "nmr6d-sim-v1 t=(0,0,5.5) b=linspace(0,pi,10) a=c=0 K=256x256 f=160 hard"
+
+
+def corpus_hash(models: Mapping[int, CarModel]) -> str:
+    """SHA-256 hex digest of a corpus: ids, vertices (float64) and faces (int32), id order."""
+    h = hashlib.sha256()
+    for mid in sorted(models):
+        m = models[mid]
+        h.update(f"{int(mid)}:{m.vertices.shape}:{m.faces.shape};".encode())
+        h.update(np.ascontiguousarray(m.vertices, dtype=np.float64).tobytes())
+        h.update(np.ascontiguousarray(m.faces, dtype=np.int32).tobytes())
+    return h.hexdigest()
+
+
+def default_cache_dir() -> Path:
+    """``$NMR6D_CACHE`` if set, else ``~/.cache/nmr6d``."""
+    env = os.environ.get("NMR6D_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "nmr6d"
+
+
+def silhouettes(models: Mapping[int, CarModel], b: float, threads: int = 1) -> np.ndarray:
+    """Silhouettes (n, 256, 256) bool of the models (id order) at heading ``b`` rad, a = c = 0,
+    t = (0, 0, 5.5) m, one hard-rasteriser launch with every model in its own view."""
+    ids = sorted(models)
+    mesh = MeshBatch.pack([(models[i].pose_vertices(), models[i].faces) for i in ids])
+    n = len(ids)
+    R = np.repeat(euler_to_matrix(np.array([0.0, float(b), 0.0]))[None], n, 0)
+    t = np.repeat(SIM_TRANSLATION[None], n, 0)
+    hr = hard_rasterize(mesh, R, t, ViewSet([SIM_INTRINSICS] * n), np.arange(n),
+                        threads=threads)
+    return np.stack([inst >= 0 for inst in hr.instance])
+
+
+def compute_similarity(models: Mapping[int, CarModel], threads: int = 1) -> np.ndarray:
+    """The (NUM_MODELS, NUM_MODELS) matrix, no caching. Rows / columns are model ids; entries
+    for ids absent from ``models`` are NaN. Symmetric, diagonal 1 for present models, values in
+    [0, 1]."""
+    if not models:
+        raise ValueError("models: need at least one model")
+    ids = sorted(models)
+    for i in ids:
+        if not 0 <= int(i) < NUM_MODELS:
+            raise ValueError(f"model id {i} is out of range 0..{NUM_MODELS - 1}")
+    n = len(ids)
+    acc = np.zeros((n, n))
+    for b in SIM_HEADINGS:
+        sil = silhouettes(models, b, threads)
+        border = sil[:, 0, :].any(1) | sil[:, -1, :].any(1) | sil[:, :, 0].any(1) \
+            | sil[:, :, -1].any(1)
+        if border.any():
+            bad = [ids[k] for k in np.nonzero(border)[0]]
+            warnings.warn(f"similarity: silhouettes of model(s) {bad} touch the render window "
+                          f"border at b = {b:.3f} rad; their IoUs are cropped", stacklevel=2)
+        X = sil.reshape(n, -1).astype(np.float32)
+        inter = (X @ X.T).astype(np.float64)  # exact: integer counts < 2^24
+        area = np.diag(inter).copy()
+        union = area[:, None] + area[None, :] - inter
+        with np.errstate(invalid="ignore", divide="ignore"):
+            acc += np.where(union > 0, inter / union, 0.0)
+    sim = acc / len(SIM_HEADINGS)
+    sim = 0.5 * (sim + sim.T)
+    np.fill_diagonal(sim, 1.0)
+    full = np.full((NUM_MODELS, NUM_MODELS), np.nan)
+    idx = np.asarray(ids, dtype=np.int64)
+    full[np.ix_(idx, idx)] = np.clip(sim, 0.0, 1.0)
+    return full
+
+
+def _key(models: Mapping[int, CarModel]) -> str:
+    return f"{corpus_hash(models)} {_SETTINGS_TAG}"
+
+
+def similarity_matrix(models: Mapping[int, CarModel],
+                      cache_path: str | os.PathLike | None = None,
+                      threads: int = 1) -> np.ndarray:
+    """The shape similarity matrix of ``models`` (dict id -> CarModel), cached.
+
+    Returns (79, 79) float64 indexed by model id (see :func:`compute_similarity`; NaN for ids
+    not in ``models``). ``cache_path``: the ``.npy`` file to load / store (e.g.
+    ``<corpus folder>/sim_mat.npy``, see :func:`corpus_similarity`); default
+    ``default_cache_dir() / "sim_mat_<hash16>.npy"`` keyed by :func:`corpus_hash`. A cache
+    whose ``.key`` file names other models or settings is recomputed and overwritten (atomic).
+    """
+    key = _key(models)
+    path = Path(cache_path) if cache_path is not None else \
+        default_cache_dir() / f"sim_mat_{corpus_hash(models)[:16]}.npy"
+    key_path = path.with_name(path.name + ".key")
+    if path.is_file():
+        stored = key_path.read_text(encoding="utf-8").strip() if key_path.is_file() else None
+        if stored is None or stored == key:
+            sim = np.load(path)
+            if sim.shape == (NUM_MODELS, NUM_MODELS):
+                return sim
+            warnings.warn(f"{path}: cached matrix has shape {sim.shape}, recomputing",
+                          stacklevel=2)
+        else:
+            warnings.warn(f"{path}: cache was computed for another corpus or settings, "
+                          "recomputing", stacklevel=2)
+    sim = compute_similarity(models, threads)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as fh:
+        np.save(fh, sim)
+    os.replace(tmp, path)
+    ktmp = key_path.with_name(f".{key_path.name}.{os.getpid()}.tmp")
+    ktmp.write_text(key + "\n", encoding="utf-8")
+    os.replace(ktmp, key_path)
+    return sim
+
+
+def corpus_similarity(folder: str | os.PathLike, threads: int = 1) -> np.ndarray:
+    """Load the corpus in ``folder`` (Kaggle ``car_models_json/``) and return its matrix,
+    cached as ``<folder>/sim_mat.npy``."""
+    return similarity_matrix(load_corpus(folder), Path(folder) / SIM_FILE, threads)
+
+
+__all__ = [
+    "SIM_HEADINGS", "SIM_INTRINSICS", "SIM_TRANSLATION", "compute_similarity", "corpus_hash",
+    "corpus_similarity", "default_cache_dir", "silhouettes", "similarity_matrix",
+]

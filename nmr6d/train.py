@@ -1,0 +1,596 @@
+"""Train the Dual Heads Base Model: ``nmr6d train --data DIR --out CKPT --epochs E --seed S``.
+
+What it does
+------------
+* Data: a Kaggle-format folder (:class:`nmr6d.data.KaggleDataset`) that has per-image instance
+  masks (``train_instances/<id>.png``, written by ``nmr6d synth``): the masks give the visible
+  boxes and the mask targets. Cars with fewer than ``min_pixels`` visible pixels (data
+  resolution) are not trained on; their boxes and the ignore masks are "don't care" for the
+  heatmap. ``--val-fraction F`` holds out a seeded split (``KaggleDataset.split(F, seed)``) and
+  trains on the rest.
+* Optimiser: AdamW (no weight decay on norms, biases and the log-variances), linear warm-up then
+  cosine decay to 2 % over the planned steps, gradient-norm clipping.
+* Checkpoints: ``CKPT/last.pt`` every ``--save-every`` steps, at the end of each epoch and at the
+  end, written atomically (temporary file + ``os.replace``). A rerun with the same ``--out``
+  resumes from it (same seed, batch size, world size and model required; ``--restart`` starts
+  over). The data order of epoch e is ``numpy.random.default_rng([seed, e])``'s permutation and
+  the box jitter of step k is seeded by (seed, k, rank), so an interrupted and resumed run gives
+  the same weights as an uninterrupted one, and the same seed gives the same weights (one
+  process, same thread count).
+* Logs (``CKPT/``): ``weights.csv`` / ``weights.json``, one row per step: step, epoch, lr, the
+  loss parts, and the Bayesian weights ``w_k = exp(-s_k) = 1 / sigma_k^2`` of shape / rot /
+  trans; ``weights.png``: those weights against the step (the paper's Fig. 3).
+* Distributed: ``--world-size N`` spawns N local processes (``torch.multiprocessing``) joined by
+  ``torch.distributed`` (gloo on the CPU, nccl on CUDA) through a ``file://`` rendezvous in the
+  checkpoint folder; the model is wrapped in ``DistributedDataParallel`` (gradients averaged).
+  Each step takes ``N x batch_size`` images; rank r uses its ``batch_size`` slice. Rank 0 writes
+  the checkpoints and logs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import math
+import os
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from nmr6d import formats
+from nmr6d.data import KaggleDataset, load_kaggle
+from nmr6d.detector import (
+    PAPER_INIT_WEIGHTS,
+    DetectorConfig,
+    DetectorLoss,
+    DualHeadsDetector,
+    InputTransform,
+    Targets,
+    TrainModule,
+    net_intrinsics,
+    prepare_array,
+    prepare_image,
+)
+from nmr6d.geometry import euler_to_quat
+
+CHECKPOINT_NAME = "last.pt"
+CHECKPOINT_FORMAT = "nmr6d-detector"
+CHECKPOINT_VERSION = 1
+LOG_FIELDS = ("step", "epoch", "lr", "loss", "heatmap", "size", "offset", "mask", "shape", "rot",
+              "trans", "w_shape", "w_rot", "w_trans", "n_rois", "step_s")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that exists but cannot be used (corrupt, wrong format or model)."""
+
+
+@dataclass
+class TrainConfig:
+    """Settings of one training run (stored in the checkpoint).
+
+    data: Kaggle-format folder with instance masks; out: checkpoint folder; epochs: passes over
+    the training images; seed: everything random; batch_size: images per process and step;
+    lr / weight_decay / warmup (steps) / grad_clip: the optimiser; bayesian: learn the
+    log-variances (False: fixed weights 1, 8, 2, "w/o BWL"); val_fraction: held-out split not
+    trained on; min_pixels: smallest visible car (data px) trained on; max_steps: stop (and
+    save) after this many steps in total (None: all epochs); save_every / log_every: steps
+    between checkpoints / log writes; world_size: processes; threads: torch threads per process
+    (None: leave torch's default); model: "base" or "tiny" (:meth:`DetectorConfig.tiny`);
+    device: "cpu" or "cuda"; progress: tqdm bar; dump_rank_weights: every rank writes its final
+    parameters to ``out/rank<r>_params.pt`` (a testing aid for the DDP check).
+    """
+
+    data: str
+    out: str
+    epochs: int = 1
+    seed: int = 0
+    batch_size: int = 4
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    warmup: int = 50
+    grad_clip: float = 10.0
+    bayesian: bool = True
+    val_fraction: float = 0.0
+    min_pixels: int = 20
+    max_steps: int | None = None
+    save_every: int = 200
+    log_every: int = 20
+    world_size: int = 1
+    threads: int | None = None
+    model: str = "base"
+    device: str = "cpu"
+    progress: bool = True
+    dump_rank_weights: bool = False
+    restart: bool = False
+
+    #: fields that must match when resuming
+    RESUME_KEYS = ("seed", "batch_size", "world_size", "lr", "weight_decay", "warmup",
+                   "bayesian", "val_fraction", "min_pixels", "grad_clip")
+
+
+def detector_config_for(name: str) -> DetectorConfig:
+    """The model preset ``name``: "base" (the default) or "tiny" (tests)."""
+    if name == "base":
+        return DetectorConfig()
+    if name == "tiny":
+        return DetectorConfig.tiny()
+    raise ValueError(f"unknown model preset {name!r} (expected 'base' or 'tiny')")
+
+
+# --------------------------------------------------------------------------------------------
+# Samples
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Sample:
+    """One training image at network resolution: uint8 (3, Hp, Wp) input, its targets, the
+    input transform and the data-resolution visible pixel count of each target car."""
+
+    image_id: str
+    image: torch.Tensor
+    targets: Targets
+    transform: InputTransform
+    visible_pixels: np.ndarray
+
+
+def load_sample(ds: KaggleDataset, image_id: str, cfg: DetectorConfig,
+                min_pixels: int = 20) -> Sample:
+    """Image, instance masks and labels of ``image_id`` -> a :class:`Sample`.
+
+    Raises FileNotFoundError naming the instance PNG when the folder has none (training needs
+    the per-car masks of a synthetic set).
+    """
+    img = ds.load_image(image_id)
+    H, W = img.shape[:2]
+    x, tf = prepare_image(img, cfg)
+    K = net_intrinsics(ds.intrinsics((W, H)), tf)
+    inst = ds.instance_mask(image_id)
+    if inst is None:
+        raise FileNotFoundError(f"{ds.instance_path(image_id)}: instance mask not found "
+                                "(training needs train_instances/<id>.png, see nmr6d synth)")
+    if inst.shape != (H, W):
+        raise ValueError(f"{ds.instance_path(image_id)}: size {inst.shape[::-1]} differs from "
+                         f"the image's {W}x{H}")
+    ign = ds.ignore_mask(image_id)
+    ign = np.zeros((H, W), bool) if ign is None else ign
+    inst_n = prepare_array(inst, tf, nearest=True)
+    ign_n = prepare_array(ign.astype(np.uint8), tf, nearest=True).astype(bool)
+    ign_n[tf.height:, :] = True
+    ign_n[:, tf.width:] = True
+    cars = ds.labels[image_id]
+    counts = np.bincount(inst.ravel(), minlength=len(cars) + 1)
+    boxes, ids, quats, ts, masks, vis = [], [], [], [], [], []
+    for k, car in enumerate(cars, 1):
+        m = inst_n == k
+        ys, xs = np.nonzero(m)
+        if counts[k] < min_pixels or len(ys) == 0:
+            if len(ys):
+                ign_n[ys.min():ys.max() + 1, xs.min():xs.max() + 1] = True
+            continue
+        boxes.append([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1])
+        ids.append(int(car.model_id))
+        quats.append(euler_to_quat(car.angles))
+        ts.append(car.translation)
+        masks.append(m)
+        vis.append(int(counts[k]))
+    n = len(boxes)
+    hp, wp = inst_n.shape
+    tg = Targets(
+        boxes=torch.tensor(np.array(boxes, dtype=np.float32).reshape(n, 4)),
+        model_ids=torch.tensor(ids, dtype=torch.long),
+        quats=torch.tensor(np.array(quats, dtype=np.float32).reshape(n, 4)),
+        t=torch.tensor(np.array(ts, dtype=np.float32).reshape(n, 3)),
+        masks=torch.from_numpy(np.array(masks, dtype=bool).reshape(n, hp, wp)),
+        ignore=torch.from_numpy(ign_n),
+        K=torch.tensor([K.fx, K.fy, K.cx, K.cy], dtype=torch.float32))
+    return Sample(image_id, x, tg, tf, np.array(vis, dtype=np.int64))
+
+
+def collate(samples: Sequence[Sample]) -> tuple[torch.Tensor, list[Targets]]:
+    """Stack same-size samples -> (uint8 (B, 3, Hp, Wp), targets)."""
+    shapes = {tuple(s.image.shape) for s in samples}
+    if len(shapes) != 1:
+        raise ValueError(f"images of one batch must share their size, got {sorted(shapes)}")
+    return torch.stack([s.image for s in samples]), [s.targets for s in samples]
+
+
+def _targets_to(t: Targets, device: torch.device) -> Targets:
+    return Targets(*(getattr(t, f.name).to(device) for f in fields(Targets)))
+
+
+# --------------------------------------------------------------------------------------------
+# Checkpoints
+# --------------------------------------------------------------------------------------------
+
+
+def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
+    """``torch.save`` to a temporary file in the destination folder, then ``os.replace``."""
+    dst = Path(path)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=dst.parent, prefix=f".{dst.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, dst)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    """Read a detector checkpoint (``torch.load(weights_only=True)``).
+
+    Raises:
+        FileNotFoundError: naming the file when it does not exist (a folder means its last.pt).
+        CheckpointError: naming the file when it cannot be read or is not a detector checkpoint.
+    """
+    p = Path(path)
+    if p.is_dir():
+        p = p / CHECKPOINT_NAME
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: checkpoint not found")
+    try:
+        ck = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001  (pickle / zip errors of every kind)
+        raise CheckpointError(f"{p}: corrupt or unreadable checkpoint "
+                              f"({type(e).__name__}: {str(e)[:200]})") from None
+    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{p}: not an nmr6d detector checkpoint")
+    if ck.get("version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{p}: checkpoint version {ck.get('version')!r} is not supported "
+                              f"(expected {CHECKPOINT_VERSION})")
+    for key in ("config", "model", "step"):
+        if key not in ck:
+            raise CheckpointError(f"{p}: checkpoint lacks {key!r}")
+    return ck
+
+
+def load_detector(path: str | os.PathLike) -> DualHeadsDetector:
+    """The trained detector of a checkpoint file (or folder), in eval mode."""
+    ck = load_checkpoint(path)
+    try:
+        model = DualHeadsDetector(DetectorConfig.from_dict(ck["config"]))
+        model.load_state_dict(ck["model"])
+    except (ValueError, TypeError, RuntimeError, KeyError) as e:
+        raise CheckpointError(f"{path}: the checkpoint's model does not load "
+                              f"({type(e).__name__}: {str(e)[:200]})") from None
+    return model.eval()
+
+
+# --------------------------------------------------------------------------------------------
+# Logs and the weight plot
+# --------------------------------------------------------------------------------------------
+
+
+def write_logs(folder: str | os.PathLike, history: Sequence[dict[str, float]]) -> None:
+    """Write ``weights.csv``, ``weights.json`` and ``weights.png`` (atomic) from the history."""
+    folder = Path(folder)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(LOG_FIELDS)
+    for row in history:
+        w.writerow([repr(row[k]) if isinstance(row.get(k), float) else row.get(k, "")
+                    for k in LOG_FIELDS])
+    formats.atomic_write_text(folder / "weights.csv", buf.getvalue())
+    formats.atomic_write_text(folder / "weights.json", json.dumps(list(history)) + "\n")
+    img = plot_weights(history)
+    ok, png = cv2.imencode(".png", img)
+    if ok:
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".weights.png.", suffix=".tmp")
+        with os.fdopen(fd, "wb") as f:
+            f.write(png.tobytes())
+        os.replace(tmp, folder / "weights.png")
+
+
+def plot_weights(history: Sequence[dict[str, float]], width: int = 720,
+                 height: int = 420) -> np.ndarray:
+    """BGR uint8 plot of the Bayesian weights 1 / sigma^2 (shape, rot, trans) against the step
+    (the paper's Fig. 3), drawn with cv2 (axes, ticks, legend)."""
+    img = np.full((height, width, 3), 255, np.uint8)
+    L, R, T, B = 60, 20, 30, 45
+    cv2.rectangle(img, (L, T), (width - R, height - B), (0, 0, 0), 1)
+    cv2.putText(img, "Bayesian loss weights 1/sigma^2", (L, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+                (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "step", (width // 2 - 15, height - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                (0, 0, 0), 1, cv2.LINE_AA)
+    if not history:
+        return img
+    steps = np.array([r["step"] for r in history], dtype=np.float64)
+    series = [("shape", "w_shape", (200, 60, 30)), ("rot", "w_rot", (40, 40, 210)),
+              ("trans", "w_trans", (30, 150, 30))]
+    ys = np.array([[r[k] for r in history] for _, k, _ in series], dtype=np.float64)
+    x0, x1 = float(steps.min()), float(max(steps.max(), steps.min() + 1))
+    y0, y1 = 0.0, float(np.nanmax(ys)) * 1.1 + 1e-9
+
+    def px(s: np.ndarray, v: np.ndarray) -> np.ndarray:
+        u = L + (s - x0) / (x1 - x0) * (width - L - R)
+        w = height - B - (v - y0) / (y1 - y0) * (height - T - B)
+        return np.stack([u, w], -1).round().astype(np.int32)
+
+    for k in range(6):  # ticks
+        v = y0 + (y1 - y0) * k / 5
+        p = px(np.array([x0]), np.array([v]))[0]
+        cv2.line(img, (L - 4, int(p[1])), (L, int(p[1])), (0, 0, 0), 1)
+        cv2.putText(img, f"{v:.3g}", (4, int(p[1]) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.38,
+                    (0, 0, 0), 1, cv2.LINE_AA)
+        s = x0 + (x1 - x0) * k / 5
+        q = px(np.array([s]), np.array([y0]))[0]
+        cv2.line(img, (int(q[0]), height - B), (int(q[0]), height - B + 4), (0, 0, 0), 1)
+        cv2.putText(img, f"{s:.0f}", (int(q[0]) - 12, height - B + 16), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.38, (0, 0, 0), 1, cv2.LINE_AA)
+    for j, (name, _, col) in enumerate(series):
+        pts = px(steps, ys[j])
+        cv2.polylines(img, [pts.reshape(-1, 1, 2)], False, col, 2, cv2.LINE_AA)
+        ly = T + 18 + 18 * j
+        cv2.line(img, (width - R - 150, ly), (width - R - 120, ly), col, 2)
+        cv2.putText(img, f"{name} ({ys[j, -1]:.3g})", (width - R - 115, ly + 4),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+    return img
+
+
+# --------------------------------------------------------------------------------------------
+# Training
+# --------------------------------------------------------------------------------------------
+
+
+def _lr_at(step: int, total: int, cfg: TrainConfig) -> float:
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    p = min(1.0, (step - cfg.warmup) / max(1, total - cfg.warmup))
+    return cfg.lr * (0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * p)))
+
+
+def _param_groups(module: torch.nn.Module, wd: float) -> list[dict[str, Any]]:
+    decay, no_decay = [], []
+    for name, p in module.named_parameters():
+        if not p.requires_grad:
+            continue
+        (no_decay if p.ndim <= 1 or "log_var" in name else decay).append(p)
+    return [{"params": decay, "weight_decay": wd}, {"params": no_decay, "weight_decay": 0.0}]
+
+
+def _train_ids(ds: KaggleDataset, cfg: TrainConfig) -> list[str]:
+    if cfg.val_fraction > 0:
+        return list(ds.split(cfg.val_fraction, cfg.seed)[0].image_ids)
+    return list(ds.image_ids)
+
+
+def _check_resume(ck: dict[str, Any], cfg: TrainConfig, dcfg: DetectorConfig, path: Path) -> None:
+    old = ck.get("train_config", {})
+    diff = [k for k in TrainConfig.RESUME_KEYS if k in old and old[k] != getattr(cfg, k)]
+    if DetectorConfig.from_dict(ck["config"]) != dcfg:
+        diff.append("model")
+    if diff:
+        raise ValueError(f"{path}: cannot resume, the checkpoint was trained with other "
+                         f"settings ({', '.join(diff)} differ); use another --out or --restart")
+
+
+def _worker(rank: int, cfg: TrainConfig, init_file: str | None) -> dict[str, Any]:
+    """Train on one process (rank ``rank`` of ``cfg.world_size``); returns a summary."""
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    ws = int(cfg.world_size)
+    device = torch.device(cfg.device if cfg.device != "cuda" else f"cuda:{rank}")
+    if ws > 1:
+        backend = "nccl" if device.type == "cuda" else "gloo"
+        dist.init_process_group(backend, init_method=f"file://{init_file}", rank=rank,
+                                world_size=ws)
+    try:
+        return _train_loop(rank, cfg, device)
+    finally:
+        if ws > 1 and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def _train_loop(rank: int, cfg: TrainConfig, device: torch.device) -> dict[str, Any]:
+    out = Path(cfg.out)
+    ws = int(cfg.world_size)
+    dcfg = detector_config_for(cfg.model)
+    ds = load_kaggle(cfg.data)
+    ids = _train_ids(ds, cfg)
+    gb = cfg.batch_size * ws
+    if len(ids) < gb:
+        raise ValueError(f"{cfg.data}: {len(ids)} training images is fewer than one global "
+                         f"batch ({cfg.batch_size} x {ws} processes)")
+    steps_per_epoch = len(ids) // gb
+    total = steps_per_epoch * cfg.epochs
+
+    torch.manual_seed(cfg.seed)
+    model = DualHeadsDetector(dcfg)
+    loss = DetectorLoss(dcfg, bayesian=cfg.bayesian, init_weights=PAPER_INIT_WEIGHTS)
+    module = TrainModule(model, loss).to(device)
+    opt = torch.optim.AdamW(_param_groups(module, cfg.weight_decay), lr=cfg.lr)
+    step, epoch, it0, history = 0, 0, 0, []
+    ck_path = out / CHECKPOINT_NAME
+    if ck_path.exists() and not cfg.restart:
+        ck = load_checkpoint(ck_path)
+        _check_resume(ck, cfg, dcfg, ck_path)
+        module.load_state_dict({**{f"model.{k}": v for k, v in ck["model"].items()},
+                                **{f"loss.{k}": v for k, v in ck["loss"].items()}})
+        opt.load_state_dict(ck["optimizer"])
+        step, epoch, it0 = int(ck["step"]), int(ck["epoch"]), int(ck["iteration"])
+        history = list(ck.get("history", []))
+    train_mod: torch.nn.Module = module
+    if ws > 1:
+        train_mod = torch.nn.parallel.DistributedDataParallel(
+            module, device_ids=[device.index] if device.type == "cuda" else None)
+    module.train()
+
+    def save(epoch_: int, it_: int) -> None:
+        if rank != 0:
+            return
+        atomic_torch_save({
+            "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+            "config": dcfg.to_dict(), "train_config": _cfg_dict(cfg),
+            "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+            "loss": {k: v.detach().cpu() for k, v in loss.state_dict().items()},
+            "optimizer": opt.state_dict(), "step": step, "epoch": epoch_, "iteration": it_,
+            "history": history}, ck_path)
+        write_logs(out, history)
+
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+    stop_at = total if cfg.max_steps is None else min(total, int(cfg.max_steps))
+    bar = tqdm(total=stop_at, initial=min(step, stop_at), desc="train", unit="step",
+               disable=not (cfg.progress and rank == 0))
+    t_start = time.perf_counter()
+    steps_run = 0
+    while epoch < cfg.epochs and step < stop_at:
+        perm = np.random.default_rng([cfg.seed, epoch]).permutation(len(ids))
+        for it in range(it0, steps_per_epoch):
+            if step >= stop_at:
+                break
+            t0 = time.perf_counter()
+            sel = perm[it * gb + rank * cfg.batch_size: it * gb + (rank + 1) * cfg.batch_size]
+            samples = [load_sample(ds, ids[j], dcfg, cfg.min_pixels) for j in sel]
+            images, targets = collate(samples)
+            images = images.to(device)
+            targets = [_targets_to(t, device) for t in targets]
+            lr = _lr_at(step, total, cfg)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            gen = torch.Generator().manual_seed(int(cfg.seed) * 1_000_003 + step * 64 + rank)
+            res = train_mod(images, targets, gen)
+            opt.zero_grad(set_to_none=True)
+            res.total.backward()
+            if cfg.grad_clip:
+                torch.nn.utils.clip_grad_norm_(module.parameters(), cfg.grad_clip)
+            opt.step()
+            step += 1
+            steps_run += 1
+            dt = time.perf_counter() - t0
+            row = {"step": step, "epoch": epoch, "lr": lr, **res.parts, "step_s": dt}
+            if not all(math.isfinite(v) for v in res.parts.values()):
+                raise FloatingPointError(f"non-finite loss at step {step}: {res.parts}")
+            history.append(row)
+            bar.update(1)
+            bar.set_postfix(loss=f"{res.parts['loss']:.3f}", w_rot=f"{res.parts['w_rot']:.2f}",
+                            w_trans=f"{res.parts['w_trans']:.2f}")
+            last_in_epoch = it + 1 == steps_per_epoch
+            if last_in_epoch or step % cfg.save_every == 0 or step >= stop_at:
+                save(epoch + 1 if last_in_epoch else epoch, 0 if last_in_epoch else it + 1)
+            elif rank == 0 and step % cfg.log_every == 0:
+                write_logs(out, history)
+        else:
+            epoch += 1
+            it0 = 0
+            continue
+        break
+    bar.close()
+    if steps_run == 0 and rank == 0 and not ck_path.exists():
+        save(epoch, it0)
+    if cfg.dump_rank_weights:
+        torch.save({k: v.detach().cpu() for k, v in module.named_parameters()},
+                   out / f"rank{rank}_params.pt")
+    elapsed = time.perf_counter() - t_start
+    return {"steps": step, "steps_run": steps_run, "seconds": elapsed,
+            "step_s": elapsed / max(1, steps_run), "checkpoint": str(ck_path)}
+
+
+def _cfg_dict(cfg: TrainConfig) -> dict[str, Any]:
+    return {k: v for k, v in asdict(cfg).items()}
+
+
+def _spawn_entry(rank: int, cfg: TrainConfig, init_file: str, result_dir: str) -> None:
+    res = _worker(rank, cfg, init_file)
+    if rank == 0:
+        Path(result_dir, "summary.json").write_text(json.dumps(res))
+
+
+def train(cfg: TrainConfig) -> dict[str, Any]:
+    """Train (or resume) per ``cfg``; returns {steps, steps_run, seconds, step_s, checkpoint}.
+
+    With ``cfg.world_size > 1`` spawns that many local processes (see the module docs).
+    """
+    if cfg.epochs < 1:
+        raise ValueError(f"epochs must be >= 1, got {cfg.epochs}")
+    if cfg.batch_size < 1 or cfg.world_size < 1:
+        raise ValueError("batch_size and world_size must be >= 1")
+    detector_config_for(cfg.model)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.world_size == 1:
+        return _worker(0, cfg, None)
+    import torch.multiprocessing as mp
+
+    with tempfile.TemporaryDirectory(dir=out, prefix=".ddp_") as tmp:
+        init_file = os.path.join(tmp, "rendezvous")
+        mp.spawn(_spawn_entry, args=(cfg, init_file, tmp), nprocs=int(cfg.world_size), join=True)
+        return json.loads(Path(tmp, "summary.json").read_text())
+
+
+# --------------------------------------------------------------------------------------------
+# CLI
+# --------------------------------------------------------------------------------------------
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, help="Kaggle-format folder with train_instances/")
+    p.add_argument("--out", required=True, help="checkpoint folder (a rerun resumes it)")
+    p.add_argument("--epochs", type=int, default=1, help="passes over the training images")
+    p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    p.add_argument("--batch-size", type=int, default=4, help="images per process and step")
+    p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (AdamW)")
+    p.add_argument("--val-fraction", type=float, default=0.0,
+                   help="hold out this seeded fraction of the images (not trained on)")
+    p.add_argument("--fixed-weights", action="store_true",
+                   help="fixed loss weights 1, 8, 2 instead of the Bayesian ones (w/o BWL)")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps")
+    p.add_argument("--save-every", type=int, default=200, help="steps between checkpoints")
+    p.add_argument("--world-size", type=int, default=1,
+                   help="local processes for DistributedDataParallel (default 1)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads per process")
+    p.add_argument("--model", choices=("base", "tiny"), default="base", help="model preset")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    return TrainConfig(data=args.data, out=args.out, epochs=args.epochs, seed=args.seed,
+                       batch_size=args.batch_size, lr=args.lr, val_fraction=args.val_fraction,
+                       bayesian=not args.fixed_weights, max_steps=args.max_steps,
+                       save_every=args.save_every, world_size=args.world_size,
+                       threads=args.threads, model=args.model, device=args.device,
+                       restart=args.restart, progress=not args.no_progress)
+
+
+def _run(args: argparse.Namespace) -> int:
+    res = train(config_from_args(args))
+    print(json.dumps(res))
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the ``train`` sub-command (sets ``func``)."""
+    p = subparsers.add_parser(
+        "train", help="train the dual-heads detector on a Kaggle-format folder",
+        description="Train the Dual Heads Base Model (CenterNet detector + mask and 6-DoF RoI "
+                    "heads, Bayesian loss weighting) on the CPU; resumes from --out/last.pt.")
+    add_arguments(p)
+    p.set_defaults(func=_run)
+    return p
+
+
+__all__ = [
+    "CHECKPOINT_NAME", "CheckpointError", "Sample", "TrainConfig", "atomic_torch_save",
+    "collate", "detector_config_for", "load_checkpoint", "load_detector", "load_sample",
+    "plot_weights", "register", "train", "write_logs",
+]

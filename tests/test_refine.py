@@ -1,0 +1,265 @@
+"""Tests of nmr6d.refine: the Neural 6-DoF Mesh Refiner (translation by soft-IoU descent).
+
+The scene: corpus car 20 at a=0.15, b=0.4, c=pi, t* = (1.0, 1.6, 15) m, rendered with the hard
+rasteriser in Intrinsics.kaggle(0.25) (846 x 678 px; the car is about 142 x 61 px) to make the
+target mask. Each refinement takes 0.05-0.4 s.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nmr6d.corpus import builtin_corpus
+from nmr6d.geometry import Intrinsics, euler_to_matrix, so3_exp
+from nmr6d.raster import MeshBatch, ViewSet, hard_rasterize
+from nmr6d.refine import (
+    R_BEHIND,
+    R_INVALID,
+    R_NO_GAIN,
+    R_SMALL_MASK,
+    R_STOP_IOU,
+    REFINED,
+    SKIPPED,
+    UNCHANGED,
+    CarInput,
+    RefineConfig,
+    _targets,
+    make_window,
+    mask_box,
+    native_ious,
+    projected_box,
+    refine_car,
+    refine_image,
+    resample_to_window,
+)
+
+K = Intrinsics.kaggle(0.25)
+R_TRUE = euler_to_matrix([0.15, 0.4, np.pi])
+T_TRUE = np.array([1.0, 1.6, 15.0])
+DELTA = np.array([0.2, 0.0, 1.05])  # x off by 0.2 m, z off by 7 %
+
+
+@pytest.fixture(scope="module")
+def car():
+    m = builtin_corpus()[20]
+    return m.pose_vertices(), m.faces
+
+
+def render_masks(meshes, Rs, ts, K_=K) -> list[np.ndarray]:
+    """Hard masks of all cars rendered together into the image (they occlude each other)."""
+    hr = hard_rasterize(MeshBatch.pack(meshes), Rs, ts, ViewSet([K_]))
+    return [hr.instance[0] == i for i in range(len(meshes))]
+
+
+@pytest.fixture(scope="module")
+def mask(car):
+    return render_masks([car], [R_TRUE], [T_TRUE])[0]
+
+
+def full_frame_iou(car, R, t, mask) -> float:
+    """Independent check: hard IoU in the whole image frame."""
+    h = render_masks([car], [R], [t])[0]
+    return float((h & mask).sum() / (h | mask).sum())
+
+
+# ------------------------------------------------------------------------------------------
+# convergence
+# ------------------------------------------------------------------------------------------
+
+
+def test_rprop_converges_from_offset_start(car, mask) -> None:
+    r = refine_car(CarInput(*car, R_TRUE, T_TRUE + DELTA, mask), K, RefineConfig(optimizer="rprop"))
+    err = r.t - T_TRUE
+    assert r.status == REFINED and r.reason == R_STOP_IOU
+    assert r.iterations <= 10
+    assert abs(err[0]) < 0.05 and abs(err[1]) < 0.05  # metres
+    assert abs(err[2]) < 0.3  # 2 % of the depth
+    assert r.iou_start < 0.85 and r.iou_best > 0.95
+    assert r.iou_best == pytest.approx(full_frame_iou(car, r.R, r.t, mask), abs=1e-9)
+    np.testing.assert_array_equal(r.R, R_TRUE)
+
+
+def test_adam_converges_from_offset_start(car, mask) -> None:
+    r = refine_car(CarInput(*car, R_TRUE, T_TRUE + DELTA, mask), K, RefineConfig(optimizer="adam"))
+    err = r.t - T_TRUE
+    assert r.iou_best > 0.95 and r.iterations <= 10
+    assert np.all(np.abs(err[:2]) < 0.05) and abs(err[2]) < 0.3
+
+
+def test_paper_sgd_improves(car, mask) -> None:
+    """The paper's SGD (lr 0.05, 20 steps) fixes the lateral offset but moves z only a few cm:
+    dIoU/dz is about 0.1 per metre here, i.e. 5 mm per step."""
+    r = refine_car(CarInput(*car, R_TRUE, T_TRUE + DELTA, mask), K)
+    assert r.status == REFINED and r.iterations == 20
+    assert r.iou_best > r.iou_start + 0.05
+    assert abs(r.t[0] - T_TRUE[0]) < 0.15
+    assert len(r.history) == 21 and len(r.t_history) == 21
+    assert r.history[r.best_iteration] == max(r.history)
+    np.testing.assert_array_equal(r.t, r.t_history[r.best_iteration])
+
+
+def test_at_truth_stops_at_once(car, mask) -> None:
+    r = refine_car(CarInput(*car, R_TRUE, T_TRUE, mask), K, RefineConfig(optimizer="rprop"))
+    assert r.iterations == 0 and r.reason == R_STOP_IOU
+    assert r.iou_start == pytest.approx(1.0)
+    np.testing.assert_array_equal(r.t, T_TRUE)
+
+
+# ------------------------------------------------------------------------------------------
+# guarantees
+# ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("opt,lr,why", [("sgd", 1e4, R_INVALID), ("rprop", 0.05, R_NO_GAIN)])
+def test_keep_best_never_worse(car, mask, opt, lr, why) -> None:
+    """Huge steps throw the car behind the camera (SGD, lr 1e4) or far off (rprop with 50 %
+    steps): the start comes back, with the reason."""
+    cfg = RefineConfig(optimizer=opt, lr=lr, adaptive_step=0.5, iterations=5)
+    start = T_TRUE + DELTA
+    r = refine_car(CarInput(*car, R_TRUE, start, mask), K, cfg)
+    assert np.all(np.isfinite(r.t)) and np.all(np.isfinite(r.history))
+    assert r.iou_best >= r.iou_start
+    assert full_frame_iou(car, r.R, r.t, mask) >= full_frame_iou(car, R_TRUE, start, mask)
+    assert r.status == UNCHANGED and r.reason == why
+    np.testing.assert_array_equal(r.t, start)
+
+
+def test_skipped_cases(car, mask) -> None:
+    tiny = np.zeros_like(mask)
+    tiny[300:303, 400:406] = True  # 18 px < 20
+    empty = np.zeros_like(mask)
+    behind = np.array([1.0, 1.6, -5.0])
+    cars = [CarInput(*car, R_TRUE, T_TRUE + DELTA, tiny), CarInput(*car, R_TRUE, T_TRUE, empty),
+            CarInput(*car, R_TRUE, behind, mask), CarInput(*car, R_TRUE, T_TRUE + DELTA, mask)]
+    res = refine_image(cars, K, RefineConfig(optimizer="rprop"))
+    for r, c, why in zip(res[:3], cars[:3], [R_SMALL_MASK, R_SMALL_MASK, R_BEHIND], strict=True):
+        assert r.status == SKIPPED and r.reason == why
+        assert r.iterations == 0 and r.history == []
+        np.testing.assert_array_equal(r.t, c.t)
+        assert np.isfinite(r.iou_start) and r.iou_best == r.iou_start
+    assert res[2].iou_start == 0.0
+    assert res[3].status == REFINED and res[3].iou_best > 0.95  # the valid car still refines
+    assert refine_car(CarInput(*car, R_TRUE, T_TRUE, tiny), K,
+                      RefineConfig(min_mask_pixels=10)).status != SKIPPED
+
+
+# ------------------------------------------------------------------------------------------
+# windows, targets and the gradient scale
+# ------------------------------------------------------------------------------------------
+
+
+def test_window_resolution_follows_car_size(car) -> None:
+    box = (100.0, 200.0, 130.5, 214.0)  # a 30 px car: rendered 1:1, never upsampled
+    w = make_window([box], K, 128)
+    assert w.native and (w.u0, w.v0) == (96, 196) and (w.out_w, w.out_h) == (39, 22)
+    big = make_window([(100.0, 300.0, 700.0, 500.0)], K, 128)
+    assert max(big.out_w, big.out_h) == 128 and not big.native
+    assert big.u0 >= 0 and big.u1 <= K.width  # clipped to the image
+    assert big.K.fx / K.fx == pytest.approx(big.out_w / (big.u1 - big.u0))
+    # the window follows the projected mesh
+    pb = projected_box(car[0], R_TRUE, T_TRUE + [1.0, 0, 0], K)
+    w2 = make_window([pb], K, 128)
+    assert w2.u0 <= pb[0] and w2.u1 >= pb[2] and w2.v0 <= pb[1] and w2.v1 >= pb[3]
+
+
+def test_resample_exact_crop_and_area(mask) -> None:
+    m = mask_box(mask)
+    w = make_window([m], K, None)
+    assert w.native
+    crop = resample_to_window(mask, w)
+    np.testing.assert_array_equal(crop, mask[w.v0:w.v1, w.u0:w.u1].astype(np.float32))
+    # a crop of the array given with an origin is the same
+    sub = mask[250:450, 350:600]
+    np.testing.assert_array_equal(resample_to_window(sub, w, (350, 250)), crop)
+    small = make_window([m], K, 64)
+    r = resample_to_window(mask, small)
+    s2 = (small.out_w / (small.u1 - small.u0)) * (small.out_h / (small.v1 - small.v0))
+    assert r.min() >= 0 and r.max() <= 1
+    assert r.sum() == pytest.approx(mask.sum() * s2, rel=1e-4)  # area is conserved
+
+
+def test_lr_means_metres_at_any_roi_size(car, mask) -> None:
+    """The same car refined by SGD at 64 px and at 128 px ROI moves by nearly the same metres
+    (the IoU is an area ratio: no factor of the pixel count in its gradient)."""
+    start = T_TRUE + [0.3, 0.1, 0.0]
+    moves = {}
+    for px in (64, 128):
+        cfg = RefineConfig(iterations=5, stop_iou=1.1, roi_max_px=px)
+        r = refine_car(CarInput(*car, R_TRUE, start, mask), K, cfg)
+        moves[px] = r.t_history[-1] - start
+    a, b = moves[64], moves[128]
+    assert np.linalg.norm(b) > 0.05  # it did move
+    assert 0.75 < np.linalg.norm(a) / np.linalg.norm(b) < 1.33
+    assert a @ b / (np.linalg.norm(a) * np.linalg.norm(b)) > 0.95
+
+
+def test_occlusion_weights_leave_out_nearer_cars(car) -> None:
+    """Two overlapping cars: the rear one's target ignores the front one's mask pixels, so at
+    its true pose its (weighted) IoU is 1, while unweighted it is not."""
+    t_front, t_rear = np.array([0.5, 1.6, 12.0]), np.array([1.5, 1.6, 18.0])
+    masks = render_masks([car, car], [R_TRUE, R_TRUE], [t_front, t_rear])
+    cars = [CarInput(*car, R_TRUE, t_front, masks[0]), CarInput(*car, R_TRUE, t_rear, masks[1])]
+    z = np.array([12.0, 18.0])
+    wins = [make_window([mask_box(m)], K, None) for m in masks]
+    mboxes = [mask_box(m) for m in masks]
+    _, weights = _targets(cars, wins, z, True, mboxes)
+    assert np.all(weights[0] == 1)  # nothing is nearer than the front car
+    front_in_rear = resample_to_window(masks[0], wins[1])
+    np.testing.assert_array_equal(weights[1], 1 - front_in_rear)
+    Rs, ts = np.stack([R_TRUE, R_TRUE]), np.stack([t_front, t_rear])
+    plain = native_ious(cars, K, Rs, ts)
+    aware = native_ious(cars, K, Rs, ts, occlusion=True)
+    assert plain[0] == pytest.approx(1.0) and aware[0] == pytest.approx(1.0)
+    assert plain[1] < 0.9 and aware[1] == pytest.approx(1.0)
+    r = refine_image(cars, K, RefineConfig(optimizer="rprop", occlusion=True, iterations=0))
+    assert r[1].iou_start == pytest.approx(1.0)
+
+
+# ------------------------------------------------------------------------------------------
+# variants, determinism, batching
+# ------------------------------------------------------------------------------------------
+
+
+def test_rotation_variant(car, mask) -> None:
+    R_off = euler_to_matrix([0.15, 0.5, np.pi])  # heading off by 0.1 rad
+    cfg = RefineConfig(optimizer="rprop", rotation=True)
+    r = refine_car(CarInput(*car, R_off, T_TRUE + DELTA, mask), K, cfg)
+    assert r.status == REFINED and np.linalg.norm(r.omega) > 0
+    np.testing.assert_allclose(r.R, so3_exp(r.omega) @ R_off, atol=1e-12)
+    assert r.iou_best > r.iou_start
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ValueError, match="optimizer"):
+        RefineConfig(optimizer="lbfgs")
+    with pytest.raises(ValueError, match="lr"):
+        RefineConfig(lr=0.0)
+
+
+def test_deterministic(car, mask) -> None:
+    c = CarInput(*car, R_TRUE, T_TRUE + DELTA, mask)
+    for cfg in (RefineConfig(iterations=6), RefineConfig(optimizer="adam", rotation=True)):
+        a, b = refine_car(c, K, cfg), refine_car(c, K, cfg)
+        np.testing.assert_array_equal(a.t, b.t)
+        np.testing.assert_array_equal(a.R, b.R)
+        assert a.history == b.history and a.iou_best == b.iou_best
+
+
+def test_batched_equals_alone(car) -> None:
+    m2 = builtin_corpus()[50]
+    car2 = (m2.pose_vertices(), m2.faces)
+    R2 = euler_to_matrix([0.17, -1.0, np.pi])
+    t1, t2 = np.array([-3.0, 1.6, 15.0]), np.array([4.0, 2.2, 20.0])
+    masks = render_masks([car, car2], [R_TRUE, R2], [t1, t2])
+    assert not np.any(masks[0] & masks[1])
+    cars = [CarInput(*car, R_TRUE, t1 + [0.2, 0, 0.8], masks[0]),
+            CarInput(*car2, R2, t2 + [-0.15, 0.1, -1.0], masks[1])]
+    for cfg in (RefineConfig(iterations=6), RefineConfig(optimizer="rprop", occlusion=True)):
+        both = refine_image(cars, K, cfg)
+        for c, rb in zip(cars, both, strict=True):
+            ra = refine_car(c, K, cfg)
+            np.testing.assert_allclose(rb.t, ra.t, atol=1e-6)
+            np.testing.assert_allclose(rb.history, ra.history, atol=1e-6)
+            assert rb.iterations == ra.iterations and rb.status == ra.status
+            assert rb.iou_best == pytest.approx(ra.iou_best, abs=1e-9)
