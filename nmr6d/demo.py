@@ -5,9 +5,9 @@ quarter-scale Kaggle frame; its silhouette is the target mask. The translation i
 way a regressor errs (depth by ``--z-error``, about 10%, plus a lateral offset) and refined by
 gradient descent on -IoU through the Warp kernels (:func:`nmr6d.refine.refine_car`): once with
 the paper's settings (plain SGD, lr 0.05, 20 iterations) and once with our rprop optimiser
-(sign-based steps in image-aligned units). The demo prints the hard IoU and the translation error before and after each, and writes an overlay
-PNG: the target mask in grey, the start pose's outline in red, the paper-SGD result in yellow
-and the rprop result in green.
+(sign-based steps in image-aligned units). The demo prints the hard IoU and the translation
+error before and after each, and writes an overlay PNG: the target mask in grey, the start
+pose's outline in red, the paper-SGD result in yellow and the rprop result in green.
 """
 
 from __future__ import annotations
