@@ -10,9 +10,10 @@ dense baselines run once, and are labelled so):
   - ``plain``: per-face scatter over each face's box grown by the cut-off radius, plain
     per-pair formula, Warp's generated adjoint: the internal baseline;
   - ``spans``: + per-row spans and exact distance shortcuts (generated adjoint);
-  - ``custom``: + the per-pair ``@wp.func_grad`` adjoint (the default kernel);
-  - ``custom+skip``: + the deep-interior skip;
-  - ``custom x2``: the default kernel with two threads (row bands);
+  - ``custom``: + the per-pair ``@wp.func_grad`` adjoint;
+  - ``custom+skip``: + the deep-interior skip in the backward: the DEFAULT settings;
+  - ``custom+skip+bound``: + the forward bound pass (skip_radius 0.75 px);
+  - ``custom+skip x2``: the default settings with two threads (row bands);
   - ``numpy``: the dense float64 reference (every pixel against every face);
   - ``torch``: the same formula dense in torch autograd (float32, face chunks checkpointed);
 * a corpus car (5,000 faces) framed to cover 40% of 128^2, 256^2, 512^2 windows, and in the
@@ -222,7 +223,8 @@ def kept_pairs(rast: SoftRasterizer) -> int:
     rast.logsum.zero_()
     wp.launch(ks.scatter["generated"], dim=len(rast.mesh.faces),
               inputs=[rast.uv[0], rast.depth, rast.faces, rast.face_view, rast.view_w,
-                      rast.view_h, rast.view_off, rast.sat, rast.satsum, rast.sat_off, 0,
+                      rast.view_h, rast.view_off, rast.sat, rast.satsum, rast.sat_off,
+                      rast.no_skip,
                       sc(1e-30), sc(s.r2), sc(s.znear), sc(s.area_eps), 0, 1],
               outputs=[rast.logsum], record_tape=False)
     return int(round(-rast.logsum.numpy().astype(np.float64).sum() / math.log(2)))
@@ -241,12 +243,14 @@ def median_ms(fn, reps: int) -> float:
     return 1e3 * float(np.median(ts))
 
 
+DEFAULT = "custom+skip"  # RasterSettings() defaults
 WARP_VARIANTS = {
     "plain": dict(kernel="plain", interior_skip=False, threads=1),
     "spans": dict(kernel="generated", interior_skip=False, threads=1),
     "custom": dict(kernel="custom", interior_skip=False, threads=1),
     "custom+skip": dict(kernel="custom", interior_skip=True, threads=1),
-    "custom x2": dict(kernel="custom", interior_skip=False, threads=2),
+    "custom+skip+bound": dict(kernel="custom", interior_skip=True, skip_radius=0.75, threads=1),
+    "custom+skip x2": dict(kernel="custom", interior_skip=True, threads=2),
 }
 
 
@@ -373,8 +377,8 @@ def main(argv: list[str] | None = None) -> int:
     def get(case: str, variant: str) -> float:
         return next(r["fwd_bwd_ms"] for r in rows if r["case"] == case and r["variant"] == variant)
 
-    c256, c128 = get("car 256^2", "custom"), get("car 128^2", "custom")
-    x2 = get("car 256^2", "custom x2")
+    c256, c128 = get("car 256^2", DEFAULT), get("car 128^2", DEFAULT)
+    x2 = get("car 256^2", DEFAULT + " x2")
     checks = [
         ("5k-face car at 256^2 (40%), fwd+bwd <= 10 ms, one thread", c256 <= 10, f"{c256:.2f} ms"),
         ("stretch: <= 5 ms", min(c256, x2) <= 5, f"1 thread {c256:.2f} ms, 2 threads {x2:.2f} ms"),
@@ -383,11 +387,11 @@ def main(argv: list[str] | None = None) -> int:
     for res in (128, 256):
         case = f"car {res}^2"
         if any(r["case"] == case and r["variant"] == "numpy" for r in rows):
-            rn = get(case, "numpy") / get(case, "custom")
-            rt = get(case, "torch") / get(case, "custom")
+            rn = get(case, "numpy") / get(case, DEFAULT)
+            rt = get(case, "torch") / get(case, DEFAULT)
             checks.append((f">= 300x faster than numpy at {res}^2", rn >= 300, f"{rn:.0f}x"))
             checks.append((f">= 100x faster than dense torch at {res}^2", rt >= 100, f"{rt:.0f}x"))
-    r4 = get("20k faces 256^2", "custom") / c256
+    r4 = get("20k faces 256^2", DEFAULT) / c256
     checks.append(("4x the faces at equal coverage <= 1.5x the time", r4 <= 1.5, f"{r4:.2f}x"))
     md = markdown(rows, _meta(args), checks)
     print(md)

@@ -10,11 +10,14 @@ sees no loop-carried state); the exponential is taken in a later kernel.
 Work is bounded two ways, both exact to within the cut-off ``eps``:
 * an outside pair whose ``D_f < eps`` (``d2 > r2 = sigma * ln((1 - eps) / eps)``) is dropped, so
   a face visits only the pixels of its box grown by ``r = sqrt(r2)``;
-* the deep-interior skip: a cheap forward-only pass sums, per pixel, the inside faces' terms
-  alone (``insum``). Every term is <= 0, so ``logsum <= insum``; where ``insum < ln(eps)`` the
-  pixel has ``1 - A < eps`` and a gradient of the same order, so it is marked saturated
-  (``A = 1``) and the soft pass skips it; a face whose grown box holds only saturated pixels is
-  skipped whole in O(1) through a summed-area table of the unsaturated pixels.
+* the deep-interior skip: a cheap forward-only pass (this scatter with the radius cut to a
+  smaller ``rb``) sums, per pixel, a subset of the terms (inside pairs and outside pairs within
+  ``rb``). Every term is <= 0, so that partial sum bounds ``logsum`` from above; where it is
+  below ``ln(eps)`` the pixel has ``1 - A < eps`` and a gradient of the same order, so it is
+  marked saturated (``A = 1``, ``mark_saturated``) and the soft pass skips it; a face whose grown
+  box holds only saturated pixels is skipped whole in O(1) through a summed-area table of the
+  unsaturated pixels (``sat_rows``, ``sat_cols``). After the forward the exact ``logsum`` marks
+  the rest of the saturated pixels, which the backward then skips.
 
 Threads: a launch takes the rows of one band (``j % nbands == band``), so launches of different
 bands write disjoint pixels and can run concurrently (Warp releases the GIL during a launch).
@@ -224,7 +227,7 @@ def _make(scalar):
             sat: wp.array(dtype=wp.int32),
             satsum: wp.array(dtype=wp.int32),
             sat_off: wp.array(dtype=wp.int32),
-            use_skip: wp.int32,
+            use_skip: wp.array(dtype=wp.int32),
             inv_sigma: scalar,
             r2: scalar,
             znear: scalar,
@@ -258,7 +261,7 @@ def _make(scalar):
             )
             if ir[0] > ir[1] or jr[0] > jr[1]:
                 return
-            if use_skip != 0:
+            if use_skip[0] != 0:
                 # summed-area table: no unsaturated pixel in the grown box -> nothing to do
                 so = sat_off[k]
                 w1 = w + 1
@@ -301,54 +304,13 @@ def _make(scalar):
     scatter = {v: make_scatter(v) for v in ("custom", "generated", "plain")}
 
     @wp.kernel(enable_backward=False)
-    def inside_sum(
-        uv: wp.array(dtype=vec2),
-        depth: wp.array(dtype=scalar),
-        faces: wp.array(dtype=wp.vec3i),
-        face_view: wp.array(dtype=wp.int32),
-        view_w: wp.array(dtype=wp.int32),
-        view_h: wp.array(dtype=wp.int32),
-        view_off: wp.array(dtype=wp.int32),
-        inv_sigma: scalar,
-        znear: scalar,
-        area_eps: scalar,
-        band: wp.int32,
-        nbands: wp.int32,
-        insum: wp.array(dtype=scalar),
-    ):
-        """insum(p) += -softplus(d2 / sigma) for every active face that contains p."""
-        f = wp.tid()
-        idx = faces[f]
-        p0 = uv[idx[0]]
-        p1 = uv[idx[1]]
-        p2 = uv[idx[2]]
-        if not fn.face_active(
-            depth[idx[0]], depth[idx[1]], depth[idx[2]], p0, p1, p2, znear, area_eps
-        ):
-            return
-        k = face_view[f]
-        w = view_w[k]
-        off = view_off[k]
-        jr = fn.pixel_range(
-            wp.min(wp.min(p0[1], p1[1]), p2[1]), wp.max(wp.max(p0[1], p1[1]), p2[1]), view_h[k]
-        )
-        sl = fn.edge_slopes(p0, p1, p2)
-        for j in range(fn.first_row(jr[0], band, nbands), jr[1] + 1, nbands):
-            row = off + j * w
-            py = scalar(j) + scalar(0.5)
-            xs = fn.strip_xrange(p0, p1, p2, sl, py, py)  # the triangle's own span on this row
-            span = fn.pixel_range(xs[0], xs[1], w)
-            for i in range(span[0], span[1] + 1):
-                p = vec2(scalar(i) + scalar(0.5), py)
-                if fn.tri_inside(p, p0, p1, p2):
-                    insum[row + i] += -fn.softplus(fn.tri_d2(p, p0, p1, p2) * inv_sigma)
-
-    @wp.kernel(enable_backward=False)
     def mark_saturated(
-        insum: wp.array(dtype=scalar), log_eps: scalar, sat: wp.array(dtype=wp.int32)
+        bound: wp.array(dtype=scalar), log_eps: scalar, sat: wp.array(dtype=wp.int32)
     ):
+        """sat |= (bound < ln eps): bound is an upper bound on logsum (or logsum itself)."""
         p = wp.tid()
-        sat[p] = wp.where(insum[p] < log_eps, 1, 0)
+        if bound[p] < log_eps:
+            sat[p] = 1
 
     @wp.kernel(enable_backward=False)
     def sat_rows(
@@ -402,7 +364,6 @@ def _make(scalar):
         vec2=vec2,
         pair_term=pair_term,
         scatter=scatter,
-        inside_sum=inside_sum,
         mark_saturated=mark_saturated,
         sat_rows=sat_rows,
         sat_cols=sat_cols,

@@ -52,12 +52,16 @@ class RasterSettings:
     sigma: sharpness in px^2 (D = sigmoid(+-d^2 / sigma)); eps: cut-off, outside pairs with
     D < eps are dropped and pixels with 1 - A < eps are saturated; znear: metres, faces with a
     vertex at depth <= znear are dropped; area_eps: px^2, faces with a smaller doubled screen
-    area are dropped; threads: row bands rasterised concurrently; interior_skip: use the
-    deep-interior skip; kernel: "custom" (row spans, exact distance shortcuts and the per-pair
-    ``@wp.func_grad`` adjoint: no forward replay), "generated" (the same forward with Warp's
-    generated adjoint, which replays every iteration) or "plain" (every pixel of each face's
-    grown box, the plain formula, generated adjoint: the baseline the others are measured
-    against); dtype: "float32" or "float64"; device: Warp device ("cpu", "cuda").
+    area are dropped; threads: row bands rasterised concurrently; interior_skip: the
+    deep-interior skip: saturated pixels (1 - A < eps, known exactly once the forward is done)
+    are skipped by the backward; skip_radius (px): when > 0, a forward-only bound pass over
+    the pairs within this radius also finds saturated pixels before the soft pass, which skips
+    them (off by default: on the small faces of real car meshes it costs about what it saves,
+    see experiments/bench_raster.py); kernel: "custom" (row spans, exact distance shortcuts and
+    the per-pair ``@wp.func_grad`` adjoint: no forward replay), "generated" (the same forward
+    with Warp's generated adjoint, which replays every iteration) or "plain" (every pixel of
+    each face's grown box, the plain formula, generated adjoint: the baseline the others are
+    measured against); dtype: "float32" or "float64"; device: Warp device ("cpu", "cuda").
     """
 
     sigma: float = 0.5
@@ -66,6 +70,7 @@ class RasterSettings:
     area_eps: float = 1e-8
     threads: int = 1
     interior_skip: bool = True
+    skip_radius: float = 0.0
     kernel: str = "custom"
     dtype: str = "float32"
     device: str = "cpu"
@@ -77,6 +82,8 @@ class RasterSettings:
             raise ValueError(f"eps (cut-off) must lie in (0, 0.5), got {self.eps!r}")
         if not (math.isfinite(self.znear) and self.znear > 0):
             raise ValueError(f"znear must be positive (metres), got {self.znear!r}")
+        if not (math.isfinite(self.skip_radius) and self.skip_radius >= 0):
+            raise ValueError(f"skip_radius must be >= 0 (px), got {self.skip_radius!r}")
         if not (self.area_eps >= 0):
             raise ValueError(f"area_eps must be >= 0, got {self.area_eps!r}")
         if int(self.threads) < 1:
@@ -307,6 +314,8 @@ class SoftRasterizer:
         self.depth = wp.zeros(len(mesh.vertices), dtype=self.scalar, device=d)
         self._pix_cap = -1
         self._generation = 0
+        self.use_skip = wp.zeros(1, dtype=wp.int32, device=d)
+        self.no_skip = wp.zeros(1, dtype=wp.int32, device=d)
         self.last_pairs_bound = 0
 
     # -- buffers ---------------------------------------------------------------------------
@@ -407,52 +416,47 @@ class SoftRasterizer:
             inv_sigma, r2 = sc(1.0 / s.sigma), sc(s.r2)
             znear, area_eps = sc(s.znear), sc(s.area_eps)
             geo = [self.faces, self.face_view, self.view_w, self.view_h, self.view_off]
-            self.sat.zero_()
-            if s.interior_skip:
-                self.insum.zero_()
-                self.satsum.zero_()
 
-                def inside(k: int) -> None:
+            def scatter_args(k: int, kernel_r2, skip: wp.array) -> list:
+                return [
+                    self.uv[k],
+                    self.depth,
+                    *geo,
+                    self.sat,
+                    self.satsum,
+                    self.sat_off,
+                    skip,
+                    inv_sigma,
+                    kernel_r2,
+                    znear,
+                    area_eps,
+                    k,
+                    self.nb,
+                ]
+
+            # use_skip is an array so the backward can switch the summed-area face skip on
+            # after the launch was recorded (the tape replays the recorded arguments)
+            self.use_skip.zero_()
+            self.sat.zero_()
+            if s.interior_skip and s.skip_radius > 0:
+                # Bound pass (forward only): the same scatter with the radius cut to
+                # skip_radius sums a subset of logsum's terms, all <= 0, so it bounds logsum
+                # from above; pixels whose bound is below ln(eps) are saturated.
+                self.insum.zero_()
+
+                def bound(k: int) -> None:
                     wp.launch(
-                        ks.inside_sum,
+                        ks.scatter["generated"],
                         dim=len(self.mesh.faces),
-                        inputs=[
-                            self.uv[k],
-                            self.depth,
-                            *geo,
-                            inv_sigma,
-                            znear,
-                            area_eps,
-                            k,
-                            self.nb,
-                        ],
+                        inputs=scatter_args(k, sc(s.skip_radius**2), self.no_skip),
                         outputs=[self.insum],
                         record_tape=False,
                     )
                     wp.synchronize_device(d)
 
-                run_bands(self.nb, inside)
-                wp.launch(
-                    ks.mark_saturated,
-                    dim=views.n_pixels,
-                    inputs=[self.insum, sc(math.log(s.eps))],
-                    outputs=[self.sat],
-                    record_tape=False,
-                )
-                wp.launch(
-                    ks.sat_rows,
-                    dim=(len(views), int(views.h.max())),
-                    inputs=[self.sat, self.view_w, self.view_h, self.view_off, self.sat_off],
-                    outputs=[self.satsum],
-                    record_tape=False,
-                )
-                wp.launch(
-                    ks.sat_cols,
-                    dim=(len(views), int(views.w.max())),
-                    inputs=[self.view_w, self.view_h, self.sat_off],
-                    outputs=[self.satsum],
-                    record_tape=False,
-                )
+                run_bands(self.nb, bound)
+                self._mark_saturated(self.insum)
+                self.use_skip.fill_(1)
             self.logsum.zero_()
             self.tapes_band = [wp.Tape() for _ in range(self.nb)]
             scatter_kernel = ks.scatter[s.kernel]
@@ -462,21 +466,7 @@ class SoftRasterizer:
                     self.tapes_band[k],
                     scatter_kernel,
                     len(self.mesh.faces),
-                    [
-                        self.uv[k],
-                        self.depth,
-                        *geo,
-                        self.sat,
-                        self.satsum,
-                        self.sat_off,
-                        int(s.interior_skip),
-                        inv_sigma,
-                        r2,
-                        znear,
-                        area_eps,
-                        k,
-                        self.nb,
-                    ],
+                    scatter_args(k, r2, self.use_skip),
                     [self.logsum],
                     d,
                 )
@@ -486,6 +476,32 @@ class SoftRasterizer:
             self.tape_alpha = wp.Tape()
             record(self.tape_alpha, ks.alpha, views.n_pixels, [self.logsum, self.sat], [self.A], d)
         return self.A
+
+    def _mark_saturated(self, logsum_bound: wp.array) -> None:
+        """sat |= (logsum_bound < ln eps), then the summed-area table of unsaturated pixels."""
+        ks, views, sc = self.ks, self.views, self.scalar
+        wp.launch(
+            ks.mark_saturated,
+            dim=views.n_pixels,
+            inputs=[logsum_bound, sc(math.log(self.s.eps))],
+            outputs=[self.sat],
+            record_tape=False,
+        )
+        self.satsum.zero_()
+        wp.launch(
+            ks.sat_rows,
+            dim=(len(views), int(views.h.max())),
+            inputs=[self.sat, self.view_w, self.view_h, self.view_off, self.sat_off],
+            outputs=[self.satsum],
+            record_tape=False,
+        )
+        wp.launch(
+            ks.sat_cols,
+            dim=(len(views), int(views.w.max())),
+            inputs=[self.view_w, self.view_h, self.sat_off],
+            outputs=[self.satsum],
+            record_tape=False,
+        )
 
     def backward(self, grad_A=None) -> tuple[wp.array, wp.array]:
         """Back-propagate dL/dA (flat (n_pixels,), numpy or Warp; None: use ``self.A.grad``
@@ -509,6 +525,12 @@ class SoftRasterizer:
         self.t.grad.zero_()
         self.omega.grad.zero_()
         with wp.ScopedDevice(self.device):
+            if self.s.interior_skip:
+                # Now the exact logsum is known: pixels with 1 - A < eps carry a gradient of
+                # the cut-off's order, so the replayed kernels (which read sat / satsum) skip
+                # them too. A was already computed exactly there.
+                self._mark_saturated(self.logsum)
+                self.use_skip.fill_(1)
             self.tape_alpha.backward()
 
             def back(k: int) -> None:

@@ -55,12 +55,12 @@ def ref_silhouette(v, f, R, t, K, omega=None, eps=1e-4, sigma=0.5) -> np.ndarray
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-@pytest.mark.parametrize("skip", [False, True])
-def test_forward_matches_reference_random(seed, skip):
+@pytest.mark.parametrize("skip_radius", [0.0, 0.75])
+def test_forward_matches_reference_random(seed, skip_radius):
     v, f = random_mesh(seed)
     t = np.array([0.05, -0.1, 5.0])
-    # eps 1e-6: the deep-interior skip is exact to within eps
-    A = warp_silhouette(v, f, np.eye(3), t, SMALL_K, eps=1e-6, interior_skip=skip)
+    # eps 1e-6: the deep-interior skip (with the forward bound pass) is exact to within eps
+    A = warp_silhouette(v, f, np.eye(3), t, SMALL_K, eps=1e-6, skip_radius=skip_radius)
     R = ref_silhouette(v, f, np.eye(3), t, SMALL_K, eps=1e-6)
     assert R.max() > 0.9 and R.min() < 0.1  # a real silhouette, not an empty image
     np.testing.assert_allclose(A, R, atol=1e-5, rtol=0)
@@ -107,16 +107,18 @@ def test_interior_skip_saturates_big_faces():
     K = Intrinsics(40.0, 40.0, 32.0, 32.0, 64, 64)
     t = np.array([0.0, 0.0, 3.0])
     out = {}
-    for skip in (False, True):
-        settings = RasterSettings(interior_skip=skip, eps=1e-4)
+    for skip in (False, True, "bound"):
+        settings = RasterSettings(interior_skip=bool(skip), eps=1e-4,
+                                  skip_radius=0.75 if skip == "bound" else 0.0)
         rast = SoftRasterizer(MeshBatch.pack([(v, f)]), settings)
         views = ViewSet([K])
         A = rast.forward([np.eye(3)], None, [t], views).numpy().copy()
         gt, _ = rast.backward(np.ones(views.n_pixels))
         out[skip] = (A, gt.numpy().copy(), rast.sat.numpy().sum() / (A > 0.5).sum())
-    assert out[True][2] > 0.5  # most of the silhouette was skipped
-    np.testing.assert_allclose(out[True][0], out[False][0], atol=1e-4)
-    np.testing.assert_allclose(out[True][1], out[False][1], rtol=1e-3, atol=1e-3)
+    for skip in (True, "bound"):
+        assert out[skip][2] > 0.5  # most of the silhouette was skipped
+        np.testing.assert_allclose(out[skip][0], out[False][0], atol=1e-4)
+        np.testing.assert_allclose(out[skip][1], out[False][1], rtol=1e-3, atol=1e-3)
 
 
 def test_batched_views_equal_separate_launches():
