@@ -160,6 +160,18 @@ def _make(scalar):
         pass
 
     @wp.func
+    def axis_range(a: scalar, b: scalar, c: scalar, grow: scalar, n: wp.int32) -> wp.vec2i:
+        """Pixels whose centres lie within ``grow`` of [min(a, b, c), max(a, b, c)] on one axis
+        (a triangle's box, grown), clipped to [0, n - 1]."""
+        return pixel_range(wp.min(wp.min(a, b), c) - grow, wp.max(wp.max(a, b), c) + grow, n)
+
+    @wp.func_grad(axis_range)
+    def axis_range_grad(
+        a: scalar, b: scalar, c: scalar, grow: scalar, n: wp.int32, adj_ret: wp.vec2i
+    ):
+        pass
+
+    @wp.func
     def first_row(j0: wp.int32, band: wp.int32, nbands: wp.int32) -> wp.int32:
         """The first row >= j0 of band ``band``: rows j with j % nbands == band belong to it."""
         return j0 + ((band - j0) % nbands + nbands) % nbands
@@ -180,6 +192,7 @@ def _make(scalar):
         strip_xrange=strip_xrange,
         edge_slopes=edge_slopes,
         first_row=first_row,
+        axis_range=axis_range,
     )
 
 

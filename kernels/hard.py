@@ -62,9 +62,7 @@ def _make(scalar):
         k = face_view[f]
         w = view_w[k]
         off = view_off[k]
-        jr = fn.pixel_range(
-            wp.min(wp.min(p0[1], p1[1]), p2[1]), wp.max(wp.max(p0[1], p1[1]), p2[1]), view_h[k]
-        )
+        jr = fn.axis_range(p0[1], p1[1], p2[1], scalar(0.0), view_h[k])
         sl = fn.edge_slopes(p0, p1, p2)
         for j in range(fn.first_row(jr[0], band, nbands), jr[1] + 1, nbands):
             py = scalar(j) + scalar(0.5)

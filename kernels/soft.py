@@ -249,16 +249,8 @@ def _make(scalar):
             w = view_w[k]
             off = view_off[k]
             r = wp.sqrt(r2)
-            ir = fn.pixel_range(
-                wp.min(wp.min(p0[0], p1[0]), p2[0]) - r,
-                wp.max(wp.max(p0[0], p1[0]), p2[0]) + r,
-                w,
-            )
-            jr = fn.pixel_range(
-                wp.min(wp.min(p0[1], p1[1]), p2[1]) - r,
-                wp.max(wp.max(p0[1], p1[1]), p2[1]) + r,
-                view_h[k],
-            )
+            ir = fn.axis_range(p0[0], p1[0], p2[0], r, w)
+            jr = fn.axis_range(p0[1], p1[1], p2[1], r, view_h[k])
             if ir[0] > ir[1] or jr[0] > jr[1]:
                 return
             if use_skip[0] != 0:
