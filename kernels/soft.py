@@ -19,8 +19,9 @@ Work is bounded two ways, both exact to within the cut-off ``eps``:
   unsaturated pixels (``sat_rows``, ``sat_cols``). After the forward the exact ``logsum`` marks
   the rest of the saturated pixels, which the backward then skips.
 
-Threads: a launch takes the rows of one band (``j % nbands == band``), so launches of different
-bands write disjoint pixels and can run concurrently (Warp releases the GIL during a launch).
+Threads: a launch takes one share of the faces (f = share, share + nshares, ...) and adds into
+its own log-sum buffer, so concurrent launches (Warp releases the GIL during a launch) never
+write the same memory; ``combine`` sums the buffers. Interleaving keeps the shares balanced.
 
 Pixel buffers are flat: view k occupies ``[view_off[k], view_off[k] + view_h[k] * view_w[k])``,
 row-major. Summed-area tables are flat too, ``(h + 1) * (w + 1)`` ints at ``sat_off[k]``.
@@ -232,11 +233,14 @@ def _make(scalar):
             r2: scalar,
             znear: scalar,
             area_eps: scalar,
-            band: wp.int32,
-            nbands: wp.int32,
+            share: wp.int32,
+            nshares: wp.int32,
             logsum: wp.array(dtype=scalar),
         ):
-            f = wp.tid()
+            # this launch's share of the faces: f = share, share + nshares, ...
+            f = wp.tid() * nshares + share
+            if f >= faces.shape[0]:
+                return
             idx = faces[f]
             p0 = uv[idx[0]]
             p1 = uv[idx[1]]
@@ -268,7 +272,7 @@ def _make(scalar):
             ie = fn.inv_edge_lengths(p0, p1, p2)
             o = wp.sign(fn.cross2(p1 - p0, p2 - p0))  # winding, +-1 (active faces have area)
             sl = fn.edge_slopes(p0, p1, p2)
-            for j in range(fn.first_row(jr[0], band, nbands), jr[1] + 1, nbands):
+            for j in range(jr[0], jr[1] + 1):
                 row = off + j * w
                 py = scalar(j) + scalar(0.5)
                 span = ir
@@ -341,6 +345,13 @@ def _make(scalar):
             satsum[a] = satsum[a] + satsum[a - (w + 1)]
 
     @wp.kernel
+    def combine(parts: wp.array2d(dtype=scalar), total: wp.array(dtype=scalar)):
+        """total[p] = sum over shares s of parts[s, p] (launch: shares x pixels; serial on the
+        CPU, atomic on a GPU)."""
+        s, p = wp.tid()
+        total[p] += parts[s, p]
+
+    @wp.kernel
     def alpha(
         logsum: wp.array(dtype=scalar), sat: wp.array(dtype=wp.int32), A: wp.array(dtype=scalar)
     ):
@@ -360,6 +371,7 @@ def _make(scalar):
         sat_rows=sat_rows,
         sat_cols=sat_cols,
         alpha=alpha,
+        combine=combine,
     )
 
 

@@ -52,7 +52,7 @@ class RasterSettings:
     sigma: sharpness in px^2 (D = sigmoid(+-d^2 / sigma)); eps: cut-off, outside pairs with
     D < eps are dropped and pixels with 1 - A < eps are saturated; znear: metres, faces with a
     vertex at depth <= znear are dropped; area_eps: px^2, faces with a smaller doubled screen
-    area are dropped; threads: row bands rasterised concurrently; interior_skip: the
+    area are dropped; threads: shares of the faces rasterised concurrently; interior_skip: the
     deep-interior skip: saturated pixels (1 - A < eps, known exactly once the forward is done)
     are skipped by the backward; skip_radius (px): when > 0, a forward-only bound pass over
     the pairs within this radius also finds saturated pixels before the soft pass, which skips
@@ -230,7 +230,7 @@ def _check_inst_view(B: int, inst_view, views: ViewSet) -> np.ndarray:
 
 
 class _Pool:
-    """Threads that each launch one row band; each flushes denormals to zero."""
+    """Threads that each launch one share of the work; each flushes denormals to zero."""
 
     _lock = threading.Lock()
     _pools: dict[int, ThreadPoolExecutor] = {}
@@ -323,10 +323,15 @@ class SoftRasterizer:
         n, ns = views.n_pixels, views.n_sat
         if n == self._pix_cap and ns == getattr(self, "_sat_cap", -1):
             return
-        d, sc = self.device, self.scalar
-        self.logsum = wp.zeros(n, dtype=sc, device=d, requires_grad=True)
+        d, sc, nb = self.device, self.scalar, self.nb
+        # one log-sum buffer per thread's share of the faces, and their sum
+        self.logsum_parts = wp.zeros((nb, n), dtype=sc, device=d, requires_grad=True)
+        self.logsum = (
+            self.logsum_parts[0] if nb == 1 else wp.zeros(n, dtype=sc, device=d, requires_grad=True)
+        )
         self.A = wp.zeros(n, dtype=sc, device=d, requires_grad=True)
-        self.insum = wp.zeros(n, dtype=sc, device=d)
+        self.insum_parts = wp.zeros((nb, n), dtype=sc, device=d)
+        self.insum = self.insum_parts[0] if nb == 1 else wp.zeros(n, dtype=sc, device=d)
         self.sat = wp.zeros(n, dtype=wp.int32, device=d)
         self.satsum = wp.zeros(ns, dtype=wp.int32, device=d)
         self._pix_cap, self._sat_cap = n, ns
@@ -417,6 +422,8 @@ class SoftRasterizer:
             znear, area_eps = sc(s.znear), sc(s.area_eps)
             geo = [self.faces, self.face_view, self.view_w, self.view_h, self.view_off]
 
+            n_share = (len(self.mesh.faces) + self.nb - 1) // self.nb  # faces per thread
+
             def scatter_args(k: int, kernel_r2, skip: wp.array) -> list:
                 return [
                     self.uv[k],
@@ -442,21 +449,31 @@ class SoftRasterizer:
                 # Bound pass (forward only): the same scatter with the radius cut to
                 # skip_radius sums a subset of logsum's terms, all <= 0, so it bounds logsum
                 # from above; pixels whose bound is below ln(eps) are saturated.
-                self.insum.zero_()
+                self.insum_parts.zero_()
 
                 def bound(k: int) -> None:
                     wp.launch(
                         ks.scatter["generated"],
-                        dim=len(self.mesh.faces),
+                        dim=n_share,
                         inputs=scatter_args(k, sc(s.skip_radius**2), self.no_skip),
-                        outputs=[self.insum],
+                        outputs=[self.insum_parts[k]],
                         record_tape=False,
                     )
                     wp.synchronize_device(d)
 
                 run_bands(self.nb, bound)
+                if self.nb > 1:
+                    self.insum.zero_()
+                    wp.launch(
+                        ks.combine,
+                        dim=(self.nb, views.n_pixels),
+                        inputs=[self.insum_parts],
+                        outputs=[self.insum],
+                        record_tape=False,
+                    )
                 self._mark_saturated(self.insum)
                 self.use_skip.fill_(1)
+            self.logsum_parts.zero_()
             self.logsum.zero_()
             self.tapes_band = [wp.Tape() for _ in range(self.nb)]
             scatter_kernel = ks.scatter[s.kernel]
@@ -465,15 +482,24 @@ class SoftRasterizer:
                 record(
                     self.tapes_band[k],
                     scatter_kernel,
-                    len(self.mesh.faces),
+                    n_share,
                     scatter_args(k, r2, self.use_skip),
-                    [self.logsum],
+                    [self.logsum_parts[k]],
                     d,
                 )
                 wp.synchronize_device(d)
 
             run_bands(self.nb, scatter)
             self.tape_alpha = wp.Tape()
+            if self.nb > 1:
+                record(
+                    self.tape_alpha,
+                    ks.combine,
+                    (self.nb, views.n_pixels),
+                    [self.logsum_parts],
+                    [self.logsum],
+                    d,
+                )
             record(self.tape_alpha, ks.alpha, views.n_pixels, [self.logsum, self.sat], [self.A], d)
         return self.A
 
@@ -520,6 +546,7 @@ class SoftRasterizer:
             if g.shape != self.A.shape:
                 raise ValueError(f"grad_A must have shape {self.A.shape}, got {g.shape}")
             wp.copy(self.A.grad, g)
+        self.logsum_parts.grad.zero_()
         self.logsum.grad.zero_()
         self.uv.grad.zero_()
         self.t.grad.zero_()

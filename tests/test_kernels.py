@@ -93,7 +93,8 @@ def test_threads_give_identical_results():
         gt, go = rast.backward(np.linspace(-1, 1, views.n_pixels))
         rs.append((A, gt.numpy().copy(), go.numpy().copy()))
     for A, gt, go in rs[1:]:
-        np.testing.assert_array_equal(A, rs[0][0])  # each pixel is summed by one band, in order
+        # the shares' sums are added in another order: equal to float32 rounding
+        np.testing.assert_allclose(A, rs[0][0], atol=2e-6)
         np.testing.assert_allclose(gt, rs[0][1], rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(go, rs[0][2], rtol=1e-5, atol=1e-6)
 
