@@ -33,7 +33,6 @@ import math
 import os
 import platform
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -45,6 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from nmr6d import reference as ref  # noqa: E402
 from nmr6d.corpus import generate_model  # noqa: E402
+from nmr6d.fsutil import atomic_write_text  # noqa: E402
 from nmr6d.geometry import Intrinsics, euler_to_matrix, project, transform  # noqa: E402
 from nmr6d.raster import (  # noqa: E402
     MeshBatch,
@@ -342,14 +342,6 @@ def markdown(rows: list[dict], meta: dict, checks: list[tuple[str, bool, str]]) 
     return "\n".join(out) + "\n"
 
 
-def atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--reps", type=int, default=15)
@@ -395,8 +387,8 @@ def main(argv: list[str] | None = None) -> int:
     checks.append(("4x the faces at equal coverage <= 1.5x the time", r4 <= 1.5, f"{r4:.2f}x"))
     md = markdown(rows, _meta(args), checks)
     print(md)
-    atomic_write(args.out / "bench_raster.md", md)
-    atomic_write(args.out / "bench_raster.json",
+    atomic_write_text(args.out / "bench_raster.md", md)
+    atomic_write_text(args.out / "bench_raster.json",
                  json.dumps({"meta": _meta(args), "rows": rows,
                              "targets": [dict(what=w, ok=o, detail=d) for w, o, d in checks]},
                             indent=1))

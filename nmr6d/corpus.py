@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from functools import lru_cache
@@ -26,6 +25,7 @@ import numpy as np
 import trimesh
 
 from nmr6d import geometry
+from nmr6d.fsutil import atomic_write_text
 
 # --------------------------------------------------------------------------------------------
 # Model table
@@ -250,23 +250,6 @@ def load_corpus(folder: str | os.PathLike[str]) -> dict[int, CarModel]:
     return dict(sorted(models.items()))
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
 def write_kaggle_json(model: CarModel, path: str | os.PathLike[str]) -> None:
     """Write ``model`` in the Kaggle JSON format (car_type = category, ONE-based faces).
 
@@ -279,7 +262,7 @@ def write_kaggle_json(model: CarModel, path: str | os.PathLike[str]) -> None:
         "vertices": np.asarray(model.vertices, dtype=np.float64).tolist(),
         "faces": (np.asarray(model.faces, dtype=np.int64) + 1).tolist(),
     }
-    _atomic_write_text(Path(path), json.dumps(doc, separators=(",", ":")))
+    atomic_write_text(path, json.dumps(doc, separators=(",", ":")))
 
 
 def write_corpus(folder: str | os.PathLike[str],

@@ -13,8 +13,6 @@ pose's outline in red, the paper-SGD result in yellow and the rprop result in gr
 from __future__ import annotations
 
 import argparse
-import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +21,7 @@ import cv2
 import numpy as np
 
 from .corpus import builtin_corpus
+from .fsutil import atomic_write_image
 from .geometry import Intrinsics, euler_to_matrix
 from .raster import MeshBatch, ViewSet, hard_rasterize
 from .refine import OPTIMIZERS, CarInput, RefineConfig, refine_car
@@ -84,14 +83,7 @@ def write_overlay(path: Path, target: np.ndarray, outlines: list[np.ndarray],
         img = img[y0:y1, x0:x1]
     scale = max(1, int(400 / max(img.shape[:2])))
     img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".png")
-    os.close(fd)
-    if not cv2.imwrite(tmp, img):
-        os.unlink(tmp)
-        raise OSError(f"could not write {path}")
-    os.replace(tmp, path)
-    return path
+    return atomic_write_image(path, img)
 
 
 def run_demo(model_id: int = 20, seed: int = 0, z_error: float = 0.10, lateral: float = 0.3,

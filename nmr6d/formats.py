@@ -26,7 +26,6 @@ import io
 import json
 import math
 import os
-import tempfile
 import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -34,6 +33,8 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+
+from .fsutil import atomic_write_text
 
 N_CAR_MODELS = 79  # model ids 0..78
 CSV_HEADER = ("ImageId", "PredictionString")
@@ -332,25 +333,6 @@ def read_apollo_dir(folder: PathLike, strict: bool = True) -> PoseTable:
 
 
 # --------------------------------------------------------------------------- writing
-
-
-def atomic_write_text(path: PathLike, text: str) -> None:
-    """Write ``text`` (UTF-8) to ``path`` atomically: temp file in the same folder, os.replace."""
-    dst = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(dst))
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix="." + os.path.basename(dst) + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, dst)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
 
 
 def _check_image_id(image_id: str, for_file: bool) -> None:

@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from nmr6d.corpus import NUM_MODELS, CarModel, load_corpus
+from nmr6d.fsutil import atomic_save_npy, atomic_write_text
 from nmr6d.geometry import Intrinsics, euler_to_matrix
 from nmr6d.raster import MeshBatch, ViewSet, hard_rasterize
 
@@ -142,14 +143,8 @@ def similarity_matrix(models: Mapping[int, CarModel],
             warnings.warn(f"{path}: cache was computed for another corpus or settings, "
                           "recomputing", stacklevel=2)
     sim = compute_similarity(models, threads)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as fh:
-        np.save(fh, sim)
-    os.replace(tmp, path)
-    ktmp = key_path.with_name(f".{key_path.name}.{os.getpid()}.tmp")
-    ktmp.write_text(key + "\n", encoding="utf-8")
-    os.replace(ktmp, key_path)
+    atomic_save_npy(path, sim)
+    atomic_write_text(key_path, key + "\n")
     return sim
 
 

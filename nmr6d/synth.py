@@ -78,7 +78,6 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -92,6 +91,7 @@ from nmr6d import formats
 from nmr6d.corpus import KAGGLE_TRAIN_IDS, CarModel, builtin_corpus, load_corpus, write_corpus
 from nmr6d.data import CAMERA_FILE, write_camera_file
 from nmr6d.formats import CarPose
+from nmr6d.fsutil import atomic_write_bytes
 from nmr6d.geometry import Intrinsics, euler_to_matrix, matrix_to_euler, so3_exp
 from nmr6d.raster import HardRaster, MeshBatch, ViewSet, hard_rasterize
 from nmr6d.similarity import corpus_hash
@@ -694,20 +694,10 @@ def _generate_image(index: int, seed: int, scale: float, mds: Sequence[_ModelDat
 # --------------------------------------------------------------------------------------------
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temp file in the same folder + os.replace (no fsync:
-    safe against an interrupted process, which is what resuming needs)."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+def _write(path: Path, data: bytes) -> None:
+    """Atomic, without fsync: safe against an interrupted process, which is what resuming
+    needs."""
+    atomic_write_bytes(path, data, fsync=False)
 
 
 def _encode(ext: str, img: np.ndarray, params: Sequence[int] = ()) -> bytes:
@@ -722,16 +712,16 @@ def _write_image_files(out: Path, im: SynthImage) -> None:
     iid = im.meta["image_id"]
     mask_path = out / "train_masks" / f"{iid}.jpg"
     if im.ignore is not None:
-        _atomic_write_bytes(mask_path, _encode(".jpg", im.ignore.astype(np.uint8) * 255,
+        _write(mask_path, _encode(".jpg", im.ignore.astype(np.uint8) * 255,
                                                [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]))
     elif mask_path.exists():
         mask_path.unlink()
     bgr = cv2.cvtColor(im.rgb, cv2.COLOR_RGB2BGR)
-    _atomic_write_bytes(out / "train_images" / f"{iid}.jpg",
+    _write(out / "train_images" / f"{iid}.jpg",
                         _encode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]))
-    _atomic_write_bytes(out / "train_instances" / f"{iid}.png",
+    _write(out / "train_instances" / f"{iid}.png",
                         _encode(".png", im.instance, [cv2.IMWRITE_PNG_COMPRESSION, 3]))
-    _atomic_write_bytes(out / "train_meta" / f"{iid}.json",
+    _write(out / "train_meta" / f"{iid}.json",
                         (json.dumps(im.meta, indent=1) + "\n").encode("utf-8"))
 
 

@@ -264,8 +264,10 @@ def test_writers_are_atomic_and_validate_first(tmp_path):
     assert not (tmp_path / "res").exists()
     with pytest.raises(ValueError, match="file name"):
         write_apollo_dir(tmp_path / "res", {"../x": []})
-    with pytest.raises(FileNotFoundError):
-        atomic_write_text(tmp_path / "no" / "such" / "dir.txt", "x")
+    # the shared atomic writer creates missing folders
+    atomic_write_text(tmp_path / "new" / "dir" / "f.txt", "x")
+    assert (tmp_path / "new" / "dir" / "f.txt").read_text() == "x"
+    assert os.listdir(tmp_path / "new" / "dir") == ["f.txt"]
 
 
 def test_atomic_write_failure_cleans_up(tmp_path, monkeypatch):
