@@ -30,8 +30,8 @@ What one step does (all cars of an image together)
    (not the other cars' rendered masks) are used: they are observations, they do not move
    while the others are refined, and they do not inherit the other cars' pose errors.
 3. One batched ``SoftRasterizer.forward`` over all windows (one view per car, ``inst_view =
-   arange(B)``), the soft IoU and ``dIoU/dA`` per view in numpy, one ``backward`` -> dL/dt,
-   dL/domega per car (L = -IoU).
+   arange(B)``), the soft IoU per view (Warp kernel), one backward -> dL/dt, dL/domega per
+   car (L = -IoU).
 4. One batched ``hard_rasterize`` in the same windows: the hard IoU of the pose at which the
    gradient was taken. It drives keep-best and the stop rule (IoU > ``stop_iou``).
 5. The optimiser step (below). An iterate that is non-finite or has t_z <= znear stops the car
@@ -78,9 +78,8 @@ when ``occlusion``), and iou_best is the car's hard IoU against its mask in the 
 Cars with a mask under ``min_mask_pixels`` pixels (mask > 0.5, native) or with t_z <= znear are
 returned unchanged with the reason recorded; no NaN is ever returned.
 
-The soft IoU and dL/dA are computed here in numpy (a few thousand pixels per car) and passed to
-``SoftRasterizer.backward``; this agrees with ``SoftRasterizer.loss_and_grad`` to float32
-rounding (when this was written, ``kernels/iou.py`` did not compile on the CPU).
+The soft IoU and its gradient come from the Warp IoU kernel (``SoftRasterizer.iou_forward`` /
+``iou_backward``) on the same tapes as the silhouette.
 """
 
 from __future__ import annotations
@@ -485,15 +484,6 @@ class _Stepper:
 # ------------------------------------------------------------------------------------------
 
 
-def _soft_iou_grad(A: np.ndarray, M: np.ndarray, W: np.ndarray) -> tuple[float, np.ndarray]:
-    """Soft IoU of one view and dL/dA for L = -IoU (A, M, W flat float64)."""
-    inter = float((W * A * M).sum())
-    union = float((W * (A + M - A * M)).sum())
-    if union <= 0:
-        return 0.0, np.zeros_like(A)
-    return inter / union, -W * (M * union - inter * (1.0 - M)) / union**2
-
-
 def refine_image(cars: list[CarInput], K: Intrinsics,
                  config: RefineConfig | None = None) -> list[RefineResult]:
     """Refine all cars of one image together (one batched soft render per step); see the
@@ -561,14 +551,11 @@ def refine_image(cars: list[CarInput], K: Intrinsics,
                 active[i], reason[i] = False, R_MAX_ITER
         if not active.any():
             break
-        A = rast.forward(R0, omega, t, views, inst_view)
-        A = A.numpy().astype(np.float64)
-        grad_A = np.zeros_like(A)
-        for i in np.flatnonzero(active):
-            o, n = int(views.off[i]), int(views.w[i]) * int(views.h[i])
-            _, grad_A[o:o + n] = _soft_iou_grad(A[o:o + n], masks[i].reshape(-1).astype(np.float64),
-                                                weights[i].reshape(-1).astype(np.float64))
-        gt, go = rast.backward(grad_A)
+        # soft IoU per window (Warp kernel), L = -IoU for the cars still refining
+        rast.forward(R0, omega, t, views, inst_view)
+        rast.iou_forward(views.pack([m.astype(np.float64) for m in masks], "masks"),
+                         views.pack([w.astype(np.float64) for w in weights], "weights"))
+        gt, go = rast.iou_backward(-active.astype(np.float64))
         gt = gt.numpy().astype(np.float64)
         go = go.numpy().astype(np.float64) if cfg.rotation else np.zeros((B, 3))
         t_new, omega_new = stepper.step(t, omega, gt, go, active)
