@@ -14,6 +14,8 @@ import sys
 STAGES = [
     "nmr6d.demo",  # demo: refine one built-in car
     "nmr6d.synth",  # synth: synthetic Kaggle-format scenes
+    "nmr6d.train",  # train: the Dual Heads detector
+    "nmr6d.predict",  # predict: detections + Kaggle submission
     "nmr6d.evaluate",  # eval: A3DP-Abs / A3DP-Rel
 ]
 

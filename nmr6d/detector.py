@@ -287,11 +287,12 @@ def roi_align(features: torch.Tensor, rois: torch.Tensor, output_size: int | tup
     gy = (2.0 * ys + 1.0) / H - 1.0
     grid = torch.stack(torch.broadcast_tensors(gx[:, None, :], gy[:, :, None]), -1)
     bidx = rois[:, 0].long()
+    per_image = features.unbind(0)  # (slicing would make each backward fill a full-size grad)
     pieces = []
     for b in torch.unique(bidx).tolist():
         sel = torch.nonzero(bidx == b).flatten()
         g = grid[sel].reshape(1, -1, pw * s, 2)  # RoIs of image b stacked along the rows
-        v = F.grid_sample(features[b:b + 1], g, mode="bilinear", padding_mode="border",
+        v = F.grid_sample(per_image[b][None], g, mode="bilinear", padding_mode="border",
                           align_corners=False)  # (1, C, n*ph*s, pw*s)
         pieces.append((sel, v.reshape(C, len(sel), ph * s, pw * s).transpose(0, 1)))
     if len(pieces) == 1 and len(pieces[0][0]) == rois.shape[0]:
@@ -710,11 +711,11 @@ def heatmap_targets(targets: Sequence[Targets], shape: tuple[int, int], stride: 
     xs_g = torch.arange(w, dtype=torch.float32)[None, :]
     idx, size, off = [], [], []
     for b, tg in enumerate(targets):
-        ig = tg.ignore.float()[None, None]
+        ig = tg.ignore.detach().cpu().float()[None, None]
         if ig.shape[-2] != h * stride or ig.shape[-1] != w * stride:
             ig = F.interpolate(ig, size=(h * stride, w * stride), mode="nearest")
         wt[b] = 1.0 - F.max_pool2d(ig, stride)[0]
-        for box in tg.boxes.float():
+        for box in tg.boxes.detach().cpu().float():
             cx, cy = (box[0] + box[2]) / (2 * stride), (box[1] + box[3]) / (2 * stride)
             bw, bh = (box[2] - box[0]) / stride, (box[3] - box[1]) / stride
             ix, iy = int(cx.clamp(0, w - 1e-3)), int(cy.clamp(0, h - 1e-3))
@@ -748,7 +749,7 @@ def jitter_boxes(boxes: torch.Tensor, gen: torch.Generator, shift: float = 0.08,
     """Randomly jittered copies of boxes (n, 4): centre moved by N(0, shift * side), each side
     scaled by exp(N(0, scale))."""
     n = boxes.shape[0]
-    r = torch.randn((n, 4), generator=gen)
+    r = torch.randn((n, 4), generator=gen).to(boxes.device)
     w, h = boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]
     cx = 0.5 * (boxes[:, 0] + boxes[:, 2]) + r[:, 0] * shift * w
     cy = 0.5 * (boxes[:, 1] + boxes[:, 3]) + r[:, 1] * shift * h
@@ -817,8 +818,10 @@ class DetectorLoss(nn.Module):
         ``gen`` drives the box jitter (deterministic for a seeded generator)."""
         cfg = self.cfg
         dense = model(images)
+        dev = dense.heatmap.device
         h, w = dense.heatmap.shape[-2:]
-        hm, wt, idx, size_t, off_t = heatmap_targets(targets, (h, w), dense.stride)
+        hm, wt, idx, size_t, off_t = (x.to(dev) for x in heatmap_targets(targets, (h, w),
+                                                                          dense.stride))
         n_pos = idx.shape[0]
         l_hm = focal_loss(dense.heatmap, hm, wt, n_pos)
         if n_pos:
@@ -837,7 +840,8 @@ class DetectorLoss(nn.Module):
         n = rois.shape[0]
         if n:
             masks = torch.cat([t.masks for t in targets]).float()[:, None]
-            mrois = torch.cat([torch.arange(n, dtype=rois.dtype)[:, None], rois[:, 1:]], 1)
+            mrois = torch.cat([torch.arange(n, dtype=rois.dtype, device=rois.device)[:, None],
+                               rois[:, 1:]], 1)
             m_t = roi_align(masks, mrois, cfg.mask_size, 1.0, cfg.sampling_ratio)[:, 0] >= 0.5
             l_mask = F.binary_cross_entropy_with_logits(out.mask_logits, m_t.float())
             labels = torch.cat([t.model_ids for t in targets]).long()

@@ -48,7 +48,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from nmr6d import formats
+from nmr6d import formats, fsutil
 from nmr6d.data import KaggleDataset, load_kaggle
 from nmr6d.detector import DualHeadsDetector, net_intrinsics, paste_mask, prepare_image
 from nmr6d.formats import CarPose
@@ -156,7 +156,7 @@ def write_detections(path: str | os.PathLike, results: Mapping[str, ImageDetecti
                        "detections": [d.to_json() for d in r.detections]}
     doc = {"format": DETECTIONS_FORMAT, "version": DETECTIONS_VERSION,
            "mask_threshold": MASK_THRESHOLD, **(dict(meta) if meta else {}), "images": images}
-    formats.atomic_write_text(path, json.dumps(doc, separators=(",", ":")) + "\n")
+    fsutil.atomic_write_text(path, json.dumps(doc, separators=(",", ":")) + "\n")
 
 
 def read_detections(path: str | os.PathLike) -> dict[str, ImageDetections]:

@@ -38,7 +38,8 @@ import os
 import tempfile
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, fields
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -48,7 +49,7 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from nmr6d import formats
+from nmr6d import fsutil
 from nmr6d.data import KaggleDataset, load_kaggle
 from nmr6d.detector import (
     PAPER_INIT_WEIGHTS,
@@ -87,7 +88,8 @@ class TrainConfig:
     save) after this many steps in total (None: all epochs); save_every / log_every: steps
     between checkpoints / log writes; world_size: processes; threads: torch threads per process
     (None: leave torch's default); model: "base" or "tiny" (:meth:`DetectorConfig.tiny`);
-    device: "cpu" or "cuda"; progress: tqdm bar; dump_rank_weights: every rank writes its final
+    device: "cpu" or "cuda"; channels_last: NHWC memory format (about 8 % faster on the
+    CPU); progress: tqdm bar; dump_rank_weights: every rank writes its final
     parameters to ``out/rank<r>_params.pt`` (a testing aid for the DDP check).
     """
 
@@ -110,6 +112,7 @@ class TrainConfig:
     threads: int | None = None
     model: str = "base"
     device: str = "cpu"
+    channels_last: bool = True
     progress: bool = True
     dump_rank_weights: bool = False
     restart: bool = False
@@ -216,22 +219,11 @@ def _targets_to(t: Targets, device: torch.device) -> Targets:
 
 
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
-    """``torch.save`` to a temporary file in the destination folder, then ``os.replace``."""
-    dst = Path(path)
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=dst.parent, prefix=f".{dst.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, dst)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    """``torch.save`` atomically (serialised in memory, then :func:`fsutil.atomic_write_bytes`:
+    temporary file in the destination folder + ``os.replace``)."""
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    fsutil.atomic_write_bytes(path, buf.getvalue())
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
@@ -288,15 +280,10 @@ def write_logs(folder: str | os.PathLike, history: Sequence[dict[str, float]]) -
     for row in history:
         w.writerow([repr(row[k]) if isinstance(row.get(k), float) else row.get(k, "")
                     for k in LOG_FIELDS])
-    formats.atomic_write_text(folder / "weights.csv", buf.getvalue())
-    formats.atomic_write_text(folder / "weights.json", json.dumps(list(history)) + "\n")
-    img = plot_weights(history)
-    ok, png = cv2.imencode(".png", img)
-    if ok:
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".weights.png.", suffix=".tmp")
-        with os.fdopen(fd, "wb") as f:
-            f.write(png.tobytes())
-        os.replace(tmp, folder / "weights.png")
+    fsutil.atomic_write_text(folder / "weights.csv", buf.getvalue(), fsync=False)
+    fsutil.atomic_write_text(folder / "weights.json", json.dumps(list(history)) + "\n",
+                             fsync=False)
+    fsutil.atomic_write_image(folder / "weights.png", plot_weights(history), fsync=False)
 
 
 def plot_weights(history: Sequence[dict[str, float]], width: int = 720,
@@ -416,6 +403,8 @@ def _train_loop(rank: int, cfg: TrainConfig, device: torch.device) -> dict[str, 
     model = DualHeadsDetector(dcfg)
     loss = DetectorLoss(dcfg, bayesian=cfg.bayesian, init_weights=PAPER_INIT_WEIGHTS)
     module = TrainModule(model, loss).to(device)
+    if cfg.channels_last:
+        module = module.to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(_param_groups(module, cfg.weight_decay), lr=cfg.lr)
     step, epoch, it0, history = 0, 0, 0, []
     ck_path = out / CHECKPOINT_NAME
@@ -452,47 +441,61 @@ def _train_loop(rank: int, cfg: TrainConfig, device: torch.device) -> dict[str, 
                disable=not (cfg.progress and rank == 0))
     t_start = time.perf_counter()
     steps_run = 0
-    while epoch < cfg.epochs and step < stop_at:
-        perm = np.random.default_rng([cfg.seed, epoch]).permutation(len(ids))
-        for it in range(it0, steps_per_epoch):
-            if step >= stop_at:
-                break
-            t0 = time.perf_counter()
-            sel = perm[it * gb + rank * cfg.batch_size: it * gb + (rank + 1) * cfg.batch_size]
-            samples = [load_sample(ds, ids[j], dcfg, cfg.min_pixels) for j in sel]
-            images, targets = collate(samples)
-            images = images.to(device)
-            targets = [_targets_to(t, device) for t in targets]
-            lr = _lr_at(step, total, cfg)
-            for g in opt.param_groups:
-                g["lr"] = lr
-            gen = torch.Generator().manual_seed(int(cfg.seed) * 1_000_003 + step * 64 + rank)
-            res = train_mod(images, targets, gen)
-            opt.zero_grad(set_to_none=True)
-            res.total.backward()
-            if cfg.grad_clip:
-                torch.nn.utils.clip_grad_norm_(module.parameters(), cfg.grad_clip)
-            opt.step()
-            step += 1
-            steps_run += 1
-            dt = time.perf_counter() - t0
-            row = {"step": step, "epoch": epoch, "lr": lr, **res.parts, "step_s": dt}
-            if not all(math.isfinite(v) for v in res.parts.values()):
-                raise FloatingPointError(f"non-finite loss at step {step}: {res.parts}")
-            history.append(row)
-            bar.update(1)
-            bar.set_postfix(loss=f"{res.parts['loss']:.3f}", w_rot=f"{res.parts['w_rot']:.2f}",
-                            w_trans=f"{res.parts['w_trans']:.2f}")
-            last_in_epoch = it + 1 == steps_per_epoch
-            if last_in_epoch or step % cfg.save_every == 0 or step >= stop_at:
-                save(epoch + 1 if last_in_epoch else epoch, 0 if last_in_epoch else it + 1)
-            elif rank == 0 and step % cfg.log_every == 0:
-                write_logs(out, history)
-        else:
-            epoch += 1
-            it0 = 0
-            continue
-        break
+    mf = torch.channels_last if cfg.channels_last else torch.contiguous_format
+
+    def load_batch(perm: np.ndarray, it: int) -> tuple[torch.Tensor, list[Targets]]:
+        sel = perm[it * gb + rank * cfg.batch_size: it * gb + (rank + 1) * cfg.batch_size]
+        return collate([load_sample(ds, ids[j], dcfg, cfg.min_pixels) for j in sel])
+
+    pool = ThreadPoolExecutor(max_workers=1)  # loads the next batch while this one trains
+    try:
+        while epoch < cfg.epochs and step < stop_at:
+            perm = np.random.default_rng([cfg.seed, epoch]).permutation(len(ids))
+            fut = pool.submit(load_batch, perm, it0) if it0 < steps_per_epoch else None
+            for it in range(it0, steps_per_epoch):
+                if step >= stop_at:
+                    break
+                t0 = time.perf_counter()
+                images, targets = fut.result()
+                more = it + 1 < steps_per_epoch and step + 1 < stop_at
+                fut = pool.submit(load_batch, perm, it + 1) if more else None
+                images = images.to(device).contiguous(memory_format=mf)
+                targets = [_targets_to(t, device) for t in targets]
+                lr = _lr_at(step, total, cfg)
+                for g in opt.param_groups:
+                    g["lr"] = lr
+                gen = torch.Generator().manual_seed(int(cfg.seed) * 1_000_003 + step * 64
+                                                    + rank)
+                res = train_mod(images, targets, gen)
+                opt.zero_grad(set_to_none=True)
+                res.total.backward()
+                if cfg.grad_clip:
+                    torch.nn.utils.clip_grad_norm_(module.parameters(), cfg.grad_clip)
+                opt.step()
+                step += 1
+                steps_run += 1
+                dt = time.perf_counter() - t0
+                row = {"step": step, "epoch": epoch, "lr": lr, **res.parts, "step_s": dt}
+                if not all(math.isfinite(v) for v in res.parts.values()):
+                    raise FloatingPointError(f"non-finite loss at step {step}: {res.parts}")
+                history.append(row)
+                bar.update(1)
+                bar.set_postfix(loss=f"{res.parts['loss']:.3f}",
+                                w_rot=f"{res.parts['w_rot']:.2f}",
+                                w_trans=f"{res.parts['w_trans']:.2f}")
+                last_in_epoch = it + 1 == steps_per_epoch
+                if last_in_epoch or step % cfg.save_every == 0 or step >= stop_at:
+                    save(epoch + 1 if last_in_epoch else epoch,
+                         0 if last_in_epoch else it + 1)
+                elif rank == 0 and step % cfg.log_every == 0:
+                    write_logs(out, history)
+            else:
+                epoch += 1
+                it0 = 0
+                continue
+            break
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
     bar.close()
     if steps_run == 0 and rank == 0 and not ck_path.exists():
         save(epoch, it0)
@@ -528,6 +531,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     if cfg.world_size == 1:
         return _worker(0, cfg, None)
+    if cfg.threads is None:  # do not oversubscribe the cores with N processes
+        cfg = replace(cfg, threads=max(1, (os.cpu_count() or 1) // int(cfg.world_size)))
     import torch.multiprocessing as mp
 
     with tempfile.TemporaryDirectory(dir=out, prefix=".ddp_") as tmp:
