@@ -265,11 +265,15 @@ def record(tape: wp.Tape, kernel, dim, inputs: list, outputs: list, device) -> N
 
 
 def run_bands(n: int, fn) -> None:
-    """Run fn(band) for band in 0..n-1, concurrently when n > 1 (Warp releases the GIL)."""
+    """Run fn(k) for k in 0..n-1, concurrently when n > 1 (Warp releases the GIL during a
+    launch): share 0 on the calling thread, the others on the pool."""
     if n == 1:
         fn(0)
         return
-    list(_Pool.get(n).map(fn, range(n)))
+    futures = [_Pool.get(n - 1).submit(fn, k) for k in range(1, n)]
+    fn(0)
+    for fut in futures:
+        fut.result()
 
 
 class SoftRasterizer:
