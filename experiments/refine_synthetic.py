@@ -103,6 +103,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from nmr6d.corpus import builtin_corpus  # noqa: E402
 from nmr6d.data import KaggleDataset, load_kaggle  # noqa: E402
 from nmr6d.formats import CarPose  # noqa: E402
+from nmr6d.fsutil import atomic_write_bytes, atomic_write_image  # noqa: E402
 from nmr6d.geometry import Intrinsics, pose_to_Rt, rotation_angle_deg, so3_exp  # noqa: E402
 from nmr6d.gsi import GSIConfig, geometric_state_init  # noqa: E402
 from nmr6d.metrics import evaluate_abs, evaluate_rel, mesh_area  # noqa: E402
@@ -230,31 +231,6 @@ def degrade_mask(mask: np.ndarray, rng: np.random.Generator, offset_frac: float 
 # --------------------------------------------------------------------------------------------
 # Small helpers
 # --------------------------------------------------------------------------------------------
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual mode
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-
-
-def atomic_write_png(path: Path, img: np.ndarray) -> None:
-    ok, buf = cv2.imencode(".png", img)
-    if not ok:
-        raise OSError(f"cv2 could not encode {path}")
-    atomic_write_bytes(path, buf.tobytes())
 
 
 def _err(e: BaseException) -> str:
@@ -1121,13 +1097,13 @@ def run_experiment(args: argparse.Namespace) -> dict[str, Any]:
             errors.append(f"bench_image: {_err(e)}")
     try:
         img = plot_curves(summary, pipes, conditions, args.iterations)
-        atomic_write_png(out / names["curves"], img)
+        atomic_write_image(out / names["curves"], img)
     except Exception as e:  # noqa: BLE001
         errors.append(f"plot_curves: {_err(e)}")
     try:
         ov = plot_overlays(ds, K, corpus, records, conditions, args, args.overlay_cars)
         if ov is not None:
-            atomic_write_png(out / names["overlays"], ov)
+            atomic_write_image(out / names["overlays"], ov)
         else:
             errors.append("plot_overlays: no car to show")
     except Exception as e:  # noqa: BLE001
