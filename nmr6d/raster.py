@@ -320,7 +320,6 @@ class SoftRasterizer:
         self._generation = 0
         self.use_skip = wp.zeros(1, dtype=wp.int32, device=d)
         self.no_skip = wp.zeros(1, dtype=wp.int32, device=d)
-        self.last_pairs_bound = 0
 
     # -- buffers ---------------------------------------------------------------------------
     def _ensure_pixels(self, views: ViewSet) -> None:
@@ -389,6 +388,8 @@ class SoftRasterizer:
         B = self.mesh.n_instances
         if not isinstance(views, ViewSet):
             raise ValueError("views must be a ViewSet")
+        if omega is None:
+            omega = np.zeros((B, 3))
         if not isinstance(omega, wp.array) and not isinstance(t, wp.array):
             R0, omega, t = _check_poses(B, R0, omega, t)
         else:
