@@ -10,18 +10,19 @@ sees no loop-carried state); the exponential is taken in a later kernel.
 Work is bounded two ways, both exact to within the cut-off ``eps``:
 * an outside pair whose ``D_f < eps`` (``d2 > r2 = sigma * ln((1 - eps) / eps)``) is dropped, so
   a face visits only the pixels of its box grown by ``r = sqrt(r2)``;
-* the deep-interior skip: a cheap forward-only pass (this scatter with the radius cut to a
-  smaller ``rb``) sums, per pixel, a subset of the terms (inside pairs and outside pairs within
-  ``rb``). Every term is <= 0, so that partial sum bounds ``logsum`` from above; where it is
-  below ``ln(eps)`` the pixel has ``1 - A < eps`` and a gradient of the same order, so it is
-  marked saturated (``A = 1``, ``mark_saturated``) and the soft pass skips it; a face whose grown
-  box holds only saturated pixels is skipped whole in O(1) through a summed-area table of the
-  unsaturated pixels (``sat_rows``, ``sat_cols``). After the forward the exact ``logsum`` marks
-  the rest of the saturated pixels, which the backward then skips.
+* the deep-interior skip: a pixel with ``logsum < ln(eps)`` has ``1 - A < eps`` and a gradient
+  of the same order; it is marked saturated (``A = 1``, ``mark_saturated``) and the scatter skips
+  it, and skips whole faces whose grown box holds only saturated pixels, in O(1) through a
+  summed-area table of the unsaturated pixels (``sat_rows``, ``sat_cols``). After the forward the
+  exact ``logsum`` marks them for the backward. Optionally (front end: ``skip_radius``) a cheap
+  forward-only bound pass (this scatter with the radius cut to a smaller ``rb``) sums, per pixel,
+  a subset of the terms (inside pairs and outside pairs within ``rb``); every term is <= 0, so the
+  partial sum bounds ``logsum`` from above and the forward can skip too.
 
 Threads: a launch takes one share of the faces (f = share, share + nshares, ...) and adds into
 its own log-sum buffer, so concurrent launches (Warp releases the GIL during a launch) never
-write the same memory; ``combine`` sums the buffers. Interleaving keeps the shares balanced.
+write the same memory; ``combine`` sums the buffers (one share needs no sum). Interleaving
+keeps the shares balanced.
 
 Pixel buffers are flat: view k occupies ``[view_off[k], view_off[k] + view_h[k] * view_w[k])``,
 row-major. Summed-area tables are flat too, ``(h + 1) * (w + 1)`` ints at ``sat_off[k]``.

@@ -12,9 +12,11 @@ Shapes and conventions
   into. The soft silhouette of a view is a flat float buffer (sum of h * w over views); use
   :meth:`ViewSet.split` to get (h, w) images.
 
-Gradients come from Warp's autodiff tape: the projection, the soft scatter (one tape per row band
-/ thread) and the final ``A = 1 - exp(logsum)`` are recorded on tapes whose ``backward`` is run in
-reverse order. Nothing here hand-derives a gradient.
+Gradients come from Warp's autodiff tape: the projection, the soft scatter (one tape per
+thread's share of the faces) and the final ``A = 1 - exp(logsum)`` are recorded on tapes whose
+``backward`` runs in reverse order. Nothing here hand-derives a gradient; the scatter's per-pair
+adjoint is a Warp ``@wp.func_grad`` (kernels/soft.py) that the tests hold equal to Warp's
+generated adjoint and to finite differences.
 """
 
 from __future__ import annotations
