@@ -7,7 +7,8 @@ Generates the synthetic Kaggle-format set first when ``--data`` has none (``nmr6
 quarter scale), trains with :func:`nmr6d.train.train` on the seeded ``1 - val_fraction`` part
 (resuming an existing checkpoint), predicts the held-out part and writes
 ``experiments/results/detector_quality.md`` (+ ``.json`` and the weight plot
-``detector_weights.png``).
+``detector_weights.png``). A run continued in a second part (e.g. a resume with a larger
+``--epochs``) is reported per part with ``--part LAST_STEP:THREADS`` (repeat, in order).
 
 Metrics (held-out images; data resolution, i.e. quarter scale for the default set)
 --------------------------------------------------------------------------------
@@ -22,7 +23,15 @@ Metrics (held-out images; data resolution, i.e. quarter scale for the default se
 * On the matched eligible cars: mask IoU (the detection's pasted, thresholded mask against the
   visible mask), rotation error (geodesic angle between the rotations, degrees), relative
   translation error |t - t*| / |t*|, absolute translation error (m), sub-class accuracy.
-* A3DP-Rel mAP (:func:`nmr6d.metrics.evaluate_rel`) of the raw detections on the held-out set.
+* A3DP-Rel mAP (:func:`nmr6d.metrics.evaluate_rel`) of the detections with score >= the
+  threshold on the held-out set, all labelled cars as ground truth.
+* A3DP-Abs (:func:`nmr6d.metrics.evaluate_abs`) of the same detections and ground truth, with
+  the shape similarity matrix of the built-in corpus (:func:`nmr6d.similarity.similarity_matrix`
+  of :func:`nmr6d.corpus.builtin_corpus`, the corpus the synthetic set is rendered from;
+  cached). Predictions carry the detector's model id and score; the areas (for the small /
+  medium / large ranges) are full-resolution pixel counts: the detection's pasted, thresholded
+  mask (predictions) or the instance mask ``instance == k`` (ground truth), counted at the data
+  resolution and multiplied by ``(1 / scale)^2`` (16 at quarter scale).
 """
 
 from __future__ import annotations
@@ -178,6 +187,46 @@ def a3dp_rel(ds: KaggleDataset, results: dict[str, ImageDetections]) -> float | 
     return float(getattr(res, "mAP", getattr(res, "map", float("nan"))))
 
 
+def abs_inputs(ds: KaggleDataset, results: dict[str, ImageDetections], area_scale: float
+               ) -> tuple[dict, dict]:
+    """Ground truth and predictions (ImageId -> CarPose lists, model ids, scores and
+    full-resolution areas) for A3DP-Abs, see the module docs; ``area_scale`` multiplies the
+    data-resolution pixel counts (16 at quarter scale)."""
+    from dataclasses import replace
+
+    gt, pred = {}, {}
+    for iid, r in results.items():
+        inst = ds.instance_mask(iid)
+        gt[iid] = [replace(c, area=float((inst == k + 1).sum()) * area_scale)
+                   for k, c in enumerate(ds.labels[iid])]
+        pred[iid] = [replace(d.car_pose(),
+                             area=float(d.full_mask(r.width, r.height).sum()) * area_scale)
+                     for d in r.detections]
+    return gt, pred
+
+
+def a3dp_abs(gt: dict, pred: dict, score_threshold: float) -> dict | None:
+    """A3DP-Abs summary (:meth:`AbsResult.to_dict`) of the predictions with score >= the
+    threshold (None when the metrics module is unavailable)."""
+    try:
+        from nmr6d.corpus import builtin_corpus
+        from nmr6d.metrics import evaluate_abs
+        from nmr6d.similarity import similarity_matrix
+    except ImportError:
+        return None
+    sim = similarity_matrix(builtin_corpus())
+    kept = {i: [c for c in cs if c.score >= score_threshold] for i, cs in pred.items()}
+    return evaluate_abs(gt, kept, sim).to_dict()
+
+
+def _data_scale(data: Path) -> float:
+    """The synthetic set's scale (``synth_config.json``), 1 for other data."""
+    try:
+        return float(json.loads((data / "synth_config.json").read_text())["scale"])
+    except (OSError, KeyError, ValueError):
+        return 1.0
+
+
 def _fmt(v: float, pct: bool = False) -> str:
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return "n/a"
@@ -204,16 +253,27 @@ def write_report(path: Path, info: dict) -> None:
         f"* {t['steps']} steps x batch {t['batch_size']} = {t['images_seen']} images "
         f"({t['epochs_done']:.2f} epochs), AdamW lr {t['lr']} (warm-up + cosine), "
         f"Bayesian weighting {'on' if t['bayesian'] else 'off (fixed 1, 8, 2)'}.",
-        f"* Wall time {t['minutes']:.1f} min on {t['threads']} CPU thread(s) under `nice -n 19` "
-        f"on a shared 2-core machine ({t['cpu']}); mean step time {t['step_s']:.2f} s "
-        f"(batch {t['batch_size']}: {t['step_s'] / t['batch_size']:.3f} s per image, forward "
-        "+ backward + data loading). Inference: "
+        f"* Wall time {t['minutes']:.1f} min (sum of the logged step times) on "
+        f"{t['threads']} CPU thread(s) on a 2-core machine ({t['cpu']}); mean step time "
+        f"{t['step_s']:.2f} s (batch {t['batch_size']}: {t['step_s'] / t['batch_size']:.3f} s "
+        "per image, forward + backward + data loading). Inference: "
         f"{info['inference_s_per_image']:.3f} s per image.",
         f"* Final Bayesian weights 1/sigma^2 (shape, rot, trans): start 1, 8, 2 -> "
         f"{t['final_weights'][0]:.3g}, {t['final_weights'][1]:.3g}, {t['final_weights'][2]:.3g}"
         " (plot: `detector_weights.png`, per-step log in the checkpoint folder's "
         "`weights.csv`).",
         "",
+    ]
+    if t.get("parts"):
+        lines += ["Training parts (one run each, the second resuming the first's checkpoint):",
+                  "", "| part | steps | epochs | threads | wall time (min) | mean step (s) | "
+                  "lr first / max / last |", "|---|---|---|---|---|---|---|"]
+        for k, q in enumerate(t["parts"], 1):
+            lines.append(f"| {k} | {q['first_step']}-{q['last_step']} | {q['epochs']:.2f} | "
+                         f"{q['threads']} | {q['minutes']:.1f} | {q['step_s']:.2f} | "
+                         f"{q['lr_first']:.2g} / {q['lr_max']:.2g} / {q['lr_last']:.2g} |")
+        lines.append("")
+    lines += [
         "## Quality (held-out split)",
         "",
         f"Detections with score >= {info['score_threshold']}; cars with > {info['min_visible']} "
@@ -241,18 +301,37 @@ def write_report(path: Path, info: dict) -> None:
         f"{_fmt(m['median_rel_depth_err'])}.",
         f"* Sub-class (model id) accuracy: {_fmt(m['subclass_accuracy'], True)} "
         f"({info['data']['n_models']} model ids in the data).",
-        f"* A3DP-Rel mAP of the raw detections (no refiner): {_fmt(info['a3dp_rel'])}.",
+        f"* A3DP-Rel mAP of the detector's output (score >= {info['score_threshold']}, no "
+        f"refiner): {_fmt(info['a3dp_rel'])}.",
+    ]
+    ab = info.get("a3dp_abs")
+    if ab:
+        lines += [
+            f"* A3DP-Abs of the same detections (no refiner; similarity matrix of the built-in "
+            f"corpus; {ab['n_images']} images, {ab['n_gt']} ground-truth cars, {ab['n_pred']} "
+            f"detections): mAP {_fmt(ab['AP'])}, AP c0 {_fmt(ab['AP_c0'])}, AP c5 "
+            f"{_fmt(ab['AP_c5'])}, AP S / M / L {_fmt(ab['AP_small'])} / "
+            f"{_fmt(ab['AP_medium'])} / {_fmt(ab['AP_large'])}, AR 1 / 10 / 100 "
+            f"{_fmt(ab['AR_1'])} / {_fmt(ab['AR_10'])} / {_fmt(ab['AR_100'])}. Areas for the S / "
+            "M / L ranges: mask pixels at the data resolution x "
+            f"{info['area_scale']:g} (full-resolution scale): the predicted, pasted mask of each "
+            "detection and the instance mask of each ground-truth car.",
+            "* A3DP-Abs AP per criterion c0..c9: "
+            + ", ".join(_fmt(v) for v in ab["AP_per_criterion"]) + ".",
+        ]
+    lines += [
         "",
         "Score threshold sweep (same model and images):",
         "",
         "| score >= | box recall | precision | median mask IoU | median rot err (deg) | "
-        "median rel trans err |",
-        "|---|---|---|---|---|---|",
+        "median rel trans err | A3DP-Rel | A3DP-Abs |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in info["sweep"]:
         lines.append(f"| {r['threshold']} | {_fmt(r['recall'], True)} | "
                      f"{_fmt(r['precision'], True)} | {_fmt(r['median_mask_iou'])} | "
-                     f"{_fmt(r['median_rot_err_deg'])} | {_fmt(r['median_rel_trans_err'])} |")
+                     f"{_fmt(r['median_rot_err_deg'])} | {_fmt(r['median_rel_trans_err'])} | "
+                     f"{_fmt(r.get('a3dp_rel'))} | {_fmt(r.get('a3dp_abs'))} |")
     lines += ["", f"Box recall of the eligible cars by visible pixels and by visible fraction "
               f"(score >= {info['score_threshold']}):", "",
               "| visible pixels | cars | recall |", "|---|---|---|"]
@@ -288,6 +367,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--eval-only", action="store_true")
     ap.add_argument("--report", default=str(RESULTS / "detector_quality.md"))
     ap.add_argument("--note", action="append", default=[], help="a line for the report's notes")
+    ap.add_argument("--part", action="append", default=[], metavar="LAST_STEP:THREADS",
+                    help="a training part (run) ending at LAST_STEP with THREADS threads, for "
+                         "the budget table; repeat in order (default: one part)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
 
@@ -312,17 +394,41 @@ def main(argv: list[str] | None = None) -> int:
                           progress=False)
     inf = (time.perf_counter() - t0) / max(1, len(va))
     metrics = evaluate(ds, res, args.score_threshold, args.min_visible)
+
+    def at(thr: float) -> dict[str, ImageDetections]:
+        return {i: ImageDetections(r.width, r.height, r.intrinsics,
+                                   [d for d in r.detections if d.score >= thr])
+                for i, r in res.items()}
+
+    scale = _data_scale(data)
+    area_scale = 1.0 / scale ** 2
+    gt_abs, pred_abs = abs_inputs(ds, res, area_scale)
     sweep = []
     for thr in (0.1, 0.2, 0.25, 0.3, 0.4, 0.5):
         e = evaluate(ds, res, thr, args.min_visible)
+        ab = a3dp_abs(gt_abs, pred_abs, thr)
         sweep.append({"threshold": thr, "recall": e["box_recall_iou50"],
                       "precision": e["precision_iou50"], "median_mask_iou": e["median_mask_iou"],
                       "median_rot_err_deg": e["median_rot_err_deg"],
-                      "median_rel_trans_err": e["median_rel_trans_err"]})
-    thr_res = {i: ImageDetections(r.width, r.height, r.intrinsics,
-                                  [d for d in r.detections if d.score >= args.score_threshold])
-               for i, r in res.items()}
-    rel = a3dp_rel(ds, thr_res)
+                      "median_rel_trans_err": e["median_rel_trans_err"],
+                      "a3dp_rel": a3dp_rel(ds, at(thr)),
+                      "a3dp_abs": None if ab is None else ab["AP"]})
+    rel = a3dp_rel(ds, at(args.score_threshold))
+    abs_res = a3dp_abs(gt_abs, pred_abs, args.score_threshold)
+    parts = []
+    prev = 0
+    for spec in args.part:
+        end, threads = (int(x) for x in spec.split(":"))
+        rows = [h for h in hist if prev < h["step"] <= end]
+        if rows:
+            parts.append({"first_step": prev + 1, "last_step": end, "steps": len(rows),
+                          "epochs": len(rows) * args.batch_size / max(1, len(tr)),
+                          "threads": threads,
+                          "minutes": sum(h["step_s"] for h in rows) / 60.0,
+                          "step_s": float(np.mean([h["step_s"] for h in rows])),
+                          "lr_first": rows[0]["lr"], "lr_last": rows[-1]["lr"],
+                          "lr_max": max(h["lr"] for h in rows)})
+        prev = end
     step_s = [h["step_s"] for h in hist]
     W, H = ds.image_size()
     from nmr6d.detector import input_transform
@@ -343,15 +449,19 @@ def main(argv: list[str] | None = None) -> int:
             "epochs_done": ck["step"] * args.batch_size / max(1, len(tr)), "lr": args.lr,
             "bayesian": not args.fixed_weights, "minutes": sum(step_s) / 60.0,
             "step_s": float(np.mean(step_s)) if step_s else float("nan"),
-            "threads": args.threads, "cpu": platform.processor() or platform.machine(),
+            "threads": args.threads if not parts else
+            "+".join(str(q["threads"]) for q in parts),
+            "cpu": platform.processor() or platform.machine(), "parts": parts,
             "final_weights": [hist[-1]["w_shape"], hist[-1]["w_rot"], hist[-1]["w_trans"]],
         },
         "inference_s_per_image": inf, "score_threshold": args.score_threshold,
-        "min_visible": args.min_visible, "metrics": metrics, "a3dp_rel": rel, "sweep": sweep,
+        "min_visible": args.min_visible, "metrics": metrics, "a3dp_rel": rel, "a3dp_abs": abs_res,
+        "area_scale": area_scale, "sweep": sweep,
         "notes": args.note,
     }
     RESULTS.mkdir(parents=True, exist_ok=True)
     report = Path(args.report)
+    report.parent.mkdir(parents=True, exist_ok=True)
     write_report(report, info)
     report.with_suffix(".json").write_text(json.dumps(info, indent=1) + "\n")
     png = Path(args.out) / "weights.png"
@@ -359,6 +469,7 @@ def main(argv: list[str] | None = None) -> int:
         shutil.copyfile(png, report.parent / "detector_weights.png")
     print(json.dumps(info["metrics"], indent=1))
     print(f"A3DP-Rel mAP: {rel}")
+    print(f"A3DP-Abs: {json.dumps(abs_res)}")
     return 0
 
 

@@ -122,7 +122,9 @@ class DetectionRecord:
         return out
 
     def car_pose(self) -> CarPose:
-        """As a :class:`CarPose` (model id, a b c x y z, score, area = mask pixels)."""
+        """As a :class:`CarPose` (model id, a b c x y z, score). ``area`` stays None:
+        CarPose areas are full-resolution pixels, the mask is at the data-image resolution
+        (scale its pixel count by the frame's scale^-2 for A3DP-Abs)."""
         return CarPose(int(self.model_id), np.asarray(self.pose, dtype=np.float64),
                        float(self.score))
 
