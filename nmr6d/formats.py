@@ -170,8 +170,8 @@ def parse_prediction_string(s: str | None, *, kind: Literal["train", "submission
     fields = TRAIN_FIELDS if kind == "train" else SUBMISSION_FIELDS
     toks = (s or "").split()
     if len(toks) % NUMBERS_PER_CAR:
-        raise ValueError(f"{source} line {line}: {len(toks)} numbers is not a multiple of 7 "
-                         f"({' '.join(fields)} per car)")
+        raise ValueError(f"{source} line {line}, field PredictionString: {len(toks)} numbers "
+                         f"is not a multiple of 7 ({' '.join(fields)} per car)")
     cars = []
     for k in range(len(toks) // NUMBERS_PER_CAR):
         where = f"{source} line {line}, car {k + 1}"
@@ -221,8 +221,8 @@ def _read_csv(path: PathLike, kind: Literal["train", "submission"], strict: bool
             if not row or (len(row) == 1 and not row[0].strip()):
                 continue  # blank line
             if len(row) != 2:
-                raise ValueError(f"{src} line {lineno}: expected 2 columns "
-                                 f"(ImageId,PredictionString), got {len(row)}")
+                raise ValueError(f"{src} line {lineno}, fields ImageId,PredictionString: "
+                                 f"expected 2 columns, got {len(row)}")
             image_id = row[0].strip()
             if not image_id:
                 raise ValueError(f"{src} line {lineno}, field ImageId: empty image id")
