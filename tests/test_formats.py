@@ -64,7 +64,8 @@ def test_parse_train_and_submission_strings():
 @pytest.mark.parametrize("row, kind, message", [
     ("16 0.1 0.2 0.3 1 2 3 56 0.1 0.2 0.3 1 2 abc", "train",
      "train.csv line 12, car 2, field z: 'abc' is not a number"),
-    ("16 0.1 0.2 0.3 1 2", "train", "train.csv line 12, field PredictionString: 6 numbers is not a multiple of 7"),
+    ("16 0.1 0.2 0.3 1 2", "train",
+     "train.csv line 12, field PredictionString: 6 numbers is not a multiple of 7"),
     ("79 0.1 0.2 0.3 1 2 3", "train", "train.csv line 12, car 1, field model_id: '79' is not a "
                                       "car model id"),
     ("-1 0.1 0.2 0.3 1 2 3", "train", "car 1, field model_id"),
@@ -123,14 +124,15 @@ def test_csv_errors_name_file_and_line(tmp_path):
     with pytest.raises(ValueError, match=r"line 3, field ImageId: duplicate image id 'ID_a'"):
         read_train_csv(p)
     p.write_text("ImageId,PredictionString\nID_a,,extra\n")
-    with pytest.raises(ValueError, match="line 2, fields ImageId,PredictionString: expected 2 columns"):
+    with pytest.raises(ValueError,
+                       match="line 2, fields ImageId,PredictionString: expected 2 columns"):
         read_train_csv(p)
     p.write_text("ImageId,PredictionString\n,2 0 0 0 1 1 9\n")
     with pytest.raises(ValueError, match="line 2, field ImageId: empty"):
         read_train_csv(p)
     s = tmp_path / "sub.csv"
     s.write_text("ImageId,PredictionString\nID_a,0 0 0 1 1 9 0.5 0 0 0 1 1 9\n")
-    with pytest.raises(ValueError, match=r"sub\.csv line 2: 13 numbers"):
+    with pytest.raises(ValueError, match=r"sub\.csv line 2, field PredictionString: 13 numbers"):
         read_submission_csv(s)
     with pytest.raises(FileNotFoundError):
         read_train_csv(tmp_path / "missing.csv")
