@@ -219,13 +219,10 @@ def pair_counts(uv: np.ndarray, z: np.ndarray, f: np.ndarray, K: Intrinsics) -> 
 def kept_pairs(rast: SoftRasterizer) -> int:
     """Pairs that contribute, counted by the kernel itself: with 1/sigma ~ 0 every kept pair
     adds exactly -log 2 (the cut-off radius unchanged)."""
-    ks, s, sc = rast.ks, rast.s, rast.scalar
+    assert rast.nb == 1, "count with a one-thread rasteriser"
     rast.logsum.zero_()
-    wp.launch(ks.scatter["generated"], dim=len(rast.mesh.faces),
-              inputs=[rast.uv[0], rast.depth, rast.faces, rast.face_view, rast.view_w,
-                      rast.view_h, rast.view_off, rast.sat, rast.satsum, rast.sat_off,
-                      rast.no_skip,
-                      sc(1e-30), sc(s.r2), sc(s.znear), sc(s.area_eps), 0, 1],
+    wp.launch(rast.ks.scatter["generated"], dim=len(rast.mesh.faces),
+              inputs=rast.scatter_inputs(0, rast.scalar(rast.s.r2), rast.no_skip, 1e-30),
               outputs=[rast.logsum], record_tape=False)
     return int(round(-rast.logsum.numpy().astype(np.float64).sum() / math.log(2)))
 

@@ -425,28 +425,9 @@ class SoftRasterizer:
                 [self.uv, self.depth],
                 d,
             )
-            inv_sigma, r2 = sc(1.0 / s.sigma), sc(s.r2)
-            znear, area_eps = sc(s.znear), sc(s.area_eps)
-            geo = [self.faces, self.face_view, self.view_w, self.view_h, self.view_off]
-
+            r2 = sc(s.r2)
             n_share = (len(self.mesh.faces) + self.nb - 1) // self.nb  # faces per thread
-
-            def scatter_args(k: int, kernel_r2, skip: wp.array) -> list:
-                return [
-                    self.uv[k],
-                    self.depth,
-                    *geo,
-                    self.sat,
-                    self.satsum,
-                    self.sat_off,
-                    skip,
-                    inv_sigma,
-                    kernel_r2,
-                    znear,
-                    area_eps,
-                    k,
-                    self.nb,
-                ]
+            scatter_args = self.scatter_inputs
 
             # use_skip is an array so the backward can switch the summed-area face skip on
             # after the launch was recorded (the tape replays the recorded arguments)
@@ -509,6 +490,16 @@ class SoftRasterizer:
                 )
             record(self.tape_alpha, ks.alpha, views.n_pixels, [self.logsum, self.sat], [self.A], d)
         return self.A
+
+    def scatter_inputs(self, share: int, kernel_r2, skip: wp.array, inv_sigma=None) -> list:
+        """The soft scatter kernel's inputs for one thread's share of the faces, from the
+        current forward's buffers (kernel_r2: cut-off radius^2 px^2; skip: the 1-element
+        use-skip flag; inv_sigma: 1 / sigma by default)."""
+        sc, s = self.scalar, self.s
+        return [self.uv[share], self.depth, self.faces, self.face_view, self.view_w,
+                self.view_h, self.view_off, self.sat, self.satsum, self.sat_off, skip,
+                sc(1.0 / s.sigma) if inv_sigma is None else sc(inv_sigma), kernel_r2,
+                sc(s.znear), sc(s.area_eps), share, self.nb]
 
     def _mark_saturated(self, logsum_bound: wp.array) -> None:
         """sat |= (logsum_bound < ln eps), then the summed-area table of unsaturated pixels."""
