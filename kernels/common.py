@@ -6,12 +6,35 @@ Triangles are tested without regard to orientation (no back-face culling).
 
 from types import SimpleNamespace
 
+import numpy as np
 import warp as wp
+
+# The float32 family reads g(x) = log(1 + exp(-x)) (x >= 0) from a table: one cubic per
+# interval of width 1 / G_RES on [0, G_MAX), beyond which g < exp(-24) ~ 4e-11 is taken as 0.
+# Cubic Hermite through exact values and slopes: |error| < 1e-8 in g, < 2e-6 in g' (far
+# below float32 rounding of the sums it enters), and g' is the exact derivative of the
+# interpolant, so forward and adjoint agree. exp + log cost about 3x the table lookup.
+G_RES = 16
+G_MAX = 24.0
+G_N = int(G_MAX * G_RES)
+
+
+def g_table() -> np.ndarray:
+    """(G_N, 4) float32: coefficients (c0, c1, c2, c3) of g on interval k in u in [0, 1]:
+    g(x) = c0 + u (c1 + u (c2 + u c3)) with x = (k + u) / G_RES."""
+    x = np.arange(G_N + 1, dtype=np.float64) / G_RES
+    g = np.log1p(np.exp(-x))
+    d = -1.0 / (1.0 + np.exp(x)) / G_RES  # dg/du = g'(x) / G_RES
+    g0, g1, d0, d1 = g[:-1], g[1:], d[:-1], d[1:]
+    c2 = 3.0 * (g1 - g0) - 2.0 * d0 - d1
+    c3 = 2.0 * (g0 - g1) + d0 + d1
+    return np.stack([g0, d0, c2, c3], 1).astype(np.float32)
 
 
 def _make(scalar):
     vec2 = wp.types.vector(2, scalar)
     vec3 = wp.types.vector(3, scalar)
+    vec4 = wp.types.vector(4, scalar)
 
     @wp.func
     def cross2(a: vec2, b: vec2) -> scalar:
@@ -90,6 +113,46 @@ def _make(scalar):
         return wp.max(x, scalar(0.0)) + wp.log(
             scalar(1.0) + wp.exp(wp.max(-wp.abs(x), scalar(-80.0)))
         )
+
+    if scalar == wp.float32:
+
+        @wp.func
+        def g_neg(x: scalar, tab: wp.array(dtype=vec4)) -> scalar:
+            """g(x) = log(1 + exp(-x)) for x >= 0, from the table (see g_table)."""
+            t = x * scalar(G_RES)
+            out = scalar(0.0)
+            if t < scalar(G_N):
+                k = wp.int32(t)
+                u = t - scalar(k)
+                c = tab[k]
+                out = c[0] + u * (c[1] + u * (c[2] + u * c[3]))
+            return out
+
+        @wp.func
+        def g_neg_d(x: scalar, tab: wp.array(dtype=vec4)) -> scalar:
+            """g'(x) = -sigmoid(-x), the derivative of the table's interpolant."""
+            t = x * scalar(G_RES)
+            out = scalar(0.0)
+            if t < scalar(G_N):
+                k = wp.int32(t)
+                u = t - scalar(k)
+                c = tab[k]
+                out = (c[1] + u * (scalar(2.0) * c[2] + scalar(3.0) * u * c[3])) * scalar(G_RES)
+            return out
+
+    else:
+
+        @wp.func
+        def g_neg(x: scalar, tab: wp.array(dtype=vec4)) -> scalar:
+            """g(x) = log(1 + exp(-x)) for x >= 0, exactly (float64: the table is unused);
+            exp's argument is clamped at -80 so it never makes denormals (which slow a CPU
+            backward 1.5-2x); the change is below e^-80."""
+            return wp.log(scalar(1.0) + wp.exp(wp.max(-x, scalar(-80.0))))
+
+        @wp.func
+        def g_neg_d(x: scalar, tab: wp.array(dtype=vec4)) -> scalar:
+            """g'(x) = -sigmoid(-x), exactly."""
+            return -scalar(1.0) / (scalar(1.0) + wp.exp(wp.min(x, scalar(80.0))))
 
     @wp.func
     def pixel_range(lo: scalar, hi: scalar, n: wp.int32) -> wp.vec2i:
@@ -179,6 +242,9 @@ def _make(scalar):
     return SimpleNamespace(
         vec2=vec2,
         vec3=vec3,
+        vec4=vec4,
+        g_neg=g_neg,
+        g_neg_d=g_neg_d,
         cross2=cross2,
         seg_d2=seg_d2,
         tri_d2=tri_d2,

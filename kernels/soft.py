@@ -5,7 +5,10 @@ For pixel centre p and an active face f (see ``common.face_active``):
 outside (sigma in px^2), ``D_f = sigmoid(x)``, and
 ``A(p) = 1 - prod_f (1 - D_f) = 1 - exp(logsum(p))``, ``logsum(p) = sum_f -softplus(x_f)``.
 The sum is accumulated with ``+=`` only (no running product: the tape's adjoint of a dynamic loop
-sees no loop-carried state); the exponential is taken in a later kernel.
+sees no loop-carried state); the exponential is taken in a later kernel. With ``x = d2 / sigma``
+the term is ``-(x + g(x))`` inside and ``-g(x)`` outside, ``g(x) = log(1 + exp(-x))``: float32
+reads g from a table of cubics (``common.g_table``; error < 1e-8, slope error < 3e-6; about a
+third of the cost of exp + log), float64 computes it exactly (gradient checks).
 
 Work is bounded two ways, both exact to within the cut-off ``eps``:
 * an outside pair whose ``D_f < eps`` (``d2 > r2 = sigma * ln((1 - eps) / eps)``) is dropped, so
@@ -30,19 +33,29 @@ row-major. Summed-area tables are flat too, ``(h + 1) * (w + 1)`` ints at ``sat_
 
 from types import SimpleNamespace
 
+import numpy as np
 import warp as wp
 
-from .common import FUNCS
+from .common import FUNCS, g_table
 
 
 def _make(scalar):
     fn = FUNCS[scalar]
     vec2 = fn.vec2
-    vec3 = wp.types.vector(3, scalar)
+    vec3 = fn.vec3
+    vec4 = fn.vec4
 
     @wp.func
     def pair_term(
-        p: vec2, p0: vec2, p1: vec2, p2: vec2, ie: vec3, o: scalar, inv_sigma: scalar, r2: scalar
+        p: vec2,
+        p0: vec2,
+        p1: vec2,
+        p2: vec2,
+        ie: vec3,
+        o: scalar,
+        inv_sigma: scalar,
+        r2: scalar,
+        gtab: wp.array(dtype=vec4),
     ) -> scalar:
         """log(1 - D_f) at p, or exactly 0 for a dropped (outside, beyond r2) pair.
 
@@ -51,7 +64,9 @@ def _make(scalar):
         boundary is computed with the least work that gives it exactly: inside a triangle it
         is the smallest squared distance to an edge *line* (c_k^2 / |e_k|^2); outside, the
         nearest point lies on an edge whose line separates p from the triangle (o * c_k < 0),
-        so only those edges' segments are measured.
+        so only those edges' segments are measured. With x = d2 / sigma >= 0 the term is
+        -softplus(x) = -(x + g(x)) inside and -softplus(-x) = -g(x) outside,
+        g(x) = log(1 + exp(-x)) (``common.g_neg``; gtab: its table, read by float32 only).
         """
         c0 = o * fn.cross2(p1 - p0, p - p0)
         c1 = o * fn.cross2(p2 - p1, p - p1)
@@ -59,8 +74,8 @@ def _make(scalar):
         zero = scalar(0.0)
         term = zero
         if c0 >= zero and c1 >= zero and c2 >= zero:
-            d2 = wp.min(wp.min(c0 * c0 * ie[0], c1 * c1 * ie[1]), c2 * c2 * ie[2])
-            term = -fn.softplus(d2 * inv_sigma)
+            x = wp.min(wp.min(c0 * c0 * ie[0], c1 * c1 * ie[1]), c2 * c2 * ie[2]) * inv_sigma
+            term = -(x + fn.g_neg(x, gtab))
         else:
             d2 = scalar(1.0e30)
             if c0 < zero:
@@ -70,7 +85,7 @@ def _make(scalar):
             if c2 < zero:
                 d2 = wp.min(d2, fn.seg_d2_inv(p, p2, p0, ie[2]))
             if d2 <= r2:
-                term = -fn.softplus(-d2 * inv_sigma)
+                term = -fn.g_neg(d2 * inv_sigma, gtab)
         return term
 
     @wp.func
@@ -85,9 +100,10 @@ def _make(scalar):
         o: scalar,
         inv_sigma: scalar,
         r2: scalar,
+        gtab: wp.array(dtype=vec4),
     ):
         """logsum[pix] += log(1 - D_f) for a kept pair (custom adjoint below)."""
-        term = pair_term(p, p0, p1, p2, ie, o, inv_sigma, r2)
+        term = pair_term(p, p0, p1, p2, ie, o, inv_sigma, r2, gtab)
         if term < scalar(0.0):
             wp.atomic_add(logsum, pix, term)
 
@@ -103,6 +119,7 @@ def _make(scalar):
         o: scalar,
         inv_sigma: scalar,
         r2: scalar,
+        gtab: wp.array(dtype=vec4),
     ):
         # The backward's forward sweep needs nothing from this call: skip the recomputation
         # (and the second add) the generated replay would do.
@@ -128,13 +145,16 @@ def _make(scalar):
         o: scalar,
         inv_sigma: scalar,
         r2: scalar,
+        gtab: wp.array(dtype=vec4),
     ):
         """Adjoint of pair_add w.r.t. the vertices, in one evaluation per pair.
 
         d2 = min over edges and over s in [0, 1] of |p - a - s (b - a)|^2; at the minimiser
         (edge a-b, s*) the envelope theorem gives dd2/da = -2 q (1 - s*), dd2/db = -2 q s*
         with q = p - a - s* (b - a) (inside, the nearest edge line's foot lies on its
-        segment, so the same formula holds). d term / d d2 = -sigmoid(x) * sign / sigma.
+        segment, so the same formula holds). With x = d2 / sigma: d term / d d2 =
+        -(1 + g'(x)) / sigma inside and -g'(x) / sigma outside (g as in pair_term; float32
+        differentiates its table's interpolant, so the adjoint is that of the forward).
         These are total derivatives, so ``ie`` and ``o`` (functions of the vertices) get no
         adjoint of their own. Held equal to the generated adjoint (the "generated" scatter)
         and to finite differences by the tests.
@@ -171,14 +191,10 @@ def _make(scalar):
                 k = 2
                 dm = d2
             if inside or dm <= r2:
-                sign = scalar(1.0)
-                if not inside:
-                    sign = scalar(-1.0)
-                x = sign * dm * inv_sigma
-                sig = scalar(1.0) / (
-                    scalar(1.0) + wp.exp(wp.clamp(-x, scalar(-80.0), scalar(80.0)))
-                )
-                c = g * (-sig * sign * inv_sigma) * scalar(-2.0)
+                v = fn.g_neg_d(dm * inv_sigma, gtab)  # sigma * d term / d d2 = -v
+                if inside:
+                    v = scalar(1.0) + v
+                c = g * v * inv_sigma * scalar(2.0)  # g * d term / d d2 (= -v / sigma) * -2
                 if k == 0:
                     f = edge_foot(p, p0, p1, ie[0])
                     q = vec2(f[1], f[2])
@@ -236,6 +252,7 @@ def _make(scalar):
             area_eps: scalar,
             share: wp.int32,
             nshares: wp.int32,
+            gtab: wp.array(dtype=vec4),
             logsum: wp.array(dtype=scalar),
         ):
             # this launch's share of the faces: f = share, share + nshares, ...
@@ -286,11 +303,11 @@ def _make(scalar):
                     if sat[pix] == 0:
                         p = vec2(scalar(i) + scalar(0.5), py)
                         if wp.static(variant == "custom"):
-                            pair_add(logsum, pix, p, p0, p1, p2, ie, o, inv_sigma, r2)
+                            pair_add(logsum, pix, p, p0, p1, p2, ie, o, inv_sigma, r2, gtab)
                         else:
                             term = scalar(0.0)
                             if wp.static(variant == "generated"):
-                                term = pair_term(p, p0, p1, p2, ie, o, inv_sigma, r2)
+                                term = pair_term(p, p0, p1, p2, ie, o, inv_sigma, r2, gtab)
                             else:
                                 term = pair_term_plain(p, p0, p1, p2, inv_sigma, r2)
                             if term < scalar(0.0):
@@ -363,9 +380,16 @@ def _make(scalar):
             a = scalar(1.0) - wp.exp(wp.max(logsum[p], scalar(-80.0)))  # no denormals
         A[p] = a
 
+    def make_gtab(device=None) -> wp.array:
+        """The g table the scatter reads (``common.g_table``; float64 computes g exactly and
+        gets a one-row placeholder)."""
+        tab = g_table() if scalar == wp.float32 else np.zeros((1, 4))
+        return wp.array(tab, dtype=vec4, device=device)
+
     return SimpleNamespace(
         scalar=scalar,
         vec2=vec2,
+        make_gtab=make_gtab,
         pair_term=pair_term,
         scatter=scatter,
         mark_saturated=mark_saturated,

@@ -322,6 +322,7 @@ class SoftRasterizer:
         self._generation = 0
         self.use_skip = wp.zeros(1, dtype=wp.int32, device=d)
         self.no_skip = wp.zeros(1, dtype=wp.int32, device=d)
+        self.gtab = self.ks.make_gtab(d)
 
     # -- buffers ---------------------------------------------------------------------------
     def _ensure_pixels(self, views: ViewSet) -> None:
@@ -499,7 +500,7 @@ class SoftRasterizer:
         return [self.uv[share], self.depth, self.faces, self.face_view, self.view_w,
                 self.view_h, self.view_off, self.sat, self.satsum, self.sat_off, skip,
                 sc(1.0 / s.sigma) if inv_sigma is None else sc(inv_sigma), kernel_r2,
-                sc(s.znear), sc(s.area_eps), share, self.nb]
+                sc(s.znear), sc(s.area_eps), share, self.nb, self.gtab]
 
     def _mark_saturated(self, logsum_bound: wp.array) -> None:
         """sat |= (logsum_bound < ln eps), then the summed-area table of unsaturated pixels."""

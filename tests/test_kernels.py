@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import warp as wp
 
+import kernels
+from kernels import common
 from nmr6d import reference as ref
 from nmr6d.corpus import generate_model
 from nmr6d.geometry import Intrinsics, euler_to_matrix, so3_exp
@@ -197,6 +200,49 @@ def test_kernel_variants_agree():
     for kernel in ("custom", "plain"):
         np.testing.assert_allclose(grads[kernel][0], grads["generated"][0], atol=1e-12)
         np.testing.assert_allclose(grads[kernel][1], grads["generated"][1], rtol=1e-9, atol=1e-9)
+
+
+_F32 = common.FUNCS[wp.float32]
+
+
+@wp.kernel
+def _eval_g(x: wp.array(dtype=float), tab: wp.array(dtype=_F32.vec4),
+            g: wp.array(dtype=float), d: wp.array(dtype=float)):
+    i = wp.tid()
+    g[i] = _F32.g_neg(x[i], tab)
+    d[i] = _F32.g_neg_d(x[i], tab)
+
+
+def test_g_table_matches_exact():
+    """float32 reads g(x) = log(1 + exp(-x)) from a table of cubics: value and slope match the
+    exact ones far below float32 rounding of the sums they enter, and are continuous."""
+    kernels.init()  # the cache folder before Warp's first launch
+    x = np.concatenate([np.linspace(0.0, 30.0, 20011), np.arange(common.G_N + 1) / common.G_RES])
+    tab = wp.array(common.g_table(), dtype=_F32.vec4)
+    xs = wp.array(x.astype(np.float32), dtype=float)
+    g, d = wp.zeros(len(x), dtype=float), wp.zeros(len(x), dtype=float)
+    wp.launch(_eval_g, dim=len(x), inputs=[xs, tab], outputs=[g, d])
+    x32 = xs.numpy().astype(np.float64)
+    assert np.abs(g.numpy() - np.log1p(np.exp(-x32))).max() < 1e-7
+    assert np.abs(d.numpy() + 1.0 / (1.0 + np.exp(x32))).max() < 3e-6
+
+
+def test_float32_custom_adjoint_matches_generated_and_float64():
+    """In float32 (the table's family) the custom adjoint equals the generated one to float32
+    rounding, and both equal the float64 gradient to 1e-4 (norm-relative)."""
+    v, f = car_mesh(60)
+    views = ViewSet([CAR_K])
+    g = np.random.default_rng(1).normal(size=views.n_pixels)
+    out = {}
+    for dtype, kernel in (("float32", "custom"), ("float32", "generated"), ("float64", "custom")):
+        rast = SoftRasterizer(MeshBatch.pack([(v, f)]), RasterSettings(dtype=dtype, kernel=kernel))
+        rast.forward([CAR_R], [[0.01, 0.02, 0.03]], [CAR_T], views)
+        t, om = rast.backward(g)
+        out[dtype, kernel] = np.concatenate([t.numpy()[0], om.numpy()[0]]).astype(np.float64)
+    ref64 = out["float64", "custom"]
+    assert np.linalg.norm(ref64) > 1.0
+    assert _rel(out["float32", "custom"], out["float32", "generated"]) < 1e-5
+    assert _rel(out["float32", "custom"], ref64) < 1e-4
 
 
 def test_uv_gradient_matches_reference_vjp():
