@@ -223,7 +223,7 @@ def kept_pairs(rast: SoftRasterizer) -> int:
     rast.logsum.zero_()
     wp.launch(rast.ks.scatter["generated"], dim=len(rast.mesh.faces),
               inputs=rast.scatter_inputs(0, rast.scalar(rast.s.r2), rast.no_skip, 1e-30),
-              outputs=[rast.logsum], record_tape=False)
+              outputs=[rast.logsum, rast.cover], record_tape=False)
     return int(round(-rast.logsum.numpy().astype(np.float64).sum() / math.log(2)))
 
 

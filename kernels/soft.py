@@ -56,8 +56,9 @@ def _make(scalar):
         inv_sigma: scalar,
         r2: scalar,
         gtab: wp.array(dtype=vec4),
-    ) -> scalar:
-        """log(1 - D_f) at p, or exactly 0 for a dropped (outside, beyond r2) pair.
+    ) -> vec2:
+        """(log(1 - D_f) at p, or exactly 0 for a dropped (outside, beyond r2) pair; 1 when p
+        is inside or on the triangle, else 0).
 
         ie: the face's inverse squared edge lengths; o: its winding (+1 or -1), so that the
         edge functions o * c_k are all >= 0 exactly inside. The squared distance to the
@@ -73,9 +74,11 @@ def _make(scalar):
         c2 = o * fn.cross2(p0 - p2, p - p2)
         zero = scalar(0.0)
         term = zero
+        inside = zero
         if c0 >= zero and c1 >= zero and c2 >= zero:
             x = wp.min(wp.min(c0 * c0 * ie[0], c1 * c1 * ie[1]), c2 * c2 * ie[2]) * inv_sigma
             term = -(x + fn.g_neg(x, gtab))
+            inside = scalar(1.0)
         else:
             d2 = scalar(1.0e30)
             if c0 < zero:
@@ -86,7 +89,7 @@ def _make(scalar):
                 d2 = wp.min(d2, fn.seg_d2_inv(p, p2, p0, ie[2]))
             if d2 <= r2:
                 term = -fn.g_neg(d2 * inv_sigma, gtab)
-        return term
+        return vec2(term, inside)
 
     @wp.func
     def pair_add(
@@ -101,11 +104,15 @@ def _make(scalar):
         inv_sigma: scalar,
         r2: scalar,
         gtab: wp.array(dtype=vec4),
+        cover: wp.array(dtype=wp.int32),
     ):
-        """logsum[pix] += log(1 - D_f) for a kept pair (custom adjoint below)."""
-        term = pair_term(p, p0, p1, p2, ie, o, inv_sigma, r2, gtab)
-        if term < scalar(0.0):
-            wp.atomic_add(logsum, pix, term)
+        """logsum[pix] += log(1 - D_f) for a kept pair (custom adjoint below); cover[pix] = 1
+        when p is inside the face."""
+        r = pair_term(p, p0, p1, p2, ie, o, inv_sigma, r2, gtab)
+        if r[0] < scalar(0.0):
+            wp.atomic_add(logsum, pix, r[0])
+        if r[1] > scalar(0.0):
+            cover[pix] = 1
 
     @wp.func_replay(pair_add)
     def pair_add_replay(
@@ -120,6 +127,7 @@ def _make(scalar):
         inv_sigma: scalar,
         r2: scalar,
         gtab: wp.array(dtype=vec4),
+        cover: wp.array(dtype=wp.int32),
     ):
         # The backward's forward sweep needs nothing from this call: skip the recomputation
         # (and the second add) the generated replay would do.
@@ -146,6 +154,7 @@ def _make(scalar):
         inv_sigma: scalar,
         r2: scalar,
         gtab: wp.array(dtype=vec4),
+        cover: wp.array(dtype=wp.int32),
     ):
         """Adjoint of pair_add w.r.t. the vertices, in one evaluation per pair.
 
@@ -214,16 +223,19 @@ def _make(scalar):
     @wp.func
     def pair_term_plain(
         p: vec2, p0: vec2, p1: vec2, p2: vec2, inv_sigma: scalar, r2: scalar
-    ) -> scalar:
+    ) -> vec2:
         """The formula written the plain way (3 segment distances and an inside test for every
-        pair): the internal baseline, not used by default."""
+        pair, exact softplus): the internal baseline, not used by default. Same output as
+        :func:`pair_term`."""
         d2 = fn.tri_d2(p, p0, p1, p2)
         term = scalar(0.0)
+        inside = scalar(0.0)
         if fn.tri_inside(p, p0, p1, p2):
             term = -fn.softplus(d2 * inv_sigma)
+            inside = scalar(1.0)
         elif d2 <= r2:
             term = -fn.softplus(-d2 * inv_sigma)
-        return term
+        return vec2(term, inside)
 
     def make_scatter(variant: str):
         """The per-face scatter kernel. ``variant`` is fixed at code generation (wp.static):
@@ -254,6 +266,7 @@ def _make(scalar):
             nshares: wp.int32,
             gtab: wp.array(dtype=vec4),
             logsum: wp.array(dtype=scalar),
+            cover: wp.array(dtype=wp.int32),
         ):
             # this launch's share of the faces: f = share, share + nshares, ...
             f = wp.tid() * nshares + share
@@ -303,15 +316,17 @@ def _make(scalar):
                     if sat[pix] == 0:
                         p = vec2(scalar(i) + scalar(0.5), py)
                         if wp.static(variant == "custom"):
-                            pair_add(logsum, pix, p, p0, p1, p2, ie, o, inv_sigma, r2, gtab)
+                            pair_add(logsum, pix, p, p0, p1, p2, ie, o, inv_sigma, r2, gtab, cover)
                         else:
-                            term = scalar(0.0)
+                            pr = vec2()
                             if wp.static(variant == "generated"):
-                                term = pair_term(p, p0, p1, p2, ie, o, inv_sigma, r2, gtab)
+                                pr = pair_term(p, p0, p1, p2, ie, o, inv_sigma, r2, gtab)
                             else:
-                                term = pair_term_plain(p, p0, p1, p2, inv_sigma, r2)
-                            if term < scalar(0.0):
-                                logsum[pix] += term
+                                pr = pair_term_plain(p, p0, p1, p2, inv_sigma, r2)
+                            if pr[0] < scalar(0.0):
+                                logsum[pix] += pr[0]
+                            if pr[1] > scalar(0.0):
+                                cover[pix] = 1
 
         return scatter
 

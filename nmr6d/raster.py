@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 import threading
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import warp as wp
@@ -324,6 +324,11 @@ class SoftRasterizer:
         self.no_skip = wp.zeros(1, dtype=wp.int32, device=d)
         self.gtab = self.ks.make_gtab(d)
 
+    def set_sigma(self, sigma: float) -> None:
+        """Use ``sigma`` (px^2) from the next :meth:`forward` on (e.g. an annealing schedule);
+        the cut-off radius follows (``RasterSettings.r2``)."""
+        self.s = replace(self.s, sigma=float(sigma))
+
     # -- buffers ---------------------------------------------------------------------------
     def _ensure_pixels(self, views: ViewSet) -> None:
         n, ns = views.n_pixels, views.n_sat
@@ -339,6 +344,7 @@ class SoftRasterizer:
         self.insum_parts = wp.zeros((nb, n), dtype=sc, device=d)
         self.insum = self.insum_parts[0] if nb == 1 else wp.zeros(n, dtype=sc, device=d)
         self.sat = wp.zeros(n, dtype=wp.int32, device=d)
+        self.cover = wp.zeros(n, dtype=wp.int32, device=d)
         self.satsum = wp.zeros(ns, dtype=wp.int32, device=d)
         self._pix_cap, self._sat_cap = n, ns
 
@@ -387,6 +393,12 @@ class SoftRasterizer:
         inst_view (B,) as in the module docstring (default: every instance in view 0).
         The result is a buffer the next forward overwrites, unless ``fresh_output`` (a new
         array each call, as the torch bridge needs for the tensors it hands out).
+
+        As a by-product ``self.cover`` (flat int32, same layout) is 1 at the pixels whose centre
+        lies inside or on an active face of any instance of the view (the hard coverage rule
+        of :func:`hard_rasterize`, so with one instance per view it equals that instance's
+        hard mask; exact when ``skip_radius`` is 0, the default: the bound pass would skip
+        pixels it saturates).
         """
         B = self.mesh.n_instances
         if not isinstance(views, ViewSet):
@@ -445,7 +457,7 @@ class SoftRasterizer:
                         ks.scatter["generated"],
                         dim=n_share,
                         inputs=scatter_args(k, sc(s.skip_radius**2), self.no_skip),
-                        outputs=[self.insum_parts[k]],
+                        outputs=[self.insum_parts[k], self.cover],
                         record_tape=False,
                     )
                     wp.synchronize_device(d)
@@ -464,6 +476,7 @@ class SoftRasterizer:
                 self.use_skip.fill_(1)
             self.logsum_parts.zero_()
             self.logsum.zero_()
+            self.cover.zero_()
             self.tapes_band = [wp.Tape() for _ in range(self.nb)]
             scatter_kernel = ks.scatter[s.kernel]
 
@@ -473,7 +486,7 @@ class SoftRasterizer:
                     scatter_kernel,
                     n_share,
                     scatter_args(k, r2, self.use_skip),
-                    [self.logsum_parts[k]],
+                    [self.logsum_parts[k], self.cover],
                     d,
                 )
                 wp.synchronize_device(d)

@@ -30,10 +30,12 @@ What one step does (all cars of an image together)
    (not the other cars' rendered masks) are used: they are observations, they do not move
    while the others are refined, and they do not inherit the other cars' pose errors.
 3. One batched ``SoftRasterizer.forward`` over all windows (one view per car, ``inst_view =
-   arange(B)``), the soft IoU per view (Warp kernel), one backward -> dL/dt, dL/domega per
-   car (L = -IoU).
-4. One batched ``hard_rasterize`` in the same windows: the hard IoU of the pose at which the
-   gradient was taken. It drives keep-best and the stop rule (IoU > ``stop_iou``).
+   arange(B)``). Its by-product ``cover`` is each car's hard mask in its window (the hard
+   rasteriser's coverage rule), so the hard IoU of the pose at which the gradient is taken
+   comes with it (no second, z-buffered render); it drives keep-best and the stop rule
+   (IoU > ``stop_iou``).
+4. For the cars still refining: the soft IoU per view (Warp kernel), one backward -> dL/dt,
+   dL/domega per car (L = -IoU).
 5. The optimiser step (below). An iterate that is non-finite or has t_z <= znear stops the car
    (reason ``invalid_pose``); its best pose so far is kept.
 
@@ -51,6 +53,18 @@ displacement in metres of one car refined at 64 px and at 128 px agrees within 2
 (measured: 11 %) and 0.95 in direction cosine. Coarser windows do shrink the step somewhat
 (the soft edge and the area-resampled target round off the IoU's cone near its optimum); that
 is a change of the function, not a constant factor, so no factor could undo it.
+
+Soft edge and depth bias (``RefineConfig.sigma_final``)
+------------------------------------------------------
+The soft silhouette is fatter than the hard one: just outside the boundary the front and back
+faces' edges each give D = sigmoid(-d^2 / sigma), so A = 0.5 lies about half a window pixel
+outside the true silhouette at sigma = 0.5 px^2. The soft IoU's optimum therefore puts the car
+slightly too far away: about +2 % in depth for a car filling a 128 px window (measured on
+unoccluded synthetic cars started 7 % off in depth: median depth error +2.2 % at sigma 0.5,
++0.7 % at 0.1). A small sigma has a narrow basin, a large one a biased optimum, so
+``sigma_final`` anneals sigma geometrically over the steps (e.g. 0.5 -> 0.05): the early steps
+see the wide basin, the last ones the sharp edge (whose cut-off radius, and hence the work per
+step, also shrinks with sqrt(sigma)). Keep-best and the stop rule use the hard IoU throughout.
 
 Optimisers (``RefineConfig.optimizer``)
 ---------------------------------------
@@ -158,7 +172,9 @@ class RefineConfig:
     px); roi_margin: margin as a fraction of the union box's long side; roi_margin_px: at least
     this margin (image px); min_mask_pixels: masks with fewer pixels (> 0.5) are skipped;
     occlusion: leave out target pixels that nearer cars' given masks cover; znear (m), sigma
-    (window px^2), eps, threads, dtype, device: passed to the rasterisers.
+    (window px^2), eps, threads, dtype, device: passed to the rasterisers; sigma_final: when
+    set, sigma anneals geometrically from ``sigma`` at the first step to ``sigma_final`` at the
+    last (module docstring, "Soft edge and depth bias").
     """
 
     optimizer: str = "sgd"
@@ -176,6 +192,7 @@ class RefineConfig:
     occlusion: bool = False
     znear: float = 0.1
     sigma: float = 0.5
+    sigma_final: float | None = None
     eps: float = 1e-4
     threads: int = 1
     dtype: str = "float32"
@@ -194,6 +211,18 @@ class RefineConfig:
             raise ValueError(f"roi_max_px must be >= 8, got {self.roi_max_px}")
         if not (self.roi_margin >= 0 and self.roi_margin_px >= 0):
             raise ValueError("roi margins must be >= 0")
+        for name in ("sigma", "sigma_final"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be positive and finite (window px^2), got {v!r}")
+
+    def sigma_at(self, step: int) -> float:
+        """sigma (window px^2) of gradient step ``step`` (0-based): constant, or geometric
+        from ``sigma`` to ``sigma_final`` over the ``iterations`` steps."""
+        if self.sigma_final is None or self.iterations <= 1:
+            return self.sigma if self.sigma_final is None else self.sigma_final
+        f = min(1.0, max(0.0, step / (self.iterations - 1)))
+        return self.sigma * (self.sigma_final / self.sigma) ** f
 
     def raster_settings(self) -> RasterSettings:
         return RasterSettings(sigma=self.sigma, eps=self.eps, znear=self.znear,
@@ -346,12 +375,13 @@ def _targets(cars: list[CarInput], wins: list[Window], z: np.ndarray, occlusion:
     return masks, weights
 
 
-def _hard_ious(hard_inst: list[np.ndarray], masks: list[np.ndarray],
+def _hard_ious(hard: list[np.ndarray], masks: list[np.ndarray],
                weights: list[np.ndarray]) -> np.ndarray:
-    """Weighted IoU per view of the hard silhouette (instance == view index) and the target."""
+    """Weighted IoU per view of the hard silhouette (``hard[i]``: bool or 0/1 mask of car i in
+    view i) and the target."""
     out = np.zeros(len(masks))
-    for i, (inst, m, w) in enumerate(zip(hard_inst, masks, weights, strict=True)):
-        h = (inst == i).astype(np.float64)
+    for i, (hm, m, w) in enumerate(zip(hard, masks, weights, strict=True)):
+        h = hm.astype(np.float64)
         m64, w64 = m.astype(np.float64), w.astype(np.float64)
         union = float((w64 * (h + m64 - h * m64)).sum())
         out[i] = float((w64 * h * m64).sum()) / union if union > 0 else 0.0
@@ -387,7 +417,7 @@ def native_ious(cars: list[CarInput], K: Intrinsics, R: np.ndarray, t: np.ndarra
     masks, weights = _targets(cars, wins, z, occlusion, mboxes)
     hr = hard_rasterize(mesh, R, t, ViewSet([w.K for w in wins]), np.arange(B), znear=znear,
                         threads=threads, device=device)
-    return _hard_ious(hr.instance, masks, weights)
+    return _hard_ious([inst == i for i, inst in enumerate(hr.instance)], masks, weights)
 
 
 def _union_mask_box(car: CarInput) -> tuple[float, float, float, float] | None:
@@ -536,9 +566,11 @@ def refine_image(cars: list[CarInput], K: Intrinsics,
             if not active[i]:
                 masks[i][:] = 0.0
                 weights[i][:] = 0.0
-        hr = hard_rasterize(mesh, R, t, views, inst_view, znear=cfg.znear, threads=cfg.threads,
-                            device=cfg.device)
-        ious = _hard_ious(hr.instance, masks, weights)
+        # soft silhouettes of all windows (one view per car); the same forward gives each
+        # car's hard mask (its coverage), i.e. the hard IoU of the pose the gradient is taken at
+        rast.set_sigma(cfg.sigma_at(it))
+        rast.forward(R0, omega, t, views, inst_view)
+        ious = _hard_ious(views.split(rast.cover.numpy()), masks, weights)
         for i in np.flatnonzero(active):
             history[i].append(float(ious[i]))
             t_hist[i].append(t[i].copy())
@@ -552,7 +584,6 @@ def refine_image(cars: list[CarInput], K: Intrinsics,
         if not active.any():
             break
         # soft IoU per window (Warp kernel), L = -IoU for the cars still refining
-        rast.forward(R0, omega, t, views, inst_view)
         rast.iou_forward(views.pack([m.astype(np.float64) for m in masks], "masks"),
                          views.pack([w.astype(np.float64) for w in weights], "weights"))
         gt, go = rast.iou_backward(-active.astype(np.float64))

@@ -388,6 +388,27 @@ def test_hard_raster_matches_reference():
     np.testing.assert_allclose(out.depth[0][finite], depth[finite], rtol=1e-9)
 
 
+@pytest.mark.parametrize("kernel", ["custom", "generated", "plain"])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_soft_forward_coverage_equals_hard_mask(kernel, threads):
+    """The soft forward's by-product ``cover`` is the hard coverage: per view the union of its
+    instances' hard masks (here two cars in one view, a third alone in a second view)."""
+    meshes = [car_mesh(20), car_mesh(70), car_mesh(5)]
+    Rs = [CAR_R, euler_to_matrix([0.1, 1.2, np.pi]), CAR_R]
+    ts = [np.array([-0.8, 0.3, 9.0]), np.array([0.9, 0.5, 12.0]), np.array([0.2, 0.4, 10.0])]
+    K = Intrinsics(110.0, 110.0, 32.0, 16.0, 64, 36)
+    views = ViewSet([K, K.roi((0.0, 0.0, 64.0, 36.0), 40, 24)])
+    iv = [0, 0, 1]
+    mesh = MeshBatch.pack(meshes)
+    rast = SoftRasterizer(mesh, RasterSettings(kernel=kernel, threads=threads))
+    rast.forward(Rs, None, ts, views, iv)
+    cover = views.split(rast.cover.numpy())
+    hard = hard_rasterize(mesh, Rs, ts, views, iv).instance
+    assert (hard[0] >= 0).sum() > 200 and (hard[1] >= 0).sum() > 50
+    for k in range(2):
+        np.testing.assert_array_equal(cover[k], (hard[k] >= 0).astype(np.int32))
+
+
 def test_hard_raster_nearer_car_occludes():
     v, f = car_mesh(20)
     mesh = MeshBatch.pack([(v, f), (v, f)])

@@ -87,6 +87,29 @@ def test_adam_converges_from_offset_start(car, mask) -> None:
     assert np.all(np.abs(err[:2]) < 0.05) and abs(err[2]) < 0.3
 
 
+def test_sigma_schedule() -> None:
+    c = RefineConfig(iterations=5, sigma=0.5, sigma_final=0.05)
+    got = [c.sigma_at(k) for k in range(5)]
+    assert got[0] == pytest.approx(0.5) and got[-1] == pytest.approx(0.05)
+    np.testing.assert_allclose(np.diff(np.log(got)), np.log(0.1) / 4)  # geometric
+    assert RefineConfig(sigma=0.3).sigma_at(7) == 0.3  # constant by default
+    with pytest.raises(ValueError, match="sigma_final"):
+        RefineConfig(sigma_final=0.0)
+
+
+def test_sigma_annealing_removes_depth_bias(car, mask) -> None:
+    """At a fixed sigma 0.5 the soft silhouette's fat edge leaves the refined car too far away
+    (the soft optimum); annealing to 0.05 brings the depth error down (refine module docs)."""
+    start = CarInput(*car, R_TRUE, T_TRUE + DELTA, mask)
+    base = dict(optimizer="rprop", iterations=20, stop_iou=1.01, roi_max_px=64)
+    fixed = refine_car(start, K, RefineConfig(**base))
+    anneal = refine_car(start, K, RefineConfig(**base, sigma_final=0.05))
+    dz_fixed, dz_anneal = fixed.t[2] - T_TRUE[2], anneal.t[2] - T_TRUE[2]
+    assert dz_fixed > 0.1  # metres: the bias is outward (farther)
+    assert abs(dz_anneal) < 0.5 * dz_fixed
+    assert anneal.iou_best >= fixed.iou_best
+
+
 def test_paper_sgd_improves(car, mask) -> None:
     """The paper's SGD (lr 0.05, 20 steps) fixes the lateral offset but moves z only a few cm:
     dIoU/dz is about 0.1 per metre here, i.e. 5 mm per step."""
