@@ -37,6 +37,7 @@ Metrics (held-out images; data resolution, i.e. quarter scale for the default se
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import platform
@@ -219,6 +220,46 @@ def a3dp_abs(gt: dict, pred: dict, score_threshold: float) -> dict | None:
     return evaluate_abs(gt, kept, sim).to_dict()
 
 
+REFINE_SETTINGS = ((0, 1.0), (1, 1.15), (1, 1.25), (1, 1.4), (2, 1.25))
+
+
+def refine_sweep(model, ds: KaggleDataset, ids, score_threshold: float, min_visible: int,
+                 settings=REFINE_SETTINGS) -> list[dict]:
+    """The metrics with each (box_refine passes, grow factor) of ``settings`` (the model's
+    own setting is restored afterwards)."""
+    keep = model.cfg
+    rows = []
+    try:
+        for passes, grow in settings:
+            model.cfg = dataclasses.replace(keep, box_refine=passes, box_refine_grow=grow)
+            res = predict_dataset(model, ds, ids, score_threshold=score_threshold,
+                                  progress=False)
+            e = evaluate(ds, res, score_threshold, min_visible)
+            rows.append({"passes": passes, "grow": grow, "default": (passes, grow) == (
+                keep.box_refine, keep.box_refine_grow), "eligible": e["eligible_cars"],
+                "recall": e["box_recall_iou50"], "precision": e["precision_iou50"],
+                "median_mask_iou": e["median_mask_iou"],
+                "median_rot_err_deg": e["median_rot_err_deg"],
+                "median_rel_trans_err": e["median_rel_trans_err"],
+                "a3dp_rel": a3dp_rel(ds, res)})
+    finally:
+        model.cfg = keep
+    return rows
+
+
+def _refine_table(rows: list[dict]) -> list[str]:
+    out = ["| mask-box passes | grow | eligible cars | box recall | precision | median mask IoU "
+           "| median rot err (deg) | median rel trans err | A3DP-Rel |",
+           "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        tag = " (default)" if r["default"] else ""
+        out.append(f"| {r['passes']}{tag} | {r['grow']} | {r['eligible']} | "
+                   f"{_fmt(r['recall'], True)} | {_fmt(r['precision'], True)} | "
+                   f"{_fmt(r['median_mask_iou'])} | {_fmt(r['median_rot_err_deg'])} | "
+                   f"{_fmt(r['median_rel_trans_err'])} | {_fmt(r['a3dp_rel'])} |")
+    return out
+
+
 def _data_scale(data: Path) -> float:
     """The synthetic set's scale (``synth_config.json``), 1 for other data."""
     try:
@@ -343,6 +384,17 @@ def write_report(path: Path, info: dict) -> None:
         lines.append(f"| {b['lo']}-{min(1.0, b['hi'])} | {b['cars']} | "
                      f"{_fmt(b['recall'], True)} |")
     lines.append("")
+    if info.get("box_refine"):
+        lines += ["Mask-box refinement (`DetectorConfig.box_refine`: the mask head run on the "
+                  "regressed box grown by the factor, the box replaced by that mask's tight box; "
+                  f"score >= {info['score_threshold']}, held-out split):", ""]
+        lines += _refine_table(info["box_refine"]) + [""]
+    if info.get("test"):
+        te = info["test"]
+        lines += [f"Independent test set: `{te['path']}`, {te['images']} images generated with "
+                  "another seed, never used to choose a setting (all its images; score >= "
+                  f"{info['score_threshold']}):", ""]
+        lines += _refine_table(te["rows"]) + [""]
     if info.get("notes"):
         lines += ["## Notes", ""] + [f"* {n}" for n in info["notes"]] + [""]
     path.write_text("\n".join(lines))
@@ -365,6 +417,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--score-threshold", type=float, default=0.3)
     ap.add_argument("--min-visible", type=int, default=200)
     ap.add_argument("--eval-only", action="store_true")
+    ap.add_argument("--test-data", default=None,
+                    help="a second, independently generated synthetic folder: every image is "
+                         "evaluated too (data never used to choose any setting)")
     ap.add_argument("--report", default=str(RESULTS / "detector_quality.md"))
     ap.add_argument("--note", action="append", default=[], help="a line for the report's notes")
     ap.add_argument("--part", action="append", default=[], metavar="LAST_STEP:THREADS",
@@ -459,6 +514,13 @@ def main(argv: list[str] | None = None) -> int:
         "area_scale": area_scale, "sweep": sweep,
         "notes": args.note,
     }
+    info["box_refine"] = refine_sweep(model, ds, va.image_ids, args.score_threshold,
+                                      args.min_visible)
+    if args.test_data:
+        tds = load_kaggle(args.test_data)
+        info["test"] = {"path": args.test_data, "images": len(tds), "rows": refine_sweep(
+            model, tds, tds.image_ids, args.score_threshold, args.min_visible,
+            settings=((0, 1.0), (model.cfg.box_refine, model.cfg.box_refine_grow)))}
     RESULTS.mkdir(parents=True, exist_ok=True)
     report = Path(args.report)
     report.parent.mkdir(parents=True, exist_ok=True)

@@ -96,6 +96,10 @@ class DetectorConfig:
         input_scale: network pixels per data-image pixel.
         pad_multiple: network input padded to a multiple of this (the total stride).
         max_detections: peaks kept per image; ``score_threshold``: minimum score kept.
+        box_refine: mask-box refinement passes at inference (0: the regressed boxes as they
+            are); each pass runs the mask head on the box grown by ``box_refine_grow`` (about
+            its centre) and replaces the box by the tight box of that mask (> 0.5), so a box
+            regressed too small or too large (occluded cars) snaps to the car's visible pixels.
     """
 
     widths: tuple[int, ...] = (16, 32, 64, 96, 128)
@@ -116,6 +120,8 @@ class DetectorConfig:
     pad_multiple: int = 32
     max_detections: int = 100
     score_threshold: float = 0.3
+    box_refine: int = 1
+    box_refine_grow: float = 1.25
 
     def __post_init__(self) -> None:
         if len(self.widths) != 5 or len(self.blocks) != 4:
@@ -130,6 +136,9 @@ class DetectorConfig:
             raise ValueError(f"sampling_ratio must be >= 1, got {self.sampling_ratio}")
         if not (0.0 <= self.crop_top_frac < 1.0) or not (self.input_scale > 0):
             raise ValueError("crop_top_frac must lie in [0, 1) and input_scale be > 0")
+        if self.box_refine < 0 or not (self.box_refine_grow >= 1.0):
+            raise ValueError(f"box_refine must be >= 0 and box_refine_grow >= 1, got "
+                             f"{self.box_refine} and {self.box_refine_grow}")
 
     @property
     def mask_size(self) -> int:
@@ -576,9 +585,10 @@ class DualHeadsDetector(nn.Module):
         B = images.shape[0]
         sizes = valid_size or [(images.shape[-1], images.shape[-2])] * B
         boxes, scores = decode_centers(dense, sizes, thr, kmax)
-        rois = rois_from_boxes(boxes)
         Kr = torch.cat([K[i:i + 1].expand(len(b), 4) for i, b in enumerate(boxes)]) if B else K
-        out = self.roi_heads(dense, rois, Kr.float())
+        for _ in range(cfg.box_refine):
+            boxes = self._refine_boxes(dense, boxes, Kr.float(), sizes)
+        out = self.roi_heads(dense, rois_from_boxes(boxes), Kr.float())
         q = decode_rotation(out.quat, out.box_world, cfg)
         t = decode_translation(out.trans, out.box_world, cfg)
         prob = out.cls_logits.softmax(-1)
@@ -591,6 +601,55 @@ class DualHeadsDetector(nn.Module):
             res.append(Detections(boxes[i], scores[i], prob[sl].argmax(-1), prob[sl].amax(-1),
                                   q[sl], t[sl], out.mask_logits[sl].sigmoid()))
         return res
+
+
+    def _refine_boxes(self, dense: DenseOutput, boxes: list[torch.Tensor], K: torch.Tensor,
+                      sizes: Sequence[tuple[int, int]]) -> list[torch.Tensor]:
+        """One mask-box pass (see ``DetectorConfig.box_refine``); boxes per image, network px."""
+        grown = [grow_boxes(b, self.cfg.box_refine_grow, sizes[i]) for i, b in enumerate(boxes)]
+        masks = self.roi_heads(dense, rois_from_boxes(grown), K).mask_logits > 0.0
+        tight = mask_boxes(masks, torch.cat(grown) if grown else torch.zeros((0, 4)))
+        keep = masks.flatten(1).any(1)
+        out, start = [], 0
+        for b in boxes:
+            sl = slice(start, start + len(b))
+            start += len(b)
+            out.append(torch.where(keep[sl, None], tight[sl], b))
+        return out
+
+
+def grow_boxes(boxes: torch.Tensor, factor: float, size: tuple[int, int]) -> torch.Tensor:
+    """Boxes (n, 4) px scaled by ``factor`` about their centres, clipped to ``size`` (W, H)."""
+    c = 0.5 * (boxes[:, :2] + boxes[:, 2:])
+    half = 0.5 * factor * (boxes[:, 2:] - boxes[:, :2])
+    lo = torch.maximum(c - half, torch.zeros(2))
+    hi = torch.minimum(c + half, torch.tensor([float(size[0]), float(size[1])]))
+    return torch.cat([lo, hi], 1)
+
+
+def mask_boxes(masks: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+    """Tight boxes (n, 4) px of RoI masks (n, M, M) bool in the frames of ``boxes`` (n, 4):
+    mask cell (i, j) covers the box's (j, i)-th 1/M x 1/M cell (an empty mask gives the box
+    itself)."""
+    n, M = masks.shape[0], masks.shape[-1]
+    if n == 0:
+        return boxes.clone()
+    cols, rows = masks.any(1), masks.any(2)  # (n, M): any mask pixel in column / row
+    idx = torch.arange(M)
+    big = torch.full((n, M), M)
+
+    def span(occ: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        first = torch.where(occ, idx, big).amin(1)
+        last = torch.where(occ, idx, -1).amax(1) + 1
+        empty = ~occ.any(1)
+        return (torch.where(empty, 0, first).float() / M,
+                torch.where(empty, M, last).float() / M)
+
+    x0, x1 = span(cols)
+    y0, y1 = span(rows)
+    w, h = boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]
+    return torch.stack([boxes[:, 0] + x0 * w, boxes[:, 1] + y0 * h,
+                        boxes[:, 0] + x1 * w, boxes[:, 1] + y1 * h], 1)
 
 
 @dataclass

@@ -26,6 +26,8 @@ from nmr6d.detector import (
     decode_translation,
     encode_rotation,
     encode_translation,
+    grow_boxes,
+    mask_boxes,
     paste_mask,
     quat_mul,
     roi_align,
@@ -214,6 +216,44 @@ def test_output_shapes():
         assert torch.allclose(det.quats.norm(dim=-1), torch.ones(n), atol=1e-5)
         assert torch.all(det.quats[:, 0] >= 0) and torch.all(det.t[:, 2] > 0)
         assert torch.all(det.scores[:-1] >= det.scores[1:])
+
+
+def test_mask_boxes_and_grow():
+    boxes = torch.tensor([[10.0, 20.0, 18.0, 28.0], [0.0, 0.0, 4.0, 4.0]])
+    masks = torch.zeros((2, 4, 4), dtype=torch.bool)
+    masks[0, 1:3, 0:2] = True  # rows 1-2, columns 0-1 of a 4 x 4 grid on an 8 x 8 px box
+    tight = mask_boxes(masks, boxes)
+    assert torch.allclose(tight[0], torch.tensor([10.0, 22.0, 14.0, 26.0]))
+    assert torch.equal(tight[1], boxes[1])  # empty mask: the box itself
+    g = grow_boxes(boxes, 1.5, (100, 25))
+    assert torch.allclose(g[0], torch.tensor([8.0, 18.0, 20.0, 25.0]))  # v1 clipped at 25
+    assert torch.allclose(g[1], torch.tensor([0.0, 0.0, 5.0, 5.0]))  # u0, v0 clipped at 0
+    with pytest.raises(ValueError, match="box_refine"):
+        DetectorConfig.tiny(box_refine=-1)
+    with pytest.raises(ValueError, match="box_refine"):
+        DetectorConfig.tiny(box_refine_grow=0.9)
+
+
+def test_box_refine_snaps_boxes_to_the_mask():
+    torch.manual_seed(0)
+    m = DualHeadsDetector(DetectorConfig.tiny(box_refine=0)).eval()
+    with torch.no_grad():  # masks of some structure (untrained, they are all below 0.5)
+        torch.nn.init.normal_(m.roi_heads.mask[-1].weight, std=3.0)
+        m.roi_heads.mask[-1].bias.fill_(0.0)
+    x = torch.randint(0, 255, (1, 3, 64, 128), dtype=torch.uint8)
+    K = torch.tensor([[100.0, 100.0, 64.0, 32.0]])
+    raw = m.detect(x, K, score_threshold=0.0, max_detections=5)[0]
+    m.cfg = DetectorConfig.tiny(box_refine=1, box_refine_grow=1.3)
+    ref = m.detect(x, K, score_threshold=0.0, max_detections=5)[0]
+    grown = grow_boxes(raw.boxes, 1.3, (128, 64))
+    d = m(x)
+    from nmr6d.detector import rois_from_boxes
+
+    masks = m.roi_heads(d, rois_from_boxes([grown]), K.expand(len(grown), 4)).mask_logits > 0
+    want = torch.where(masks.flatten(1).any(1)[:, None], mask_boxes(masks, grown), raw.boxes)
+    assert torch.allclose(ref.boxes, want, atol=1e-5)
+    assert not torch.allclose(ref.boxes, raw.boxes)  # some box did move
+    assert torch.equal(ref.scores, raw.scores)  # the same peaks, only the boxes move
 
 
 @pytest.mark.parametrize("sampling_ratio", [1, 2, 3])
