@@ -306,8 +306,9 @@ def write_report(path: Path, info: dict) -> None:
         "",
     ]
     if t.get("parts"):
-        lines += ["Training parts (one run each, the second resuming the first's checkpoint):",
-                  "", "| part | steps | epochs | threads | wall time (min) | mean step (s) | "
+        head = ("Training parts (one run each, each resuming the previous one's checkpoint):"
+                if len(t["parts"]) > 1 else "One uninterrupted run:")
+        lines += [head, "", "| part | steps | epochs | threads | wall time (min) | mean step (s) | "
                   "lr first / max / last |", "|---|---|---|---|---|---|---|"]
         for k, q in enumerate(t["parts"], 1):
             lines.append(f"| {k} | {q['first_step']}-{q['last_step']} | {q['epochs']:.2f} | "
