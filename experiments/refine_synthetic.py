@@ -43,10 +43,15 @@ when the native mesh-mask IoU improves), then GSI followed by the refiner with
 :class:`nmr6d.refine.RefineConfig` ``sgd`` (the paper: SGD lr 0.05, 20 iterations, stop at hard
 IoU > 0.95, keep the best), ``sgd_R`` (the same with rotation, the paper's "NMR w. R"),
 ``rprop`` and ``adam`` (ours, image-aligned coordinates), ``rprop_occ`` (GSI and rprop with
-``occlusion=True``: pixels that nearer cars' given masks cover are left out), and ``rprop_nogsi``
-(rprop straight from the perturbed pose, to show what GSI adds). Rotation is refined only by
-``sgd_R``; every other pipeline keeps the start rotation. Every refiner runs all cars of an
-image together (:func:`nmr6d.refine.refine_image`), ROI windows capped at 128 px, one thread.
+``occlusion=True``: pixels that nearer cars' given masks cover are left out; the recommended
+refiner, whose numbers the translation target is read from), ``rprop_occ_s05`` (the same at a
+fixed sigma, to show what annealing adds), ``rprop_occ_R`` (the same refining the rotation
+too: our "NMR w. R") and ``rprop_nogsi`` (rprop straight from the perturbed pose, to show what
+GSI adds). Our optimisers anneal sigma from 0.5 to 0.05 window px^2 over the steps
+(``RefineConfig.sigma_final``, see the refine module's "Soft edge and depth bias"); the paper's
+SGD keeps sigma 0.5. Rotation is refined only by ``sgd_R`` and ``rprop_occ_R``; every other
+pipeline keeps the start rotation. Every refiner runs all cars of an image together
+(:func:`nmr6d.refine.refine_image`), ROI windows capped at 128 px, one thread.
 
 Metrics
 -------
@@ -68,7 +73,8 @@ the benchmark targets: (1) 20 iterations of one car whose ROI window is 128 px o
 (``stop_iou`` > 1 so all 20 run; 3 repeats per car, median per car, median over cars);
 (2) ``refine_image`` on 10 cars of a real synthetic image (images with >= 10 cars, the first
 10; with the paper's stop rule, and with all 20 iterations forced); (3) with GT masks, the
-median relative translation error of ``perturbed`` over that of ``rprop`` must be >= 2.
+median relative translation error of ``perturbed`` over that of ``rprop_occ`` must be >= 2.
+The timed refiners are ``sgd`` (paper) and ``rprop`` / ``adam`` with sigma annealing.
 
 Ablations (outputs named ``refine_synthetic_<tag>*``): ``--rot-deg 0 --tag rot0`` (exact start
 rotations), ``--stop-iou 1.01 --tag nostop`` (no early stop), each e.g. with ``--conditions gt
@@ -145,6 +151,17 @@ class Pipeline:
     colour: tuple[int, int, int] = (0, 0, 0)  # BGR, for the plots
 
 
+SIGMA_FINAL = 0.05  # window px^2, the end of our optimisers' sigma annealing
+
+
+HEADLINE = "rprop_occ"  # the recommended refiner (images hold occluding cars): target verdict
+
+
+def ours_extra(optimizer: str) -> dict[str, Any]:
+    """Settings our optimisers add to the paper's (sigma annealing); none for SGD."""
+    return {} if optimizer == "sgd" else {"sigma_final": SIGMA_FINAL}
+
+
 def pipelines(iterations: int, threads: int = 1, stop_iou: float = 0.95) -> dict[str, Pipeline]:
     """The pipelines in table order (``iterations`` and ``stop_iou`` for every refiner)."""
     g, go = GSIConfig(), GSIConfig(occlusion=True)
@@ -152,6 +169,7 @@ def pipelines(iterations: int, threads: int = 1, stop_iou: float = 0.95) -> dict
     def cfg(**kw: Any) -> RefineConfig:
         return RefineConfig(iterations=iterations, threads=threads, stop_iou=stop_iou, **kw)
 
+    anneal = ours_extra("rprop")  # our optimisers: sigma 0.5 -> 0.05 (refine docs)
     rows = [
         Pipeline("perturbed", "perturbed start (regressor-like)", None, None, (60, 60, 220)),
         Pipeline("gsi", "GSI", g, None, (200, 60, 200)),
@@ -159,12 +177,19 @@ def pipelines(iterations: int, threads: int = 1, stop_iou: float = 0.95) -> dict
                  (0, 170, 230)),
         Pipeline("sgd_R", "GSI -> NMR w. R (SGD)", g, cfg(optimizer="sgd", rotation=True),
                  (30, 100, 160)),
-        Pipeline("rprop", "GSI -> rprop (ours)", g, cfg(optimizer="rprop"), (40, 170, 40)),
-        Pipeline("adam", "GSI -> adam", g, cfg(optimizer="adam"), (200, 120, 30)),
-        Pipeline("rprop_occ", "GSI(occl.) -> rprop, occlusion=True", go,
-                 cfg(optimizer="rprop", occlusion=True), (120, 120, 0)),
-        Pipeline("rprop_nogsi", "rprop without GSI", None, cfg(optimizer="rprop"),
-                 (150, 150, 150)),
+        Pipeline("rprop", "GSI -> rprop (ours), sigma annealed", g,
+                 cfg(optimizer="rprop", **anneal), (40, 170, 40)),
+        Pipeline("adam", "GSI -> adam, sigma annealed", g, cfg(optimizer="adam", **anneal),
+                 (200, 120, 30)),
+        Pipeline("rprop_occ", "GSI(occl.) -> rprop, occlusion=True, sigma annealed", go,
+                 cfg(optimizer="rprop", occlusion=True, **anneal), (120, 120, 0)),
+        Pipeline("rprop_occ_s05", "the same at a fixed sigma 0.5 (no annealing)", go,
+                 cfg(optimizer="rprop", occlusion=True), (170, 170, 90)),
+        Pipeline("rprop_occ_R", "rprop_occ that also refines the rotation (NMR w. R)", go,
+                 cfg(optimizer="rprop", occlusion=True, rotation=True, **anneal),
+                 (90, 60, 140)),
+        Pipeline("rprop_nogsi", "rprop without GSI, sigma annealed", None,
+                 cfg(optimizer="rprop", **anneal), (150, 150, 150)),
     ]
     return {p.name: p for p in rows}
 
@@ -597,7 +622,8 @@ def bench_single_car(ds: KaggleDataset, K: Intrinsics, corpus: dict, records: li
     if not chosen:
         return out
     for opt in optimizers:
-        cfg = RefineConfig(optimizer=opt, iterations=iterations, stop_iou=1.01)
+        cfg = RefineConfig(optimizer=opt, iterations=iterations, stop_iou=1.01,
+                           **ours_extra(opt))
         refine_car(chosen[0], K, cfg)  # warm-up
         walls, cpus, steps = [], [], []
         for car in chosen:
@@ -645,7 +671,7 @@ def bench_image(ds: KaggleDataset, K: Intrinsics, corpus: dict, records: list[Ca
     for opt in optimizers:
         for forced in (False, True):
             cfg = RefineConfig(optimizer=opt, iterations=iterations,
-                               stop_iou=1.01 if forced else 0.95)
+                               stop_iou=1.01 if forced else 0.95, **ours_extra(opt))
             refine_image(sets[0][:2], K, cfg)  # warm-up
             walls, cpus = [], []
             for cars in sets:
@@ -969,24 +995,27 @@ def targets(result: dict[str, Any]) -> list[str]:
     else:
         out.append("MISS  image of 10 cars: no image to time")
     g = result["summary"].get("gt", {})
-    if g.get("perturbed", {}).get("n_cars") and g.get("rprop", {}).get("n_cars"):
+    h = HEADLINE if g.get(HEADLINE, {}).get("n_cars") else "rprop"
+    if g.get("perturbed", {}).get("n_cars") and g.get(h, {}).get("n_cars"):
         r0 = g["perturbed"]["trans_rel_median"]
         parts = []
-        for n in ("gsi", "sgd", "sgd_R", "rprop", "adam", "rprop_occ", "rprop_nogsi"):
+        for n in ("gsi", "sgd", "sgd_R", "rprop", "adam", "rprop_occ", "rprop_occ_s05",
+                  "rprop_nogsi"):
             if g.get(n, {}).get("n_cars"):
                 parts.append(f"{n} {r0 / g[n]['trans_rel_median']:.2f}x")
-        ratio = r0 / g["rprop"]["trans_rel_median"]
+        ratio = r0 / g[h]["trans_rel_median"]
         ap = abs(result["config"]["z_error"] - 0.07) < 1e-9 and \
             result["config"]["iterations"] == 20
         out.append(f"{_verdict(ratio >= 2, ap)}  GT masks, "
                    f"{100 * result['config']['z_error']:.0f}% z perturbation: median relative "
-                   f"translation error {r0:.4f} -> {g['rprop']['trans_rel_median']:.4f} (rprop), "
+                   f"translation error {r0:.4f} -> {g[h]['trans_rel_median']:.4f} ({h}), "
                    f"falls {ratio:.2f}x (target >= 2x; stop at IoU > "
                    f"{result['config']['stop_iou']:g}) [{', '.join(parts)}]")
         b = "vis>=0.9"
         r0v = g["perturbed"]["by_visibility"][b]["trans_rel_median"]
         parts = [f"{n} {_ratio(r0v, g[n]['by_visibility'][b]['trans_rel_median'])}"
-                 for n in ("sgd", "rprop", "adam", "rprop_occ") if g.get(n, {}).get("n_cars")]
+                 for n in ("sgd", "rprop", "adam", "rprop_occ", "rprop_occ_s05")
+                 if g.get(n, {}).get("n_cars")]
         out.append(f"info  the same on the {g['perturbed']['by_visibility'][b]['n']} cars with "
                    f"visible fraction >= 0.9: {', '.join(parts)}")
     else:

@@ -26,7 +26,8 @@ What one step does (all cars of an image together)
    covers (a float in [0, 1]; the soft IoU takes fractional targets).
    Occlusion (``occlusion=True``): the target weight is ``1 - min(1, sum_j c_j)`` where c_j is
    the resampled coverage of the GIVEN mask of every other car j that is nearer (smaller
-   current t_z) -- pixels a nearer car is seen to cover say nothing about car i. Given masks
+   START t_z, so the target does not change while the cars move, as in the final check
+   below) -- pixels a nearer car is seen to cover say nothing about car i. Given masks
    (not the other cars' rendered masks) are used: they are observations, they do not move
    while the others are refined, and they do not inherit the other cars' pose errors.
 3. One batched ``SoftRasterizer.forward`` over all windows (one view per car, ``inst_view =
@@ -561,7 +562,7 @@ def refine_image(cars: list[CarInput], K: Intrinsics,
                             K, cfg.roi_max_px, cfg.roi_margin, cfg.roi_margin_px)
                 if active[i] else dummy for i in range(B)]
         views = ViewSet([w.K for w in wins])
-        masks, weights = _targets(cars, wins, t[:, 2], cfg.occlusion, mboxes)
+        masks, weights = _targets(cars, wins, t0[:, 2], cfg.occlusion, mboxes)
         for i in range(B):
             if not active[i]:
                 masks[i][:] = 0.0
