@@ -4,7 +4,8 @@ Run: ``python experiments/bench_raster.py`` (about 5-8 minutes on 2 cores; ``--q
 slow dense baselines at 256^2). Prints a markdown table and saves it with a JSON twin under
 ``experiments/results/bench_raster.{md,json}``.
 
-What is measured (one thread unless stated; median of ``--reps`` runs after a warm-up; the slow
+What is measured (one thread unless stated; median of ``--reps`` runs after a warm-up, and of
+``--passes`` such passes over all the cases, minutes apart, the lowest median; the slow
 dense baselines run once, and are labelled so):
 * forward, and forward + backward (dL/dA given, back to t and omega), of
   - ``plain``: per-face scatter over each face's box grown by the cut-off radius, plain
@@ -315,7 +316,8 @@ def bench_case(name: str, v, f, K: Intrinsics, reps: int, baselines: bool) -> li
 def markdown(rows: list[dict], meta: dict, checks: list[tuple[str, bool, str]]) -> str:
     out = ["# Soft silhouette benchmark", "",
            f"Machine: {meta['machine']}; Warp {meta['warp']}, torch {meta['torch']}; "
-           f"sigma {SIGMA} px^2, cut-off {EPS}; Warp times are medians of {meta['reps']} runs, "
+           f"sigma {SIGMA} px^2, cut-off {EPS}; Warp times are medians of {meta['reps']} runs, the "
+           f"lowest of {meta['passes']} passes over all cases (shared cores), "
            "numpy and torch run once (marked 1).", ""]
     out.append("| case | faces | image | cover | pairs box / span / kept | variant | fwd ms | "
                "fwd+bwd ms | ns/pair | vs plain | vs numpy | vs torch | runs |")
@@ -339,10 +341,29 @@ def markdown(rows: list[dict], meta: dict, checks: list[tuple[str, bool, str]]) 
     return "\n".join(out) + "\n"
 
 
+def best_of_passes(passes: list[list[dict]]) -> list[dict]:
+    """Rows of the first pass, each Warp time replaced by its lowest median over the passes
+    (the machine's cores are shared with other tenants: a slow phase lasting minutes slows a
+    whole pass; the passes are minutes apart). Dense baselines run in the first pass only."""
+    rows = [dict(r) for r in passes[0]]
+    for r in rows:
+        same = [q for p in passes for q in p
+                if q["case"] == r["case"] and q["variant"] == r["variant"]]
+        for key in ("fwd_ms", "fwd_bwd_ms"):
+            r[key] = min(q[key] for q in same)
+        visited = r["pairs_box"] if r["variant"] == "plain" else r["pairs_span"]
+        if r["variant"] not in ("numpy", "torch"):
+            r["ns_per_pair"] = 1e6 * r["fwd_bwd_ms"] / visited
+        r["passes"] = len(same)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--reps", type=int, default=15)
     ap.add_argument("--quick", action="store_true", help="dense baselines at 128^2 only")
+    ap.add_argument("--passes", type=int, default=2,
+                    help="timing passes over all cases; each Warp time is the lowest pass median")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -351,17 +372,20 @@ def main(argv: list[str] | None = None) -> int:
     v5, f5 = m.pose_vertices(), m.faces
     v20, f20 = subdivide(v5, f5)
     v1, f1 = decimate(v5, f5, 1000)
-    rows: list[dict] = []
-    for res in (128, 256, 512):
-        K = framed_view(v5, f5, res)
-        rows += bench_case(f"car {res}^2", v5, f5, K, args.reps,
-                           baselines=res == 128 or (res == 256 and not args.quick))
-        print(markdown(rows, _meta(args), []).splitlines()[-1], flush=True)
     crop = Intrinsics.kaggle(0.25, crop_top=True)
-    rows += bench_case("Kaggle crop 846x308", v5, f5, crop, args.reps, baselines=False)
+    cases = [(f"car {res}^2", v5, f5, framed_view(v5, f5, res),
+              res == 128 or (res == 256 and not args.quick)) for res in (128, 256, 512)]
+    cases.append(("Kaggle crop 846x308", v5, f5, crop, False))
     for name, (v, f) in (("1k faces", (v1, f1)), ("20k faces", (v20, f20))):
-        rows += bench_case(f"{name} 256^2", v, f, framed_view(v, f, 256), args.reps,
-                           baselines=False)
+        cases.append((f"{name} 256^2", v, f, framed_view(v, f, 256), False))
+    passes: list[list[dict]] = []
+    for k in range(args.passes):
+        rows_k: list[dict] = []
+        for name, v, f, K, dense in cases:
+            rows_k += bench_case(name, v, f, K, args.reps, baselines=dense and k == 0)
+            print(f"pass {k + 1}: {name} done", flush=True)
+        passes.append(rows_k)
+    rows = best_of_passes(passes)
 
     def get(case: str, variant: str) -> float:
         return next(r["fwd_bwd_ms"] for r in rows if r["case"] == case and r["variant"] == variant)
@@ -394,7 +418,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _meta(args) -> dict:
     return {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
-            "warp": wp.config.version, "torch": torch.__version__, "reps": args.reps}
+            "warp": wp.config.version, "torch": torch.__version__, "reps": args.reps,
+            "passes": args.passes}
 
 
 if __name__ == "__main__":
