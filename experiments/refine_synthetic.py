@@ -115,6 +115,7 @@ from nmr6d.gsi import GSIConfig, geometric_state_init  # noqa: E402
 from nmr6d.metrics import evaluate_abs, evaluate_rel, mesh_area  # noqa: E402
 from nmr6d.raster import MeshBatch, ViewSet, hard_rasterize  # noqa: E402
 from nmr6d.refine import (  # noqa: E402
+    RECOMMENDED_SIGMA_FINAL,
     CarInput,
     RefineConfig,
     RefineResult,
@@ -151,7 +152,7 @@ class Pipeline:
     colour: tuple[int, int, int] = (0, 0, 0)  # BGR, for the plots
 
 
-SIGMA_FINAL = 0.05  # window px^2, the end of our optimisers' sigma annealing
+SIGMA_FINAL = RECOMMENDED_SIGMA_FINAL  # window px^2, the end of our optimisers' annealing
 
 
 HEADLINE = "rprop_occ"  # the recommended refiner (images hold occluding cars): target verdict

@@ -160,6 +160,11 @@ class CarInput:
         self.mask_origin = (int(self.mask_origin[0]), int(self.mask_origin[1]))
 
 
+RECOMMENDED_SIGMA_FINAL = 0.05
+"""Window px^2: the end of the sigma annealing our optimisers (rprop, adam) are run with in the
+demo and the experiments (``RefineConfig(sigma_final=...)``; see "Soft edge and depth bias")."""
+
+
 @dataclass(frozen=True)
 class RefineConfig:
     """Refiner settings (defaults: the paper's, see REFERENCE.md "The paper's own settings").
