@@ -74,7 +74,9 @@ Optimisers (``RefineConfig.optimizer``)
 * ``"rprop"`` (ours, recommended): sign-based steps with a per-coordinate step size
   (iRprop-: x 1.2 while the gradient's sign holds, x 0.5 and no step on a sign change) in
   image-aligned coordinates ``q = (u_c / S, v_c / S, ln z)``: (u_c, v_c) the projection of t in
-  the image (px), S the car's mask-box long side (px), z the depth (m). A step of 0.02 in q is
+  the image (px), S the car's long side on the image (px: its mesh projected at the start
+  pose, or its mask box when that is larger; the mask box of a partly hidden car would
+  understate it and make its steps too short), z the depth (m). A step of 0.02 in q is
   2 % of the car's size sideways or 2 % of its depth, the same for near and far cars; moving
   ln z at fixed (u_c, v_c) scales the silhouette about its projected centre, so depth and
   image position decouple (in metres, a depth change also shifts the car on the image). The
@@ -426,6 +428,10 @@ def native_ious(cars: list[CarInput], K: Intrinsics, R: np.ndarray, t: np.ndarra
     return _hard_ious([inst == i for i, inst in enumerate(hr.instance)], masks, weights)
 
 
+def _long_side(b: tuple[float, float, float, float] | None) -> float:
+    return max(b[2] - b[0], b[3] - b[1], 1.0) if b is not None else 1.0
+
+
 def _union_mask_box(car: CarInput) -> tuple[float, float, float, float] | None:
     mb = mask_box(car.mask, car.mask_origin)
     if car.box is None:
@@ -535,7 +541,11 @@ def refine_image(cars: list[CarInput], K: Intrinsics,
     mesh = MeshBatch.pack([(c.vertices, c.faces) for c in cars])
     mboxes = [_union_mask_box(c) for c in cars]
     npx = np.array([int((c.mask > 0.5).sum()) for c in cars])
-    sizes = np.array([max(b[2] - b[0], b[3] - b[1]) if b is not None else 1.0 for b in mboxes])
+    # the car's size on the image: its projected box at the start pose (a partly hidden car's
+    # mask box understates it), or the mask box when that is larger
+    sizes = np.array([max(_long_side(mboxes[i]),
+                          _long_side(projected_box(c.vertices, c.R, c.t, K, cfg.znear)))
+                      for i, c in enumerate(cars)])
 
     status = [""] * B
     reason = [""] * B
