@@ -43,7 +43,8 @@ when the native mesh-mask IoU improves), then GSI followed by the refiner with
 :class:`nmr6d.refine.RefineConfig` ``sgd`` (the paper: SGD lr 0.05, 20 iterations, stop at hard
 IoU > 0.95, keep the best), ``sgd_R`` (the same with rotation, the paper's "NMR w. R"),
 ``rprop`` and ``adam`` (ours, image-aligned coordinates), ``rprop_occ`` (GSI and rprop with
-``occlusion=True``: pixels that nearer cars' given masks cover are left out; the recommended
+``occlusion=True``: pixels that nearer cars' given masks cover are left out),
+``rprop_occ_ds`` (the same after a depth search along each car's ray, +-12 %: the recommended
 refiner, whose numbers the translation target is read from), ``rprop_occ_s05`` (the same at a
 fixed sigma, to show what annealing adds), ``rprop_occ_R`` (the same refining the rotation
 too: our "NMR w. R") and ``rprop_nogsi`` (rprop straight from the perturbed pose, to show what
@@ -73,7 +74,7 @@ the benchmark targets: (1) 20 iterations of one car whose ROI window is 128 px o
 (``stop_iou`` > 1 so all 20 run; 3 repeats per car, median per car, median over cars);
 (2) ``refine_image`` on 10 cars of a real synthetic image (images with >= 10 cars, the first
 10; with the paper's stop rule, and with all 20 iterations forced); (3) with GT masks, the
-median relative translation error of ``perturbed`` over that of ``rprop_occ`` must be >= 2.
+median relative translation error of ``perturbed`` over that of ``rprop_occ_ds`` must be >= 2.
 The timed refiners are ``sgd`` (paper) and ``rprop`` / ``adam`` with sigma annealing.
 
 Ablations (outputs named ``refine_synthetic_<tag>*``): ``--rot-deg 0 --tag rot0`` (exact start
@@ -155,7 +156,8 @@ class Pipeline:
 SIGMA_FINAL = RECOMMENDED_SIGMA_FINAL  # window px^2, the end of our optimisers' annealing
 
 
-HEADLINE = "rprop_occ"  # the recommended refiner (images hold occluding cars): target verdict
+DEPTH_SEARCH = 0.12  # +-12 % along the ray: covers the regressor's 3.5-10.5 % depth errors
+HEADLINE = "rprop_occ_ds"  # the recommended refiner (images hold occluding cars): target verdict
 
 
 def ours_extra(optimizer: str) -> dict[str, Any]:
@@ -189,6 +191,9 @@ def pipelines(iterations: int, threads: int = 1, stop_iou: float = 0.95) -> dict
         Pipeline("rprop_occ_R", "rprop_occ that also refines the rotation (NMR w. R)", go,
                  cfg(optimizer="rprop", occlusion=True, rotation=True, **anneal),
                  (90, 60, 140)),
+        Pipeline("rprop_occ_ds", "rprop_occ after a depth search along the ray (+-12 %)", go,
+                 cfg(optimizer="rprop", occlusion=True, depth_search=DEPTH_SEARCH, **anneal),
+                 (200, 40, 90)),
         Pipeline("rprop_nogsi", "rprop without GSI, sigma annealed", None,
                  cfg(optimizer="rprop", **anneal), (150, 150, 150)),
     ]
@@ -1001,7 +1006,7 @@ def targets(result: dict[str, Any]) -> list[str]:
         r0 = g["perturbed"]["trans_rel_median"]
         parts = []
         for n in ("gsi", "sgd", "sgd_R", "rprop", "adam", "rprop_occ", "rprop_occ_s05",
-                  "rprop_nogsi"):
+                  "rprop_occ_R", "rprop_occ_ds", "rprop_nogsi"):
             if g.get(n, {}).get("n_cars"):
                 parts.append(f"{n} {r0 / g[n]['trans_rel_median']:.2f}x")
         ratio = r0 / g[h]["trans_rel_median"]
@@ -1015,7 +1020,7 @@ def targets(result: dict[str, Any]) -> list[str]:
         b = "vis>=0.9"
         r0v = g["perturbed"]["by_visibility"][b]["trans_rel_median"]
         parts = [f"{n} {_ratio(r0v, g[n]['by_visibility'][b]['trans_rel_median'])}"
-                 for n in ("sgd", "rprop", "adam", "rprop_occ", "rprop_occ_s05")
+                 for n in ("sgd", "rprop", "adam", "rprop_occ", "rprop_occ_s05", "rprop_occ_ds")
                  if g.get(n, {}).get("n_cars")]
         out.append(f"info  the same on the {g['perturbed']['by_visibility'][b]['n']} cars with "
                    f"visible fraction >= 0.9: {', '.join(parts)}")

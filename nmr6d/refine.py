@@ -67,6 +67,18 @@ unoccluded synthetic cars started 7 % off in depth: median depth error +2.2 % at
 see the wide basin, the last ones the sharp edge (whose cut-off radius, and hence the work per
 step, also shrinks with sqrt(sigma)). Keep-best and the stop rule use the hard IoU throughout.
 
+Depth search (``RefineConfig.depth_search``)
+-------------------------------------------
+Depth is the weakly constrained direction: the IoU changes little with it, most of all for
+partly hidden cars, and the gradient steps can settle in a pose of high IoU at a wrong depth.
+With ``depth_search = a > 0`` the refiner first renders each car at ``t0 * s`` for
+``depth_search_steps`` factors s (ln s evenly spaced in [-a, a]; scaling t moves the car along
+its viewing ray, so its image position stays and only its size changes), measures the hard IoU
+at the masks' native resolution (occlusion-weighted when enabled, start-depth order), and starts
+the gradient steps from the best (ties to the smallest change). A 7 % regressor error calls for
+a = 0.12 (13 steps: 2 % apart). The returned pose still has to beat the start in the final
+check, so the guarantee below holds.
+
 Optimisers (``RefineConfig.optimizer``)
 ---------------------------------------
 * ``"sgd"`` (the paper): ``t -= lr * dL/dt`` with lr = 0.05 (m^2 per unit IoU); with
@@ -182,7 +194,9 @@ class RefineConfig:
     occlusion: leave out target pixels that nearer cars' given masks cover; znear (m), sigma
     (window px^2), eps, threads, dtype, device: passed to the rasterisers; sigma_final: when
     set, sigma anneals geometrically from ``sigma`` at the first step to ``sigma_final`` at the
-    last (module docstring, "Soft edge and depth bias").
+    last (module docstring, "Soft edge and depth bias"); depth_search: when > 0, the
+    gradient steps start from the best of ``depth_search_steps`` translations t0 * s,
+    ln s evenly spaced in [-depth_search, +depth_search] (module docstring, "Depth search").
     """
 
     optimizer: str = "sgd"
@@ -201,6 +215,8 @@ class RefineConfig:
     znear: float = 0.1
     sigma: float = 0.5
     sigma_final: float | None = None
+    depth_search: float = 0.0
+    depth_search_steps: int = 13
     eps: float = 1e-4
     threads: int = 1
     dtype: str = "float32"
@@ -219,6 +235,10 @@ class RefineConfig:
             raise ValueError(f"roi_max_px must be >= 8, got {self.roi_max_px}")
         if not (self.roi_margin >= 0 and self.roi_margin_px >= 0):
             raise ValueError("roi margins must be >= 0")
+        if not (math.isfinite(self.depth_search) and 0.0 <= self.depth_search < 1.0):
+            raise ValueError(f"depth_search must lie in [0, 1), got {self.depth_search!r}")
+        if self.depth_search_steps < 2:
+            raise ValueError(f"depth_search_steps must be >= 2, got {self.depth_search_steps}")
         for name in ("sigma", "sigma_final"):
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and v > 0):
@@ -248,7 +268,9 @@ class RefineResult:
     before each step, then of the last iterate (len iterations + 1; empty when skipped);
     t_history: the translations (3,) m at which ``history`` was measured; best_iteration:
     index into history of the chosen pose (0 when the start is returned); status: "refined" |
-    "unchanged" | "skipped"; reason: why it stopped or was skipped (module constants R_*).
+    "unchanged" | "skipped"; reason: why it stopped or was skipped (module constants R_*);
+    depth_scale: the factor s the depth search applied to t0 before the gradient steps (1 when
+    off).
     """
 
     t: np.ndarray
@@ -262,6 +284,7 @@ class RefineResult:
     best_iteration: int = 0
     status: str = UNCHANGED
     reason: str = ""
+    depth_scale: float = 1.0
 
 
 # ------------------------------------------------------------------------------------------
@@ -558,7 +581,11 @@ def refine_image(cars: list[CarInput], K: Intrinsics,
     ran = active.copy()
 
     t, omega = t0.copy(), omega0.copy()
-    best_t, best_omega = t0.copy(), omega0.copy()
+    scale = np.ones(B)
+    if cfg.depth_search > 0 and active.any():
+        scale = _depth_search(cars, K, R0, t0, mesh, active, cfg)
+        t = t0 * scale[:, None]
+    best_t, best_omega = t.copy(), omega0.copy()
     best_iou = np.full(B, -np.inf)
     best_it = np.zeros(B, int)
     history: list[list[float]] = [[] for _ in range(B)]
@@ -640,8 +667,23 @@ def refine_image(cars: list[CarInput], K: Intrinsics,
             t=ti.copy(), R=(R_best[i] if keep else R0[i]).copy(), omega=oi.copy(),
             iou_start=float(iou0[i]), iou_best=float(iou1[i] if keep else iou0[i]),
             iterations=int(steps[i]), history=history[i], t_history=t_hist[i],
-            best_iteration=int(best_it[i]) if keep else 0, status=status[i], reason=reason[i]))
+            best_iteration=int(best_it[i]) if keep else 0, status=status[i], reason=reason[i],
+            depth_scale=float(scale[i])))
     return out
+
+
+def _depth_search(cars: list[CarInput], K: Intrinsics, R0: np.ndarray, t0: np.ndarray,
+                  mesh: MeshBatch, active: np.ndarray, cfg: RefineConfig) -> np.ndarray:
+    """Per car, the factor s (of ``depth_search_steps``, ln s evenly spaced in +-depth_search)
+    whose translation t0 * s has the highest native hard IoU (occlusion-weighted by the start
+    depths when ``occlusion``); 1 for inactive cars and on ties with s = 1."""
+    a, n = cfg.depth_search, cfg.depth_search_steps
+    scales = np.exp(np.linspace(-a, a, n))
+    order = np.argsort(np.abs(np.log(scales)), kind="stable")  # ties go to the smallest move
+    ious = np.stack([native_ious(cars, K, R0, t0 * s, mesh, cfg.occlusion, t0[:, 2], None,
+                                 cfg.znear, cfg.threads, cfg.device) for s in scales[order]])
+    best = scales[order][np.argmax(ious, 0)]
+    return np.where(active, best, 1.0)
 
 
 def refine_car(car: CarInput, K: Intrinsics, config: RefineConfig | None = None) -> RefineResult:

@@ -110,6 +110,24 @@ def test_sigma_annealing_removes_depth_bias(car, mask) -> None:
     assert anneal.iou_best >= fixed.iou_best
 
 
+def test_depth_search_finds_the_depth_along_the_ray(car, mask) -> None:
+    """Started 8 % too far along the viewing ray, the depth search picks the grid factor nearest
+    1 / 1.08 (its IoU is the highest), and the steps start from there."""
+    cfg = RefineConfig(optimizer="rprop", iterations=0, depth_search=0.12, depth_search_steps=13)
+    r = refine_car(CarInput(*car, R_TRUE, T_TRUE * 1.08, mask), K, cfg)
+    grid = np.exp(np.linspace(-0.12, 0.12, 13))
+    assert r.depth_scale == pytest.approx(grid[np.argmin(np.abs(grid - 1 / 1.08))])
+    assert r.status == REFINED and r.iou_best > r.iou_start + 0.1
+    np.testing.assert_allclose(r.t, T_TRUE * 1.08 * r.depth_scale)
+    off = refine_car(CarInput(*car, R_TRUE, T_TRUE * 1.08, mask), K,
+                     RefineConfig(optimizer="rprop", iterations=0))
+    assert off.depth_scale == 1.0 and off.status == UNCHANGED  # no steps, no search: the start
+    with pytest.raises(ValueError, match="depth_search"):
+        RefineConfig(depth_search=1.5)
+    with pytest.raises(ValueError, match="depth_search_steps"):
+        RefineConfig(depth_search_steps=1)
+
+
 def test_paper_sgd_improves(car, mask) -> None:
     """The paper's SGD (lr 0.05, 20 steps) fixes the lateral offset but moves z only a few cm:
     dIoU/dz is about 0.1 per metre here, i.e. 5 mm per step."""
