@@ -114,6 +114,8 @@ def _make(scalar):
             scalar(1.0) + wp.exp(wp.max(-wp.abs(x), scalar(-80.0)))
         )
 
+    # g and g' are two functions, not one returning both: the forward needs only g, the
+    # adjoint only g' (one function for both measured 5 % slower end to end)
     if scalar == wp.float32:
 
         @wp.func
