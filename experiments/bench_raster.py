@@ -252,6 +252,11 @@ WARP_VARIANTS = {
 }
 
 
+def _visited(variant: str, box: int, span: int) -> int:
+    """Pairs a Warp variant visits: ``plain`` the grown boxes, the others the row spans."""
+    return box if variant == "plain" else span
+
+
 def bench_case(name: str, v, f, K: Intrinsics, reps: int, baselines: bool) -> list[dict]:
     views = ViewSet([K])
     mesh = MeshBatch.pack([(v, f)])
@@ -275,7 +280,7 @@ def bench_case(name: str, v, f, K: Intrinsics, reps: int, baselines: bool) -> li
             r.backward(g)
 
         both = median_ms(fb, reps)
-        visited = counts["box"] if vname == "plain" else counts["span"]
+        visited = _visited(vname, counts["box"], counts["span"])
         rows.append(dict(case=name, variant=vname, faces=len(f), width=K.width,
                          height=K.height, coverage=coverage, pairs_box=counts["box"],
                          pairs_span=counts["span"], pairs_kept=kept, fwd_ms=fwd,
@@ -351,9 +356,9 @@ def best_of_passes(passes: list[list[dict]]) -> list[dict]:
                 if q["case"] == r["case"] and q["variant"] == r["variant"]]
         for key in ("fwd_ms", "fwd_bwd_ms"):
             r[key] = min(q[key] for q in same)
-        visited = r["pairs_box"] if r["variant"] == "plain" else r["pairs_span"]
         if r["variant"] not in ("numpy", "torch"):
-            r["ns_per_pair"] = 1e6 * r["fwd_bwd_ms"] / visited
+            r["ns_per_pair"] = 1e6 * r["fwd_bwd_ms"] / _visited(r["variant"], r["pairs_box"],
+                                                                 r["pairs_span"])
         r["passes"] = len(same)
     return rows
 

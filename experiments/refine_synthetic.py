@@ -116,13 +116,13 @@ from nmr6d.gsi import GSIConfig, geometric_state_init  # noqa: E402
 from nmr6d.metrics import evaluate_abs, evaluate_rel, mesh_area  # noqa: E402
 from nmr6d.raster import MeshBatch, ViewSet, hard_rasterize  # noqa: E402
 from nmr6d.refine import (  # noqa: E402
-    RECOMMENDED_SIGMA_FINAL,
     CarInput,
     RefineConfig,
     RefineResult,
     make_window,
     mask_box,
     native_ious,
+    ours_settings,
     projected_box,
     refine_car,
     refine_image,
@@ -153,16 +153,8 @@ class Pipeline:
     colour: tuple[int, int, int] = (0, 0, 0)  # BGR, for the plots
 
 
-SIGMA_FINAL = RECOMMENDED_SIGMA_FINAL  # window px^2, the end of our optimisers' annealing
-
-
 DEPTH_SEARCH = 0.12  # +-12 % along the ray: covers the regressor's 3.5-10.5 % depth errors
 HEADLINE = "rprop_occ_ds"  # the recommended refiner (images hold occluding cars): target verdict
-
-
-def ours_extra(optimizer: str) -> dict[str, Any]:
-    """Settings our optimisers add to the paper's (sigma annealing); none for SGD."""
-    return {} if optimizer == "sgd" else {"sigma_final": SIGMA_FINAL}
 
 
 def pipelines(iterations: int, threads: int = 1, stop_iou: float = 0.95) -> dict[str, Pipeline]:
@@ -172,7 +164,7 @@ def pipelines(iterations: int, threads: int = 1, stop_iou: float = 0.95) -> dict
     def cfg(**kw: Any) -> RefineConfig:
         return RefineConfig(iterations=iterations, threads=threads, stop_iou=stop_iou, **kw)
 
-    anneal = ours_extra("rprop")  # our optimisers: sigma 0.5 -> 0.05 (refine docs)
+    anneal = ours_settings("rprop")  # our optimisers: sigma 0.5 -> 0.05 (refine docs)
     rows = [
         Pipeline("perturbed", "perturbed start (regressor-like)", None, None, (60, 60, 220)),
         Pipeline("gsi", "GSI", g, None, (200, 60, 200)),
@@ -629,7 +621,7 @@ def bench_single_car(ds: KaggleDataset, K: Intrinsics, corpus: dict, records: li
         return out
     for opt in optimizers:
         cfg = RefineConfig(optimizer=opt, iterations=iterations, stop_iou=1.01,
-                           **ours_extra(opt))
+                           **ours_settings(opt))
         refine_car(chosen[0], K, cfg)  # warm-up
         walls, cpus, steps = [], [], []
         for car in chosen:
@@ -677,7 +669,7 @@ def bench_image(ds: KaggleDataset, K: Intrinsics, corpus: dict, records: list[Ca
     for opt in optimizers:
         for forced in (False, True):
             cfg = RefineConfig(optimizer=opt, iterations=iterations,
-                               stop_iou=1.01 if forced else 0.95, **ours_extra(opt))
+                               stop_iou=1.01 if forced else 0.95, **ours_settings(opt))
             refine_image(sets[0][:2], K, cfg)  # warm-up
             walls, cpus = [], []
             for cars in sets:
@@ -1004,11 +996,8 @@ def targets(result: dict[str, Any]) -> list[str]:
     h = HEADLINE if g.get(HEADLINE, {}).get("n_cars") else "rprop"
     if g.get("perturbed", {}).get("n_cars") and g.get(h, {}).get("n_cars"):
         r0 = g["perturbed"]["trans_rel_median"]
-        parts = []
-        for n in ("gsi", "sgd", "sgd_R", "rprop", "adam", "rprop_occ", "rprop_occ_s05",
-                  "rprop_occ_R", "rprop_occ_ds", "rprop_nogsi"):
-            if g.get(n, {}).get("n_cars"):
-                parts.append(f"{n} {r0 / g[n]['trans_rel_median']:.2f}x")
+        parts = [f"{n} {r0 / v['trans_rel_median']:.2f}x" for n, v in g.items()
+                 if n != "perturbed" and v.get("n_cars")]
         ratio = r0 / g[h]["trans_rel_median"]
         ap = abs(result["config"]["z_error"] - 0.07) < 1e-9 and \
             result["config"]["iterations"] == 20

@@ -24,7 +24,7 @@ from .corpus import builtin_corpus
 from .fsutil import atomic_write_image
 from .geometry import Intrinsics, euler_to_matrix
 from .raster import MeshBatch, ViewSet, hard_rasterize
-from .refine import OPTIMIZERS, RECOMMENDED_SIGMA_FINAL, CarInput, RefineConfig, refine_car
+from .refine import OPTIMIZERS, CarInput, RefineConfig, ours_settings, refine_car
 
 
 @dataclass
@@ -105,9 +105,7 @@ def run_demo(model_id: int = 20, seed: int = 0, z_error: float = 0.10, lateral: 
     t_start = t_true + np.array([sign[0] * lateral, 0.0, sign[1] * z_error * z])
     runs, iou_start = [], 0.0
     for name in optimizers:
-        # ours anneal sigma (refine docs, "Soft edge and depth bias"); SGD is the paper's
-        extra = {} if name == "sgd" else {"sigma_final": RECOMMENDED_SIGMA_FINAL}
-        cfg = RefineConfig(optimizer=name, iterations=iterations, **extra)
+        cfg = RefineConfig(optimizer=name, iterations=iterations, **ours_settings(name))
         t0 = time.perf_counter()
         res = refine_car(CarInput(v, f, R, t_start, target, model_id=model_id), K, cfg)
         runs.append(DemoRun(name, res.t, res.iou_best, res.iterations, time.perf_counter() - t0))

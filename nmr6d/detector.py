@@ -602,7 +602,6 @@ class DualHeadsDetector(nn.Module):
                                   q[sl], t[sl], out.mask_logits[sl].sigmoid()))
         return res
 
-
     def _refine_boxes(self, dense: DenseOutput, boxes: list[torch.Tensor], K: torch.Tensor,
                       sizes: Sequence[tuple[int, int]]) -> list[torch.Tensor]:
         """One mask-box pass (see ``DetectorConfig.box_refine``); boxes per image, network px."""

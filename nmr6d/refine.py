@@ -179,6 +179,12 @@ RECOMMENDED_SIGMA_FINAL = 0.05
 demo and the experiments (``RefineConfig(sigma_final=...)``; see "Soft edge and depth bias")."""
 
 
+def ours_settings(optimizer: str) -> dict[str, float]:
+    """The settings our optimisers add to the paper's (the sigma annealing), as RefineConfig
+    keywords; none for the paper's "sgd"."""
+    return {} if optimizer == "sgd" else {"sigma_final": RECOMMENDED_SIGMA_FINAL}
+
+
 @dataclass(frozen=True)
 class RefineConfig:
     """Refiner settings (defaults: the paper's, see REFERENCE.md "The paper's own settings").
@@ -426,18 +432,20 @@ def _rotations(R0: np.ndarray, omega: np.ndarray) -> np.ndarray:
 def native_ious(cars: list[CarInput], K: Intrinsics, R: np.ndarray, t: np.ndarray,
                 mesh: MeshBatch | None = None, occlusion: bool = False,
                 z_order: np.ndarray | None = None, extra_boxes: list | None = None,
-                znear: float = 0.1, threads: int = 1, device: str = "cpu") -> np.ndarray:
+                znear: float = 0.1, threads: int = 1, device: str = "cpu",
+                mboxes: list | None = None) -> np.ndarray:
     """Hard mesh-mask IoU of every car at pose (R (B, 3, 3), t (B, 3) m) at the masks' native
     resolution, in windows holding each mask and projection (equal to the full-frame IoU).
     Each car is rendered alone (other cars do not occlude it); with ``occlusion`` the pixels
     covered by the given masks of cars nearer by ``z_order`` (default t_z) are left out.
-    ``extra_boxes``: per car, more boxes the window must hold (to share windows between calls).
+    ``extra_boxes``: per car, more boxes the window must hold (to share windows between calls);
+    ``mboxes``: the cars' union mask boxes when the caller has them (default: computed).
     """
     B = len(cars)
     R = np.asarray(R, np.float64).reshape(B, 3, 3)
     t = np.asarray(t, np.float64).reshape(B, 3)
     mesh = mesh or MeshBatch.pack([(c.vertices, c.faces) for c in cars])
-    mboxes = [_union_mask_box(c) for c in cars]
+    mboxes = mboxes if mboxes is not None else [_union_mask_box(c) for c in cars]
     wins = []
     for i, c in enumerate(cars):
         boxes = [mboxes[i], projected_box(c.vertices, R[i], t[i], K, znear)]
@@ -583,7 +591,7 @@ def refine_image(cars: list[CarInput], K: Intrinsics,
     t, omega = t0.copy(), omega0.copy()
     scale = np.ones(B)
     if cfg.depth_search > 0 and active.any():
-        scale = _depth_search(cars, K, R0, t0, mesh, active, cfg)
+        scale = _depth_search(cars, K, R0, t0, mesh, mboxes, active, cfg)
         t = t0 * scale[:, None]
     best_t, best_omega = t.copy(), omega0.copy()
     best_iou = np.full(B, -np.inf)
@@ -648,12 +656,12 @@ def refine_image(cars: list[CarInput], K: Intrinsics,
              for i, c in enumerate(cars)]
     # Both poses in the same windows, occlusion weights by the start depths.
     iou0 = native_ious(cars, K, R_start, t0, mesh, cfg.occlusion, t0[:, 2], extra, cfg.znear,
-                       cfg.threads, cfg.device)
+                       cfg.threads, cfg.device, mboxes)
     changed = ran & np.any((best_t != t0) | (best_omega != 0), axis=1)
     iou1 = iou0.copy()
     if changed.any():
         iou1 = native_ious(cars, K, R_best, best_t, mesh, cfg.occlusion, t0[:, 2], extra,
-                           cfg.znear, cfg.threads, cfg.device)
+                           cfg.znear, cfg.threads, cfg.device, mboxes)
     out = []
     for i in range(B):
         keep = bool(changed[i] and iou1[i] > iou0[i])
@@ -673,7 +681,8 @@ def refine_image(cars: list[CarInput], K: Intrinsics,
 
 
 def _depth_search(cars: list[CarInput], K: Intrinsics, R0: np.ndarray, t0: np.ndarray,
-                  mesh: MeshBatch, active: np.ndarray, cfg: RefineConfig) -> np.ndarray:
+                  mesh: MeshBatch, mboxes: list, active: np.ndarray,
+                  cfg: RefineConfig) -> np.ndarray:
     """Per car, the factor s (of ``depth_search_steps``, ln s evenly spaced in +-depth_search)
     whose translation t0 * s has the highest native hard IoU (occlusion-weighted by the start
     depths when ``occlusion``); 1 for inactive cars and on ties with s = 1."""
@@ -681,7 +690,8 @@ def _depth_search(cars: list[CarInput], K: Intrinsics, R0: np.ndarray, t0: np.nd
     scales = np.exp(np.linspace(-a, a, n))
     order = np.argsort(np.abs(np.log(scales)), kind="stable")  # ties go to the smallest move
     ious = np.stack([native_ious(cars, K, R0, t0 * s, mesh, cfg.occlusion, t0[:, 2], None,
-                                 cfg.znear, cfg.threads, cfg.device) for s in scales[order]])
+                                 cfg.znear, cfg.threads, cfg.device, mboxes)
+                     for s in scales[order]])
     best = scales[order][np.argmax(ious, 0)]
     return np.where(active, best, 1.0)
 
