@@ -16,8 +16,13 @@ Work is bounded two ways, both exact to within the cut-off ``eps``:
 * the deep-interior skip: a pixel with ``logsum < ln(eps)`` has ``1 - A < eps`` and a gradient
   of the same order; it is marked saturated (``A = 1``, ``mark_saturated``) and the scatter skips
   it, and skips whole faces whose grown box holds only saturated pixels, in O(1) through a
-  summed-area table of the unsaturated pixels (``sat_rows``, ``sat_cols``). After the forward the
-  exact ``logsum`` marks them for the backward. Optionally (front end: ``skip_radius``) a cheap
+  summed-area table of the unsaturated pixels (``sat_rows``, ``sat_cols``). In the forward the
+  custom scatter also skips a pixel once its partial sum (this share's terms so far) is below
+  ``ln(eps)``: every term is <= 0, so the final sum is below it too, and ``alpha`` sets
+  ``A = 1`` wherever ``logsum < ln(eps)``; the result does not depend on the face order or the
+  thread count (a pixel either saturates, or all its terms were added). After the forward the
+  exact ``logsum`` marks the saturated pixels for the backward, which skips exactly the pairs
+  the forward skipped, and more. Optionally (front end: ``skip_radius``) a cheap
   forward-only bound pass (this scatter with the radius cut to a smaller ``rb``) sums, per pixel,
   a subset of the terms (inside pairs and outside pairs within ``rb``); every term is <= 0, so the
   partial sum bounds ``logsum`` from above and the forward can skip too.
@@ -37,6 +42,10 @@ import numpy as np
 import warp as wp
 
 from .common import FUNCS, g_table
+
+# Pixels per lane group in the custom scatter: the row spans of a car's small faces are a few
+# pixels long; 8 measured faster than 4 or 16 (AVX-width float32 vectors).
+LANES = 8
 
 
 def _make(scalar):
@@ -92,48 +101,6 @@ def _make(scalar):
         return vec2(term, inside)
 
     @wp.func
-    def pair_add(
-        logsum: wp.array(dtype=scalar),
-        pix: wp.int32,
-        p: vec2,
-        p0: vec2,
-        p1: vec2,
-        p2: vec2,
-        ie: vec3,
-        o: scalar,
-        inv_sigma: scalar,
-        r2: scalar,
-        gtab: wp.array(dtype=vec4),
-        cover: wp.array(dtype=wp.int32),
-    ):
-        """logsum[pix] += log(1 - D_f) for a kept pair (custom adjoint below); cover[pix] = 1
-        when p is inside the face."""
-        r = pair_term(p, p0, p1, p2, ie, o, inv_sigma, r2, gtab)
-        if r[0] < scalar(0.0):
-            wp.atomic_add(logsum, pix, r[0])
-        if r[1] > scalar(0.0):
-            cover[pix] = 1
-
-    @wp.func_replay(pair_add)
-    def pair_add_replay(
-        logsum: wp.array(dtype=scalar),
-        pix: wp.int32,
-        p: vec2,
-        p0: vec2,
-        p1: vec2,
-        p2: vec2,
-        ie: vec3,
-        o: scalar,
-        inv_sigma: scalar,
-        r2: scalar,
-        gtab: wp.array(dtype=vec4),
-        cover: wp.array(dtype=wp.int32),
-    ):
-        # The backward's forward sweep needs nothing from this call: skip the recomputation
-        # (and the second add) the generated replay would do.
-        pass
-
-    @wp.func
     def edge_foot(p: vec2, a: vec2, b: vec2, iee: scalar) -> vec3:
         """(s*, q) for segment a-b: s* the clamped foot parameter, q = p - a - s* (b - a)."""
         e = b - a
@@ -141,10 +108,9 @@ def _make(scalar):
         q = p - a - sf * e
         return vec3(sf, q[0], q[1])
 
-    @wp.func_grad(pair_add)
-    def pair_add_grad(
-        logsum: wp.array(dtype=scalar),
-        pix: wp.int32,
+    @wp.func
+    def pair_vjp(
+        g: scalar,
         p: vec2,
         p0: vec2,
         p1: vec2,
@@ -154,9 +120,8 @@ def _make(scalar):
         inv_sigma: scalar,
         r2: scalar,
         gtab: wp.array(dtype=vec4),
-        cover: wp.array(dtype=wp.int32),
     ):
-        """Adjoint of pair_add w.r.t. the vertices, in one evaluation per pair.
+        """g * d log(1 - D_f) / d(p0, p1, p2) for one pair (g: the adjoint of its log-sum).
 
         d2 = min over edges and over s in [0, 1] of |p - a - s (b - a)|^2; at the minimiser
         (edge a-b, s*) the envelope theorem gives dd2/da = -2 q (1 - s*), dd2/db = -2 q s*
@@ -168,57 +133,186 @@ def _make(scalar):
         adjoint of their own. Held equal to the generated adjoint (the "generated" scatter)
         and to finite differences by the tests.
         """
-        g = wp.adjoint[logsum][pix]
-        if g != scalar(0.0):
-            zero = scalar(0.0)
-            c0 = o * fn.cross2(p1 - p0, p - p0)
-            c1 = o * fn.cross2(p2 - p1, p - p1)
-            c2 = o * fn.cross2(p0 - p2, p - p2)
-            inside = c0 >= zero and c1 >= zero and c2 >= zero
-            big = scalar(1.0e30)
-            # the same per-edge measures, and the same first-minimum, as pair_term
-            d0 = big
-            d1 = big
-            d2 = big
+        a0 = vec2()
+        a1 = vec2()
+        a2 = vec2()
+        zero = scalar(0.0)
+        c0 = o * fn.cross2(p1 - p0, p - p0)
+        c1 = o * fn.cross2(p2 - p1, p - p1)
+        c2 = o * fn.cross2(p0 - p2, p - p2)
+        inside = c0 >= zero and c1 >= zero and c2 >= zero
+        big = scalar(1.0e30)
+        # the same per-edge measures, and the same first-minimum, as pair_term
+        d0 = big
+        d1 = big
+        d2 = big
+        if inside:
+            d0 = c0 * c0 * ie[0]
+            d1 = c1 * c1 * ie[1]
+            d2 = c2 * c2 * ie[2]
+        else:
+            if c0 < zero:
+                d0 = fn.seg_d2_inv(p, p0, p1, ie[0])
+            if c1 < zero:
+                d1 = fn.seg_d2_inv(p, p1, p2, ie[1])
+            if c2 < zero:
+                d2 = fn.seg_d2_inv(p, p2, p0, ie[2])
+        k = int(0)
+        dm = d0
+        if d1 < dm:
+            k = 1
+            dm = d1
+        if d2 < dm:
+            k = 2
+            dm = d2
+        if inside or dm <= r2:
+            v = fn.g_neg_d(dm * inv_sigma, gtab)  # sigma * d term / d d2 = -v
             if inside:
-                d0 = c0 * c0 * ie[0]
-                d1 = c1 * c1 * ie[1]
-                d2 = c2 * c2 * ie[2]
+                v = scalar(1.0) + v
+            c = g * v * inv_sigma * scalar(2.0)  # g * d term / d d2 (= -v / sigma) * -2
+            if k == 0:
+                f = edge_foot(p, p0, p1, ie[0])
+                q = vec2(f[1], f[2])
+                a0 += c * (scalar(1.0) - f[0]) * q
+                a1 += c * f[0] * q
+            elif k == 1:
+                f = edge_foot(p, p1, p2, ie[1])
+                q = vec2(f[1], f[2])
+                a1 += c * (scalar(1.0) - f[0]) * q
+                a2 += c * f[0] * q
             else:
-                if c0 < zero:
-                    d0 = fn.seg_d2_inv(p, p0, p1, ie[0])
-                if c1 < zero:
-                    d1 = fn.seg_d2_inv(p, p1, p2, ie[1])
-                if c2 < zero:
-                    d2 = fn.seg_d2_inv(p, p2, p0, ie[2])
-            k = int(0)
-            dm = d0
-            if d1 < dm:
-                k = 1
-                dm = d1
-            if d2 < dm:
-                k = 2
-                dm = d2
-            if inside or dm <= r2:
-                v = fn.g_neg_d(dm * inv_sigma, gtab)  # sigma * d term / d d2 = -v
-                if inside:
-                    v = scalar(1.0) + v
-                c = g * v * inv_sigma * scalar(2.0)  # g * d term / d d2 (= -v / sigma) * -2
-                if k == 0:
-                    f = edge_foot(p, p0, p1, ie[0])
-                    q = vec2(f[1], f[2])
-                    wp.adjoint[p0] += c * (scalar(1.0) - f[0]) * q
-                    wp.adjoint[p1] += c * f[0] * q
-                elif k == 1:
-                    f = edge_foot(p, p1, p2, ie[1])
-                    q = vec2(f[1], f[2])
-                    wp.adjoint[p1] += c * (scalar(1.0) - f[0]) * q
-                    wp.adjoint[p2] += c * f[0] * q
-                else:
-                    f = edge_foot(p, p2, p0, ie[2])
-                    q = vec2(f[1], f[2])
-                    wp.adjoint[p2] += c * (scalar(1.0) - f[0]) * q
-                    wp.adjoint[p0] += c * f[0] * q
+                f = edge_foot(p, p2, p0, ie[2])
+                q = vec2(f[1], f[2])
+                a2 += c * (scalar(1.0) - f[0]) * q
+                a0 += c * f[0] * q
+        return a0, a1, a2
+
+    vecL = wp.types.vector(LANES, scalar)
+
+    @wp.func
+    def edge_lanes(px: vecL, py: scalar, a: vec2, e: vec2, iee: scalar, o: scalar):
+        """One edge a -> a + e against the pixel centres (px[l], py) of a lane group:
+        (o * edge function, squared segment distance, foot parameter s*, q = w - s* e as x and
+        y), each per lane (iee = 1 / |e|^2; o the face's winding)."""
+        one = vecL(scalar(1.0))
+        zero = vecL(scalar(0.0))
+        wx = px - vecL(a[0])
+        wy = py - a[1]
+        c = vecL(e[0] * wy * o) - (e[1] * o) * wx
+        t = wp.min(wp.max((wx * e[0] + vecL(wy * e[1])) * iee, zero), one)
+        qx = wx - t * e[0]
+        qy = vecL(wy) - t * e[1]
+        return c, wp.cw_mul(qx, qx) + wp.cw_mul(qy, qy), t, qx, qy
+
+    @wp.func
+    def pair_add_lanes(
+        logsum: wp.array(dtype=scalar),
+        sat: wp.array(dtype=wp.int32),
+        pix0: wp.int32,
+        n: wp.int32,
+        px: vecL,
+        py: scalar,
+        p0: vec2,
+        p1: vec2,
+        p2: vec2,
+        ie: vec3,
+        o: scalar,
+        inv_sigma: scalar,
+        r2: scalar,
+        log_eps: scalar,
+        gtab: wp.array(dtype=vec4),
+        cover: wp.array(dtype=wp.int32),
+    ):
+        """logsum[pix] += log(1 - D_f) for the kept pairs of the face with the n (<= LANES)
+        pixels pix0, pix0 + 1, ... of one row (centres px, py), and their coverage.
+
+        The distances are computed for all lanes at once (vector arithmetic the compiler
+        turns into SIMD), as the smallest of the three segment distances (inside and out:
+        the same d2 as :func:`pair_term`); the per-lane rest is scalar. A pixel is skipped
+        when marked saturated (``sat``) or when this share's partial sum is already below
+        log_eps (every term is <= 0, so the final sum is too: 1 - A < eps); its coverage is
+        still recorded. Custom adjoint below.
+        """
+        c0, d0, t0, qx0, qy0 = edge_lanes(px, py, p0, p1 - p0, ie[0], o)
+        c1, d1, t1, qx1, qy1 = edge_lanes(px, py, p1, p2 - p1, ie[1], o)
+        c2, d2, t2, qx2, qy2 = edge_lanes(px, py, p2, p0 - p2, ie[2], o)
+        c = wp.min(wp.min(c0, c1), c2)
+        d = wp.min(wp.min(d0, d1), d2)
+        x = d * inv_sigma
+        for l in range(LANES):
+            if l < n:
+                pix = pix0 + l
+                if sat[pix] == 0:
+                    ins = c[l] >= scalar(0.0)
+                    if logsum[pix] >= log_eps:
+                        if ins or d[l] <= r2:
+                            gv = fn.g_neg(x[l], gtab)
+                            term = -gv
+                            if ins:
+                                term = -(x[l] + gv)
+                                cover[pix] = 1
+                            logsum[pix] += term
+                    elif ins:
+                        cover[pix] = 1
+
+    @wp.func_replay(pair_add_lanes)
+    def pair_add_lanes_replay(
+        logsum: wp.array(dtype=scalar),
+        sat: wp.array(dtype=wp.int32),
+        pix0: wp.int32,
+        n: wp.int32,
+        px: vecL,
+        py: scalar,
+        p0: vec2,
+        p1: vec2,
+        p2: vec2,
+        ie: vec3,
+        o: scalar,
+        inv_sigma: scalar,
+        r2: scalar,
+        log_eps: scalar,
+        gtab: wp.array(dtype=vec4),
+        cover: wp.array(dtype=wp.int32),
+    ):
+        # The backward's forward sweep needs nothing from this call: skip the recomputation
+        # (and the second add) the generated replay would do.
+        pass
+
+    @wp.func_grad(pair_add_lanes)
+    def pair_add_lanes_grad(
+        logsum: wp.array(dtype=scalar),
+        sat: wp.array(dtype=wp.int32),
+        pix0: wp.int32,
+        n: wp.int32,
+        px: vecL,
+        py: scalar,
+        p0: vec2,
+        p1: vec2,
+        p2: vec2,
+        ie: vec3,
+        o: scalar,
+        inv_sigma: scalar,
+        r2: scalar,
+        log_eps: scalar,
+        gtab: wp.array(dtype=vec4),
+        cover: wp.array(dtype=wp.int32),
+    ):
+        """Adjoint of pair_add_lanes w.r.t. the vertices: per unsaturated lane, the scalar
+        :func:`pair_vjp` (vectorised, it measured slower: the backward skips saturated
+        pixels, which vector lanes cannot). The backward's ``sat`` marks every pixel whose
+        final log-sum is below log_eps, so it skips exactly the pairs the forward skipped."""
+        for l in range(LANES):
+            if l < n:
+                pix = pix0 + l
+                if sat[pix] == 0:
+                    g = wp.adjoint[logsum][pix]
+                    if g != scalar(0.0):
+                        a0, a1, a2 = pair_vjp(
+                            g, vec2(px[l], py), p0, p1, p2, ie, o, inv_sigma, r2, gtab
+                        )
+                        wp.adjoint[p0] += a0
+                        wp.adjoint[p1] += a1
+                        wp.adjoint[p2] += a2
 
     @wp.func
     def pair_term_plain(
@@ -240,8 +334,10 @@ def _make(scalar):
     def make_scatter(variant: str):
         """The per-face scatter kernel. ``variant`` is fixed at code generation (wp.static):
 
-        * "custom": row spans, exact distance shortcuts, per-pair ``@wp.func_grad`` adjoint;
-        * "generated": the same forward, Warp's generated adjoint (replays each iteration);
+        * "custom": row spans in groups of ``LANES`` pixels (vector arithmetic), the partial-sum
+          skip, a ``@wp.func_grad`` adjoint per group (no forward replay);
+        * "generated": row spans, one pixel at a time (exact distance shortcuts), Warp's
+          generated adjoint (replays each iteration): the custom one's check;
         * "plain": the whole grown box, plain per-pair formula, generated adjoint (baseline).
         """
 
@@ -260,6 +356,7 @@ def _make(scalar):
             use_skip: wp.array(dtype=wp.int32),
             inv_sigma: scalar,
             r2: scalar,
+            log_eps: scalar,
             znear: scalar,
             area_eps: scalar,
             share: wp.int32,
@@ -311,13 +408,20 @@ def _make(scalar):
                     # only pixels within r of the triangle's part in the strip |y - py| <= r
                     xs = fn.strip_xrange(p0, p1, p2, sl, py - r, py + r)
                     span = fn.pixel_range(xs[0] - r, xs[1] + r, w)
-                for i in range(wp.max(span[0], ir[0]), wp.min(span[1], ir[1]) + 1):
-                    pix = row + i
-                    if sat[pix] == 0:
-                        p = vec2(scalar(i) + scalar(0.5), py)
-                        if wp.static(variant == "custom"):
-                            pair_add(logsum, pix, p, p0, p1, p2, ie, o, inv_sigma, r2, gtab, cover)
-                        else:
+                i_lo = wp.max(span[0], ir[0])
+                i_hi = wp.min(span[1], ir[1]) + 1
+                if wp.static(variant == "custom"):
+                    for i in range(i_lo, i_hi, LANES):
+                        px = vecL()
+                        for l in range(LANES):
+                            px[l] = scalar(i + l) + scalar(0.5)
+                        pair_add_lanes(logsum, sat, row + i, i_hi - i, px, py, p0, p1, p2, ie, o,
+                                       inv_sigma, r2, log_eps, gtab, cover)
+                else:
+                    for i in range(i_lo, i_hi):
+                        pix = row + i
+                        if sat[pix] == 0:
+                            p = vec2(scalar(i) + scalar(0.5), py)
                             pr = vec2()
                             if wp.static(variant == "generated"):
                                 pr = pair_term(p, p0, p1, p2, ie, o, inv_sigma, r2, gtab)
@@ -386,12 +490,16 @@ def _make(scalar):
 
     @wp.kernel
     def alpha(
-        logsum: wp.array(dtype=scalar), sat: wp.array(dtype=wp.int32), A: wp.array(dtype=scalar)
+        logsum: wp.array(dtype=scalar),
+        sat: wp.array(dtype=wp.int32),
+        log_eps: scalar,
+        A: wp.array(dtype=scalar),
     ):
-        """A = 1 - exp(logsum); saturated pixels are 1 (exact to within the cut-off)."""
+        """A = 1 - exp(logsum); saturated pixels (marked, or logsum < log_eps) are 1 (exact
+        to within the cut-off)."""
         p = wp.tid()
         a = scalar(1.0)
-        if sat[p] == 0:
+        if sat[p] == 0 and logsum[p] >= log_eps:
             a = scalar(1.0) - wp.exp(wp.max(logsum[p], scalar(-80.0)))  # no denormals
         A[p] = a
 

@@ -324,6 +324,12 @@ class SoftRasterizer:
         self.no_skip = wp.zeros(1, dtype=wp.int32, device=d)
         self.gtab = self.ks.make_gtab(d)
 
+    @property
+    def log_eps(self) -> float:
+        """ln(eps) with the deep-interior skip (a pixel whose log-sum, or a partial sum of it,
+        falls below it is saturated), else a value no log-sum reaches."""
+        return math.log(self.s.eps) if self.s.interior_skip else -1.0e30
+
     def set_sigma(self, sigma: float) -> None:
         """Use ``sigma`` (px^2) from the next :meth:`forward` on (e.g. an annealing schedule);
         the cut-off radius follows (``RasterSettings.r2``)."""
@@ -502,7 +508,14 @@ class SoftRasterizer:
                     [self.logsum],
                     d,
                 )
-            record(self.tape_alpha, ks.alpha, views.n_pixels, [self.logsum, self.sat], [self.A], d)
+            record(
+                self.tape_alpha,
+                ks.alpha,
+                views.n_pixels,
+                [self.logsum, self.sat, sc(self.log_eps)],
+                [self.A],
+                d,
+            )
         return self.A
 
     def scatter_inputs(self, share: int, kernel_r2, skip: wp.array, inv_sigma=None) -> list:
@@ -513,7 +526,7 @@ class SoftRasterizer:
         return [self.uv[share], self.depth, self.faces, self.face_view, self.view_w,
                 self.view_h, self.view_off, self.sat, self.satsum, self.sat_off, skip,
                 sc(1.0 / s.sigma) if inv_sigma is None else sc(inv_sigma), kernel_r2,
-                sc(s.znear), sc(s.area_eps), share, self.nb, self.gtab]
+                sc(self.log_eps), sc(s.znear), sc(s.area_eps), share, self.nb, self.gtab]
 
     def _mark_saturated(self, logsum_bound: wp.array) -> None:
         """sat |= (logsum_bound < ln eps), then the summed-area table of unsaturated pixels."""

@@ -202,6 +202,45 @@ def test_kernel_variants_agree():
         np.testing.assert_allclose(grads[kernel][1], grads["generated"][1], rtol=1e-9, atol=1e-9)
 
 
+def test_partial_sum_skip_is_exact_to_the_cutoff():
+    """Many layers of small faces (as in a car's wheels): the custom forward stops adding to a
+    pixel once its partial sum is below ln(eps). A, the coverage and the gradient equal the
+    generated kernel's (which adds every pair), for one and two threads."""
+    n = 6
+    g = np.stack(np.meshgrid(np.linspace(-1, 1, n + 1), np.linspace(-1, 1, n + 1)), -1)
+    g = g.reshape(-1, 2)
+    quads = [(i * (n + 1) + j, i * (n + 1) + j + 1, (i + 1) * (n + 1) + j + 1)
+             for i in range(n) for j in range(n)]
+    quads += [(a, c, c - 1) for a, _, c in quads]
+    layers = 12
+    v = np.concatenate([np.c_[g, np.full(len(g), 0.05 * k)] for k in range(layers)])
+    f = np.concatenate([np.array(quads) + k * len(g) for k in range(layers)]).astype(np.int32)
+    K = Intrinsics(40.0, 40.0, 32.0, 32.0, 64, 64)
+    R, t = euler_to_matrix([0.2, 0.3, 0.1]), np.array([0.0, 0.0, 3.0])
+    views = ViewSet([K])
+    gA = np.random.default_rng(2).normal(size=views.n_pixels)
+    out = {}
+    for kernel, threads in (("generated", 1), ("custom", 1), ("custom", 2)):
+        rast = SoftRasterizer(MeshBatch.pack([(v, f)]), RasterSettings(kernel=kernel,
+                                                                       threads=threads))
+        A = rast.forward([R], None, [t], views).numpy().copy()
+        logsum = rast.logsum.numpy().copy()
+        gt, go = rast.backward(gA)
+        out[kernel, threads] = (A, logsum, rast.cover.numpy().copy(),
+                                np.concatenate([gt.numpy()[0], go.numpy()[0]]))
+    A0, ls0, cov0, g0 = out["generated", 1]
+    log_eps = np.log(1e-4)
+    assert (ls0 < log_eps).sum() > 0.5 * (A0 > 0.5).sum()  # most of the plate is saturated
+    assert np.all(A0[ls0 < log_eps] == 1.0)
+    for key in (("custom", 1), ("custom", 2)):
+        A, ls, cov, gr = out[key]
+        assert np.any(ls > ls0 + 1.0)  # pairs were skipped (the partial sums stopped early)
+        np.testing.assert_array_equal(ls < log_eps, ls0 < log_eps)
+        np.testing.assert_allclose(A, A0, atol=2e-6)
+        np.testing.assert_array_equal(cov, cov0)
+        assert _rel(gr, g0) < 1e-5
+
+
 _F32 = common.FUNCS[wp.float32]
 
 
