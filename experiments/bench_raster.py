@@ -10,9 +10,12 @@ dense baselines run once, and are labelled so):
 * forward, and forward + backward (dL/dA given, back to t and omega), of
   - ``plain``: per-face scatter over each face's box grown by the cut-off radius, plain
     per-pair formula, Warp's generated adjoint: the internal baseline;
-  - ``spans``: + per-row spans and exact distance shortcuts (generated adjoint);
-  - ``custom``: + the per-pair ``@wp.func_grad`` adjoint;
-  - ``custom+skip``: + the deep-interior skip in the backward: the DEFAULT settings;
+  - ``spans``: + per-row spans (boxes at least 4r + 2 px wide) and exact distance shortcuts
+    (generated adjoint);
+  - ``custom``: + groups of 8 pixels per row (vector arithmetic) and the hand-written
+    backward kernel (one pass, no replay);
+  - ``custom+skip``: + the deep-interior skip (the forward stops adding to a pixel whose
+    partial sum is saturated; the backward skips saturated pixels): the DEFAULT settings;
   - ``custom+skip+bound``: + the forward bound pass (skip_radius 0.75 px);
   - ``custom+skip x2``: the default settings with two threads (row bands);
   - ``numpy``: the dense float64 reference (every pixel against every face);
@@ -192,6 +195,9 @@ def pair_counts(uv: np.ndarray, z: np.ndarray, f: np.ndarray, K: Intrinsics) -> 
     span_total = 0
     for t_, a0, a1, b0, b1 in zip(tri, i0, i1, j0, j1, strict=True):
         if a1 < a0 or b1 < b0:
+            continue
+        if a1 - a0 < 4.0 * r + 2.0:  # a narrow box keeps its width (kernels/soft.row_span)
+            span_total += int((a1 - a0 + 1) * (b1 - b0 + 1))
             continue
         py = np.arange(b0, b1 + 1) + 0.5
         xs_lo = np.full(len(py), np.inf)

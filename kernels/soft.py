@@ -231,7 +231,7 @@ def _make(scalar):
         the same d2 as :func:`pair_term`); the per-lane rest is scalar. A pixel is skipped
         when marked saturated (``sat``) or when this share's partial sum is already below
         log_eps (every term is <= 0, so the final sum is too: 1 - A < eps); its coverage is
-        still recorded. Custom adjoint below.
+        still recorded. Forward only: ``scatter_grad`` is its adjoint.
         """
         c0, d0, t0, qx0, qy0 = edge_lanes(px, py, p0, p1 - p0, ie[0], o)
         c1, d1, t1, qx1, qy1 = edge_lanes(px, py, p1, p2 - p1, ie[1], o)
@@ -255,65 +255,6 @@ def _make(scalar):
                     elif ins:
                         cover[pix] = 1
 
-    @wp.func_replay(pair_add_lanes)
-    def pair_add_lanes_replay(
-        logsum: wp.array(dtype=scalar),
-        sat: wp.array(dtype=wp.int32),
-        pix0: wp.int32,
-        n: wp.int32,
-        px: vecL,
-        py: scalar,
-        p0: vec2,
-        p1: vec2,
-        p2: vec2,
-        ie: vec3,
-        o: scalar,
-        inv_sigma: scalar,
-        r2: scalar,
-        log_eps: scalar,
-        gtab: wp.array(dtype=vec4),
-        cover: wp.array(dtype=wp.int32),
-    ):
-        # The backward's forward sweep needs nothing from this call: skip the recomputation
-        # (and the second add) the generated replay would do.
-        pass
-
-    @wp.func_grad(pair_add_lanes)
-    def pair_add_lanes_grad(
-        logsum: wp.array(dtype=scalar),
-        sat: wp.array(dtype=wp.int32),
-        pix0: wp.int32,
-        n: wp.int32,
-        px: vecL,
-        py: scalar,
-        p0: vec2,
-        p1: vec2,
-        p2: vec2,
-        ie: vec3,
-        o: scalar,
-        inv_sigma: scalar,
-        r2: scalar,
-        log_eps: scalar,
-        gtab: wp.array(dtype=vec4),
-        cover: wp.array(dtype=wp.int32),
-    ):
-        """Adjoint of pair_add_lanes w.r.t. the vertices: per unsaturated lane, the scalar
-        :func:`pair_vjp` (vectorised, it measured slower: the backward skips saturated
-        pixels, which vector lanes cannot). The backward's ``sat`` marks every pixel whose
-        final log-sum is below log_eps, so it skips exactly the pairs the forward skipped."""
-        for l in range(LANES):
-            if l < n:
-                pix = pix0 + l
-                if sat[pix] == 0:
-                    g = wp.adjoint[logsum][pix]
-                    if g != scalar(0.0):
-                        a0, a1, a2 = pair_vjp(
-                            g, vec2(px[l], py), p0, p1, p2, ie, o, inv_sigma, r2, gtab
-                        )
-                        wp.adjoint[p0] += a0
-                        wp.adjoint[p1] += a1
-                        wp.adjoint[p2] += a2
-
     @wp.func
     def pair_term_plain(
         p: vec2, p0: vec2, p1: vec2, p2: vec2, inv_sigma: scalar, r2: scalar
@@ -331,17 +272,110 @@ def _make(scalar):
             term = -fn.softplus(-d2 * inv_sigma)
         return vec2(term, inside)
 
+    @wp.func
+    def face_box(
+        idx: wp.vec3i,
+        p0: vec2,
+        p1: vec2,
+        p2: vec2,
+        depth: wp.array(dtype=scalar),
+        k: wp.int32,
+        view_w: wp.array(dtype=wp.int32),
+        view_h: wp.array(dtype=wp.int32),
+        satsum: wp.array(dtype=wp.int32),
+        sat_off: wp.array(dtype=wp.int32),
+        use_skip: wp.array(dtype=wp.int32),
+        r: scalar,
+        znear: scalar,
+        area_eps: scalar,
+    ) -> wp.vec4i:
+        """The pixels a face visits in view k: (i0, i1, j0, j1), its box grown by r and
+        clipped; empty (i0 > i1) for an inactive face, one off the view, or (with use_skip)
+        one whose grown box holds no unsaturated pixel (summed-area table, O(1))."""
+        none = wp.vec4i(1, 0, 1, 0)
+        if not fn.face_active(
+            depth[idx[0]], depth[idx[1]], depth[idx[2]], p0, p1, p2, znear, area_eps
+        ):
+            return none
+        w = view_w[k]
+        ir = fn.axis_range(p0[0], p1[0], p2[0], r, w)
+        jr = fn.axis_range(p0[1], p1[1], p2[1], r, view_h[k])
+        if ir[0] > ir[1] or jr[0] > jr[1]:
+            return none
+        if use_skip[0] != 0:
+            so = sat_off[k]
+            w1 = w + 1
+            n_open = (
+                satsum[so + (jr[1] + 1) * w1 + ir[1] + 1]
+                - satsum[so + jr[0] * w1 + ir[1] + 1]
+                - satsum[so + (jr[1] + 1) * w1 + ir[0]]
+                + satsum[so + jr[0] * w1 + ir[0]]
+            )
+            if n_open == 0:
+                return none
+        return wp.vec4i(ir[0], ir[1], jr[0], jr[1])
+
+    # integer pixel bounds: no adjoint
+    @wp.func_grad(face_box)
+    def face_box_grad(
+        idx: wp.vec3i,
+        p0: vec2,
+        p1: vec2,
+        p2: vec2,
+        depth: wp.array(dtype=scalar),
+        k: wp.int32,
+        view_w: wp.array(dtype=wp.int32),
+        view_h: wp.array(dtype=wp.int32),
+        satsum: wp.array(dtype=wp.int32),
+        sat_off: wp.array(dtype=wp.int32),
+        use_skip: wp.array(dtype=wp.int32),
+        r: scalar,
+        znear: scalar,
+        area_eps: scalar,
+        adj_ret: wp.vec4i,
+    ):
+        pass
+
+    @wp.func
+    def row_span(
+        p0: vec2, p1: vec2, p2: vec2, sl: vec3, py: scalar, r: scalar, box: wp.vec4i, w: wp.int32
+    ) -> wp.vec2i:
+        """[lo, hi) of the pixels in row centre py within r of the triangle's part in the strip
+        |y - py| <= r (sl: ``edge_slopes``), within the face's box. A box narrower than
+        4 r + 2 px keeps its whole width: on such small faces the strip clip costs more than
+        the few pairs it saves (measured, experiments/bench_raster.py)."""
+        if scalar(box[1] - box[0]) < scalar(4.0) * r + scalar(2.0):
+            return wp.vec2i(box[0], box[1] + 1)
+        xs = fn.strip_xrange(p0, p1, p2, sl, py - r, py + r)
+        span = fn.pixel_range(xs[0] - r, xs[1] + r, w)
+        return wp.vec2i(wp.max(span[0], box[0]), wp.min(span[1], box[1]) + 1)
+
+    @wp.func_grad(row_span)
+    def row_span_grad(
+        p0: vec2,
+        p1: vec2,
+        p2: vec2,
+        sl: vec3,
+        py: scalar,
+        r: scalar,
+        box: wp.vec4i,
+        w: wp.int32,
+        adj_ret: wp.vec2i,
+    ):
+        pass
+
     def make_scatter(variant: str):
         """The per-face scatter kernel. ``variant`` is fixed at code generation (wp.static):
 
         * "custom": row spans in groups of ``LANES`` pixels (vector arithmetic), the partial-sum
-          skip, a ``@wp.func_grad`` adjoint per group (no forward replay);
+          skip; forward only, its adjoint is the hand-written ``scatter_grad`` (one pass over
+          the same pairs, no replay), held equal to the generated adjoint by the tests;
         * "generated": row spans, one pixel at a time (exact distance shortcuts), Warp's
           generated adjoint (replays each iteration): the custom one's check;
         * "plain": the whole grown box, plain per-pair formula, generated adjoint (baseline).
         """
 
-        @wp.kernel
+        @wp.kernel(enable_backward=variant != "custom")
         def scatter(
             uv: wp.array(dtype=vec2),
             depth: wp.array(dtype=scalar),
@@ -373,52 +407,32 @@ def _make(scalar):
             p0 = uv[idx[0]]
             p1 = uv[idx[1]]
             p2 = uv[idx[2]]
-            if not fn.face_active(
-                depth[idx[0]], depth[idx[1]], depth[idx[2]], p0, p1, p2, znear, area_eps
-            ):
-                return
             k = face_view[f]
+            r = wp.sqrt(r2)
+            box = face_box(idx, p0, p1, p2, depth, k, view_w, view_h, satsum, sat_off,
+                           use_skip, r, znear, area_eps)
+            if box[0] > box[1]:
+                return
             w = view_w[k]
             off = view_off[k]
-            r = wp.sqrt(r2)
-            ir = fn.axis_range(p0[0], p1[0], p2[0], r, w)
-            jr = fn.axis_range(p0[1], p1[1], p2[1], r, view_h[k])
-            if ir[0] > ir[1] or jr[0] > jr[1]:
-                return
-            if use_skip[0] != 0:
-                # summed-area table: no unsaturated pixel in the grown box -> nothing to do
-                so = sat_off[k]
-                w1 = w + 1
-                n_open = (
-                    satsum[so + (jr[1] + 1) * w1 + ir[1] + 1]
-                    - satsum[so + jr[0] * w1 + ir[1] + 1]
-                    - satsum[so + (jr[1] + 1) * w1 + ir[0]]
-                    + satsum[so + jr[0] * w1 + ir[0]]
-                )
-                if n_open == 0:
-                    return
             ie = fn.inv_edge_lengths(p0, p1, p2)
             o = wp.sign(fn.cross2(p1 - p0, p2 - p0))  # winding, +-1 (active faces have area)
             sl = fn.edge_slopes(p0, p1, p2)
-            for j in range(jr[0], jr[1] + 1):
+            for j in range(box[2], box[3] + 1):
                 row = off + j * w
                 py = scalar(j) + scalar(0.5)
-                span = ir
+                span = wp.vec2i(box[0], box[1] + 1)
                 if wp.static(variant != "plain"):
-                    # only pixels within r of the triangle's part in the strip |y - py| <= r
-                    xs = fn.strip_xrange(p0, p1, p2, sl, py - r, py + r)
-                    span = fn.pixel_range(xs[0] - r, xs[1] + r, w)
-                i_lo = wp.max(span[0], ir[0])
-                i_hi = wp.min(span[1], ir[1]) + 1
+                    span = row_span(p0, p1, p2, sl, py, r, box, w)
                 if wp.static(variant == "custom"):
-                    for i in range(i_lo, i_hi, LANES):
+                    for i in range(span[0], span[1], LANES):
                         px = vecL()
                         for l in range(LANES):
                             px[l] = scalar(i + l) + scalar(0.5)
-                        pair_add_lanes(logsum, sat, row + i, i_hi - i, px, py, p0, p1, p2, ie, o,
-                                       inv_sigma, r2, log_eps, gtab, cover)
+                        pair_add_lanes(logsum, sat, row + i, span[1] - i, px, py, p0, p1, p2, ie,
+                                       o, inv_sigma, r2, log_eps, gtab, cover)
                 else:
-                    for i in range(i_lo, i_hi):
+                    for i in range(span[0], span[1]):
                         pix = row + i
                         if sat[pix] == 0:
                             p = vec2(scalar(i) + scalar(0.5), py)
@@ -433,6 +447,76 @@ def _make(scalar):
                                 cover[pix] = 1
 
         return scatter
+
+    @wp.kernel(enable_backward=False)
+    def scatter_grad(
+        uv: wp.array(dtype=vec2),
+        depth: wp.array(dtype=scalar),
+        faces: wp.array(dtype=wp.vec3i),
+        face_view: wp.array(dtype=wp.int32),
+        view_w: wp.array(dtype=wp.int32),
+        view_h: wp.array(dtype=wp.int32),
+        view_off: wp.array(dtype=wp.int32),
+        sat: wp.array(dtype=wp.int32),
+        satsum: wp.array(dtype=wp.int32),
+        sat_off: wp.array(dtype=wp.int32),
+        use_skip: wp.array(dtype=wp.int32),
+        inv_sigma: scalar,
+        r2: scalar,
+        log_eps: scalar,
+        znear: scalar,
+        area_eps: scalar,
+        share: wp.int32,
+        nshares: wp.int32,
+        gtab: wp.array(dtype=vec4),
+        logsum_adj: wp.array(dtype=scalar),
+        uv_adj: wp.array(dtype=vec2),
+    ):
+        """Adjoint of the custom scatter (same inputs; logsum_adj: dL/dlogsum of this share's
+        buffer): uv_adj += dL/duv. One pass over the pairs the forward visited, skipping the
+        saturated pixels (``sat``, marked from the final log-sum: every pair the forward
+        skipped, whose adjoint is 0); per pair the scalar :func:`pair_vjp`. The tests hold it
+        equal to Warp's generated adjoint (the "generated" variant)."""
+        f = wp.tid() * nshares + share
+        if f >= faces.shape[0]:
+            return
+        idx = faces[f]
+        p0 = uv[idx[0]]
+        p1 = uv[idx[1]]
+        p2 = uv[idx[2]]
+        k = face_view[f]
+        r = wp.sqrt(r2)
+        box = face_box(idx, p0, p1, p2, depth, k, view_w, view_h, satsum, sat_off, use_skip, r,
+                       znear, area_eps)
+        if box[0] > box[1]:
+            return
+        w = view_w[k]
+        off = view_off[k]
+        ie = fn.inv_edge_lengths(p0, p1, p2)
+        o = wp.sign(fn.cross2(p1 - p0, p2 - p0))
+        sl = fn.edge_slopes(p0, p1, p2)
+        a0 = vec2()
+        a1 = vec2()
+        a2 = vec2()
+        for j in range(box[2], box[3] + 1):
+            row = off + j * w
+            py = scalar(j) + scalar(0.5)
+            span = row_span(p0, p1, p2, sl, py, r, box, w)
+            for i in range(span[0], span[1]):
+                pix = row + i
+                if sat[pix] == 0:
+                    g = logsum_adj[pix]
+                    if g != scalar(0.0):
+                        b0, b1, b2 = pair_vjp(
+                            g, vec2(scalar(i) + scalar(0.5), py), p0, p1, p2, ie, o, inv_sigma,
+                            r2, gtab
+                        )
+                        a0 += b0
+                        a1 += b1
+                        a2 += b2
+        wp.atomic_add(uv_adj, idx[0], a0)
+        wp.atomic_add(uv_adj, idx[1], a1)
+        wp.atomic_add(uv_adj, idx[2], a2)
 
     scatter = {v: make_scatter(v) for v in ("custom", "generated", "plain")}
 
@@ -515,6 +599,7 @@ def _make(scalar):
         make_gtab=make_gtab,
         pair_term=pair_term,
         scatter=scatter,
+        scatter_grad=scatter_grad,
         mark_saturated=mark_saturated,
         sat_rows=sat_rows,
         sat_cols=sat_cols,

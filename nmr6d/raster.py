@@ -487,14 +487,42 @@ class SoftRasterizer:
             scatter_kernel = ks.scatter[s.kernel]
 
             def scatter(k: int) -> None:
-                record(
-                    self.tapes_band[k],
-                    scatter_kernel,
-                    n_share,
-                    scatter_args(k, r2, self.use_skip),
-                    [self.logsum_parts[k], self.cover],
-                    d,
-                )
+                inputs = scatter_args(k, r2, self.use_skip)
+                if s.kernel != "custom":
+                    record(
+                        self.tapes_band[k],
+                        scatter_kernel,
+                        n_share,
+                        inputs,
+                        [self.logsum_parts[k], self.cover],
+                        d,
+                    )
+                else:
+                    # forward-only kernel; its adjoint is the hand-written scatter_grad, run by
+                    # this band's tape (it reads sat / use_skip as the backward sets them)
+                    wp.launch(
+                        scatter_kernel,
+                        dim=n_share,
+                        inputs=inputs,
+                        outputs=[self.logsum_parts[k], self.cover],
+                        device=d,
+                        record_tape=False,
+                    )
+                    grad_out = [self.logsum_parts[k].grad, self.uv[k].grad]
+
+                    def grad(inputs=inputs, grad_out=grad_out) -> None:
+                        wp.launch(
+                            ks.scatter_grad,
+                            dim=n_share,
+                            inputs=inputs + grad_out[:1],
+                            outputs=grad_out[1:],
+                            device=d,
+                            record_tape=False,
+                        )
+
+                    self.tapes_band[k].record_func(
+                        grad, arrays=[self.logsum_parts[k], self.uv[k]]
+                    )
                 wp.synchronize_device(d)
 
             run_bands(self.nb, scatter)
