@@ -44,8 +44,11 @@ when the native mesh-mask IoU improves), then GSI followed by the refiner with
 IoU > 0.95, keep the best), ``sgd_R`` (the same with rotation, the paper's "NMR w. R"),
 ``rprop`` and ``adam`` (ours, image-aligned coordinates), ``rprop_occ`` (GSI and rprop with
 ``occlusion=True``: pixels that nearer cars' given masks cover are left out),
-``rprop_occ_ds`` (the same after a depth search along each car's ray, +-12 %: the recommended
-refiner, whose numbers the translation target is read from), ``rprop_occ_s05`` (the same at a
+``rprop_occ_ds`` (the same after a depth search along each car's ray, +-12 %),
+``rprop_occ_p`` / ``rprop_occ_ds_p`` (the two with the translation prior,
+``RefineConfig.prior_weight`` = ``--prior-weight``, default
+:data:`nmr6d.refine.RECOMMENDED_PRIOR_WEIGHT`; ``rprop_occ_ds_p`` is the recommended refiner,
+whose numbers the translation target is read from), ``rprop_occ_s05`` (rprop_occ at a
 fixed sigma, to show what annealing adds), ``rprop_occ_R`` (the same refining the rotation
 too: our "NMR w. R") and ``rprop_nogsi`` (rprop straight from the perturbed pose, to show what
 GSI adds). Our optimisers anneal sigma from 0.5 to 0.05 window px^2 over the steps
@@ -74,12 +77,16 @@ the benchmark targets: (1) 20 iterations of one car whose ROI window is 128 px o
 (``stop_iou`` > 1 so all 20 run; 3 repeats per car, median per car, median over cars);
 (2) ``refine_image`` on 10 cars of a real synthetic image (images with >= 10 cars, the first
 10; with the paper's stop rule, and with all 20 iterations forced); (3) with GT masks, the
-median relative translation error of ``perturbed`` over that of ``rprop_occ_ds`` must be >= 2.
+median relative translation error of ``perturbed`` over that of ``rprop_occ_ds_p`` must be
+>= 2.
 The timed refiners are ``sgd`` (paper) and ``rprop`` / ``adam`` with sigma annealing.
 
 Ablations (outputs named ``refine_synthetic_<tag>*``): ``--rot-deg 0 --tag rot0`` (exact start
 rotations), ``--stop-iou 1.01 --tag nostop`` (no early stop), each e.g. with ``--conditions gt
---pipelines gsi,sgd,rprop,adam,rprop_occ --no-bench``.
+--pipelines gsi,sgd,rprop,adam,rprop_occ --no-bench``. The prior's weight was chosen on the
+default validation set (``--data-seed 1001``) from 0.02-0.2 with ``--prior-weight W
+--pipelines perturbed,rprop_occ_p,rprop_occ_ds_p``, and checked on fresh sets
+(``--data-seed 2002``, ``3003``; tags ``seed2002``, ``seed3003``).
 
 Robustness: a failing image, pipeline or car is caught and recorded (``errors`` in the JSON);
 a pipeline that fails on an image is retried car by car; a car that still fails keeps its start
@@ -116,6 +123,7 @@ from nmr6d.gsi import GSIConfig, geometric_state_init  # noqa: E402
 from nmr6d.metrics import evaluate_abs, evaluate_rel, mesh_area  # noqa: E402
 from nmr6d.raster import MeshBatch, ViewSet, hard_rasterize  # noqa: E402
 from nmr6d.refine import (  # noqa: E402
+    RECOMMENDED_PRIOR_WEIGHT,
     CarInput,
     RefineConfig,
     RefineResult,
@@ -154,11 +162,14 @@ class Pipeline:
 
 
 DEPTH_SEARCH = 0.12  # +-12 % along the ray: covers the regressor's 3.5-10.5 % depth errors
-HEADLINE = "rprop_occ_ds"  # the recommended refiner (images hold occluding cars): target verdict
+PRIOR_WEIGHT = RECOMMENDED_PRIOR_WEIGHT  # the *_p pipelines' translation prior (refine docs)
+HEADLINE = "rprop_occ_ds_p"  # the recommended refiner (images hold occluding cars): target verdict
 
 
-def pipelines(iterations: int, threads: int = 1, stop_iou: float = 0.95) -> dict[str, Pipeline]:
-    """The pipelines in table order (``iterations`` and ``stop_iou`` for every refiner)."""
+def pipelines(iterations: int, threads: int = 1, stop_iou: float = 0.95,
+              prior_weight: float = PRIOR_WEIGHT) -> dict[str, Pipeline]:
+    """The pipelines in table order (``iterations`` and ``stop_iou`` for every refiner;
+    ``prior_weight`` for the ``*_p`` ones)."""
     g, go = GSIConfig(), GSIConfig(occlusion=True)
 
     def cfg(**kw: Any) -> RefineConfig:
@@ -186,6 +197,12 @@ def pipelines(iterations: int, threads: int = 1, stop_iou: float = 0.95) -> dict
         Pipeline("rprop_occ_ds", "rprop_occ after a depth search along the ray (+-12 %)", go,
                  cfg(optimizer="rprop", occlusion=True, depth_search=DEPTH_SEARCH, **anneal),
                  (200, 40, 90)),
+        Pipeline("rprop_occ_p", "rprop_occ with the translation prior", go,
+                 cfg(optimizer="rprop", occlusion=True, prior_weight=prior_weight, **anneal),
+                 (20, 120, 200)),
+        Pipeline("rprop_occ_ds_p", "rprop_occ_ds with the translation prior", go,
+                 cfg(optimizer="rprop", occlusion=True, depth_search=DEPTH_SEARCH,
+                     prior_weight=prior_weight, **anneal), (120, 20, 200)),
         Pipeline("rprop_nogsi", "rprop without GSI, sigma annealed", None,
                  cfg(optimizer="rprop", **anneal), (150, 150, 150)),
     ]
@@ -1054,7 +1071,7 @@ def run_experiment(args: argparse.Namespace) -> dict[str, Any]:
     K = ds.intrinsics()
     corpus = builtin_corpus()
     sim = similarity_matrix(corpus)
-    pipes = pipelines(args.iterations, args.threads, args.stop_iou)
+    pipes = pipelines(args.iterations, args.threads, args.stop_iou, args.prior_weight)
     if args.pipelines:
         keep = [p.strip() for p in args.pipelines.split(",") if p.strip()]
         bad = [p for p in keep if p not in pipes]
@@ -1095,7 +1112,7 @@ def run_experiment(args: argparse.Namespace) -> dict[str, Any]:
         "config": {"images": args.images, "seed": args.seed, "data_seed": args.data_seed,
                    "scale": args.scale, "z_error": args.z_error, "lateral": args.lateral,
                    "rot_deg": args.rot_deg, "iterations": args.iterations,
-                   "stop_iou": args.stop_iou,
+                   "stop_iou": args.stop_iou, "prior_weight": args.prior_weight,
                    "mask_offset": args.mask_offset, "mask_noise": args.mask_noise,
                    "threads": args.threads, "conditions": list(conditions), "tag": args.tag,
                    "data": str(data_dir)},
@@ -1184,6 +1201,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stop-iou", type=float, default=0.95,
                    help="refiners stop once the hard IoU exceeds this (0.95, the paper's; "
                         "> 1: never)")
+    p.add_argument("--prior-weight", type=float, default=PRIOR_WEIGHT,
+                   help=f"translation prior weight of the *_p pipelines ({PRIOR_WEIGHT})")
     p.add_argument("--pipelines", default="", help="comma list (default all)")
     p.add_argument("--conditions", default="gt,degraded", help="gt,degraded")
     p.add_argument("--threads", type=int, default=1, help="rasteriser threads (1)")

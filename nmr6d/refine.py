@@ -79,6 +79,23 @@ the gradient steps from the best (ties to the smallest change). A 7 % regressor 
 a = 0.12 (13 steps: 2 % apart). The returned pose still has to beat the start in the final
 check, so the guarantee below holds.
 
+Translation prior (``RefineConfig.prior_weight``)
+-------------------------------------------------
+The mask says little about a car that nearer cars mostly hide: with the occlusion weights, any
+pose whose silhouette covers the visible fragment and otherwise stays behind the occluders has
+the same (often perfect) IoU, and the steps wander along that plateau (on the synthetic
+validation set, cars less than half visible ended up to 5x further off than they started).
+The given translation is itself an estimate with a known error scale (a regressor's depth is
+off by about 5-10 %), so with ``prior_weight = w > 0`` the refiner maximises the posterior-like
+objective ``IoU - w / 2 * sum_k ((q_k - q0_k) / prior_sigma_k)^2`` in the image-aligned
+coordinates q (below), q0 the given translation's, prior_sigma = (0.1, 0.1, 0.07) by default:
+10 % of the car's size sideways, 7 % in depth. The gradient steps, keep-best (hard IoU less the
+penalty) and the depth search use it; the final native check is unchanged (the chosen pose
+must still beat the start's hard IoU). Where the silhouette pins the pose down the IoU term
+dominates; on a plateau the prior keeps the car near its estimate. w = 0.04 was chosen on the
+validation set (experiments/refine_synthetic.py, ``*_p`` pipelines): larger weights pull
+visible cars back toward their start.
+
 Optimisers (``RefineConfig.optimizer``)
 ---------------------------------------
 * ``"sgd"`` (the paper): ``t -= lr * dL/dt`` with lr = 0.05 (m^2 per unit IoU); with
@@ -178,6 +195,10 @@ RECOMMENDED_SIGMA_FINAL = 0.05
 """Window px^2: the end of the sigma annealing our optimisers (rprop, adam) are run with in the
 demo and the experiments (``RefineConfig(sigma_final=...)``; see "Soft edge and depth bias")."""
 
+RECOMMENDED_PRIOR_WEIGHT = 0.04
+"""The translation prior's weight for our optimisers (``RefineConfig(prior_weight=...)``; see
+"Translation prior")."""
+
 
 def ours_settings(optimizer: str) -> dict[str, float]:
     """The settings our optimisers add to the paper's (the sigma annealing), as RefineConfig
@@ -202,7 +223,11 @@ class RefineConfig:
     set, sigma anneals geometrically from ``sigma`` at the first step to ``sigma_final`` at the
     last (module docstring, "Soft edge and depth bias"); depth_search: when > 0, the
     gradient steps start from the best of ``depth_search_steps`` translations t0 * s,
-    ln s evenly spaced in [-depth_search, +depth_search] (module docstring, "Depth search").
+    ln s evenly spaced in [-depth_search, +depth_search] (module docstring, "Depth search");
+    prior_weight: when > 0 (rprop / adam), the steps, keep-best and the depth search maximise
+    ``IoU - prior_weight / 2 * sum(((q - q0) / prior_sigma)^2)`` instead of the IoU, q the
+    image-aligned coordinates (u_c / S, v_c / S, ln z) and q0 the given translation's
+    (module docstring, "Translation prior").
     """
 
     optimizer: str = "sgd"
@@ -223,6 +248,8 @@ class RefineConfig:
     sigma_final: float | None = None
     depth_search: float = 0.0
     depth_search_steps: int = 13
+    prior_weight: float = 0.0
+    prior_sigma: tuple[float, float, float] = (0.1, 0.1, 0.07)
     eps: float = 1e-4
     threads: int = 1
     dtype: str = "float32"
@@ -243,6 +270,14 @@ class RefineConfig:
             raise ValueError("roi margins must be >= 0")
         if not (math.isfinite(self.depth_search) and 0.0 <= self.depth_search < 1.0):
             raise ValueError(f"depth_search must lie in [0, 1), got {self.depth_search!r}")
+        if not (math.isfinite(self.prior_weight) and self.prior_weight >= 0):
+            raise ValueError(f"prior_weight must be >= 0, got {self.prior_weight!r}")
+        if self.prior_weight > 0 and self.optimizer == "sgd":
+            raise ValueError("prior_weight applies to the rprop / adam steps (q coordinates), "
+                             "not to the paper's sgd")
+        if len(self.prior_sigma) != 3 or not all(math.isfinite(x) and x > 0
+                                                 for x in self.prior_sigma):
+            raise ValueError(f"prior_sigma must be 3 positive values, got {self.prior_sigma!r}")
         if self.depth_search_steps < 2:
             raise ValueError(f"depth_search_steps must be >= 2, got {self.depth_search_steps}")
         for name in ("sigma", "sigma_final"):
@@ -482,8 +517,11 @@ class _Stepper:
     """One optimiser's state for B cars. ``step`` maps (t, omega, dL/dt, dL/domega, active) to
     the next (t, omega); only active rows change."""
 
-    def __init__(self, cfg: RefineConfig, K: Intrinsics, sizes: np.ndarray, B: int):
+    def __init__(self, cfg: RefineConfig, K: Intrinsics, sizes: np.ndarray, B: int,
+                 t_prior: np.ndarray):
         self.cfg, self.K, self.S = cfg, K, np.maximum(sizes, 1.0)
+        self.q0 = self.to_q(t_prior)
+        self.isig2 = 1.0 / np.asarray(cfg.prior_sigma, np.float64) ** 2
         self.k = 0
         n = 6 if cfg.rotation else 3
         self.m = np.zeros((B, n))
@@ -514,6 +552,11 @@ class _Stepper:
         return np.stack([gt[:, 0] * z / K.fx * self.S, gt[:, 1] * z / K.fy * self.S,
                          (gt * t).sum(1)], 1)
 
+    def prior(self, t: np.ndarray) -> np.ndarray:
+        """(B,) the prior's penalty prior_weight / 2 * sum(((q - q0) / sigma)^2)."""
+        dq = self.to_q(t) - self.q0
+        return 0.5 * self.cfg.prior_weight * (dq**2 * self.isig2).sum(1)
+
     def step(self, t, omega, gt, go, active):
         cfg = self.cfg
         t, omega = t.copy(), omega.copy()
@@ -524,6 +567,8 @@ class _Stepper:
                 omega[a] -= cfg.lr_rot * go[a]
             return t, omega
         g = self.grad_q(t, gt)
+        if cfg.prior_weight > 0:  # L = -IoU + prior: its gradient in q
+            g = g + cfg.prior_weight * (self.to_q(t) - self.q0) * self.isig2
         if cfg.rotation:
             g = np.concatenate([g, go], 1)
         if cfg.optimizer == "adam":
@@ -589,17 +634,17 @@ def refine_image(cars: list[CarInput], K: Intrinsics,
     ran = active.copy()
 
     t, omega = t0.copy(), omega0.copy()
+    stepper = _Stepper(cfg, K, sizes, B, t0)
     scale = np.ones(B)
     if cfg.depth_search > 0 and active.any():
         scale = _depth_search(cars, K, R0, t0, mesh, mboxes, active, cfg)
         t = t0 * scale[:, None]
     best_t, best_omega = t.copy(), omega0.copy()
-    best_iou = np.full(B, -np.inf)
+    best_obj = np.full(B, -np.inf)  # keep-best objective: the hard IoU (- the prior)
     best_it = np.zeros(B, int)
     history: list[list[float]] = [[] for _ in range(B)]
     t_hist: list[list[np.ndarray]] = [[] for _ in range(B)]
     steps = np.zeros(B, int)
-    stepper = _Stepper(cfg, K, sizes, B)
     rast = SoftRasterizer(mesh, cfg.raster_settings()) if active.any() else None
     inst_view = np.arange(B)
     dummy = make_window([], K, 1)
@@ -622,11 +667,12 @@ def refine_image(cars: list[CarInput], K: Intrinsics,
         rast.set_sigma(cfg.sigma_at(it))
         rast.forward(R0, omega, t, views, inst_view)
         ious = _hard_ious(views.split(rast.cover.numpy()), masks, weights)
+        obj = ious - stepper.prior(t) if cfg.prior_weight > 0 else ious
         for i in np.flatnonzero(active):
             history[i].append(float(ious[i]))
             t_hist[i].append(t[i].copy())
-            if ious[i] > best_iou[i]:
-                best_iou[i], best_it[i] = ious[i], it
+            if obj[i] > best_obj[i]:
+                best_obj[i], best_it[i] = obj[i], it
                 best_t[i], best_omega[i] = t[i], omega[i]
             if ious[i] > cfg.stop_iou:
                 active[i], reason[i] = False, R_STOP_IOU
@@ -685,14 +731,17 @@ def _depth_search(cars: list[CarInput], K: Intrinsics, R0: np.ndarray, t0: np.nd
                   cfg: RefineConfig) -> np.ndarray:
     """Per car, the factor s (of ``depth_search_steps``, ln s evenly spaced in +-depth_search)
     whose translation t0 * s has the highest native hard IoU (occlusion-weighted by the start
-    depths when ``occlusion``); 1 for inactive cars and on ties with s = 1."""
+    depths when ``occlusion``; less the translation prior when ``prior_weight`` > 0); 1 for
+    inactive cars and on ties with s = 1."""
     a, n = cfg.depth_search, cfg.depth_search_steps
     scales = np.exp(np.linspace(-a, a, n))
     order = np.argsort(np.abs(np.log(scales)), kind="stable")  # ties go to the smallest move
     ious = np.stack([native_ious(cars, K, R0, t0 * s, mesh, cfg.occlusion, t0[:, 2], None,
                                  cfg.znear, cfg.threads, cfg.device, mboxes)
                      for s in scales[order]])
-    best = scales[order][np.argmax(ious, 0)]
+    # scaling t keeps (u_c, v_c): the prior sees ln z move by ln s only
+    pen = 0.5 * cfg.prior_weight * np.log(scales[order]) ** 2 / cfg.prior_sigma[2] ** 2
+    best = scales[order][np.argmax(ious - pen[:, None], 0)]
     return np.where(active, best, 1.0)
 
 

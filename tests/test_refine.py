@@ -128,6 +128,44 @@ def test_depth_search_finds_the_depth_along_the_ray(car, mask) -> None:
         RefineConfig(depth_search_steps=1)
 
 
+def test_translation_prior(car, mask) -> None:
+    """The prior leaves a visible car free to converge, holds the start when it dominates
+    (keep-best and the depth search use the penalised objective too), and is validated."""
+    start = CarInput(*car, R_TRUE, T_TRUE + DELTA, mask)
+    r = refine_car(start, K, RefineConfig(optimizer="rprop", prior_weight=0.04, sigma_final=0.05))
+    assert r.status == REFINED and r.iou_best > 0.95
+    assert np.all(np.abs(r.t - T_TRUE)[:2] < 0.05) and abs(r.t[2] - T_TRUE[2]) < 0.3
+    held = refine_car(CarInput(*car, R_TRUE, T_TRUE * 1.08, mask), K,
+                      RefineConfig(optimizer="rprop", prior_weight=100.0, depth_search=0.12))
+    assert held.depth_scale == 1.0  # the search's best IoU does not pay for the penalty
+    # the penalty outweighs the IoU: the car stays within 0.5 % of its start
+    assert np.linalg.norm(held.t - T_TRUE * 1.08) < 0.005 * np.linalg.norm(T_TRUE)
+    with pytest.raises(ValueError, match="prior_weight"):
+        RefineConfig(prior_weight=0.1)  # the paper's sgd has no prior
+    with pytest.raises(ValueError, match="prior_weight"):
+        RefineConfig(optimizer="rprop", prior_weight=-1.0)
+    with pytest.raises(ValueError, match="prior_sigma"):
+        RefineConfig(optimizer="rprop", prior_sigma=(0.1, 0.0, 0.07))
+
+
+def test_translation_prior_holds_a_mostly_hidden_car(car) -> None:
+    """A rear car 29 % visible behind a nearer one, started 7 % too far: with the occlusion
+    weights the steps (after the depth search) find poses of high IoU far from the truth; the
+    prior keeps the car near its estimate, where the visible fragment fits."""
+    t_front, t_rear = np.array([0.5, 1.6, 12.0]), np.array([0.9, 1.7, 20.0])
+    masks = render_masks([car, car], [R_TRUE, R_TRUE], [t_front, t_rear])
+    start = t_rear * [1.0, 1.0, 1.07] + [0.1, 0.0, 0.0]
+    cars = [CarInput(*car, R_TRUE, t_front, masks[0]), CarInput(*car, R_TRUE, start, masks[1])]
+    err = {}
+    for w in (0.0, 0.04):
+        cfg = RefineConfig(optimizer="rprop", occlusion=True, depth_search=0.12,
+                           sigma_final=0.05, prior_weight=w)
+        r = refine_image(cars, K, cfg)[1]
+        assert r.status == REFINED and r.iou_best > r.iou_start
+        err[w] = np.linalg.norm(r.t - t_rear) / np.linalg.norm(t_rear)
+    assert err[0.04] < 0.03 and err[0.04] < 0.5 * err[0.0]
+
+
 def test_paper_sgd_improves(car, mask) -> None:
     """The paper's SGD (lr 0.05, 20 steps) fixes the lateral offset but moves z only a few cm:
     dIoU/dz is about 0.1 per metre here, i.e. 5 mm per step."""
