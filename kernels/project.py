@@ -7,8 +7,10 @@ has its centre at (i + 0.5, j + 0.5)), ``depth = P_z`` with ``(fx, fy, cx, cy) =
 ``omega`` is a rotation vector (radians) applied on the left, so ``omega = 0`` gives ``R0``: the
 3-vector rotation parameter for so(3) updates. Differentiable in ``t`` and ``omega``.
 
-The launch is 2-D, (copies, V): it writes ``copies`` identical rows of ``uv`` so that each
-rasterising thread owns one row and its gradient (no two threads add into one ``.grad``).
+``rotations`` first forms R = so3_exp(omega) @ R0 once per instance (the sine and cosine per
+vertex cost more than the projection); ``project`` then takes R. The launch is 2-D,
+(copies, V): it writes ``copies`` identical rows of ``uv`` so that each rasterising thread owns
+one row and its gradient (no two threads add into one ``.grad``).
 """
 
 from types import SimpleNamespace
@@ -35,21 +37,28 @@ def _make(scalar):
         return wp.identity(3, dtype=scalar) + a * k + b * (k * k)
 
     @wp.kernel
+    def rotations(R0: wp.array(dtype=mat33), omega: wp.array(dtype=vec3),
+                  R: wp.array(dtype=mat33)):
+        """R[b] = so3_exp(omega[b]) @ R0[b], once per instance (launch: B)."""
+        b = wp.tid()
+        R[b] = so3_exp(omega[b]) * R0[b]
+
+    @wp.kernel
     def project(
         verts: wp.array(dtype=vec3),
         vert_inst: wp.array(dtype=wp.int32),
         inst_view: wp.array(dtype=wp.int32),
-        R0: wp.array(dtype=mat33),
-        omega: wp.array(dtype=vec3),
+        R: wp.array(dtype=mat33),
         t: wp.array(dtype=vec3),
         K: wp.array(dtype=vec4),
         uv: wp.array2d(dtype=vec2),
         depth: wp.array(dtype=scalar),
     ):
+        """Vertices to pixels with the instances' rotations R (from ``rotations``)."""
         c, v = wp.tid()
         b = vert_inst[v]
         k = K[inst_view[b]]
-        p = so3_exp(omega[b]) * R0[b] * verts[v] + t[b]
+        p = R[b] * verts[v] + t[b]
         # A vertex at or behind the camera gets a finite (meaningless) uv; its faces are
         # inactive (depth <= znear), and the floor keeps 0 * inf out of the backward.
         zc = wp.max(p[2], scalar(1.0e-4))
@@ -64,6 +73,7 @@ def _make(scalar):
         vec4=vec4,
         mat33=mat33,
         so3_exp=so3_exp,
+        rotations=rotations,
         project=project,
     )
 

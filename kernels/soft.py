@@ -337,6 +337,23 @@ def _make(scalar):
         pass
 
     @wp.func
+    def wide_box(box: wp.vec4i, r: scalar) -> bool:
+        """Whether a face's box is wide enough for per-row spans (see row_span)."""
+        return scalar(box[1] - box[0]) >= scalar(4.0) * r + scalar(2.0)
+
+    @wp.func
+    def face_slopes(p0: vec2, p1: vec2, p2: vec2, box: wp.vec4i, r: scalar) -> vec3:
+        """``edge_slopes`` for a wide box, else zeros (row_span does not read them)."""
+        sl = vec3()
+        if wide_box(box, r):
+            sl = fn.edge_slopes(p0, p1, p2)
+        return sl
+
+    @wp.func_grad(face_slopes)
+    def face_slopes_grad(p0: vec2, p1: vec2, p2: vec2, box: wp.vec4i, r: scalar, adj_ret: vec3):
+        pass
+
+    @wp.func
     def row_span(
         p0: vec2, p1: vec2, p2: vec2, sl: vec3, py: scalar, r: scalar, box: wp.vec4i, w: wp.int32
     ) -> wp.vec2i:
@@ -344,7 +361,7 @@ def _make(scalar):
         |y - py| <= r (sl: ``edge_slopes``), within the face's box. A box narrower than
         4 r + 2 px keeps its whole width: on such small faces the strip clip costs more than
         the few pairs it saves (measured, experiments/bench_raster.py)."""
-        if scalar(box[1] - box[0]) < scalar(4.0) * r + scalar(2.0):
+        if not wide_box(box, r):
             return wp.vec2i(box[0], box[1] + 1)
         xs = fn.strip_xrange(p0, p1, p2, sl, py - r, py + r)
         span = fn.pixel_range(xs[0] - r, xs[1] + r, w)
@@ -417,7 +434,7 @@ def _make(scalar):
             off = view_off[k]
             ie = fn.inv_edge_lengths(p0, p1, p2)
             o = wp.sign(fn.cross2(p1 - p0, p2 - p0))  # winding, +-1 (active faces have area)
-            sl = fn.edge_slopes(p0, p1, p2)
+            sl = face_slopes(p0, p1, p2, box, r)
             for j in range(box[2], box[3] + 1):
                 row = off + j * w
                 py = scalar(j) + scalar(0.5)
@@ -494,7 +511,7 @@ def _make(scalar):
         off = view_off[k]
         ie = fn.inv_edge_lengths(p0, p1, p2)
         o = wp.sign(fn.cross2(p1 - p0, p2 - p0))
-        sl = fn.edge_slopes(p0, p1, p2)
+        sl = face_slopes(p0, p1, p2, box, r)
         a0 = vec2()
         a1 = vec2()
         a2 = vec2()

@@ -358,12 +358,18 @@ class SoftRasterizer:
         d = self.device
         self.views = views
         self.K = wp.array(views.K.astype(self.np_dtype), dtype=self.kp.vec4, device=d)
-        self.view_w = wp.array(views.w, dtype=wp.int32, device=d)
-        self.view_h = wp.array(views.h, dtype=wp.int32, device=d)
-        self.view_off = wp.array(views.off, dtype=wp.int32, device=d)
-        self.sat_off = wp.array(views.sat_off, dtype=wp.int32, device=d)
-        self.inst_view = wp.array(inst_view, dtype=wp.int32, device=d)
-        self.face_view = wp.array(inst_view[self.mesh.face_inst], dtype=wp.int32, device=d)
+        # the layout arrays only when they changed (a refiner's windows move every step but
+        # mostly keep their sizes; each upload costs tens of microseconds of Python)
+        layout = np.concatenate([views.w, views.h, views.off, views.sat_off, inst_view])
+        if not np.array_equal(layout, getattr(self, "_layout", None)):
+            self._layout = layout
+            self.view_w = wp.array(views.w, dtype=wp.int32, device=d)
+            self.view_h = wp.array(views.h, dtype=wp.int32, device=d)
+            self.view_off = wp.array(views.off, dtype=wp.int32, device=d)
+            self.sat_off = wp.array(views.sat_off, dtype=wp.int32, device=d)
+            self.inst_view = wp.array(inst_view, dtype=wp.int32, device=d)
+            self.face_view = wp.array(inst_view[self.mesh.face_inst], dtype=wp.int32, device=d)
+            self.pix_view = wp.array(views.pix_view(), dtype=wp.int32, device=d)
 
     def _pose_array(self, a, dtype, name: str, requires_grad: bool):
         if isinstance(a, wp.array):
@@ -436,11 +442,14 @@ class SoftRasterizer:
 
         with wp.ScopedDevice(d):
             self.tape_proj = wp.Tape()
+            if getattr(self, "R", None) is None or self.R.shape != (B,):
+                self.R = wp.zeros(B, dtype=kp.mat33, device=d, requires_grad=True)
+            record(self.tape_proj, kp.rotations, B, [self.R0, self.omega], [self.R], d)
             record(
                 self.tape_proj,
                 kp.project,
                 (self.nb, len(self.mesh.vertices)),
-                [self.verts, self.vert_inst, self.inst_view, self.R0, self.omega, self.t, self.K],
+                [self.verts, self.vert_inst, self.inst_view, self.R, self.t, self.K],
                 [self.uv, self.depth],
                 d,
             )
@@ -604,6 +613,7 @@ class SoftRasterizer:
         self.uv.grad.zero_()
         self.t.grad.zero_()
         self.omega.grad.zero_()
+        self.R.grad.zero_()
         with wp.ScopedDevice(self.device):
             if self.s.interior_skip:
                 # Now the exact logsum is known: pixels with 1 - A < eps carry a gradient of
@@ -630,10 +640,14 @@ class SoftRasterizer:
         W = self._flat(np.ones(n) if weight is None else weight, "weight", n)
         d = self.device
         nv = len(self.views)
-        self.inter = wp.zeros(nv, dtype=self.scalar, device=d, requires_grad=True)
-        self.union = wp.zeros(nv, dtype=self.scalar, device=d, requires_grad=True)
-        self.iou = wp.zeros(nv, dtype=self.scalar, device=d, requires_grad=True)
-        pv = wp.array(self.views.pix_view(), dtype=wp.int32, device=d)
+        if getattr(self, "iou", None) is None or self.iou.shape != (nv,):
+            self.inter = wp.zeros(nv, dtype=self.scalar, device=d, requires_grad=True)
+            self.union = wp.zeros(nv, dtype=self.scalar, device=d, requires_grad=True)
+            self.iou = wp.zeros(nv, dtype=self.scalar, device=d, requires_grad=True)
+        else:
+            self.inter.zero_()
+            self.union.zero_()
+        pv = self.pix_view
         self.tape_iou = wp.Tape()
         record(self.tape_iou, self.ki.sums, n, [self.A, M, W, pv], [self.inter, self.union], d)
         record(self.tape_iou, self.ki.ratio, nv, [self.inter, self.union], [self.iou], d)
@@ -734,7 +748,6 @@ def hard_rasterize(
                 wp.array(mesh.vert_inst, dtype=wp.int32),
                 wp.array(iv, dtype=wp.int32),
                 wp.array(R.astype(npd), dtype=kp.mat33),
-                wp.zeros(B, dtype=kp.vec3),
                 wp.array(t.astype(npd), dtype=kp.vec3),
                 wp.array(views.K.astype(npd), dtype=kp.vec4),
             ],

@@ -136,7 +136,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from .geometry import Intrinsics, project, so3_exp
+from .geometry import Intrinsics, so3_exp
 from .raster import MeshBatch, RasterSettings, SoftRasterizer, ViewSet, hard_rasterize
 
 OPTIMIZERS = ("sgd", "rprop", "adam")
@@ -368,15 +368,21 @@ def projected_box(vertices: np.ndarray, R: np.ndarray, t: np.ndarray, K: Intrins
                   znear: float = 0.1) -> tuple[float, float, float, float] | None:
     """Image box (u0, v0, u1, v1) px of the vertices R @ v + t in front of znear (metres);
     None when none is."""
-    pc = np.asarray(vertices) @ np.asarray(R).T + np.asarray(t)
-    pc = pc[pc[:, 2] > znear]
-    if len(pc) == 0:
+    # called per car and step: plain dot products, no copies (fx, fy > 0, so the box is
+    # fx * min(x / z) + cx etc.)
+    pc = np.dot(np.asarray(vertices, np.float64), np.ascontiguousarray(np.asarray(R).T))
+    pc += np.asarray(t, np.float64)
+    if not pc[:, 2].min() > znear:
+        pc = pc[pc[:, 2] > znear]
+        if len(pc) == 0:
+            return None
+    iz = 1.0 / pc[:, 2]
+    u, v = pc[:, 0] * iz, pc[:, 1] * iz
+    box = (K.fx * u.min() + K.cx, K.fy * v.min() + K.cy, K.fx * u.max() + K.cx,
+           K.fy * v.max() + K.cy)
+    if not all(math.isfinite(b) for b in box):
         return None
-    uv, _ = project(pc, K)
-    lo, hi = uv.min(0), uv.max(0)
-    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-        return None
-    return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+    return tuple(float(b) for b in box)
 
 
 def make_window(boxes: list[tuple[float, float, float, float] | None], K: Intrinsics,
@@ -492,6 +498,19 @@ def native_ious(cars: list[CarInput], K: Intrinsics, R: np.ndarray, t: np.ndarra
     hr = hard_rasterize(mesh, R, t, ViewSet([w.K for w in wins]), np.arange(B), znear=znear,
                         threads=threads, device=device)
     return _hard_ious([inst == i for i, inst in enumerate(hr.instance)], masks, weights)
+
+
+def _compact(car: CarInput) -> CarInput:
+    """The car with its mask cut to the float32 box of its non-zero pixels (same values, origin
+    moved): each step resamples the masks, and a full-frame mask per car is large."""
+    m = np.asarray(car.mask)
+    rows, cols = np.flatnonzero((m > 0).any(1)), np.flatnonzero((m > 0).any(0))
+    if rows.size == 0:
+        crop, origin = np.zeros((1, 1), np.float32), car.mask_origin
+    else:
+        crop = m[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1].astype(np.float32)
+        origin = (car.mask_origin[0] + int(cols[0]), car.mask_origin[1] + int(rows[0]))
+    return CarInput(car.vertices, car.faces, car.R, car.t, crop, car.box, car.model_id, origin)
 
 
 def _long_side(b: tuple[float, float, float, float] | None) -> float:
@@ -611,6 +630,7 @@ def refine_image(cars: list[CarInput], K: Intrinsics,
     B = len(cars)
     if B == 0:
         return []
+    cars = [_compact(c) for c in cars]
     R0 = np.stack([c.R for c in cars])
     t0 = np.stack([c.t for c in cars])
     omega0 = np.zeros((B, 3))
