@@ -25,6 +25,7 @@ import math
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
+from types import SimpleNamespace
 
 import numpy as np
 import warp as wp
@@ -114,6 +115,23 @@ class MeshBatch:
     face_inst: np.ndarray
     n_instances: int
     face_offsets: np.ndarray = field(repr=False, default=None)
+    _device: dict = field(repr=False, default_factory=dict, compare=False)
+
+    def device_arrays(self, device, np_dtype, vec3) -> SimpleNamespace:
+        """The mesh on a Warp device (vertices as ``vec3`` of ``np_dtype``, faces, vert_inst,
+        face_inst), uploaded once per (device, dtype) and reused: renderers called per step or
+        per depth-search factor would otherwise copy the mesh every call. The arrays are
+        read-only by convention (the kernels never write them)."""
+        key = (str(device), np.dtype(np_dtype).name)
+        if key not in self._device:
+            with wp.ScopedDevice(device):
+                self._device[key] = SimpleNamespace(
+                    verts=wp.array(self.vertices.astype(np_dtype), dtype=vec3),
+                    faces=wp.array(self.faces, dtype=wp.vec3i),
+                    vert_inst=wp.array(self.vert_inst, dtype=wp.int32),
+                    face_inst=wp.array(self.face_inst, dtype=wp.int32),
+                )
+        return self._device[key]
 
     @staticmethod
     def pack(meshes: list[tuple[np.ndarray, np.ndarray]]) -> MeshBatch:
@@ -305,9 +323,8 @@ class SoftRasterizer:
         self.device = wp.get_device(self.s.device)
         d = self.device
         self.nb = int(self.s.threads)
-        self.verts = wp.array(mesh.vertices.astype(self.np_dtype), dtype=self.kp.vec3, device=d)
-        self.faces = wp.array(mesh.faces, dtype=wp.vec3i, device=d)
-        self.vert_inst = wp.array(mesh.vert_inst, dtype=wp.int32, device=d)
+        dev = mesh.device_arrays(d, self.np_dtype, self.kp.vec3)
+        self.verts, self.faces, self.vert_inst = dev.verts, dev.faces, dev.vert_inst
         # retain_grad: keep dL/duv readable after the projection's adjoint (one write per
         # element, and every backward zeroes it first)
         self.uv = wp.zeros(
@@ -737,7 +754,8 @@ def hard_rasterize(
     d = wp.get_device(device)
     nb = int(threads)
     with wp.ScopedDevice(d):
-        verts = wp.array(mesh.vertices.astype(npd), dtype=kp.vec3)
+        dev = mesh.device_arrays(d, npd, kp.vec3)
+        verts = dev.verts
         uv = wp.zeros((nb, len(mesh.vertices)), dtype=kp.vec2)
         depth = wp.zeros(len(mesh.vertices), dtype=sc)
         wp.launch(
@@ -745,7 +763,7 @@ def hard_rasterize(
             dim=(nb, len(mesh.vertices)),
             inputs=[
                 verts,
-                wp.array(mesh.vert_inst, dtype=wp.int32),
+                dev.vert_inst,
                 wp.array(iv, dtype=wp.int32),
                 wp.array(R.astype(npd), dtype=kp.mat33),
                 wp.array(t.astype(npd), dtype=kp.vec3),
@@ -755,7 +773,7 @@ def hard_rasterize(
             record_tape=False,
         )
         geo = [
-            wp.array(mesh.faces, dtype=wp.vec3i),
+            dev.faces,
             wp.array(iv[mesh.face_inst], dtype=wp.int32),
             wp.array(views.w, dtype=wp.int32),
             wp.array(views.h, dtype=wp.int32),
@@ -780,7 +798,7 @@ def hard_rasterize(
         wp.launch(
             kh.finish,
             dim=views.n_pixels,
-            inputs=[fid, wp.array(mesh.face_inst, dtype=wp.int32), zbuf],
+            inputs=[fid, dev.face_inst, zbuf],
             outputs=[inst],
             record_tape=False,
         )

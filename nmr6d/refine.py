@@ -477,27 +477,35 @@ def native_ious(cars: list[CarInput], K: Intrinsics, R: np.ndarray, t: np.ndarra
                 mboxes: list | None = None) -> np.ndarray:
     """Hard mesh-mask IoU of every car at pose (R (B, 3, 3), t (B, 3) m) at the masks' native
     resolution, in windows holding each mask and projection (equal to the full-frame IoU).
+    ``t`` may also be (S, B, 3), S candidate translations per car: the result is then (S, B),
+    with one window and one target per car for all S (as the depth search needs).
     Each car is rendered alone (other cars do not occlude it); with ``occlusion`` the pixels
-    covered by the given masks of cars nearer by ``z_order`` (default t_z) are left out.
-    ``extra_boxes``: per car, more boxes the window must hold (to share windows between calls);
-    ``mboxes``: the cars' union mask boxes when the caller has them (default: computed).
+    covered by the given masks of cars nearer by ``z_order`` (default the (first) t_z) are left
+    out. ``extra_boxes``: per car, more boxes the window must hold (to share windows between
+    calls); ``mboxes``: the cars' union mask boxes when the caller has them (default: computed).
     """
     B = len(cars)
     R = np.asarray(R, np.float64).reshape(B, 3, 3)
-    t = np.asarray(t, np.float64).reshape(B, 3)
+    t = np.asarray(t, np.float64)
+    T = t.reshape(-1, B, 3)
     mesh = mesh or MeshBatch.pack([(c.vertices, c.faces) for c in cars])
     mboxes = mboxes if mboxes is not None else [_union_mask_box(c) for c in cars]
     wins = []
     for i, c in enumerate(cars):
-        boxes = [mboxes[i], projected_box(c.vertices, R[i], t[i], K, znear)]
+        boxes = [mboxes[i]] + [projected_box(c.vertices, R[i], ts[i], K, znear) for ts in T]
         if extra_boxes is not None:
             boxes += list(extra_boxes[i])
         wins.append(make_window(boxes, K, None, 0.0, 2.0))
-    z = t[:, 2] if z_order is None else np.asarray(z_order)
+    z = T[0, :, 2] if z_order is None else np.asarray(z_order)
     masks, weights = _targets(cars, wins, z, occlusion, mboxes)
-    hr = hard_rasterize(mesh, R, t, ViewSet([w.K for w in wins]), np.arange(B), znear=znear,
-                        threads=threads, device=device)
-    return _hard_ious([inst == i for i, inst in enumerate(hr.instance)], masks, weights)
+    views = ViewSet([w.K for w in wins])
+    out = []
+    for ts in T:
+        hr = hard_rasterize(mesh, R, ts, views, np.arange(B), znear=znear, threads=threads,
+                            device=device)
+        out.append(_hard_ious([inst == i for i, inst in enumerate(hr.instance)], masks,
+                              weights))
+    return np.stack(out) if t.ndim == 3 else out[0]
 
 
 def _compact(car: CarInput) -> CarInput:
@@ -756,9 +764,8 @@ def _depth_search(cars: list[CarInput], K: Intrinsics, R0: np.ndarray, t0: np.nd
     a, n = cfg.depth_search, cfg.depth_search_steps
     scales = np.exp(np.linspace(-a, a, n))
     order = np.argsort(np.abs(np.log(scales)), kind="stable")  # ties go to the smallest move
-    ious = np.stack([native_ious(cars, K, R0, t0 * s, mesh, cfg.occlusion, t0[:, 2], None,
-                                 cfg.znear, cfg.threads, cfg.device, mboxes)
-                     for s in scales[order]])
+    ious = native_ious(cars, K, R0, scales[order][:, None, None] * t0[None], mesh,
+                       cfg.occlusion, t0[:, 2], None, cfg.znear, cfg.threads, cfg.device, mboxes)
     # scaling t keeps (u_c, v_c): the prior sees ln z move by ln s only
     pen = 0.5 * cfg.prior_weight * np.log(scales[order]) ** 2 / cfg.prior_sigma[2] ** 2
     best = scales[order][np.argmax(ious - pen[:, None], 0)]

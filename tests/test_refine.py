@@ -166,6 +166,22 @@ def test_translation_prior_holds_a_mostly_hidden_car(car) -> None:
     assert err[0.04] < 0.03 and err[0.04] < 0.5 * err[0.0]
 
 
+def test_native_ious_of_several_translations(car) -> None:
+    """native_ious with (S, B, 3) translations (one window and target per car for all S, as
+    the depth search uses it) equals S separate calls."""
+    t_front, t_rear = np.array([0.5, 1.6, 12.0]), np.array([1.5, 1.6, 18.0])
+    masks = render_masks([car, car], [R_TRUE, R_TRUE], [t_front, t_rear])
+    cars = [CarInput(*car, R_TRUE, t_front, masks[0]), CarInput(*car, R_TRUE, t_rear, masks[1])]
+    Rs = np.stack([R_TRUE, R_TRUE])
+    T = np.stack([np.stack([t_front, t_rear]) * s for s in (0.93, 1.0, 1.06)])
+    together = native_ious(cars, K, Rs, T, occlusion=True)
+    apart = np.stack([native_ious(cars, K, Rs, ts, occlusion=True, z_order=T[0, :, 2])
+                      for ts in T])
+    assert together.shape == (3, 2)
+    np.testing.assert_allclose(together, apart, rtol=0, atol=1e-12)
+    assert together[1, 1] == pytest.approx(1.0) and together[0, 1] < 0.9
+
+
 def test_paper_sgd_improves(car, mask) -> None:
     """The paper's SGD (lr 0.05, 20 steps) fixes the lateral offset but moves z only a few cm:
     dIoU/dz is about 0.1 per metre here, i.e. 5 mm per step."""
