@@ -477,22 +477,24 @@ def native_ious(cars: list[CarInput], K: Intrinsics, R: np.ndarray, t: np.ndarra
                 mboxes: list | None = None) -> np.ndarray:
     """Hard mesh-mask IoU of every car at pose (R (B, 3, 3), t (B, 3) m) at the masks' native
     resolution, in windows holding each mask and projection (equal to the full-frame IoU).
-    ``t`` may also be (S, B, 3), S candidate translations per car: the result is then (S, B),
-    with one window and one target per car for all S (as the depth search needs).
+    ``t`` may also be (S, B, 3) (and ``R`` (S, B, 3, 3) or shared), S candidate poses per car:
+    the result is then (S, B), with one window and one target per car for all S (as the depth
+    search and the final check need).
     Each car is rendered alone (other cars do not occlude it); with ``occlusion`` the pixels
     covered by the given masks of cars nearer by ``z_order`` (default the (first) t_z) are left
     out. ``extra_boxes``: per car, more boxes the window must hold (to share windows between
     calls); ``mboxes``: the cars' union mask boxes when the caller has them (default: computed).
     """
     B = len(cars)
-    R = np.asarray(R, np.float64).reshape(B, 3, 3)
     t = np.asarray(t, np.float64)
     T = t.reshape(-1, B, 3)
+    RS = np.broadcast_to(np.asarray(R, np.float64).reshape(-1, B, 3, 3), (len(T), B, 3, 3))
     mesh = mesh or MeshBatch.pack([(c.vertices, c.faces) for c in cars])
     mboxes = mboxes if mboxes is not None else [_union_mask_box(c) for c in cars]
     wins = []
     for i, c in enumerate(cars):
-        boxes = [mboxes[i]] + [projected_box(c.vertices, R[i], ts[i], K, znear) for ts in T]
+        boxes = [mboxes[i]] + [projected_box(c.vertices, Rs[i], ts[i], K, znear)
+                               for Rs, ts in zip(RS, T, strict=True)]
         if extra_boxes is not None:
             boxes += list(extra_boxes[i])
         wins.append(make_window(boxes, K, None, 0.0, 2.0))
@@ -500,8 +502,8 @@ def native_ious(cars: list[CarInput], K: Intrinsics, R: np.ndarray, t: np.ndarra
     masks, weights = _targets(cars, wins, z, occlusion, mboxes)
     views = ViewSet([w.K for w in wins])
     out = []
-    for ts in T:
-        hr = hard_rasterize(mesh, R, ts, views, np.arange(B), znear=znear, threads=threads,
+    for Rs, ts in zip(RS, T, strict=True):
+        hr = hard_rasterize(mesh, Rs, ts, views, np.arange(B), znear=znear, threads=threads,
                             device=device)
         out.append(_hard_ious([inst == i for i, inst in enumerate(hr.instance)], masks,
                               weights))
@@ -725,17 +727,16 @@ def refine_image(cars: list[CarInput], K: Intrinsics,
 
     # Final check at native resolution: the chosen pose must beat the start strictly.
     R_start, R_best = R0, _rotations(R0, best_omega)
-    extra = [[projected_box(c.vertices, R_start[i], t0[i], K, cfg.znear),
-              projected_box(c.vertices, R_best[i], best_t[i], K, cfg.znear)]
-             for i, c in enumerate(cars)]
-    # Both poses in the same windows, occlusion weights by the start depths.
-    iou0 = native_ious(cars, K, R_start, t0, mesh, cfg.occlusion, t0[:, 2], extra, cfg.znear,
-                       cfg.threads, cfg.device, mboxes)
+    # Both poses in the same windows (one call), occlusion weights by the start depths.
     changed = ran & np.any((best_t != t0) | (best_omega != 0), axis=1)
-    iou1 = iou0.copy()
     if changed.any():
-        iou1 = native_ious(cars, K, R_best, best_t, mesh, cfg.occlusion, t0[:, 2], extra,
+        iou0, iou1 = native_ious(cars, K, np.stack([R_start, R_best]), np.stack([t0, best_t]),
+                                 mesh, cfg.occlusion, t0[:, 2], None, cfg.znear, cfg.threads,
+                                 cfg.device, mboxes)
+    else:
+        iou0 = native_ious(cars, K, R_start, t0, mesh, cfg.occlusion, t0[:, 2], None,
                            cfg.znear, cfg.threads, cfg.device, mboxes)
+        iou1 = iou0.copy()
     out = []
     for i in range(B):
         keep = bool(changed[i] and iou1[i] > iou0[i])
