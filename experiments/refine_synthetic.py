@@ -1026,7 +1026,8 @@ def targets(result: dict[str, Any]) -> list[str]:
         b = "vis>=0.9"
         r0v = g["perturbed"]["by_visibility"][b]["trans_rel_median"]
         parts = [f"{n} {_ratio(r0v, g[n]['by_visibility'][b]['trans_rel_median'])}"
-                 for n in ("sgd", "rprop", "adam", "rprop_occ", "rprop_occ_s05", "rprop_occ_ds")
+                 for n in ("sgd", "rprop", "adam", "rprop_occ", "rprop_occ_s05", "rprop_occ_ds",
+                           "rprop_occ_p", "rprop_occ_ds_p")
                  if g.get(n, {}).get("n_cars")]
         out.append(f"info  the same on the {g['perturbed']['by_visibility'][b]['n']} cars with "
                    f"visible fraction >= 0.9: {', '.join(parts)}")
