@@ -520,17 +520,16 @@ def _make(scalar):
             py = scalar(j) + scalar(0.5)
             span = row_span(p0, p1, p2, sl, py, r, box, w)
             for i in range(span[0], span[1]):
-                pix = row + i
-                if sat[pix] == 0:
-                    g = logsum_adj[pix]
-                    if g != scalar(0.0):
-                        b0, b1, b2 = pair_vjp(
-                            g, vec2(scalar(i) + scalar(0.5), py), p0, p1, p2, ie, o, inv_sigma,
-                            r2, gtab
-                        )
-                        a0 += b0
-                        a1 += b1
-                        a2 += b2
+                # a saturated pixel's adjoint is exactly 0 (alpha holds A = 1 there)
+                g = logsum_adj[row + i]
+                if g != scalar(0.0):
+                    b0, b1, b2 = pair_vjp(
+                        g, vec2(scalar(i) + scalar(0.5), py), p0, p1, p2, ie, o, inv_sigma, r2,
+                        gtab
+                    )
+                    a0 += b0
+                    a1 += b1
+                    a2 += b2
         wp.atomic_add(uv_adj, idx[0], a0)
         wp.atomic_add(uv_adj, idx[1], a1)
         wp.atomic_add(uv_adj, idx[2], a2)
