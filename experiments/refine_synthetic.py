@@ -51,8 +51,10 @@ IoU > 0.95, keep the best), ``sgd_R`` (the same with rotation, the paper's "NMR 
 whose numbers the translation target is read from), ``rprop_occ_s05`` (rprop_occ at a
 fixed sigma, to show what annealing adds), ``rprop_occ_R`` (the same refining the rotation
 too: our "NMR w. R") and ``rprop_nogsi`` (rprop straight from the perturbed pose, to show what
-GSI adds). Our optimisers anneal sigma from 0.5 to 0.05 window px^2 over the steps
-(``RefineConfig.sigma_final``, see the refine module's "Soft edge and depth bias"); the paper's
+GSI adds), ``rprop_occ_ds_p20`` (the recommended one annealing over all 20 steps, the earlier
+schedule). Our optimisers anneal sigma from 0.5 to 0.05 window px^2 over the first 10 steps
+(``RefineConfig.sigma_final`` / ``sigma_steps``, see the refine module's "Soft edge and depth
+bias"); the paper's
 SGD keeps sigma 0.5. Rotation is refined only by ``sgd_R`` and ``rprop_occ_R``; every other
 pipeline keeps the start rotation. Every refiner runs all cars of an image together
 (:func:`nmr6d.refine.refine_image`), ROI windows capped at 128 px, one thread.
@@ -175,7 +177,7 @@ def pipelines(iterations: int, threads: int = 1, stop_iou: float = 0.95,
     def cfg(**kw: Any) -> RefineConfig:
         return RefineConfig(iterations=iterations, threads=threads, stop_iou=stop_iou, **kw)
 
-    anneal = ours_settings("rprop")  # our optimisers: sigma 0.5 -> 0.05 (refine docs)
+    anneal = ours_settings("rprop")  # ours: sigma 0.5 -> 0.05 over 10 steps (refine docs)
     rows = [
         Pipeline("perturbed", "perturbed start (regressor-like)", None, None, (60, 60, 220)),
         Pipeline("gsi", "GSI", g, None, (200, 60, 200)),
@@ -203,6 +205,10 @@ def pipelines(iterations: int, threads: int = 1, stop_iou: float = 0.95,
         Pipeline("rprop_occ_ds_p", "rprop_occ_ds with the translation prior", go,
                  cfg(optimizer="rprop", occlusion=True, depth_search=DEPTH_SEARCH,
                      prior_weight=prior_weight, **anneal), (120, 20, 200)),
+        Pipeline("rprop_occ_ds_p20", "rprop_occ_ds_p with sigma annealed over all 20 steps",
+                 go, cfg(optimizer="rprop", occlusion=True, depth_search=DEPTH_SEARCH,
+                         prior_weight=prior_weight, **{**anneal, "sigma_steps": None}),
+                 (60, 20, 120)),
         Pipeline("rprop_nogsi", "rprop without GSI, sigma annealed", None,
                  cfg(optimizer="rprop", **anneal), (150, 150, 150)),
     ]

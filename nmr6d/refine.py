@@ -63,9 +63,13 @@ outside the true silhouette at sigma = 0.5 px^2. The soft IoU's optimum therefor
 slightly too far away: about +2 % in depth for a car filling a 128 px window (measured on
 unoccluded synthetic cars started 7 % off in depth: median depth error +2.2 % at sigma 0.5,
 +0.7 % at 0.1). A small sigma has a narrow basin, a large one a biased optimum, so
-``sigma_final`` anneals sigma geometrically over the steps (e.g. 0.5 -> 0.05): the early steps
-see the wide basin, the last ones the sharp edge (whose cut-off radius, and hence the work per
-step, also shrinks with sqrt(sigma)). Keep-best and the stop rule use the hard IoU throughout.
+``sigma_final`` anneals sigma geometrically over the steps (e.g. 0.5 -> 0.05; with
+``sigma_steps`` over the first that many steps, then held): the early steps see the wide basin,
+the last ones the sharp edge (whose cut-off radius, and hence the work per step, also shrinks
+with sqrt(sigma)). Our optimisers anneal over the first 10 of 20 steps
+(``RECOMMENDED_SIGMA_STEPS``): on the validation set that was both more accurate (median
+relative translation error 0.028 -> 0.023 for the recommended refiner; 5, 7, 10, 14 and 20
+steps tried) and cheaper than annealing over all 20. Keep-best and the stop rule use the hard IoU throughout.
 
 Depth search (``RefineConfig.depth_search``)
 -------------------------------------------
@@ -200,10 +204,18 @@ RECOMMENDED_PRIOR_WEIGHT = 0.04
 "Translation prior")."""
 
 
+RECOMMENDED_SIGMA_STEPS = 10
+"""Steps over which our optimisers anneal sigma (``RefineConfig(sigma_steps=...)``): chosen on
+the validation set from 5-20 (experiments/refine_synthetic.py); the later steps, at the sharp
+edge, are also the cheap ones."""
+
+
 def ours_settings(optimizer: str) -> dict[str, float]:
     """The settings our optimisers add to the paper's (the sigma annealing), as RefineConfig
     keywords; none for the paper's "sgd"."""
-    return {} if optimizer == "sgd" else {"sigma_final": RECOMMENDED_SIGMA_FINAL}
+    if optimizer == "sgd":
+        return {}
+    return {"sigma_final": RECOMMENDED_SIGMA_FINAL, "sigma_steps": RECOMMENDED_SIGMA_STEPS}
 
 
 @dataclass(frozen=True)
@@ -221,7 +233,8 @@ class RefineConfig:
     occlusion: leave out target pixels that nearer cars' given masks cover; znear (m), sigma
     (window px^2), eps, threads, dtype, device: passed to the rasterisers; sigma_final: when
     set, sigma anneals geometrically from ``sigma`` at the first step to ``sigma_final`` at the
-    last (module docstring, "Soft edge and depth bias"); depth_search: when > 0, the
+    last, or at step ``sigma_steps`` (then stays; module docstring, "Soft edge and depth
+    bias"); depth_search: when > 0, the
     gradient steps start from the best of ``depth_search_steps`` translations t0 * s,
     ln s evenly spaced in [-depth_search, +depth_search] (module docstring, "Depth search");
     prior_weight: when > 0 (rprop / adam), the steps, keep-best and the depth search maximise
@@ -246,6 +259,7 @@ class RefineConfig:
     znear: float = 0.1
     sigma: float = 0.5
     sigma_final: float | None = None
+    sigma_steps: int | None = None
     depth_search: float = 0.0
     depth_search_steps: int = 13
     prior_weight: float = 0.0
@@ -270,6 +284,8 @@ class RefineConfig:
             raise ValueError("roi margins must be >= 0")
         if not (math.isfinite(self.depth_search) and 0.0 <= self.depth_search < 1.0):
             raise ValueError(f"depth_search must lie in [0, 1), got {self.depth_search!r}")
+        if self.sigma_steps is not None and self.sigma_steps < 1:
+            raise ValueError(f"sigma_steps must be >= 1 or None, got {self.sigma_steps!r}")
         if not (math.isfinite(self.prior_weight) and self.prior_weight >= 0):
             raise ValueError(f"prior_weight must be >= 0, got {self.prior_weight!r}")
         if self.prior_weight > 0 and self.optimizer == "sgd":
@@ -287,10 +303,13 @@ class RefineConfig:
 
     def sigma_at(self, step: int) -> float:
         """sigma (window px^2) of gradient step ``step`` (0-based): constant, or geometric
-        from ``sigma`` to ``sigma_final`` over the ``iterations`` steps."""
-        if self.sigma_final is None or self.iterations <= 1:
+        from ``sigma`` to ``sigma_final`` over the first ``sigma_steps`` (default: all
+        ``iterations``) steps, then ``sigma_final``."""
+        n = self.iterations if self.sigma_steps is None else min(self.sigma_steps,
+                                                                  self.iterations)
+        if self.sigma_final is None or n <= 1:
             return self.sigma if self.sigma_final is None else self.sigma_final
-        f = min(1.0, max(0.0, step / (self.iterations - 1)))
+        f = min(1.0, max(0.0, step / (n - 1)))
         return self.sigma * (self.sigma_final / self.sigma) ** f
 
     def raster_settings(self) -> RasterSettings:

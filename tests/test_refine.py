@@ -93,6 +93,12 @@ def test_sigma_schedule() -> None:
     assert got[0] == pytest.approx(0.5) and got[-1] == pytest.approx(0.05)
     np.testing.assert_allclose(np.diff(np.log(got)), np.log(0.1) / 4)  # geometric
     assert RefineConfig(sigma=0.3).sigma_at(7) == 0.3  # constant by default
+    c10 = RefineConfig(iterations=20, sigma=0.5, sigma_final=0.05, sigma_steps=10)
+    got = [c10.sigma_at(k) for k in range(20)]
+    assert got[0] == pytest.approx(0.5) and got[9] == pytest.approx(0.05)
+    assert got[10:] == [pytest.approx(0.05)] * 10  # held after the annealing steps
+    with pytest.raises(ValueError, match="sigma_steps"):
+        RefineConfig(sigma_steps=0)
     with pytest.raises(ValueError, match="sigma_final"):
         RefineConfig(sigma_final=0.0)
 
