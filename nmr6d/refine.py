@@ -69,7 +69,8 @@ the last ones the sharp edge (whose cut-off radius, and hence the work per step,
 with sqrt(sigma)). Our optimisers anneal over the first 10 of 20 steps
 (``RECOMMENDED_SIGMA_STEPS``): on the validation set that was both more accurate (median
 relative translation error 0.028 -> 0.023 for the recommended refiner; 5, 7, 10, 14 and 20
-steps tried) and cheaper than annealing over all 20. Keep-best and the stop rule use the hard IoU throughout.
+steps tried) and cheaper than annealing over all 20. Keep-best and the stop rule use the hard
+IoU throughout.
 
 Depth search (``RefineConfig.depth_search``)
 -------------------------------------------
