@@ -31,6 +31,24 @@ def _make(scalar):
         l2 = scalar(1.0) - l0 - l1
         return scalar(1.0) / (l0 / z0 + l1 / z1 + l2 / z2)
 
+    vec3 = fn.vec3
+
+    @wp.func
+    def face_depth_coeffs(
+        p0: vec2, p1: vec2, p2: vec2, z0: scalar, z1: scalar, z2: scalar
+    ) -> vec3:
+        """1 / z at a pixel centre p is affine in q = p - p0: a + b * q_x + c * q_y (the
+        screen barycentrics l1 = (q x e2) / A, l2 = (e1 x q) / A weight 1/z1 - 1/z0 and
+        1/z2 - 1/z0; e_k = p_k - p0, A = e1 x e2). (a, b, c) once per face: one division per
+        pixel instead of five; relative to p0 so that no large products cancel."""
+        e1 = p1 - p0
+        e2 = p2 - p0
+        ia = scalar(1.0) / fn.cross2(e1, e2)
+        iz0 = scalar(1.0) / z0
+        d1 = (scalar(1.0) / z1 - iz0) * ia
+        d2 = (scalar(1.0) / z2 - iz0) * ia
+        return vec3(iz0, e2[1] * d1 - e1[1] * d2, e1[0] * d2 - e2[0] * d1)
+
     @wp.kernel(enable_backward=False)
     def zpass(
         uv: wp.array(dtype=vec2),
@@ -63,16 +81,28 @@ def _make(scalar):
         w = view_w[k]
         off = view_off[k]
         jr = fn.axis_range(p0[1], p1[1], p2[1], scalar(0.0), view_h[k])
-        sl = fn.edge_slopes(p0, p1, p2)
+        ir = fn.axis_range(p0[0], p1[0], p2[0], scalar(0.0), w)
+        if jr[0] > jr[1] or ir[0] > ir[1]:
+            return
+        # a narrow box (most faces of a car are a few pixels) is scanned whole; wider ones
+        # clip each row to the triangle's span
+        narrow = ir[1] - ir[0] < 4
+        sl = vec3()
+        if not narrow:
+            sl = fn.edge_slopes(p0, p1, p2)
+        dz = face_depth_coeffs(p0, p1, p2, z0, z1, z2)
         for j in range(fn.first_row(jr[0], band, nbands), jr[1] + 1, nbands):
             py = scalar(j) + scalar(0.5)
-            xs = fn.strip_xrange(p0, p1, p2, sl, py, py)  # the triangle's own span on this row
-            span = fn.pixel_range(xs[0], xs[1], w)
+            span = ir
+            if not narrow:
+                xs = fn.strip_xrange(p0, p1, p2, sl, py, py)  # the triangle's span on this row
+                span = fn.pixel_range(xs[0], xs[1], w)
             for i in range(span[0], span[1] + 1):
                 p = vec2(scalar(i) + scalar(0.5), py)
                 if fn.tri_inside(p, p0, p1, p2):
                     pix = off + j * w + i
-                    zp = pixel_depth(p, p0, p1, p2, z0, z1, z2)
+                    q = p - p0
+                    zp = scalar(1.0) / (dz[0] + dz[1] * q[0] + dz[2] * q[1])
                     if resolve == 0:
                         wp.atomic_min(zbuf, pix, zp)
                     elif zp == zbuf[pix]:
