@@ -21,16 +21,6 @@ def _make(scalar):
     fn = FUNCS[scalar]
     vec2 = fn.vec2
 
-    @wp.func
-    def pixel_depth(
-        p: vec2, p0: vec2, p1: vec2, p2: vec2, z0: scalar, z1: scalar, z2: scalar
-    ) -> scalar:
-        area = fn.cross2(p1 - p0, p2 - p0)
-        l0 = fn.cross2(p1 - p, p2 - p) / area
-        l1 = fn.cross2(p2 - p, p0 - p) / area
-        l2 = scalar(1.0) - l0 - l1
-        return scalar(1.0) / (l0 / z0 + l1 / z1 + l2 / z2)
-
     vec3 = fn.vec3
 
     @wp.func
@@ -125,7 +115,7 @@ def _make(scalar):
         else:
             inst[p] = face_inst[f]
 
-    return SimpleNamespace(scalar=scalar, zpass=zpass, finish=finish, pixel_depth=pixel_depth)
+    return SimpleNamespace(scalar=scalar, zpass=zpass, finish=finish)
 
 
 _KERNELS = {wp.float32: _make(wp.float32), wp.float64: _make(wp.float64)}
