@@ -1,0 +1,162 @@
+"""Check the Warp kernels on another device (a GPU) against the CPU, in one short run.
+
+Run: ``python experiments/check_device.py`` (default ``--device cuda``; about a minute). With no
+such device it says so and exits 0. It renders the bench car (``bench_raster``'s framing, 40 %
+of the window) with the soft rasteriser on both devices and compares, per case:
+
+* the soft silhouette A (float32; max |difference|), the hard coverage by-product, and the
+  gradient of the soft IoU loss w.r.t. t and omega (norm-relative difference) at 128^2 and
+  256^2 (on a GPU the log-sums are added in another order: equal to float32 rounding, and the
+  partial-sum skip may stop at other faces, within the cut-off);
+* float64: the custom kernel's gradient against Warp's generated adjoint on the device;
+* the hard z-buffer (depth, instance ids) of two overlapping cars;
+* timing of forward and forward + backward at 256^2 on both devices (medians).
+
+It prints a table and saves ``experiments/results/check_<device>.{md,json}``; the exit status
+is 1 when a comparison exceeds its tolerance. ``--device cpu`` runs the same checks CPU against
+CPU (a smoke test of the script itself).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import bench_raster as br  # noqa: E402
+
+import kernels  # noqa: E402
+from nmr6d.corpus import generate_model  # noqa: E402
+from nmr6d.fsutil import atomic_write_text  # noqa: E402
+from nmr6d.geometry import euler_to_matrix  # noqa: E402
+from nmr6d.raster import (  # noqa: E402
+    MeshBatch,
+    RasterSettings,
+    SoftRasterizer,
+    ViewSet,
+    hard_rasterize,
+)
+
+RESULTS = Path(__file__).resolve().parent / "results"
+# coverage / ids: a pixel centre exactly on an edge may fall either way under the device's
+# own rounding (fused multiply-adds), so a few pixels may differ
+TOL = {"A": 2e-5, "cover": 3, "grad": 1e-4, "grad64": 1e-9, "depth": 1e-5, "inst": 0.999}
+
+
+def _rel(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-30))
+
+
+def soft_case(v, f, res: int, device: str, dtype: str = "float32", kernel: str = "custom"):
+    """(A, cover, dL/d(t, omega)) of the soft IoU loss against a shifted silhouette."""
+    K = br.framed_view(v, f, res)
+    views = ViewSet([K])
+    mesh = MeshBatch.pack([(v, f)])
+    mask = (hard_rasterize(mesh, [br.POSE_R], [br.POSE_T + [0.05, 0.03, 0.4]], views)
+            .instance[0] >= 0).astype(np.float64)
+    rast = SoftRasterizer(mesh, RasterSettings(dtype=dtype, kernel=kernel, device=device))
+    iou, gt, go = rast.loss_and_grad([br.POSE_R], [[0.01, -0.02, 0.015]], [br.POSE_T], views,
+                                     mask.ravel())
+    A = rast.A.numpy().astype(np.float64)
+    return A, rast.cover.numpy().copy(), np.concatenate([gt[0], go[0]]), rast, views
+
+
+def timing(rast: SoftRasterizer, views: ViewSet, reps: int = 11) -> tuple[float, float]:
+    g = np.ones(views.n_pixels)
+
+    def fwd():
+        rast.forward([br.POSE_R], None, [br.POSE_T], views)
+        wp.synchronize_device(rast.device)
+
+    def both():
+        fwd()
+        rast.backward(g)
+        wp.synchronize_device(rast.device)
+
+    return br.median_ms(fwd, reps), br.median_ms(both, reps)
+
+
+def run(device: str) -> tuple[list[dict], bool]:
+    kernels.init()
+    m = generate_model(20)
+    v, f = m.pose_vertices(), m.faces
+    rows, ok = [], True
+
+    def add(name: str, value: float, tol: float, passed: bool) -> None:
+        nonlocal ok
+        ok &= passed
+        rows.append({"check": name, "value": value, "tolerance": tol, "pass": bool(passed)})
+
+    for res in (128, 256):
+        A0, c0, g0, r0, views = soft_case(v, f, res, "cpu")
+        A1, c1, g1, r1, _ = soft_case(v, f, res, device)
+        d = float(np.abs(A1 - A0).max())
+        add(f"soft A {res}^2 max |diff|", d, TOL["A"], d <= TOL["A"])
+        n = int((c1 != c0).sum())
+        add(f"coverage {res}^2 pixels differing", n, TOL["cover"], n <= TOL["cover"])
+        e = _rel(g1, g0)
+        add(f"grad (t, omega) {res}^2 rel diff", e, TOL["grad"], e <= TOL["grad"])
+        if res == 256:
+            for dev, rast in (("cpu", r0), (device, r1)):
+                tf, tb = timing(rast, views)
+                rows.append({"check": f"time 256^2 {dev}", "value": f"fwd {tf:.2f} ms, "
+                             f"fwd+bwd {tb:.2f} ms", "tolerance": "-", "pass": True})
+    g_c = soft_case(v, f, 128, device, "float64", "custom")[2]
+    g_g = soft_case(v, f, 128, device, "float64", "generated")[2]
+    e = _rel(g_c, g_g)
+    add("float64 custom vs generated adjoint", e, TOL["grad64"], e <= TOL["grad64"])
+
+    K = br.framed_view(v, f, 256)
+    mesh = MeshBatch.pack([(v, f), (v, f)])
+    Rs = [br.POSE_R, euler_to_matrix([0.1, 1.0, np.pi])]
+    ts = [br.POSE_T, br.POSE_T + [0.8, 0.0, 3.0]]
+    h0 = hard_rasterize(mesh, Rs, ts, ViewSet([K]))
+    h1 = hard_rasterize(mesh, Rs, ts, ViewSet([K]), device=device)
+    fin = np.isfinite(h0.depth[0])
+    same = bool(np.array_equal(np.isfinite(h1.depth[0]), fin))
+    dz = float(np.abs(h1.depth[0][fin] - h0.depth[0][fin]).max()) if same else float("inf")
+    add("hard depth max rel diff", dz / float(np.median(h0.depth[0][fin])), TOL["depth"],
+        same and dz / float(np.median(h0.depth[0][fin])) <= TOL["depth"])
+    agree = float((h1.instance[0] == h0.instance[0]).mean())
+    add("hard instance ids agreeing", agree, TOL["inst"], agree >= TOL["inst"])
+    return rows, ok
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--device", default="cuda")
+    ap.add_argument("--out", type=Path, default=RESULTS)
+    args = ap.parse_args(argv)
+    wp.init()
+    if args.device != "cpu" and not wp.is_cuda_available():
+        print(f"no {args.device} device here: nothing checked")
+        return 0
+    t0 = time.perf_counter()
+    rows, ok = run(args.device)
+    lines = [f"# Warp kernels on {args.device} vs the CPU", "",
+             "| check | value | tolerance | pass |", "|---|---|---|---|"]
+    for r in rows:
+        val = r["value"] if isinstance(r["value"], str) else f"{r['value']:.3g}"
+        lines.append(f"| {r['check']} | {val} | {r['tolerance']} | "
+                     f"{'PASS' if r['pass'] else 'FAIL'} |")
+    lines.append("")
+    lines.append(f"Device: {wp.get_device(args.device)}; run {time.perf_counter() - t0:.0f} s.")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    args.out.mkdir(parents=True, exist_ok=True)
+    name = f"check_{args.device.replace(':', '')}"
+    atomic_write_text(args.out / f"{name}.md", text)
+    atomic_write_text(args.out / f"{name}.json", json.dumps({"rows": rows, "ok": ok}, indent=1))
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,19 @@
+"""experiments/check_device.py (the prepared GPU check) runs, CPU against CPU."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+
+import check_device  # noqa: E402
+
+
+def test_check_device_on_cpu(tmp_path) -> None:
+    rows, ok = check_device.run("cpu")
+    assert ok and all(r["pass"] for r in rows)
+    names = {r["check"] for r in rows}
+    assert "float64 custom vs generated adjoint" in names and len(rows) >= 11
+    assert check_device.main(["--device", "cpu", "--out", str(tmp_path)]) == 0
+    assert (tmp_path / "check_cpu.md").read_text().count("PASS") >= 11
