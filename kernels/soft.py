@@ -491,9 +491,10 @@ def _make(scalar):
     ):
         """Adjoint of the custom scatter (same inputs; logsum_adj: dL/dlogsum of this share's
         buffer): uv_adj += dL/duv. One pass over the pairs the forward visited, skipping the
-        saturated pixels (``sat``, marked from the final log-sum: every pair the forward
-        skipped, whose adjoint is 0); per pair the scalar :func:`pair_vjp`. The tests hold it
-        equal to Warp's generated adjoint (the "generated" variant)."""
+        pixels whose adjoint is 0 (the saturated ones among them: ``alpha`` holds A = 1 there,
+        which covers every pair the forward skipped) and whole faces over saturated pixels only
+        (``face_box`` with the summed-area table); per pair the scalar :func:`pair_vjp`. The
+        tests hold it equal to Warp's generated adjoint (the "generated" variant)."""
         f = wp.tid() * nshares + share
         if f >= faces.shape[0]:
             return
