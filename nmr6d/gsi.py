@@ -28,7 +28,7 @@ import numpy as np
 
 from .geometry import Intrinsics
 from .raster import MeshBatch
-from .refine import CarInput, mask_box, native_ious, projected_box
+from .refine import CarInput, mask_box, native_ious
 
 GSI_RULES = ("paper", "release")
 
@@ -129,10 +129,9 @@ def geometric_state_init(cars: list[CarInput], K: Intrinsics,
         if skip[i]:
             cand[i] = t0[i]
     mesh = MeshBatch.pack([(c.vertices, c.faces) for c in cars])
-    extra = [[projected_box(c.vertices, R[i], t0[i], K, cfg.znear),
-              projected_box(c.vertices, R[i], cand[i], K, cfg.znear)] for i, c in enumerate(cars)]
-    iou_old = native_ious(cars, K, R, t0, mesh, cfg.occlusion, t0[:, 2], extra, cfg.znear)
-    iou_new = native_ious(cars, K, R, cand, mesh, cfg.occlusion, t0[:, 2], extra, cfg.znear)
+    # both states in the same windows (one call), occlusion order by the given depths
+    iou_old, iou_new = native_ious(cars, K, R, np.stack([t0, cand]), mesh, cfg.occlusion,
+                                   t0[:, 2], znear=cfg.znear)
     out = []
     for i in range(B):
         if skip[i]:

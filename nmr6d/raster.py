@@ -651,7 +651,8 @@ class SoftRasterizer:
     # -- soft IoU --------------------------------------------------------------------------
     def iou_forward(self, mask, weight=None) -> wp.array:
         """Soft IoU per view between the last forward's A and ``mask`` (flat (n_pixels,),
-        values in [0, 1]); ``weight`` (flat, default ones) leaves pixels out with 0."""
+        values in [0, 1]); ``weight`` (flat, default ones) leaves pixels out with 0. Returns
+        (nv,): a buffer the next call overwrites (copy it to keep it)."""
         n = self.views.n_pixels
         M = self._flat(mask, "mask", n)
         W = self._flat(np.ones(n) if weight is None else weight, "weight", n)

@@ -492,8 +492,8 @@ def _rotations(R0: np.ndarray, omega: np.ndarray) -> np.ndarray:
 
 def native_ious(cars: list[CarInput], K: Intrinsics, R: np.ndarray, t: np.ndarray,
                 mesh: MeshBatch | None = None, occlusion: bool = False,
-                z_order: np.ndarray | None = None, extra_boxes: list | None = None,
-                znear: float = 0.1, threads: int = 1, device: str = "cpu",
+                z_order: np.ndarray | None = None, znear: float = 0.1, threads: int = 1,
+                device: str = "cpu",
                 mboxes: list | None = None) -> np.ndarray:
     """Hard mesh-mask IoU of every car at pose (R (B, 3, 3), t (B, 3) m) at the masks' native
     resolution, in windows holding each mask and projection (equal to the full-frame IoU).
@@ -502,8 +502,7 @@ def native_ious(cars: list[CarInput], K: Intrinsics, R: np.ndarray, t: np.ndarra
     search and the final check need).
     Each car is rendered alone (other cars do not occlude it); with ``occlusion`` the pixels
     covered by the given masks of cars nearer by ``z_order`` (default the (first) t_z) are left
-    out. ``extra_boxes``: per car, more boxes the window must hold (to share windows between
-    calls); ``mboxes``: the cars' union mask boxes when the caller has them (default: computed).
+    out. ``mboxes``: the cars' union mask boxes when the caller has them (default: computed).
     """
     B = len(cars)
     t = np.asarray(t, np.float64)
@@ -515,8 +514,6 @@ def native_ious(cars: list[CarInput], K: Intrinsics, R: np.ndarray, t: np.ndarra
     for i, c in enumerate(cars):
         boxes = [mboxes[i]] + [projected_box(c.vertices, Rs[i], ts[i], K, znear)
                                for Rs, ts in zip(RS, T, strict=True)]
-        if extra_boxes is not None:
-            boxes += list(extra_boxes[i])
         wins.append(make_window(boxes, K, None, 0.0, 2.0))
     z = T[0, :, 2] if z_order is None else np.asarray(z_order)
     masks, weights = _targets(cars, wins, z, occlusion, mboxes)
@@ -687,7 +684,7 @@ def refine_image(cars: list[CarInput], K: Intrinsics,
     stepper = _Stepper(cfg, K, sizes, B, t0)
     scale = np.ones(B)
     if cfg.depth_search > 0 and active.any():
-        scale = _depth_search(cars, K, R0, t0, mesh, mboxes, active, cfg)
+        scale = _depth_search(cars, K, R0, t0, mesh, mboxes, active, cfg, stepper)
         t = t0 * scale[:, None]
     best_t, best_omega = t.copy(), omega0.copy()
     best_obj = np.full(B, -np.inf)  # keep-best objective: the hard IoU (- the prior)
@@ -751,11 +748,11 @@ def refine_image(cars: list[CarInput], K: Intrinsics,
     changed = ran & np.any((best_t != t0) | (best_omega != 0), axis=1)
     if changed.any():
         iou0, iou1 = native_ious(cars, K, np.stack([R_start, R_best]), np.stack([t0, best_t]),
-                                 mesh, cfg.occlusion, t0[:, 2], None, cfg.znear, cfg.threads,
+                                 mesh, cfg.occlusion, t0[:, 2], cfg.znear, cfg.threads,
                                  cfg.device, mboxes)
     else:
-        iou0 = native_ious(cars, K, R_start, t0, mesh, cfg.occlusion, t0[:, 2], None,
-                           cfg.znear, cfg.threads, cfg.device, mboxes)
+        iou0 = native_ious(cars, K, R_start, t0, mesh, cfg.occlusion, t0[:, 2], cfg.znear,
+                           cfg.threads, cfg.device, mboxes)
         iou1 = iou0.copy()
     out = []
     for i in range(B):
@@ -776,8 +773,8 @@ def refine_image(cars: list[CarInput], K: Intrinsics,
 
 
 def _depth_search(cars: list[CarInput], K: Intrinsics, R0: np.ndarray, t0: np.ndarray,
-                  mesh: MeshBatch, mboxes: list, active: np.ndarray,
-                  cfg: RefineConfig) -> np.ndarray:
+                  mesh: MeshBatch, mboxes: list, active: np.ndarray, cfg: RefineConfig,
+                  stepper: _Stepper) -> np.ndarray:
     """Per car, the factor s (of ``depth_search_steps``, ln s evenly spaced in +-depth_search)
     whose translation t0 * s has the highest native hard IoU (occlusion-weighted by the start
     depths when ``occlusion``; less the translation prior when ``prior_weight`` > 0); 1 for
@@ -785,11 +782,12 @@ def _depth_search(cars: list[CarInput], K: Intrinsics, R0: np.ndarray, t0: np.nd
     a, n = cfg.depth_search, cfg.depth_search_steps
     scales = np.exp(np.linspace(-a, a, n))
     order = np.argsort(np.abs(np.log(scales)), kind="stable")  # ties go to the smallest move
-    ious = native_ious(cars, K, R0, scales[order][:, None, None] * t0[None], mesh,
-                       cfg.occlusion, t0[:, 2], None, cfg.znear, cfg.threads, cfg.device, mboxes)
-    # scaling t keeps (u_c, v_c): the prior sees ln z move by ln s only
-    pen = 0.5 * cfg.prior_weight * np.log(scales[order]) ** 2 / cfg.prior_sigma[2] ** 2
-    best = scales[order][np.argmax(ious - pen[:, None], 0)]
+    ts = scales[order][:, None, None] * t0[None]
+    ious = native_ious(cars, K, R0, ts, mesh, cfg.occlusion, t0[:, 2], cfg.znear, cfg.threads,
+                       cfg.device, mboxes)
+    if cfg.prior_weight > 0:
+        ious = ious - np.stack([stepper.prior(t) for t in ts])
+    best = scales[order][np.argmax(ious, 0)]
     return np.where(active, best, 1.0)
 
 
