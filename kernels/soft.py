@@ -192,8 +192,8 @@ def _make(scalar):
     @wp.func
     def edge_lanes(px: vecL, py: scalar, a: vec2, e: vec2, iee: scalar, o: scalar):
         """One edge a -> a + e against the pixel centres (px[l], py) of a lane group:
-        (o * edge function, squared segment distance, foot parameter s*, q = w - s* e as x and
-        y), each per lane (iee = 1 / |e|^2; o the face's winding)."""
+        (o * edge function, squared segment distance), each per lane (iee = 1 / |e|^2; o the
+        face's winding)."""
         one = vecL(scalar(1.0))
         zero = vecL(scalar(0.0))
         wx = px - vecL(a[0])
@@ -202,7 +202,7 @@ def _make(scalar):
         t = wp.min(wp.max((wx * e[0] + vecL(wy * e[1])) * iee, zero), one)
         qx = wx - t * e[0]
         qy = vecL(wy) - t * e[1]
-        return c, wp.cw_mul(qx, qx) + wp.cw_mul(qy, qy), t, qx, qy
+        return c, wp.cw_mul(qx, qx) + wp.cw_mul(qy, qy)
 
     @wp.func
     def pair_add_lanes(
@@ -233,9 +233,9 @@ def _make(scalar):
         log_eps (every term is <= 0, so the final sum is too: 1 - A < eps); its coverage is
         still recorded. Forward only: ``scatter_grad`` is its adjoint.
         """
-        c0, d0, t0, qx0, qy0 = edge_lanes(px, py, p0, p1 - p0, ie[0], o)
-        c1, d1, t1, qx1, qy1 = edge_lanes(px, py, p1, p2 - p1, ie[1], o)
-        c2, d2, t2, qx2, qy2 = edge_lanes(px, py, p2, p0 - p2, ie[2], o)
+        c0, d0 = edge_lanes(px, py, p0, p1 - p0, ie[0], o)
+        c1, d1 = edge_lanes(px, py, p1, p2 - p1, ie[1], o)
+        c2, d2 = edge_lanes(px, py, p2, p0 - p2, ie[2], o)
         c = wp.min(wp.min(c0, c1), c2)
         d = wp.min(wp.min(d0, d1), d2)
         x = d * inv_sigma
