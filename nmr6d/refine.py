@@ -473,20 +473,29 @@ def _targets(cars: list[CarInput], wins: list[Window], z: np.ndarray, occlusion:
     return masks, weights
 
 
+def _hard_ious_flat(h: np.ndarray, m: np.ndarray, w: np.ndarray, off: np.ndarray) -> np.ndarray:
+    """Weighted IoU per view of a hard silhouette h (0/1) and the target m with weights w, all
+    flat (n_pixels,) in views starting at ``off`` (each view non-empty)."""
+    h, m, w = (np.asarray(a, np.float64) for a in (h, m, w))
+    inter = np.add.reduceat(w * h * m, off)
+    union = np.add.reduceat(w * (h + m - h * m), off)
+    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+
+
 def _hard_ious(hard: list[np.ndarray], masks: list[np.ndarray],
                weights: list[np.ndarray]) -> np.ndarray:
     """Weighted IoU per view of the hard silhouette (``hard[i]``: bool or 0/1 mask of car i in
     view i) and the target."""
-    out = np.zeros(len(masks))
-    for i, (hm, m, w) in enumerate(zip(hard, masks, weights, strict=True)):
-        h = hm.astype(np.float64)
-        m64, w64 = m.astype(np.float64), w.astype(np.float64)
-        union = float((w64 * (h + m64 - h * m64)).sum())
-        out[i] = float((w64 * h * m64).sum()) / union if union > 0 else 0.0
-    return out
+    sizes = [int(np.size(x)) for x in masks]
+    off = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+    return _hard_ious_flat(np.concatenate([np.ravel(x) for x in hard]),
+                           np.concatenate([np.ravel(x) for x in masks]),
+                           np.concatenate([np.ravel(x) for x in weights]), off)
 
 
 def _rotations(R0: np.ndarray, omega: np.ndarray) -> np.ndarray:
+    if not np.any(omega):  # translation-only refinement: every step
+        return R0
     return so3_exp(omega) @ R0
 
 
@@ -713,7 +722,8 @@ def refine_image(cars: list[CarInput], K: Intrinsics,
         # car's hard mask (its coverage), i.e. the hard IoU of the pose the gradient is taken at
         rast.set_sigma(cfg.sigma_at(it))
         rast.forward(R0, omega, t, views, inst_view)
-        ious = _hard_ious(views.split(rast.cover.numpy()), masks, weights)
+        M, W = views.pack(masks, "masks"), views.pack(weights, "weights")
+        ious = _hard_ious_flat(rast.cover.numpy(), M, W, views.off)
         obj = ious - stepper.prior(t) if cfg.prior_weight > 0 else ious
         for i in np.flatnonzero(active):
             history[i].append(float(ious[i]))
@@ -728,8 +738,7 @@ def refine_image(cars: list[CarInput], K: Intrinsics,
         if not active.any():
             break
         # soft IoU per window (Warp kernel), L = -IoU for the cars still refining
-        rast.iou_forward(views.pack([m.astype(np.float64) for m in masks], "masks"),
-                         views.pack([w.astype(np.float64) for w in weights], "weights"))
+        rast.iou_forward(M, W)
         gt, go = rast.iou_backward(-active.astype(np.float64))
         gt = gt.numpy().astype(np.float64)
         go = go.numpy().astype(np.float64) if cfg.rotation else np.zeros((B, 3))
