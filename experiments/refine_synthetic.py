@@ -88,7 +88,9 @@ rotations), ``--stop-iou 1.01 --tag nostop`` (no early stop), each e.g. with ``-
 --pipelines gsi,sgd,rprop,adam,rprop_occ --no-bench``. The prior's weight was chosen on the
 default validation set (``--data-seed 1001``) from 0.02-0.2 with ``--prior-weight W
 --pipelines perturbed,rprop_occ_p,rprop_occ_ds_p``, and checked on fresh sets
-(``--data-seed 2002``, ``3003``; tags ``seed2002``, ``seed3003``).
+(``--data-seed 2002``, ``3003``; tags ``seed2002``, ``seed3003``); the annealing length
+(``RefineConfig.sigma_steps`` = 10) likewise on the validation set from 5, 7, 10, 14 and 20
+steps (temporary pipeline rows; ``rprop_occ_ds_p20`` keeps the 20-step one for comparison).
 
 Robustness: a failing image, pipeline or car is caught and recorded (``errors`` in the JSON);
 a pipeline that fails on an image is retried car by car; a car that still fails keeps its start
