@@ -340,6 +340,10 @@ class SoftRasterizer:
         self.use_skip = wp.zeros(1, dtype=wp.int32, device=d)
         self.no_skip = wp.zeros(1, dtype=wp.int32, device=d)
         self.gtab = self.ks.make_gtab(d)
+        # the instances' rotations so3_exp(omega) @ R0, formed per forward (kernels/project)
+        self.R = wp.zeros(mesh.n_instances, dtype=self.kp.mat33, device=d, requires_grad=True)
+        self._layout = None  # the last uploaded view layout (_upload_views)
+        self.iou = None  # soft IoU buffers, allocated by the first iou_forward
 
     @property
     def log_eps(self) -> float:
@@ -378,7 +382,7 @@ class SoftRasterizer:
         # the layout arrays only when they changed (a refiner's windows move every step but
         # mostly keep their sizes; each upload costs tens of microseconds of Python)
         layout = np.concatenate([views.w, views.h, views.off, views.sat_off, inst_view])
-        if not np.array_equal(layout, getattr(self, "_layout", None)):
+        if not np.array_equal(layout, self._layout):
             self._layout = layout
             self.view_w = wp.array(views.w, dtype=wp.int32, device=d)
             self.view_h = wp.array(views.h, dtype=wp.int32, device=d)
@@ -459,8 +463,6 @@ class SoftRasterizer:
 
         with wp.ScopedDevice(d):
             self.tape_proj = wp.Tape()
-            if getattr(self, "R", None) is None or self.R.shape != (B,):
-                self.R = wp.zeros(B, dtype=kp.mat33, device=d, requires_grad=True)
             record(self.tape_proj, kp.rotations, B, [self.R0, self.omega], [self.R], d)
             record(
                 self.tape_proj,
@@ -658,7 +660,7 @@ class SoftRasterizer:
         W = self._flat(np.ones(n) if weight is None else weight, "weight", n)
         d = self.device
         nv = len(self.views)
-        if getattr(self, "iou", None) is None or self.iou.shape != (nv,):
+        if self.iou is None or self.iou.shape != (nv,):
             self.inter = wp.zeros(nv, dtype=self.scalar, device=d, requires_grad=True)
             self.union = wp.zeros(nv, dtype=self.scalar, device=d, requires_grad=True)
             self.iou = wp.zeros(nv, dtype=self.scalar, device=d, requires_grad=True)

@@ -482,17 +482,6 @@ def _hard_ious_flat(h: np.ndarray, m: np.ndarray, w: np.ndarray, off: np.ndarray
     return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
 
 
-def _hard_ious(hard: list[np.ndarray], masks: list[np.ndarray],
-               weights: list[np.ndarray]) -> np.ndarray:
-    """Weighted IoU per view of the hard silhouette (``hard[i]``: bool or 0/1 mask of car i in
-    view i) and the target."""
-    sizes = [int(np.size(x)) for x in masks]
-    off = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-    return _hard_ious_flat(np.concatenate([np.ravel(x) for x in hard]),
-                           np.concatenate([np.ravel(x) for x in masks]),
-                           np.concatenate([np.ravel(x) for x in weights]), off)
-
-
 def _rotations(R0: np.ndarray, omega: np.ndarray) -> np.ndarray:
     if not np.any(omega):  # translation-only refinement: every step
         return R0
@@ -527,12 +516,13 @@ def native_ious(cars: list[CarInput], K: Intrinsics, R: np.ndarray, t: np.ndarra
     z = T[0, :, 2] if z_order is None else np.asarray(z_order)
     masks, weights = _targets(cars, wins, z, occlusion, mboxes)
     views = ViewSet([w.K for w in wins])
+    M, W, own = views.pack(masks, "masks"), views.pack(weights, "weights"), views.pix_view()
     out = []
     for Rs, ts in zip(RS, T, strict=True):
         hr = hard_rasterize(mesh, Rs, ts, views, np.arange(B), znear=znear, threads=threads,
                             device=device)
-        out.append(_hard_ious([inst == i for i, inst in enumerate(hr.instance)], masks,
-                              weights))
+        # car i renders alone into view i: its hard mask is where view i shows instance i
+        out.append(_hard_ious_flat(views.pack(hr.instance) == own, M, W, views.off))
     return np.stack(out) if t.ndim == 3 else out[0]
 
 
