@@ -131,6 +131,21 @@ def _make(scalar):
             return out
 
         @wp.func
+        def g_pair(x: scalar, tab: wp.array(dtype=vec4)) -> vec2:
+            """(g(x), g'(x)) from one table row (the custom forward needs both per pair)."""
+            t = x * scalar(G_RES)
+            out = vec2()
+            if t < scalar(G_N):
+                k = wp.int32(t)
+                u = t - scalar(k)
+                c = tab[k]
+                out = vec2(
+                    c[0] + u * (c[1] + u * (c[2] + u * c[3])),
+                    (c[1] + u * (scalar(2.0) * c[2] + scalar(3.0) * u * c[3])) * scalar(G_RES),
+                )
+            return out
+
+        @wp.func
         def g_neg_d(x: scalar, tab: wp.array(dtype=vec4)) -> scalar:
             """g'(x) = -sigmoid(-x), the derivative of the table's interpolant."""
             t = x * scalar(G_RES)
@@ -155,6 +170,11 @@ def _make(scalar):
         def g_neg_d(x: scalar, tab: wp.array(dtype=vec4)) -> scalar:
             """g'(x) = -sigmoid(-x), exactly."""
             return -scalar(1.0) / (scalar(1.0) + wp.exp(wp.min(x, scalar(80.0))))
+
+        @wp.func
+        def g_pair(x: scalar, tab: wp.array(dtype=vec4)) -> vec2:
+            """(g(x), g'(x)), exactly."""
+            return vec2(g_neg(x, tab), g_neg_d(x, tab))
 
     @wp.func
     def pixel_range(lo: scalar, hi: scalar, n: wp.int32) -> wp.vec2i:
@@ -247,6 +267,7 @@ def _make(scalar):
         vec4=vec4,
         g_neg=g_neg,
         g_neg_d=g_neg_d,
+        g_pair=g_pair,
         cross2=cross2,
         seg_d2=seg_d2,
         tri_d2=tri_d2,

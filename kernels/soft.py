@@ -100,93 +100,6 @@ def _make(scalar):
                 term = -fn.g_neg(d2 * inv_sigma, gtab)
         return vec2(term, inside)
 
-    @wp.func
-    def edge_foot(p: vec2, a: vec2, b: vec2, iee: scalar) -> vec3:
-        """(s*, q) for segment a-b: s* the clamped foot parameter, q = p - a - s* (b - a)."""
-        e = b - a
-        sf = wp.clamp(wp.dot(p - a, e) * iee, scalar(0.0), scalar(1.0))
-        q = p - a - sf * e
-        return vec3(sf, q[0], q[1])
-
-    @wp.func
-    def pair_vjp(
-        g: scalar,
-        p: vec2,
-        p0: vec2,
-        p1: vec2,
-        p2: vec2,
-        ie: vec3,
-        o: scalar,
-        inv_sigma: scalar,
-        r2: scalar,
-        gtab: wp.array(dtype=vec4),
-    ):
-        """g * d log(1 - D_f) / d(p0, p1, p2) for one pair (g: the adjoint of its log-sum).
-
-        d2 = min over edges and over s in [0, 1] of |p - a - s (b - a)|^2; at the minimiser
-        (edge a-b, s*) the envelope theorem gives dd2/da = -2 q (1 - s*), dd2/db = -2 q s*
-        with q = p - a - s* (b - a) (inside, the nearest edge line's foot lies on its
-        segment, so the same formula holds). With x = d2 / sigma: d term / d d2 =
-        -(1 + g'(x)) / sigma inside and -g'(x) / sigma outside (g as in pair_term; float32
-        differentiates its table's interpolant, so the adjoint is that of the forward).
-        These are total derivatives, so ``ie`` and ``o`` (functions of the vertices) get no
-        adjoint of their own. Held equal to the generated adjoint (the "generated" scatter)
-        and to finite differences by the tests.
-        """
-        a0 = vec2()
-        a1 = vec2()
-        a2 = vec2()
-        zero = scalar(0.0)
-        c0 = o * fn.cross2(p1 - p0, p - p0)
-        c1 = o * fn.cross2(p2 - p1, p - p1)
-        c2 = o * fn.cross2(p0 - p2, p - p2)
-        inside = c0 >= zero and c1 >= zero and c2 >= zero
-        big = scalar(1.0e30)
-        # the same per-edge measures, and the same first-minimum, as pair_term
-        d0 = big
-        d1 = big
-        d2 = big
-        if inside:
-            d0 = c0 * c0 * ie[0]
-            d1 = c1 * c1 * ie[1]
-            d2 = c2 * c2 * ie[2]
-        else:
-            if c0 < zero:
-                d0 = fn.seg_d2_inv(p, p0, p1, ie[0])
-            if c1 < zero:
-                d1 = fn.seg_d2_inv(p, p1, p2, ie[1])
-            if c2 < zero:
-                d2 = fn.seg_d2_inv(p, p2, p0, ie[2])
-        k = int(0)
-        dm = d0
-        if d1 < dm:
-            k = 1
-            dm = d1
-        if d2 < dm:
-            k = 2
-            dm = d2
-        if inside or dm <= r2:
-            v = fn.g_neg_d(dm * inv_sigma, gtab)  # sigma * d term / d d2 = -v
-            if inside:
-                v = scalar(1.0) + v
-            c = g * v * inv_sigma * scalar(2.0)  # g * d term / d d2 (= -v / sigma) * -2
-            if k == 0:
-                f = edge_foot(p, p0, p1, ie[0])
-                q = vec2(f[1], f[2])
-                a0 += c * (scalar(1.0) - f[0]) * q
-                a1 += c * f[0] * q
-            elif k == 1:
-                f = edge_foot(p, p1, p2, ie[1])
-                q = vec2(f[1], f[2])
-                a1 += c * (scalar(1.0) - f[0]) * q
-                a2 += c * f[0] * q
-            else:
-                f = edge_foot(p, p2, p0, ie[2])
-                q = vec2(f[1], f[2])
-                a2 += c * (scalar(1.0) - f[0]) * q
-                a0 += c * f[0] * q
-        return a0, a1, a2
-
     vecL = wp.types.vector(LANES, scalar)
 
     @wp.func
@@ -222,16 +135,32 @@ def _make(scalar):
         log_eps: scalar,
         gtab: wp.array(dtype=vec4),
         cover: wp.array(dtype=wp.int32),
-    ):
+        rec: wp.array(dtype=vec3),
+        rec_pix: wp.array(dtype=wp.int32),
+        cur: wp.int32,
+        store: wp.int32,
+    ) -> wp.int32:
         """logsum[pix] += log(1 - D_f) for the kept pairs of the face with the n (<= LANES)
-        pixels pix0, pix0 + 1, ... of one row (centres px, py), and their coverage.
+        pixels pix0, pix0 + 1, ... of one row (centres px, py), and their coverage; with
+        ``store``, each added pair's derivative record goes to rec[cur], rec_pix[cur]
+        (cur + 1 onwards; returns the next free slot).
 
         The distances are computed for all lanes at once (vector arithmetic the compiler
         turns into SIMD), as the smallest of the three segment distances (inside and out:
         the same d2 as :func:`pair_term`); the per-lane rest is scalar. A pixel is skipped
         when marked saturated (``sat``) or when this share's partial sum is already below
         log_eps (every term is <= 0, so the final sum is too: 1 - A < eps); its coverage is
-        still recorded. Forward only: ``scatter_grad`` is its adjoint.
+        still recorded.
+
+        The record (see ``scatter_rec_grad``): with x = d2 / sigma the term is
+        -(x + g(x)) inside and -g(x) outside (g as in pair_term), so
+        d term / d d2 = -v / sigma, v = 1 + g'(x) inside and g'(x) outside. d2 is the
+        minimum over the edges a-b and over s of |p - a - s (b - a)|^2; at the minimiser
+        (the first nearest edge k, foot s*, q = p - a - s* (b - a)) the envelope theorem
+        gives dd2/da = -2 q (1 - s*), dd2/db = -2 q s*. So the pair's gradient is
+        (1 - s*) w to a and s* w to b with w = (2 v / sigma) q: the record holds
+        (w_x, w_y, s*) and pix * 4 + k. These are total derivatives (the edge lengths and
+        the winding are functions of the vertices and get no adjoint of their own).
         """
         c0, d0 = edge_lanes(px, py, p0, p1 - p0, ie[0], o)
         c1, d1 = edge_lanes(px, py, p1, p2 - p1, ie[1], o)
@@ -239,6 +168,7 @@ def _make(scalar):
         c = wp.min(wp.min(c0, c1), c2)
         d = wp.min(wp.min(d0, d1), d2)
         x = d * inv_sigma
+        out = cur
         for l in range(LANES):
             if l < n:
                 pix = pix0 + l
@@ -246,14 +176,26 @@ def _make(scalar):
                     ins = c[l] >= scalar(0.0)
                     if logsum[pix] >= log_eps:
                         if ins or d[l] <= r2:
-                            gv = fn.g_neg(x[l], gtab)
-                            term = -gv
+                            gg = fn.g_pair(x[l], gtab)
+                            term = -gg[0]
+                            v = gg[1]
                             if ins:
-                                term = -(x[l] + gv)
+                                term = -(x[l] + gg[0])
+                                v = scalar(1.0) + gg[1]
                                 cover[pix] = 1
                             logsum[pix] += term
+                            if store != 0:
+                                # the first nearest edge (as a strict-< scan), its foot and q
+                                # the first nearest edge (selects: it is a coin flip)
+                                m1 = d1[l] < d0[l]
+                                m2 = d2[l] < wp.min(d0[l], d1[l])
+                                k = wp.where(m2, 2, wp.where(m1, 1, 0))
+                                rec[out] = vec3(scalar(2.0) * v * inv_sigma, px[l], py)
+                                rec_pix[out] = pix * 4 + k
+                                out += 1
                     elif ins:
                         cover[pix] = 1
+        return out
 
     @wp.func
     def pair_term_plain(
@@ -382,17 +324,15 @@ def _make(scalar):
         pass
 
     def make_scatter(variant: str):
-        """The per-face scatter kernel. ``variant`` is fixed at code generation (wp.static):
+        """The per-face scatter kernel with Warp's generated adjoint (it replays each loop
+        iteration). ``variant`` is fixed at code generation (wp.static):
 
-        * "custom": row spans in groups of ``LANES`` pixels (vector arithmetic), the partial-sum
-          skip; forward only, its adjoint is the hand-written ``scatter_grad`` (one pass over
-          the same pairs, no replay), held equal to the generated adjoint by the tests;
-        * "generated": row spans, one pixel at a time (exact distance shortcuts), Warp's
-          generated adjoint (replays each iteration): the custom one's check;
-        * "plain": the whole grown box, plain per-pair formula, generated adjoint (baseline).
+        * "generated": row spans, one pixel at a time (exact distance shortcuts): the check
+          that the default "custom" path (``scatter_rec``) is held equal to;
+        * "plain": the whole grown box, the plain per-pair formula (the baseline).
         """
 
-        @wp.kernel(enable_backward=variant != "custom")
+        @wp.kernel
         def scatter(
             uv: wp.array(dtype=vec2),
             depth: wp.array(dtype=scalar),
@@ -441,32 +381,24 @@ def _make(scalar):
                 span = wp.vec2i(box[0], box[1] + 1)
                 if wp.static(variant != "plain"):
                     span = row_span(p0, p1, p2, sl, py, r, box, w)
-                if wp.static(variant == "custom"):
-                    for i in range(span[0], span[1], LANES):
-                        px = vecL()
-                        for l in range(LANES):
-                            px[l] = scalar(i + l) + scalar(0.5)
-                        pair_add_lanes(logsum, sat, row + i, span[1] - i, px, py, p0, p1, p2, ie,
-                                       o, inv_sigma, r2, log_eps, gtab, cover)
-                else:
-                    for i in range(span[0], span[1]):
-                        pix = row + i
-                        if sat[pix] == 0:
-                            p = vec2(scalar(i) + scalar(0.5), py)
-                            pr = vec2()
-                            if wp.static(variant == "generated"):
-                                pr = pair_term(p, p0, p1, p2, ie, o, inv_sigma, r2, gtab)
-                            else:
-                                pr = pair_term_plain(p, p0, p1, p2, inv_sigma, r2)
-                            if pr[0] < scalar(0.0):
-                                logsum[pix] += pr[0]
-                            if pr[1] > scalar(0.0):
-                                cover[pix] = 1
+                for i in range(span[0], span[1]):
+                    pix = row + i
+                    if sat[pix] == 0:
+                        p = vec2(scalar(i) + scalar(0.5), py)
+                        pr = vec2()
+                        if wp.static(variant == "generated"):
+                            pr = pair_term(p, p0, p1, p2, ie, o, inv_sigma, r2, gtab)
+                        else:
+                            pr = pair_term_plain(p, p0, p1, p2, inv_sigma, r2)
+                        if pr[0] < scalar(0.0):
+                            logsum[pix] += pr[0]
+                        if pr[1] > scalar(0.0):
+                            cover[pix] = 1
 
         return scatter
 
     @wp.kernel(enable_backward=False)
-    def scatter_grad(
+    def scatter_rec(
         uv: wp.array(dtype=vec2),
         depth: wp.array(dtype=scalar),
         faces: wp.array(dtype=wp.vec3i),
@@ -486,15 +418,21 @@ def _make(scalar):
         share: wp.int32,
         nshares: wp.int32,
         gtab: wp.array(dtype=vec4),
-        logsum_adj: wp.array(dtype=scalar),
-        uv_adj: wp.array(dtype=vec2),
+        store: wp.int32,
+        logsum: wp.array(dtype=scalar),
+        cover: wp.array(dtype=wp.int32),
+        rec: wp.array(dtype=vec3),
+        rec_pix: wp.array(dtype=wp.int32),
+        face_rec: wp.array(dtype=wp.vec2i),
+        rec_count: wp.array(dtype=wp.int32),
     ):
-        """Adjoint of the custom scatter (same inputs; logsum_adj: dL/dlogsum of this share's
-        buffer): uv_adj += dL/duv. One pass over the pairs the forward visited, skipping the
-        pixels whose adjoint is 0 (the saturated ones among them: ``alpha`` holds A = 1 there,
-        which covers every pair the forward skipped) and whole faces over saturated pixels only
-        (``face_box`` with the summed-area table); per pair the scalar :func:`pair_vjp`. The
-        tests hold it equal to Warp's generated adjoint (the "generated" variant)."""
+        """The default ("custom") forward: row spans in groups of ``LANES`` pixels (vector
+        arithmetic) with the partial-sum skip (``pair_add_lanes``). With ``store`` each face
+        reserves as many record slots as its grown box has pixels (rec_count[0] counts them;
+        when they do not fit in ``rec`` nothing is stored and the caller grows ``rec`` and
+        runs again), writes the records of the pairs it added there and its (first slot,
+        count) to face_rec[f]. ``scatter_rec_grad`` is the adjoint: one pass over the
+        records, no recomputation; the tests hold it equal to Warp's generated adjoint."""
         f = wp.tid() * nshares + share
         if f >= faces.shape[0]:
             return
@@ -504,38 +442,98 @@ def _make(scalar):
         p2 = uv[idx[2]]
         k = face_view[f]
         r = wp.sqrt(r2)
-        box = face_box(idx, p0, p1, p2, depth, k, view_w, view_h, satsum, sat_off, use_skip, r,
-                       znear, area_eps)
+        box = face_box(idx, p0, p1, p2, depth, k, view_w, view_h, satsum, sat_off,
+                       use_skip, r, znear, area_eps)
         if box[0] > box[1]:
+            face_rec[f] = wp.vec2i(0, 0)
             return
+        st = store
+        base = int(0)
+        if st != 0:
+            need = (box[1] - box[0] + 1) * (box[3] - box[2] + 1)
+            base = wp.atomic_add(rec_count, 0, need)
+            if base + need > rec.shape[0]:
+                st = 0
+        cur = base
         w = view_w[k]
         off = view_off[k]
         ie = fn.inv_edge_lengths(p0, p1, p2)
-        o = wp.sign(fn.cross2(p1 - p0, p2 - p0))
+        o = wp.sign(fn.cross2(p1 - p0, p2 - p0))  # winding, +-1 (active faces have area)
         sl = face_slopes(p0, p1, p2, box, r)
-        a0 = vec2()
-        a1 = vec2()
-        a2 = vec2()
         for j in range(box[2], box[3] + 1):
             row = off + j * w
             py = scalar(j) + scalar(0.5)
             span = row_span(p0, p1, p2, sl, py, r, box, w)
-            for i in range(span[0], span[1]):
-                # a saturated pixel's adjoint is exactly 0 (alpha holds A = 1 there)
-                g = logsum_adj[row + i]
-                if g != scalar(0.0):
-                    b0, b1, b2 = pair_vjp(
-                        g, vec2(scalar(i) + scalar(0.5), py), p0, p1, p2, ie, o, inv_sigma, r2,
-                        gtab
-                    )
-                    a0 += b0
-                    a1 += b1
-                    a2 += b2
+            for i in range(span[0], span[1], LANES):
+                px = vecL()
+                for l in range(LANES):
+                    px[l] = scalar(i + l) + scalar(0.5)
+                cur = pair_add_lanes(logsum, sat, row + i, span[1] - i, px, py, p0, p1, p2, ie,
+                                     o, inv_sigma, r2, log_eps, gtab, cover, rec, rec_pix, cur,
+                                     st)
+        face_rec[f] = wp.vec2i(base, cur - base)
+
+    @wp.kernel(enable_backward=False)
+    def scatter_rec_grad(
+        uv: wp.array(dtype=vec2),
+        faces: wp.array(dtype=wp.vec3i),
+        face_rec: wp.array(dtype=wp.vec2i),
+        rec: wp.array(dtype=vec3),
+        rec_pix: wp.array(dtype=wp.int32),
+        share: wp.int32,
+        nshares: wp.int32,
+        logsum_adj: wp.array(dtype=scalar),
+        uv_adj: wp.array(dtype=vec2),
+    ):
+        """Adjoint of ``scatter_rec`` (logsum_adj: dL/dlogsum of this share's buffer):
+        uv_adj += dL/duv, from the face's records (``pair_add_lanes``): record (w, s*) of
+        pixel p and nearest edge a-b adds logsum_adj[p] (1 - s*) w to a and
+        logsum_adj[p] s* w to b. Pixels whose adjoint is 0 are skipped (the saturated
+        ones: ``alpha`` holds A = 1 there)."""
+        f = wp.tid() * nshares + share
+        if f >= faces.shape[0]:
+            return
+        fr = face_rec[f]
+        if fr[1] <= 0:
+            return
+        idx = faces[f]
+        p0 = uv[idx[0]]
+        p1 = uv[idx[1]]
+        p2 = uv[idx[2]]
+        ie = fn.inv_edge_lengths(p0, p1, p2)
+        a0 = vec2()
+        a1 = vec2()
+        a2 = vec2()
+        for q in range(fr[0], fr[0] + fr[1]):
+            pk = rec_pix[q]
+            g = logsum_adj[pk >> 2]
+            if g != scalar(0.0):
+                rv = rec[q]
+                e = pk & 3
+                a = wp.where(e == 2, p2, wp.where(e == 1, p1, p0))
+                b = wp.where(e == 2, p0, wp.where(e == 1, p2, p1))
+                iee = wp.where(e == 2, ie[2], wp.where(e == 1, ie[1], ie[0]))
+                ed = b - a
+                pa = vec2(rv[1], rv[2]) - a
+                sf = wp.clamp(wp.dot(pa, ed) * iee, scalar(0.0), scalar(1.0))
+                wv = (pa - sf * ed) * (g * rv[0])
+                wa = (scalar(1.0) - sf) * wv
+                wb = sf * wv
+                if e == 0:
+                    a0 += wa
+                    a1 += wb
+                elif e == 1:
+                    a1 += wa
+                    a2 += wb
+                else:
+                    a2 += wa
+                    a0 += wb
+        idx = faces[f]
         wp.atomic_add(uv_adj, idx[0], a0)
         wp.atomic_add(uv_adj, idx[1], a1)
         wp.atomic_add(uv_adj, idx[2], a2)
 
-    scatter = {v: make_scatter(v) for v in ("custom", "generated", "plain")}
+    scatter = {v: make_scatter(v) for v in ("generated", "plain")}
 
     @wp.kernel(enable_backward=False)
     def mark_saturated(
@@ -604,6 +602,40 @@ def _make(scalar):
             a = scalar(1.0) - wp.exp(wp.max(logsum[p], scalar(-80.0)))  # no denormals
         A[p] = a
 
+    @wp.kernel(enable_backward=False)
+    def alpha_rec(
+        logsum: wp.array(dtype=scalar),
+        sat: wp.array(dtype=wp.int32),
+        log_eps: scalar,
+        A: wp.array(dtype=scalar),
+        dA: wp.array(dtype=scalar),
+    ):
+        """``alpha`` for the default path, which also keeps dA/dlogsum = -(1 - A) (0 where
+        saturated) for ``alpha_rec_grad``; pixels no pair reached (logsum = 0) need no exp."""
+        p = wp.tid()
+        ls = logsum[p]
+        a = scalar(1.0)
+        da = scalar(0.0)
+        if sat[p] == 0 and ls >= log_eps:
+            e = scalar(1.0)
+            if ls < scalar(0.0):
+                e = wp.exp(wp.max(ls, scalar(-80.0)))  # no denormals
+            a = scalar(1.0) - e
+            da = -e
+        A[p] = a
+        dA[p] = da
+
+    @wp.kernel(enable_backward=False)
+    def alpha_rec_grad(
+        A_adj: wp.array(dtype=scalar),
+        dA: wp.array(dtype=scalar),
+        logsum_adj: wp.array(dtype=scalar),
+    ):
+        """Adjoint of ``alpha_rec``: logsum_adj = A_adj * dA/dlogsum (held equal to the
+        generated adjoint of ``alpha`` by the tests)."""
+        p = wp.tid()
+        logsum_adj[p] = A_adj[p] * dA[p]
+
     def make_gtab(device=None) -> wp.array:
         """The g table the scatter reads (``common.g_table``; float64 computes g exactly and
         gets a one-row placeholder)."""
@@ -616,11 +648,14 @@ def _make(scalar):
         make_gtab=make_gtab,
         pair_term=pair_term,
         scatter=scatter,
-        scatter_grad=scatter_grad,
+        scatter_rec=scatter_rec,
+        scatter_rec_grad=scatter_rec_grad,
         mark_saturated=mark_saturated,
         sat_rows=sat_rows,
         sat_cols=sat_cols,
         alpha=alpha,
+        alpha_rec=alpha_rec,
+        alpha_rec_grad=alpha_rec_grad,
         combine=combine,
     )
 

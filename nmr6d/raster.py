@@ -334,6 +334,9 @@ class SoftRasterizer:
             requires_grad=True,
             retain_grad=True,
         )
+        # per-share views, made once (indexing a Warp array builds a new array object)
+        self.uv_k = [self.uv[k] for k in range(self.nb)]
+        self.uv_grad_k = [self.uv.grad[k] for k in range(self.nb)]
         self.depth = wp.zeros(len(mesh.vertices), dtype=self.scalar, device=d)
         self._pix_cap = -1
         self._generation = 0
@@ -342,7 +345,15 @@ class SoftRasterizer:
         self.gtab = self.ks.make_gtab(d)
         # the instances' rotations so3_exp(omega) @ R0, formed per forward (kernels/project)
         self.R = wp.zeros(mesh.n_instances, dtype=self.kp.mat33, device=d, requires_grad=True)
+        # the custom forward's pair records (grown on demand) and each face's slots in them
+        self.face_rec = wp.zeros(len(mesh.faces), dtype=wp.vec2i, device=d)
+        self.rec_count = wp.zeros(self.nb, dtype=wp.int32, device=d)
+        self.rec_count_k = [self.rec_count[k : k + 1] for k in range(self.nb)]
+        # each face reserves its grown box's pixels, at least about (2 r + 1)^2
+        self._grow_records(32 * len(mesh.faces) // self.nb)
+        self._sat_dirty = False  # sat / use_skip hold marks to clear
         self._layout = None  # the last uploaded view layout (_upload_views)
+        self._bufs: dict[str, wp.array] = {}  # pose and intrinsics buffers (_buffer)
         self.iou = None  # soft IoU buffers, allocated by the first iou_forward
 
     @property
@@ -368,9 +379,12 @@ class SoftRasterizer:
             self.logsum_parts[0] if nb == 1 else wp.zeros(n, dtype=sc, device=d, requires_grad=True)
         )
         self.A = wp.zeros(n, dtype=sc, device=d, requires_grad=True)
+        self.dA = wp.zeros(n, dtype=sc, device=d)  # dA/dlogsum (custom path)
         self.insum_parts = wp.zeros((nb, n), dtype=sc, device=d)
         self.insum = self.insum_parts[0] if nb == 1 else wp.zeros(n, dtype=sc, device=d)
         self.sat = wp.zeros(n, dtype=wp.int32, device=d)
+        self.parts_k = [self.logsum_parts[k] for k in range(nb)]
+        self.parts_grad_k = [self.logsum_parts.grad[k] for k in range(nb)]
         self.cover = wp.zeros(n, dtype=wp.int32, device=d)
         self.satsum = wp.zeros(ns, dtype=wp.int32, device=d)
         self._pix_cap, self._sat_cap = n, ns
@@ -378,7 +392,7 @@ class SoftRasterizer:
     def _upload_views(self, views: ViewSet, inst_view: np.ndarray) -> None:
         d = self.device
         self.views = views
-        self.K = wp.array(views.K.astype(self.np_dtype), dtype=self.kp.vec4, device=d)
+        self.K = self._buffer("K", views.K, self.kp.vec4)
         # the layout arrays only when they changed (a refiner's windows move every step but
         # mostly keep their sizes; each upload costs tens of microseconds of Python)
         layout = np.concatenate([views.w, views.h, views.off, views.sat_off, inst_view])
@@ -402,12 +416,22 @@ class SoftRasterizer:
             if requires_grad and a.grad is None:
                 a.requires_grad = True
             return a
-        return wp.array(
-            np.asarray(a, dtype=self.np_dtype),
-            dtype=dtype,
-            device=self.device,
-            requires_grad=requires_grad,
-        )
+        return self._buffer(name, a, dtype, requires_grad)
+
+    def _buffer(self, name: str, a, dtype, requires_grad: bool = False) -> wp.array:
+        """``a`` (numpy) in a Warp buffer kept for the next call of the same shape: filled in
+        place (on the CPU through a shared numpy view) instead of a new array per call."""
+        a = np.asarray(a, dtype=self.np_dtype)
+        n = len(a)
+        buf = self._bufs.get(name)
+        if buf is None or buf.shape != (n,) or (requires_grad and buf.grad is None):
+            buf = wp.array(a, dtype=dtype, device=self.device, requires_grad=requires_grad)
+            self._bufs[name] = buf
+        elif self.device.is_cpu:
+            buf.numpy()[...] = a.reshape(buf.numpy().shape)
+        else:
+            buf.assign(wp.array(a, dtype=dtype, device="cpu"))
+        return buf
 
     # -- forward / backward ----------------------------------------------------------------
     def forward(
@@ -456,10 +480,11 @@ class SoftRasterizer:
         self._upload_views(views, iv)
         d, kp, ks, s = self.device, self.kp, self.ks, self.s
         sc = self.scalar
-        self.R0 = wp.array(R0.astype(self.np_dtype), dtype=kp.mat33, device=d)
+        self.R0 = self._buffer("R0", R0, kp.mat33)
         self.omega = self._pose_array(omega, kp.vec3, "omega", requires_grad)
         self.t = self._pose_array(t, kp.vec3, "t", requires_grad)
         self._generation += 1  # lets the torch bridge tell whether its forward is current
+        self._has_grad = bool(requires_grad)
 
         with wp.ScopedDevice(d):
             self.tape_proj = wp.Tape()
@@ -478,8 +503,10 @@ class SoftRasterizer:
 
             # use_skip is an array so the backward can switch the summed-area face skip on
             # after the launch was recorded (the tape replays the recorded arguments)
-            self.use_skip.zero_()
-            self.sat.zero_()
+            if self._sat_dirty:
+                self.use_skip.zero_()
+                self.sat.zero_()
+                self._sat_dirty = False
             if s.interior_skip and s.skip_radius > 0:
                 # Bound pass (forward only): the same scatter with the radius cut to
                 # skip_radius sums a subset of logsum's terms, all <= 0, so it bounds logsum
@@ -508,52 +535,27 @@ class SoftRasterizer:
                     )
                 self._mark_saturated(self.insum)
                 self.use_skip.fill_(1)
-            self.logsum_parts.zero_()
-            self.logsum.zero_()
-            self.cover.zero_()
             self.tapes_band = [wp.Tape() for _ in range(self.nb)]
-            scatter_kernel = ks.scatter[s.kernel]
+            if s.kernel == "custom":
+                self._scatter_custom(r2, n_share, store=requires_grad)
+            else:
+                self.logsum_parts.zero_()
+                self.logsum.zero_()
+                self.cover.zero_()
+                scatter_kernel = ks.scatter[s.kernel]
 
-            def scatter(k: int) -> None:
-                inputs = scatter_args(k, r2, self.use_skip)
-                if s.kernel != "custom":
+                def scatter(k: int) -> None:
                     record(
                         self.tapes_band[k],
                         scatter_kernel,
                         n_share,
-                        inputs,
+                        scatter_args(k, r2, self.use_skip),
                         [self.logsum_parts[k], self.cover],
                         d,
                     )
-                else:
-                    # forward-only kernel; its adjoint is the hand-written scatter_grad, run by
-                    # this band's tape (it reads sat / use_skip as the backward sets them)
-                    wp.launch(
-                        scatter_kernel,
-                        dim=n_share,
-                        inputs=inputs,
-                        outputs=[self.logsum_parts[k], self.cover],
-                        device=d,
-                        record_tape=False,
-                    )
-                    grad_out = [self.logsum_parts[k].grad, self.uv[k].grad]
+                    wp.synchronize_device(d)
 
-                    def grad(inputs=inputs, grad_out=grad_out) -> None:
-                        wp.launch(
-                            ks.scatter_grad,
-                            dim=n_share,
-                            inputs=inputs + grad_out[:1],
-                            outputs=grad_out[1:],
-                            device=d,
-                            record_tape=False,
-                        )
-
-                    self.tapes_band[k].record_func(
-                        grad, arrays=[self.logsum_parts[k], self.uv[k]]
-                    )
-                wp.synchronize_device(d)
-
-            run_bands(self.nb, scatter)
+                run_bands(self.nb, scatter)
             self.tape_alpha = wp.Tape()
             if self.nb > 1:
                 record(
@@ -564,22 +566,92 @@ class SoftRasterizer:
                     [self.logsum],
                     d,
                 )
-            record(
-                self.tape_alpha,
-                ks.alpha,
-                views.n_pixels,
-                [self.logsum, self.sat, sc(self.log_eps)],
-                [self.A],
-                d,
-            )
+            if s.kernel == "custom":
+                # A and dA/dlogsum in one pass; the adjoint is then one multiply per pixel
+                wp.launch(ks.alpha_rec, dim=views.n_pixels,
+                          inputs=[self.logsum, self.sat, sc(self.log_eps)],
+                          outputs=[self.A, self.dA], device=d, record_tape=False)
+
+                def alpha_grad() -> None:
+                    wp.launch(ks.alpha_rec_grad, dim=views.n_pixels,
+                              inputs=[self.A.grad, self.dA], outputs=[self.logsum.grad],
+                              device=d, record_tape=False)
+
+                self.tape_alpha.record_func(alpha_grad, arrays=[self.A, self.logsum])
+            else:
+                record(
+                    self.tape_alpha,
+                    ks.alpha,
+                    views.n_pixels,
+                    [self.logsum, self.sat, sc(self.log_eps)],
+                    [self.A],
+                    d,
+                )
         return self.A
+
+    def _scatter_custom(self, r2, n_share: int, store: bool) -> None:
+        """The default forward (``scatter_rec``), one launch per thread's share of the faces,
+        and its adjoint on each band's tape (``scatter_rec_grad`` over the pair records the
+        forward stored; without ``store`` there is no gradient and nothing is stored). When the
+        records do not fit, the buffers grow to what was needed and the scatter runs again
+        (the first call, or larger views)."""
+        d, ks, nb = self.device, self.ks, self.nb
+        while True:
+            self.logsum_parts.zero_()
+            if nb > 1:
+                self.logsum.zero_()
+            self.cover.zero_()
+            self.rec_count.zero_()
+            rec_k = self.rec_k
+
+            def scatter(k: int) -> None:
+                wp.launch(
+                    ks.scatter_rec,
+                    dim=n_share,
+                    inputs=self.scatter_inputs(k, r2, self.use_skip) + [int(store)],
+                    outputs=[self.parts_k[k], self.cover, rec_k[k][0], rec_k[k][1],
+                             self.face_rec, self.rec_count_k[k]],
+                    device=d,
+                    record_tape=False,
+                )
+                wp.synchronize_device(d)
+
+            run_bands(nb, scatter)
+            if not store:
+                return
+            need = int(self.rec_count.numpy().max())
+            if need <= self.rec.shape[1]:
+                break
+            self._grow_records(need + need // 4)
+        for k in range(nb):
+
+            def grad(k: int = k, rec=rec_k[k]) -> None:
+                wp.launch(
+                    ks.scatter_rec_grad,
+                    dim=n_share,
+                    inputs=[self.uv_k[k], self.faces, self.face_rec, rec[0], rec[1], k, nb,
+                            self.parts_grad_k[k]],
+                    outputs=[self.uv_grad_k[k]],
+                    device=d,
+                    record_tape=False,
+                )
+
+            self.tapes_band[k].record_func(grad, arrays=[self.parts_k[k], self.uv_k[k]])
+
+    def _grow_records(self, cap: int) -> None:
+        """Per-thread pair-record buffers (``kernels.soft.scatter_rec``) with room for ``cap``
+        records each (16 bytes a record in float32)."""
+        d = self.device
+        self.rec = wp.empty((self.nb, cap), dtype=self.kp.vec3, device=d)
+        self.rec_pix = wp.empty((self.nb, cap), dtype=wp.int32, device=d)
+        self.rec_k = [(self.rec[k], self.rec_pix[k]) for k in range(self.nb)]
 
     def scatter_inputs(self, share: int, kernel_r2, skip: wp.array, inv_sigma=None) -> list:
         """The soft scatter kernel's inputs for one thread's share of the faces, from the
         current forward's buffers (kernel_r2: cut-off radius^2 px^2; skip: the 1-element
         use-skip flag; inv_sigma: 1 / sigma by default)."""
         sc, s = self.scalar, self.s
-        return [self.uv[share], self.depth, self.faces, self.face_view, self.view_w,
+        return [self.uv_k[share], self.depth, self.faces, self.face_view, self.view_w,
                 self.view_h, self.view_off, self.sat, self.satsum, self.sat_off, skip,
                 sc(1.0 / s.sigma) if inv_sigma is None else sc(inv_sigma), kernel_r2,
                 sc(self.log_eps), sc(s.znear), sc(s.area_eps), share, self.nb, self.gtab]
@@ -587,6 +659,7 @@ class SoftRasterizer:
     def _mark_saturated(self, logsum_bound: wp.array) -> None:
         """sat |= (logsum_bound < ln eps), then the summed-area table of unsaturated pixels."""
         ks, views, sc = self.ks, self.views, self.scalar
+        self._sat_dirty = True
         wp.launch(
             ks.mark_saturated,
             dim=views.n_pixels,
@@ -627,14 +700,19 @@ class SoftRasterizer:
             if g.shape != self.A.shape:
                 raise ValueError(f"grad_A must have shape {self.A.shape}, got {g.shape}")
             wp.copy(self.A.grad, g)
-        self.logsum_parts.grad.zero_()
-        self.logsum.grad.zero_()
+        if not self._has_grad:
+            raise RuntimeError("backward() needs a forward() with requires_grad=True")
+        if self.s.kernel != "custom" or self.nb > 1:
+            # (the custom alpha adjoint assigns logsum.grad, the only buffer with one share)
+            self.logsum_parts.grad.zero_()
+            if self.nb > 1:
+                self.logsum.grad.zero_()
         self.uv.grad.zero_()
         self.t.grad.zero_()
         self.omega.grad.zero_()
         self.R.grad.zero_()
         with wp.ScopedDevice(self.device):
-            if self.s.interior_skip:
+            if self.s.interior_skip and self.s.kernel != "custom":
                 # Now the exact logsum is known: pixels with 1 - A < eps carry a gradient of
                 # the cut-off's order, so the replayed kernels (which read sat / satsum) skip
                 # them too. A was already computed exactly there.

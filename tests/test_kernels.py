@@ -117,12 +117,16 @@ def test_interior_skip_saturates_big_faces():
         rast = SoftRasterizer(MeshBatch.pack([(v, f)]), settings)
         views = ViewSet([K])
         A = rast.forward([np.eye(3)], None, [t], views).numpy().copy()
+        logsum = rast.logsum.numpy().copy()
         gt, _ = rast.backward(np.ones(views.n_pixels))
-        out[skip] = (A, gt.numpy().copy(), rast.sat.numpy().sum() / (A > 0.5).sum())
+        skipped = (rast.sat.numpy() > 0) | (logsum < np.log(1e-4))
+        out[skip] = (A, gt.numpy().copy(), skipped.sum() / (A > 0.5).sum(), logsum)
     for skip in (True, "bound"):
         assert out[skip][2] > 0.5  # most of the silhouette was skipped
         np.testing.assert_allclose(out[skip][0], out[False][0], atol=1e-4)
         np.testing.assert_allclose(out[skip][1], out[False][1], rtol=1e-3, atol=1e-3)
+    # the forward stopped adding to saturated pixels (partial sums above the full ones)
+    assert np.any(out[True][3] > out[False][3] + 1.0)
 
 
 def test_batched_views_equal_separate_launches():
