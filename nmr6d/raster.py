@@ -604,7 +604,7 @@ class SoftRasterizer:
             self.rec_count.zero_()
             rec_k = self.rec_k
 
-            def scatter(k: int) -> None:
+            def scatter(k: int, rec_k=rec_k) -> None:
                 wp.launch(
                     ks.scatter_rec,
                     dim=n_share,
