@@ -17,16 +17,29 @@ def _make(scalar):
         A: wp.array(dtype=scalar),
         M: wp.array(dtype=scalar),
         W: wp.array(dtype=scalar),
-        pix_view: wp.array(dtype=wp.int32),
+        view_w: wp.array(dtype=wp.int32),
+        view_h: wp.array(dtype=wp.int32),
+        view_off: wp.array(dtype=wp.int32),
         inter: wp.array(dtype=scalar),
         union_: wp.array(dtype=scalar),
     ):
-        p = wp.tid()
-        k = pix_view[p]
-        a = A[p]
-        m = M[p]
-        inter[k] += W[p] * a * m
-        union_[k] += W[p] * (a + m - a * m)
+        """Add row j of view k into inter[k], union_[k] (launch: views x max height; pixels
+        flat, view k at view_off[k], row-major h x w). One add per row into the sums."""
+        k, j = wp.tid()
+        if j >= view_h[k]:
+            return
+        w = view_w[k]
+        base = view_off[k] + j * w
+        si = scalar(0.0)
+        su = scalar(0.0)
+        for i in range(w):
+            a = A[base + i]
+            m = M[base + i]
+            wt = W[base + i]
+            si += wt * a * m
+            su += wt * (a + m - a * m)
+        wp.atomic_add(inter, k, si)
+        wp.atomic_add(union_, k, su)
 
     @wp.kernel
     def ratio(

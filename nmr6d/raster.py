@@ -338,7 +338,8 @@ class SoftRasterizer:
         self.uv_k = [self.uv[k] for k in range(self.nb)]
         self.uv_grad_k = [self.uv.grad[k] for k in range(self.nb)]
         self.depth = wp.zeros(len(mesh.vertices), dtype=self.scalar, device=d)
-        self._pix_cap = -1
+        self._pix_cap = self._sat_cap = 0  # per-pixel buffer capacities (_ensure_pixels)
+        self._pix_n = self._sat_n = -1
         self._generation = 0
         self.use_skip = wp.zeros(1, dtype=wp.int32, device=d)
         self.no_skip = wp.zeros(1, dtype=wp.int32, device=d)
@@ -349,11 +350,15 @@ class SoftRasterizer:
         self.face_rec = wp.zeros(len(mesh.faces), dtype=wp.vec2i, device=d)
         self.rec_count = wp.zeros(self.nb, dtype=wp.int32, device=d)
         self.rec_count_k = [self.rec_count[k : k + 1] for k in range(self.nb)]
-        # each face reserves its grown box's pixels, at least about (2 r + 1)^2
-        self._grow_records(32 * len(mesh.faces) // self.nb)
+        # each face reserves its grown box's pixels (at least about (2 r + 1)^2, 28 at the
+        # default sigma); 128 a face covers a car's faces in a 256 px window. The buffers are
+        # allocated uninitialised, so the operating system commits only the pages written.
+        self._grow_records(128 * (len(mesh.faces) // self.nb + 1))
         self._sat_dirty = False  # sat / use_skip hold marks to clear
         self._layout = None  # the last uploaded view layout (_upload_views)
+        self._inst_view_np = None
         self._bufs: dict[str, wp.array] = {}  # pose and intrinsics buffers (_buffer)
+        self._np_views: dict[int, tuple[wp.array, np.ndarray]] = {}  # (_fill)
         self.iou = None  # soft IoU buffers, allocated by the first iou_forward
 
     @property
@@ -369,42 +374,66 @@ class SoftRasterizer:
 
     # -- buffers ---------------------------------------------------------------------------
     def _ensure_pixels(self, views: ViewSet) -> None:
+        """Per-pixel buffers for ``views``: views of the first n_pixels of buffers that only
+        grow (by a quarter beyond the need), so a refiner whose windows change size by a pixel
+        per step does not reallocate every step."""
         n, ns = views.n_pixels, views.n_sat
-        if n == self._pix_cap and ns == getattr(self, "_sat_cap", -1):
+        if n == self._pix_n and ns == self._sat_n:
             return
         d, sc, nb = self.device, self.scalar, self.nb
-        # one log-sum buffer per thread's share of the faces, and their sum
-        self.logsum_parts = wp.zeros((nb, n), dtype=sc, device=d, requires_grad=True)
-        self.logsum = (
-            self.logsum_parts[0] if nb == 1 else wp.zeros(n, dtype=sc, device=d, requires_grad=True)
-        )
-        self.A = wp.zeros(n, dtype=sc, device=d, requires_grad=True)
-        self.dA = wp.zeros(n, dtype=sc, device=d)  # dA/dlogsum (custom path)
-        self.insum_parts = wp.zeros((nb, n), dtype=sc, device=d)
-        self.insum = self.insum_parts[0] if nb == 1 else wp.zeros(n, dtype=sc, device=d)
-        self.sat = wp.zeros(n, dtype=wp.int32, device=d)
-        self.parts_k = [self.logsum_parts[k] for k in range(nb)]
-        self.parts_grad_k = [self.logsum_parts.grad[k] for k in range(nb)]
-        self.cover = wp.zeros(n, dtype=wp.int32, device=d)
-        self.satsum = wp.zeros(ns, dtype=wp.int32, device=d)
-        self._pix_cap, self._sat_cap = n, ns
+        if n > self._pix_cap:
+            cap = n + n // 4
+            # one log-sum buffer per thread's share of the faces (rows), and their sum
+            self._parts_base = wp.zeros((nb, cap), dtype=sc, device=d, requires_grad=True)
+            self._sum_base = (
+                None if nb == 1 else wp.zeros(cap, dtype=sc, device=d, requires_grad=True)
+            )
+            self._A_base = wp.zeros(cap, dtype=sc, device=d, requires_grad=True)
+            self._pix_base = {
+                name: wp.zeros(cap, dtype=dt, device=d)
+                for name, dt in (("dA", sc), ("insum", sc), ("sat", wp.int32),
+                                 ("cover", wp.int32), ("mask", sc), ("weight", sc))
+            }
+            self._insum_parts_base = wp.zeros((nb, cap), dtype=sc, device=d)
+            self.parts_k = [self._parts_base[k] for k in range(nb)]
+            self.parts_grad_k = [self._parts_base.grad[k] for k in range(nb)]
+            self._pix_cap = cap
+        if ns > self._sat_cap:
+            self._satsum_base = wp.zeros(ns + ns // 4, dtype=wp.int32, device=d)
+            self._sat_cap = ns + ns // 4
+        # the rows of the per-share buffers stay whole (the kernels index below n)
+        self.logsum_parts = self._parts_base
+        self.logsum = (self._parts_base[0] if nb == 1 else self._sum_base)[:n]
+        self._A_view = self._A_base[:n]
+        pb = self._pix_base
+        self.dA = pb["dA"]  # dA/dlogsum (custom path; kernels index below n)
+        self.sat = pb["sat"][:n]
+        self.cover = pb["cover"][:n]
+        self._mask, self._weight = pb["mask"][:n], pb["weight"][:n]
+        self.insum_parts = self._insum_parts_base
+        self.insum = self._insum_parts_base[0] if nb == 1 else pb["insum"]
+        self.satsum = self._satsum_base[:ns]
+        self.sat.zero_()
+        self._pix_n, self._sat_n = n, ns
 
     def _upload_views(self, views: ViewSet, inst_view: np.ndarray) -> None:
+        """The views' intrinsics and layout on the device. A refiner's windows move every step
+        and change size by a pixel now and then: the small arrays are refilled in place, the
+        per-face view index only when ``inst_view`` changes."""
         d = self.device
         self.views = views
         self.K = self._buffer("K", views.K, self.kp.vec4)
-        # the layout arrays only when they changed (a refiner's windows move every step but
-        # mostly keep their sizes; each upload costs tens of microseconds of Python)
-        layout = np.concatenate([views.w, views.h, views.off, views.sat_off, inst_view])
+        layout = np.concatenate([views.w, views.h, views.off, views.sat_off])
         if not np.array_equal(layout, self._layout):
             self._layout = layout
-            self.view_w = wp.array(views.w, dtype=wp.int32, device=d)
-            self.view_h = wp.array(views.h, dtype=wp.int32, device=d)
-            self.view_off = wp.array(views.off, dtype=wp.int32, device=d)
-            self.sat_off = wp.array(views.sat_off, dtype=wp.int32, device=d)
+            lay = {"view_w": views.w, "view_h": views.h, "view_off": views.off,
+                   "sat_off": views.sat_off}
+            for name, a in lay.items():
+                setattr(self, name, self._buffer(name, a, wp.int32, np_dtype=np.int32))
+        if not np.array_equal(inst_view, self._inst_view_np):
+            self._inst_view_np = inst_view.copy()
             self.inst_view = wp.array(inst_view, dtype=wp.int32, device=d)
             self.face_view = wp.array(inst_view[self.mesh.face_inst], dtype=wp.int32, device=d)
-            self.pix_view = wp.array(views.pix_view(), dtype=wp.int32, device=d)
 
     def _pose_array(self, a, dtype, name: str, requires_grad: bool):
         if isinstance(a, wp.array):
@@ -418,19 +447,18 @@ class SoftRasterizer:
             return a
         return self._buffer(name, a, dtype, requires_grad)
 
-    def _buffer(self, name: str, a, dtype, requires_grad: bool = False) -> wp.array:
+    def _buffer(self, name: str, a, dtype, requires_grad: bool = False,
+                np_dtype=None) -> wp.array:
         """``a`` (numpy) in a Warp buffer kept for the next call of the same shape: filled in
         place (on the CPU through a shared numpy view) instead of a new array per call."""
-        a = np.asarray(a, dtype=self.np_dtype)
+        a = np.asarray(a, dtype=self.np_dtype if np_dtype is None else np_dtype)
         n = len(a)
         buf = self._bufs.get(name)
         if buf is None or buf.shape != (n,) or (requires_grad and buf.grad is None):
             buf = wp.array(a, dtype=dtype, device=self.device, requires_grad=requires_grad)
             self._bufs[name] = buf
-        elif self.device.is_cpu:
-            buf.numpy()[...] = a.reshape(buf.numpy().shape)
         else:
-            buf.assign(wp.array(a, dtype=dtype, device="cpu"))
+            self._fill(buf, a)
         return buf
 
     # -- forward / backward ----------------------------------------------------------------
@@ -473,10 +501,12 @@ class SoftRasterizer:
                     raise ValueError(f"{name} holds a non-finite value (NaN or inf)")
         iv = _check_inst_view(B, inst_view, views)
         self._ensure_pixels(views)
-        if fresh_output:
-            self.A = wp.zeros(
-                views.n_pixels, dtype=self.scalar, device=self.device, requires_grad=True
-            )
+        # the output: a new array (the torch bridge hands it out), else the shared buffer
+        self.A = (
+            wp.zeros(views.n_pixels, dtype=self.scalar, device=self.device, requires_grad=True)
+            if fresh_output
+            else self._A_view
+        )
         self._upload_views(views, iv)
         d, kp, ks, s = self.device, self.kp, self.ks, self.s
         sc = self.scalar
@@ -745,9 +775,10 @@ class SoftRasterizer:
         else:
             self.inter.zero_()
             self.union.zero_()
-        pv = self.pix_view
         self.tape_iou = wp.Tape()
-        record(self.tape_iou, self.ki.sums, n, [self.A, M, W, pv], [self.inter, self.union], d)
+        record(self.tape_iou, self.ki.sums, (nv, int(self.views.h.max())),
+               [self.A, M, W, self.view_w, self.view_h, self.view_off],
+               [self.inter, self.union], d)
         record(self.tape_iou, self.ki.ratio, nv, [self.inter, self.union], [self.iou], d)
         return self.iou
 
@@ -772,7 +803,22 @@ class SoftRasterizer:
         if a.shape != (n,):
             raise ValueError(f"{name}: need {n} pixels, got {a.size}")
         _finite(name, a)
-        return wp.array(a, dtype=self.scalar, device=self.device)
+        buf = self._mask if name == "mask" else self._weight
+        self._fill(buf, a)
+        return buf
+
+    def _fill(self, buf: wp.array, a: np.ndarray) -> None:
+        """Copy numpy ``a`` into the Warp buffer ``buf`` (on the CPU through a shared view,
+        made once per buffer: ``numpy()`` costs microseconds per call)."""
+        if self.device.is_cpu:
+            view = self._np_views.get(id(buf))
+            if view is None or view[0] is not buf:
+                if len(self._np_views) > 64:  # views of buffers since replaced
+                    self._np_views.clear()
+                view = self._np_views[id(buf)] = (buf, buf.numpy())
+            view[1][...] = a.reshape(view[1].shape)
+        else:
+            buf.assign(wp.array(a, dtype=buf.dtype, device="cpu"))
 
     def loss_and_grad(self, R0, omega, t, views: ViewSet, mask, weight=None, inst_view=None):
         """Loss = -sum over views of soft IoU. Returns (iou (nv,), dL/dt (B, 3), dL/domega
