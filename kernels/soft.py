@@ -185,7 +185,6 @@ def _make(scalar):
                                 cover[pix] = 1
                             logsum[pix] += term
                             if store != 0:
-                                # the first nearest edge (as a strict-< scan), its foot and q
                                 # the first nearest edge (selects: it is a coin flip)
                                 m1 = d1[l] < d0[l]
                                 m2 = d2[l] < wp.min(d0[l], d1[l])
@@ -604,16 +603,22 @@ def _make(scalar):
 
     @wp.kernel(enable_backward=False)
     def alpha_rec(
-        logsum: wp.array(dtype=scalar),
+        parts: wp.array2d(dtype=scalar),
         sat: wp.array(dtype=wp.int32),
         log_eps: scalar,
+        logsum: wp.array(dtype=scalar),
         A: wp.array(dtype=scalar),
         dA: wp.array(dtype=scalar),
     ):
-        """``alpha`` for the default path, which also keeps dA/dlogsum = -(1 - A) (0 where
-        saturated) for ``alpha_rec_grad``; pixels no pair reached (logsum = 0) need no exp."""
+        """``combine`` and ``alpha`` in one pass for the default path: logsum = the sum of the
+        shares' buffers (rows of ``parts``), A = 1 - exp(logsum), and dA/dlogsum =
+        -(1 - A) (0 where saturated) for ``alpha_rec_grad``; pixels no pair reached
+        (logsum = 0) need no exp."""
         p = wp.tid()
-        ls = logsum[p]
+        ls = parts[0, p]
+        for s in range(1, parts.shape[0]):
+            ls += parts[s, p]
+        logsum[p] = ls
         a = scalar(1.0)
         da = scalar(0.0)
         if sat[p] == 0 and ls >= log_eps:
@@ -629,12 +634,14 @@ def _make(scalar):
     def alpha_rec_grad(
         A_adj: wp.array(dtype=scalar),
         dA: wp.array(dtype=scalar),
-        logsum_adj: wp.array(dtype=scalar),
+        parts_adj: wp.array2d(dtype=scalar),
     ):
-        """Adjoint of ``alpha_rec``: logsum_adj = A_adj * dA/dlogsum (held equal to the
-        generated adjoint of ``alpha`` by the tests)."""
+        """Adjoint of ``alpha_rec``: every share's logsum adjoint is A_adj * dA/dlogsum (held
+        equal to the generated adjoints of ``combine`` and ``alpha`` by the tests)."""
         p = wp.tid()
-        logsum_adj[p] = A_adj[p] * dA[p]
+        g = A_adj[p] * dA[p]
+        for s in range(parts_adj.shape[0]):
+            parts_adj[s, p] = g
 
     def make_gtab(device=None) -> wp.array:
         """The g table the scatter reads (``common.g_table``; float64 computes g exactly and

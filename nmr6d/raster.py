@@ -587,28 +587,29 @@ class SoftRasterizer:
 
                 run_bands(self.nb, scatter)
             self.tape_alpha = wp.Tape()
-            if self.nb > 1:
-                record(
-                    self.tape_alpha,
-                    ks.combine,
-                    (self.nb, views.n_pixels),
-                    [self.logsum_parts],
-                    [self.logsum],
-                    d,
-                )
             if s.kernel == "custom":
-                # A and dA/dlogsum in one pass; the adjoint is then one multiply per pixel
+                # the shares' sum, A and dA/dlogsum in one pass; the adjoint is then one
+                # multiply per pixel
                 wp.launch(ks.alpha_rec, dim=views.n_pixels,
-                          inputs=[self.logsum, self.sat, sc(self.log_eps)],
-                          outputs=[self.A, self.dA], device=d, record_tape=False)
+                          inputs=[self.logsum_parts, self.sat, sc(self.log_eps)],
+                          outputs=[self.logsum, self.A, self.dA], device=d, record_tape=False)
 
                 def alpha_grad() -> None:
                     wp.launch(ks.alpha_rec_grad, dim=views.n_pixels,
-                              inputs=[self.A.grad, self.dA], outputs=[self.logsum.grad],
+                              inputs=[self.A.grad, self.dA], outputs=[self.logsum_parts.grad],
                               device=d, record_tape=False)
 
-                self.tape_alpha.record_func(alpha_grad, arrays=[self.A, self.logsum])
+                self.tape_alpha.record_func(alpha_grad, arrays=[self.A, self.logsum_parts])
             else:
+                if self.nb > 1:
+                    record(
+                        self.tape_alpha,
+                        ks.combine,
+                        (self.nb, views.n_pixels),
+                        [self.logsum_parts],
+                        [self.logsum],
+                        d,
+                    )
                 record(
                     self.tape_alpha,
                     ks.alpha,
@@ -628,8 +629,6 @@ class SoftRasterizer:
         d, ks, nb = self.device, self.ks, self.nb
         while True:
             self.logsum_parts.zero_()
-            if nb > 1:
-                self.logsum.zero_()
             self.cover.zero_()
             self.rec_count.zero_()
             rec_k = self.rec_k
@@ -732,8 +731,8 @@ class SoftRasterizer:
             wp.copy(self.A.grad, g)
         if not self._has_grad:
             raise RuntimeError("backward() needs a forward() with requires_grad=True")
-        if self.s.kernel != "custom" or self.nb > 1:
-            # (the custom alpha adjoint assigns logsum.grad, the only buffer with one share)
+        if self.s.kernel != "custom":
+            # (the custom alpha adjoint assigns the shares' logsum adjoints)
             self.logsum_parts.grad.zero_()
             if self.nb > 1:
                 self.logsum.grad.zero_()
