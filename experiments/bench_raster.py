@@ -1,6 +1,6 @@
 """Benchmark the soft silhouette: Warp kernels vs the numpy reference vs dense torch autograd.
 
-Run: ``python experiments/bench_raster.py`` (about 5-8 minutes on 2 cores; ``--quick`` skips the
+Run: ``python experiments/bench_raster.py`` (about 12 minutes on 2 cores; ``--quick`` skips the
 slow dense baselines at 256^2). Prints a markdown table and saves it with a JSON twin under
 ``experiments/results/bench_raster.{md,json}``.
 
@@ -12,12 +12,14 @@ dense baselines run once, and are labelled so):
     per-pair formula, Warp's generated adjoint: the internal baseline;
   - ``spans``: + per-row spans (boxes at least 4r + 2 px wide) and exact distance shortcuts
     (generated adjoint);
-  - ``custom``: + groups of 8 pixels per row (vector arithmetic) and the hand-written
-    backward kernel (one pass, no replay);
+  - ``custom``: + groups of 8 pixels per row (vector arithmetic); the forward stores a
+    16-byte record per pair it adds and the backward is one pass over the records (no
+    replay, no pair recomputed);
   - ``custom+skip``: + the deep-interior skip (the forward stops adding to a pixel whose
-    partial sum is saturated; the backward skips saturated pixels): the DEFAULT settings;
+    partial sum is saturated; saturated pixels have a zero adjoint, so their records are
+    skipped): the DEFAULT settings;
   - ``custom+skip+bound``: + the forward bound pass (skip_radius 0.75 px);
-  - ``custom+skip x2``: the default settings with two threads (row bands);
+  - ``custom+skip x2``: the default settings with two threads (interleaved face shares);
   - ``numpy``: the dense float64 reference (every pixel against every face);
   - ``torch``: the same formula dense in torch autograd (float32, face chunks checkpointed);
 * a corpus car (5,000 faces) framed to cover 40% of 128^2, 256^2, 512^2 windows, and in the

@@ -14,23 +14,31 @@ Work is bounded two ways, both exact to within the cut-off ``eps``:
 * an outside pair whose ``D_f < eps`` (``d2 > r2 = sigma * ln((1 - eps) / eps)``) is dropped, so
   a face visits only the pixels of its box grown by ``r = sqrt(r2)``;
 * the deep-interior skip: a pixel with ``logsum < ln(eps)`` has ``1 - A < eps`` and a gradient
-  of the same order; it is marked saturated (``A = 1``, ``mark_saturated``) and the scatter skips
-  it, and skips whole faces whose grown box holds only saturated pixels, in O(1) through a
-  summed-area table of the unsaturated pixels (``sat_rows``, ``sat_cols``). In the forward the
-  custom scatter also skips a pixel once its partial sum (this share's terms so far) is below
-  ``ln(eps)``: every term is <= 0, so the final sum is below it too, and ``alpha`` sets
+  of the same order, so ``A = 1`` there and its adjoint is 0. The default forward
+  (``scatter_rec``) skips a pixel once its partial sum (this share's terms so far) is below
+  ``ln(eps)``: every term is <= 0, so the final sum is below it too, and ``alpha_rec`` sets
   ``A = 1`` wherever ``logsum < ln(eps)``; the result does not depend on the face order or the
-  thread count (a pixel either saturates, or all its terms were added). After the forward the
-  exact ``logsum`` marks the saturated pixels for the backward, which skips exactly the pairs
-  the forward skipped, and more. Optionally (front end: ``skip_radius``) a cheap
-  forward-only bound pass (this scatter with the radius cut to a smaller ``rb``) sums, per pixel,
-  a subset of the terms (inside pairs and outside pairs within ``rb``); every term is <= 0, so the
-  partial sum bounds ``logsum`` from above and the forward can skip too.
+  thread count (a pixel either saturates, or all its terms were added). The generated variants
+  instead mark the saturated pixels after the forward (``mark_saturated``) and their replayed
+  adjoints skip them, and whole faces whose grown box holds only saturated pixels, in O(1)
+  through a summed-area table of the unsaturated pixels (``sat_rows``, ``sat_cols``).
+  Optionally (front end: ``skip_radius``) a cheap forward-only bound pass (the generated
+  scatter with the radius cut to a smaller ``rb``) sums, per pixel, a subset of the terms
+  (inside pairs and outside pairs within ``rb``); every term is <= 0, so the partial sum bounds
+  ``logsum`` from above and the forward skips the pixels it saturates.
+
+The default backward reads what the forward stored: per added pair a 16-byte record (the
+derivative of its term with respect to d2, the pixel centre, the pixel and the nearest edge,
+``pair_add_lanes``), each face's records contiguous (``face_rec``: first slot and count). Its
+adjoint ``scatter_rec_grad`` is one pass over them: no pair is recomputed, pairs skipped by the
+forward have no record, and records of pixels that saturated later meet a zero adjoint. The
+tests hold it equal to Warp's generated adjoint of the "generated" scatter (float64 to 1e-9) and
+to finite differences.
 
 Threads: a launch takes one share of the faces (f = share, share + nshares, ...) and adds into
-its own log-sum buffer, so concurrent launches (Warp releases the GIL during a launch) never
-write the same memory; ``combine`` sums the buffers (one share needs no sum). Interleaving
-keeps the shares balanced.
+its own log-sum buffer (and record buffer), so concurrent launches (Warp releases the GIL during
+a launch) never write the same memory; ``alpha_rec`` (``combine`` for the generated variants)
+sums the buffers. Interleaving keeps the shares balanced.
 
 Pixel buffers are flat: view k occupies ``[view_off[k], view_off[k] + view_h[k] * view_w[k])``,
 row-major. Summed-area tables are flat too, ``(h + 1) * (w + 1)`` ints at ``sat_off[k]``.
@@ -185,7 +193,8 @@ def _make(scalar):
                                 cover[pix] = 1
                             logsum[pix] += term
                             if store != 0:
-                                # the first nearest edge (selects: it is a coin flip)
+                                # the first nearest edge (the first minimum, as pair_term
+                                # scans; selects, not branches: it is a coin flip)
                                 m1 = d1[l] < d0[l]
                                 m2 = d2[l] < wp.min(d0[l], d1[l])
                                 k = wp.where(m2, 2, wp.where(m1, 1, 0))

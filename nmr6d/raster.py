@@ -14,9 +14,17 @@ Shapes and conventions
 
 Gradients come from Warp's autodiff tape: the projection, the soft scatter (one tape per
 thread's share of the faces) and the final ``A = 1 - exp(logsum)`` are recorded on tapes whose
-``backward`` runs in reverse order. Nothing here hand-derives a gradient; the scatter's per-pair
-adjoint is a Warp ``@wp.func_grad`` (kernels/soft.py) that the tests hold equal to Warp's
-generated adjoint and to finite differences.
+``backward`` runs in reverse order. Nothing here hand-derives a gradient: the projection's
+adjoint is Warp's generated one; the default scatter and alpha are forward-only Warp kernels
+whose adjoints are Warp kernels too (``scatter_rec_grad``, over the per-pair records the forward
+stored, and ``alpha_rec_grad``; kernels/soft.py), recorded with ``tape.record_func`` and held
+equal to Warp's generated adjoints (the "generated" variant) and to finite differences by the
+tests.
+
+Buffers: per-pixel buffers grow (with slack) and are viewed at each call's size; the pose,
+intrinsics, mask and weight arrays are refilled in place. So the arrays a call returns (``A``,
+``t.grad``, ...) are overwritten by the next call (copy what you keep; the torch bridge asks for
+a fresh ``A``).
 """
 
 from __future__ import annotations
@@ -56,13 +64,14 @@ class RasterSettings:
     D < eps are dropped and pixels with 1 - A < eps are saturated; znear: metres, faces with a
     vertex at depth <= znear are dropped; area_eps: px^2, faces with a smaller doubled screen
     area are dropped; threads: shares of the faces rasterised concurrently; interior_skip: the
-    deep-interior skip: saturated pixels (1 - A < eps, known exactly once the forward is done)
-    are skipped by the backward; skip_radius (px): when > 0, a forward-only bound pass over
+    deep-interior skip: saturated pixels (1 - A < eps) get A = 1 and no gradient, and the
+    forward stops adding to a pixel once its partial sum shows it saturated; skip_radius (px): when > 0, a forward-only bound pass over
     the pairs within this radius also finds saturated pixels before the soft pass, which skips
     them (off by default: on the small faces of real car meshes it costs about what it saves,
-    see experiments/bench_raster.py); kernel: "custom" (row spans, exact distance shortcuts and
-    the per-pair ``@wp.func_grad`` adjoint: no forward replay), "generated" (the same forward
-    with Warp's generated adjoint, which replays every iteration) or "plain" (every pixel of
+    see experiments/bench_raster.py); kernel: "custom" (row spans in 8-pixel lane groups, the
+    partial-sum skip, and an adjoint over the per-pair records the forward stored: no pair is
+    recomputed), "generated" (row spans one pixel at a time, Warp's generated adjoint, which
+    replays every iteration) or "plain" (every pixel of
     each face's grown box, the plain formula, generated adjoint: the baseline the others are
     measured against); dtype: "float32" or "float64"; device: Warp device ("cpu", "cuda").
     """

@@ -206,6 +206,29 @@ def test_kernel_variants_agree():
         np.testing.assert_allclose(grads[kernel][1], grads["generated"][1], rtol=1e-9, atol=1e-9)
 
 
+def test_pair_records_grow_when_they_do_not_fit():
+    """The default forward stores one record per added pair for its backward; when the
+    buffers are too small it grows them and runs again: same A and gradient as a rasteriser
+    whose buffers fitted, and after a forward without gradient, backward is an error."""
+    v, f = car_mesh(60)
+    views = ViewSet([CAR_K])
+    g = np.random.default_rng(3).normal(size=views.n_pixels)
+    out = []
+    for cap in (None, 8):
+        rast = SoftRasterizer(MeshBatch.pack([(v, f)]), RasterSettings(threads=2))
+        if cap is not None:
+            rast._grow_records(cap)
+        A = rast.forward([CAR_R], [[0.01, 0.02, 0.03]], [CAR_T], views).numpy().copy()
+        gt, go = rast.backward(g)
+        out.append((A, np.concatenate([gt.numpy()[0], go.numpy()[0]]), rast.rec.shape[1]))
+    assert out[1][2] > 8  # grown
+    np.testing.assert_array_equal(out[1][0], out[0][0])
+    np.testing.assert_allclose(out[1][1], out[0][1], rtol=1e-6, atol=1e-9)
+    rast.forward([CAR_R], None, [CAR_T], views, requires_grad=False)
+    with pytest.raises(RuntimeError, match="requires_grad"):
+        rast.backward(g)
+
+
 def test_partial_sum_skip_is_exact_to_the_cutoff():
     """Many layers of small faces (as in a car's wheels): the custom forward stops adding to a
     pixel once its partial sum is below ln(eps). A, the coverage and the gradient equal the
