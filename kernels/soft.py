@@ -166,9 +166,11 @@ def _make(scalar):
         minimum over the edges a-b and over s of |p - a - s (b - a)|^2; at the minimiser
         (the first nearest edge k, foot s*, q = p - a - s* (b - a)) the envelope theorem
         gives dd2/da = -2 q (1 - s*), dd2/db = -2 q s*. So the pair's gradient is
-        (1 - s*) w to a and s* w to b with w = (2 v / sigma) q: the record holds
-        (w_x, w_y, s*) and pix * 4 + k. These are total derivatives (the edge lengths and
-        the winding are functions of the vertices and get no adjoint of their own).
+        (1 - s*) w to a and s* w to b with w = (2 v / sigma) q. The record holds
+        (2 v / sigma, p_x, p_y) and pix * 4 + k; the backward recomputes s* and q from the
+        pixel centre and edge k (cheaper there, where only unsaturated pixels are asked,
+        than here for every pair). These are total derivatives (the edge lengths and the
+        winding are functions of the vertices and get no adjoint of their own).
         """
         c0, d0 = edge_lanes(px, py, p0, p1 - p0, ie[0], o)
         c1, d1 = edge_lanes(px, py, p1, p2 - p1, ie[1], o)
@@ -494,10 +496,11 @@ def _make(scalar):
         uv_adj: wp.array(dtype=vec2),
     ):
         """Adjoint of ``scatter_rec`` (logsum_adj: dL/dlogsum of this share's buffer):
-        uv_adj += dL/duv, from the face's records (``pair_add_lanes``): record (w, s*) of
-        pixel p and nearest edge a-b adds logsum_adj[p] (1 - s*) w to a and
-        logsum_adj[p] s* w to b. Pixels whose adjoint is 0 are skipped (the saturated
-        ones: ``alpha`` holds A = 1 there)."""
+        uv_adj += dL/duv, from the face's records (``pair_add_lanes``): the record of pixel
+        p (centre p_c) and nearest edge a-b gives the foot s* and q = p_c - a - s* (b - a),
+        w = (2 v / sigma) q, and adds logsum_adj[p] (1 - s*) w to a and logsum_adj[p] s* w
+        to b. Pixels whose adjoint is 0 are skipped (the saturated ones: ``alpha_rec`` holds
+        A = 1 there)."""
         f = wp.tid() * nshares + share
         if f >= faces.shape[0]:
             return
