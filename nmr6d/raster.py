@@ -284,6 +284,54 @@ def _flush_denormals() -> None:
         pass
 
 
+class _Launches:
+    """Warp launches replayed from their packed parameters (``wp.launch(record_cmd=True)``).
+
+    A refiner step makes a dozen launches whose arrays are mostly the same objects as the step
+    before; packing every argument again costs more Python time than some of the kernels
+    take. A launch site (``key``) keeps its recorded command while its kernel, dimensions and
+    array arguments are the same objects (the entry holds them, so their ids stay theirs), and
+    sets changed scalar arguments in place. ``adjoint=True`` launches Warp's generated adjoint
+    (as ``wp.Tape.backward`` does for a recorded launch)."""
+
+    def __init__(self, device):
+        self.device = device
+        self.cmds: dict = {}
+
+    def __call__(self, key, kernel, dim, inputs: list, outputs: list, adj_inputs=None,
+                 adj_outputs=None) -> None:
+        adjoint = adj_inputs is not None
+        args = list(inputs) + list(outputs)
+        adj = [] if not adjoint else list(adj_inputs) + list(adj_outputs)
+        sig = (kernel, dim, tuple(id(a) if isinstance(a, wp.array) else None
+                                  for a in args + adj))
+        ent = self.cmds.get(key)
+        if ent is None or ent[0] != sig:
+            cmd = wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs,
+                            adj_inputs=adj_inputs or [], adj_outputs=adj_outputs or [],
+                            adjoint=adjoint, device=self.device, record_cmd=True,
+                            record_tape=False)
+            self.cmds[key] = ent = (sig, cmd, args + adj)
+        else:
+            cmd, old = ent[1], ent[2]
+            for i, a in enumerate(args):
+                if not isinstance(a, wp.array) and _value(a) != _value(old[i]):
+                    cmd.set_param_at_index(i, a)
+                    old[i] = a
+        cmd.launch()
+
+
+def _value(a):
+    """A kernel argument's value (Warp scalars wrap theirs)."""
+    return getattr(a, "value", a)
+
+
+def _adjoints(args: list) -> list:
+    """The adjoint arguments ``wp.Tape.backward`` passes for ``args``: each array's gradient
+    (None without one), None for the rest."""
+    return [a.grad if isinstance(a, wp.array) else None for a in args]
+
+
 def record(tape: wp.Tape, kernel, dim, inputs: list, outputs: list, device) -> None:
     """Launch ``kernel`` and record it on ``tape`` explicitly.
 
@@ -368,6 +416,7 @@ class SoftRasterizer:
         self._layout = None  # the last uploaded view layout (_upload_views)
         self._inst_view_np = None
         self._bufs: dict[str, wp.array] = {}  # pose and intrinsics buffers (_buffer)
+        self._launch = _Launches(d)
         self._np_views: dict[int, tuple[wp.array, np.ndarray]] = {}  # (_fill)
         self.iou = None  # soft IoU buffers, allocated by the first iou_forward
 
@@ -527,16 +576,23 @@ class SoftRasterizer:
         self._has_grad = bool(requires_grad)
 
         with wp.ScopedDevice(d):
+            L = self._launch
             self.tape_proj = wp.Tape()
-            record(self.tape_proj, kp.rotations, B, [self.R0, self.omega], [self.R], d)
-            record(
-                self.tape_proj,
-                kp.project,
-                (self.nb, len(self.mesh.vertices)),
-                [self.verts, self.vert_inst, self.inst_view, self.R, self.t, self.K],
-                [self.uv, self.depth],
-                d,
-            )
+            rot_in, rot_out = [self.R0, self.omega], [self.R]
+            dim_p = (self.nb, len(self.mesh.vertices))
+            proj_in = [self.verts, self.vert_inst, self.inst_view, self.R, self.t, self.K]
+            proj_out = [self.uv, self.depth]
+            L("rotations", kp.rotations, B, rot_in, rot_out)
+            L("project", kp.project, dim_p, proj_in, proj_out)
+
+            def proj_back() -> None:
+                # Warp's generated adjoints, in reverse order (as the tape runs them)
+                L("project'", kp.project, dim_p, proj_in, proj_out, _adjoints(proj_in),
+                  _adjoints(proj_out))
+                L("rotations'", kp.rotations, B, rot_in, rot_out, _adjoints(rot_in),
+                  _adjoints(rot_out))
+
+            self.tape_proj.record_func(proj_back, arrays=[self.R, self.uv])
             r2 = sc(s.r2)
             n_share = (len(self.mesh.faces) + self.nb - 1) // self.nb  # faces per thread
             scatter_args = self.scatter_inputs
@@ -600,14 +656,13 @@ class SoftRasterizer:
             if s.kernel == "custom":
                 # the shares' sum, A and dA/dlogsum in one pass; the adjoint is then one
                 # multiply per pixel
-                wp.launch(ks.alpha_rec, dim=views.n_pixels,
-                          inputs=[self.logsum_parts, self.sat, sc(self.log_eps)],
-                          outputs=[self.logsum, self.A, self.dA], device=d, record_tape=False)
+                n = views.n_pixels
+                L("alpha", ks.alpha_rec, n, [self.logsum_parts, self.sat, sc(self.log_eps)],
+                  [self.logsum, self.A, self.dA])
 
                 def alpha_grad() -> None:
-                    wp.launch(ks.alpha_rec_grad, dim=views.n_pixels,
-                              inputs=[self.A.grad, self.dA], outputs=[self.logsum_parts.grad],
-                              device=d, record_tape=False)
+                    L("alpha'", ks.alpha_rec_grad, n, [self.A.grad, self.dA],
+                      [self.logsum_parts.grad])
 
                 self.tape_alpha.record_func(alpha_grad, arrays=[self.A, self.logsum_parts])
             else:
@@ -644,15 +699,10 @@ class SoftRasterizer:
             rec_k = self.rec_k
 
             def scatter(k: int, rec_k=rec_k) -> None:
-                wp.launch(
-                    ks.scatter_rec,
-                    dim=n_share,
-                    inputs=self.scatter_inputs(k, r2, self.use_skip) + [int(store)],
-                    outputs=[self.parts_k[k], self.cover, rec_k[k][0], rec_k[k][1],
-                             self.face_rec, self.rec_count_k[k]],
-                    device=d,
-                    record_tape=False,
-                )
+                self._launch(("scatter", k), ks.scatter_rec, n_share,
+                             self.scatter_inputs(k, r2, self.use_skip) + [int(store)],
+                             [self.parts_k[k], self.cover, rec_k[k][0], rec_k[k][1],
+                              self.face_rec, self.rec_count_k[k]])
                 wp.synchronize_device(d)
 
             run_bands(nb, scatter)
@@ -665,15 +715,9 @@ class SoftRasterizer:
         for k in range(nb):
 
             def grad(k: int = k, rec=rec_k[k]) -> None:
-                wp.launch(
-                    ks.scatter_rec_grad,
-                    dim=n_share,
-                    inputs=[self.uv_k[k], self.faces, self.face_rec, rec[0], rec[1], k, nb,
-                            self.parts_grad_k[k]],
-                    outputs=[self.uv_grad_k[k]],
-                    device=d,
-                    record_tape=False,
-                )
+                self._launch(("scatter'", k), ks.scatter_rec_grad, n_share,
+                             [self.uv_k[k], self.faces, self.face_rec, rec[0], rec[1], k, nb,
+                              self.parts_grad_k[k]], [self.uv_grad_k[k]])
 
             self.tapes_band[k].record_func(grad, arrays=[self.parts_k[k], self.uv_k[k]])
 
@@ -785,10 +829,21 @@ class SoftRasterizer:
             self.inter.zero_()
             self.union.zero_()
         self.tape_iou = wp.Tape()
-        record(self.tape_iou, self.ki.sums, (nv, int(self.views.h.max())),
-               [self.A, M, W, self.view_w, self.view_h, self.view_off],
-               [self.inter, self.union], d)
-        record(self.tape_iou, self.ki.ratio, nv, [self.inter, self.union], [self.iou], d)
+        L, ki = self._launch, self.ki
+        dim_s = (nv, int(self.views.h.max()))
+        sums_in = [self.A, M, W, self.view_w, self.view_h, self.view_off]
+        sums_out = [self.inter, self.union]
+        L("sums", ki.sums, dim_s, sums_in, sums_out)
+        L("ratio", ki.ratio, nv, sums_out, [self.iou])
+
+        def back() -> None:
+            # Warp's generated adjoints, in reverse order (as the tape runs them)
+            L("ratio'", ki.ratio, nv, sums_out, [self.iou], _adjoints(sums_out),
+              _adjoints([self.iou]))
+            L("sums'", ki.sums, dim_s, sums_in, sums_out, _adjoints(sums_in),
+              _adjoints(sums_out))
+
+        self.tape_iou.record_func(back, arrays=[self.A, self.inter, self.union, self.iou])
         return self.iou
 
     def iou_backward(self, grad_iou) -> tuple[wp.array, wp.array]:
@@ -798,7 +853,7 @@ class SoftRasterizer:
         self.A.grad.zero_()
         self.inter.grad.zero_()
         self.union.grad.zero_()
-        self.iou.grad.assign(wp.array(g, dtype=self.scalar, device=self.device))
+        self._fill(self.iou.grad, g)
         with wp.ScopedDevice(self.device):
             self.tape_iou.backward()
         return self.backward(None)
