@@ -523,7 +523,7 @@ def _make(scalar):
                 e = pk & 3
                 a = wp.where(e == 2, p2, wp.where(e == 1, p1, p0))
                 b = wp.where(e == 2, p0, wp.where(e == 1, p2, p1))
-                iee = wp.where(e == 2, ie[2], wp.where(e == 1, ie[1], ie[0]))
+                iee = ie[e]
                 ed = b - a
                 pa = vec2(rv[1], rv[2]) - a
                 sf = wp.clamp(wp.dot(pa, ed) * iee, scalar(0.0), scalar(1.0))
