@@ -229,6 +229,30 @@ def test_pair_records_grow_when_they_do_not_fit():
         rast.backward(g)
 
 
+def test_reused_rasterizer_equals_fresh_ones():
+    """A rasteriser reused across calls (recorded launches replayed, buffers refilled in place
+    and viewed at each call's size) gives what a fresh one gives, as sigma, the view's size,
+    the pose and the mask change between calls."""
+    v, f = car_mesh(60)
+    mesh = MeshBatch.pack([(v, f)])
+    small = Intrinsics(230.0, 230.0, 20.0, 14.0, 40, 28)
+    rast = SoftRasterizer(mesh, RasterSettings())
+    calls = [(0.5, CAR_K, CAR_T), (0.1, CAR_K, CAR_T + [0.02, 0.0, 0.1]),
+             (0.1, small, CAR_T), (0.3, CAR_K, CAR_T - [0.01, 0.01, 0.2])]
+    for sigma, K, t in calls:
+        views = ViewSet([K])
+        mask = (ref_silhouette(v, f, CAR_R, t + [0.03, 0.01, 0.2], K) > 0.5).astype(float)
+        rast.set_sigma(sigma)
+        got = rast.loss_and_grad([CAR_R], [[0.01, 0.0, 0.02]], [t], views, mask.ravel())
+        A = rast.A.numpy().copy()
+        fresh = SoftRasterizer(mesh, RasterSettings(sigma=sigma))
+        want = fresh.loss_and_grad([CAR_R], [[0.01, 0.0, 0.02]], [t], views, mask.ravel())
+        np.testing.assert_array_equal(A, fresh.A.numpy())
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_array_equal(a, b)
+        assert np.abs(want[1]).max() > 0
+
+
 def test_partial_sum_skip_is_exact_to_the_cutoff():
     """Many layers of small faces (as in a car's wheels): the custom forward stops adding to a
     pixel once its partial sum is below ln(eps). A, the coverage and the gradient equal the
