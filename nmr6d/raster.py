@@ -817,8 +817,8 @@ class SoftRasterizer:
         values in [0, 1]); ``weight`` (flat, default ones) leaves pixels out with 0. Returns
         (nv,): a buffer the next call overwrites (copy it to keep it)."""
         n = self.views.n_pixels
-        M = self._flat(mask, "mask", n)
-        W = self._flat(np.ones(n) if weight is None else weight, "weight", n)
+        M = self._flat(mask, "mask", n, self._mask)
+        W = self._flat(np.ones(n) if weight is None else weight, "weight", n, self._weight)
         d = self.device
         nv = len(self.views)
         if self.iou is None or self.iou.shape != (nv,):
@@ -858,7 +858,9 @@ class SoftRasterizer:
             self.tape_iou.backward()
         return self.backward(None)
 
-    def _flat(self, a, name: str, n: int) -> wp.array:
+    def _flat(self, a, name: str, n: int, buf: wp.array) -> wp.array:
+        """``a`` as a flat (n,) array of the rasteriser's dtype: a Warp array as it is, numpy
+        copied into ``buf`` (validated first)."""
         if isinstance(a, wp.array):
             if a.shape != (n,) or a.dtype != self.scalar:
                 raise ValueError(f"{name}: need a flat ({n},) {self.s.dtype} array, got {a.shape}")
@@ -867,7 +869,6 @@ class SoftRasterizer:
         if a.shape != (n,):
             raise ValueError(f"{name}: need {n} pixels, got {a.size}")
         _finite(name, a)
-        buf = self._mask if name == "mask" else self._weight
         self._fill(buf, a)
         return buf
 
