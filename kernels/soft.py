@@ -167,10 +167,11 @@ def _make(scalar):
         (the first nearest edge k, foot s*, q = p - a - s* (b - a)) the envelope theorem
         gives dd2/da = -2 q (1 - s*), dd2/db = -2 q s*. So the pair's gradient is
         (1 - s*) w to a and s* w to b with w = (2 v / sigma) q. The record holds
-        (2 v / sigma, p_x, p_y) and pix * 4 + k; the backward recomputes s* and q from the
-        pixel centre and edge k (cheaper there, where only unsaturated pixels are asked,
-        than here for every pair). These are total derivatives (the edge lengths and the
-        winding are functions of the vertices and get no adjoint of their own).
+        (2 v / sigma, p_x, p_y) and pix * 4 + k (so at most 2^29 pixels a call); the
+        backward recomputes s* and q from the pixel centre and edge k (cheaper there, where
+        only unsaturated pixels are asked, than here for every pair). These are total
+        derivatives (the edge lengths and the winding are functions of the vertices and get
+        no adjoint of their own).
         """
         c0, d0 = edge_lanes(px, py, p0, p1 - p0, ie[0], o)
         c1, d1 = edge_lanes(px, py, p1, p2 - p1, ie[1], o)

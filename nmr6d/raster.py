@@ -439,6 +439,8 @@ class SoftRasterizer:
         n, ns = views.n_pixels, views.n_sat
         if n == self._pix_n and ns == self._sat_n:
             return
+        if n >= 1 << 29:  # a pair record packs pixel * 4 + edge into an int32
+            raise ValueError(f"views: at most 2^29 pixels per call, got {n}")
         d, sc, nb = self.device, self.scalar, self.nb
         if n > self._pix_cap:
             cap = n + n // 4

@@ -227,6 +227,9 @@ def test_pair_records_grow_when_they_do_not_fit():
     rast.forward([CAR_R], None, [CAR_T], views, requires_grad=False)
     with pytest.raises(RuntimeError, match="requires_grad"):
         rast.backward(g)
+    huge = ViewSet([Intrinsics(1e4, 1e4, 16384.0, 8192.0, 32768, 16384)])  # 2^29 pixels
+    with pytest.raises(ValueError, match="2\\^29 pixels"):
+        rast.forward([CAR_R], None, [CAR_T], huge)
 
 
 def test_reused_rasterizer_equals_fresh_ones():
