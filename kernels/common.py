@@ -114,8 +114,9 @@ def _make(scalar):
             scalar(1.0) + wp.exp(wp.max(-wp.abs(x), scalar(-80.0)))
         )
 
-    # g and g' are two functions, not one returning both: the forward needs only g, the
-    # adjoint only g' (one function for both measured 5 % slower end to end)
+    # The default forward reads g and g' from one table row (g_pair: it stores g' in the pair
+    # record); the generated variants' forward needs only g, so g_neg keeps its own lookup
+    # (the generated adjoint would otherwise also differentiate the g' it does not use)
     if scalar == wp.float32:
 
         @wp.func
@@ -148,14 +149,7 @@ def _make(scalar):
         @wp.func
         def g_neg_d(x: scalar, tab: wp.array(dtype=vec4)) -> scalar:
             """g'(x) = -sigmoid(-x), the derivative of the table's interpolant."""
-            t = x * scalar(G_RES)
-            out = scalar(0.0)
-            if t < scalar(G_N):
-                k = wp.int32(t)
-                u = t - scalar(k)
-                c = tab[k]
-                out = (c[1] + u * (scalar(2.0) * c[2] + scalar(3.0) * u * c[3])) * scalar(G_RES)
-            return out
+            return g_pair(x, tab)[1]
 
     else:
 

@@ -540,7 +540,6 @@ def _make(scalar):
                 else:
                     a2 += wa
                     a0 += wb
-        idx = faces[f]
         wp.atomic_add(uv_adj, idx[0], a0)
         wp.atomic_add(uv_adj, idx[1], a1)
         wp.atomic_add(uv_adj, idx[2], a2)
