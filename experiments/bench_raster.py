@@ -26,9 +26,14 @@ dense baselines run once, and are labelled so):
   quarter-scale cropped Kaggle frame (846 x 308) at a typical pose;
 * 1k / 5k / 20k faces of the same car at 256^2 and the same 40% coverage (the 20k mesh is the
   5k one split 1-to-4, the 1k one a vertex-clustering decimation).
-Pairs: ``box`` = face-pixel pairs in the grown boxes (what ``plain`` visits), ``kept`` = pairs
-inside a face or within the cut-off radius (what contributes; ``spans``/``custom`` visit these
-and a few more). ns/pair divides the time by the pairs that variant visits.
+Pairs: ``box`` = face-pixel pairs in the grown boxes (what ``plain`` visits), ``span`` = those
+in the per-row spans (what ``spans`` and ``custom`` visit), ``kept`` = pairs inside a face or
+within the cut-off radius (what contributes), ``needed`` = the kept pairs at pixels that end
+unsaturated (A < 1 - eps): every exact method must evaluate these, while a saturated pixel
+needs only enough terms to show that it saturates. ns/pair divides the time by the pairs that
+variant visits. The needed pairs bound the face-count scaling from below: at equal coverage
+4x the faces need about 1.6x the pairs, since each small face brings its own halo of radius
+r around its edges.
 """
 
 from __future__ import annotations
@@ -225,15 +230,21 @@ def pair_counts(uv: np.ndarray, z: np.ndarray, f: np.ndarray, K: Intrinsics) -> 
     return {"box": int(box.sum()), "span": span_total}
 
 
-def kept_pairs(rast: SoftRasterizer) -> int:
-    """Pairs that contribute, counted by the kernel itself: with 1/sigma ~ 0 every kept pair
-    adds exactly -log 2 (the cut-off radius unchanged)."""
+def kept_pairs(rast: SoftRasterizer) -> tuple[int, int]:
+    """(kept, needed): the pairs that contribute (D_f >= eps), and those of them at pixels
+    that end unsaturated (log-sum >= ln eps, so A < 1 - eps and the gradient is not zero).
+    Every exact method must evaluate the needed pairs; a saturated pixel needs only enough
+    terms to show that it saturates. Counted by the kernel itself: with 1/sigma ~ 0 every kept
+    pair adds exactly -log 2 (the cut-off radius unchanged). Call after a forward (its
+    log-sum tells the saturated pixels); the log-sum is overwritten."""
     assert rast.nb == 1, "count with a one-thread rasteriser"
+    unsat = rast.logsum.numpy() >= math.log(rast.s.eps)
     rast.logsum.zero_()
     wp.launch(rast.ks.scatter["generated"], dim=len(rast.mesh.faces),
               inputs=rast.scatter_inputs(0, rast.scalar(rast.s.r2), rast.no_skip, 1e-30),
               outputs=[rast.logsum, rast.cover], record_tape=False)
-    return int(round(-rast.logsum.numpy().astype(np.float64).sum() / math.log(2)))
+    per_pixel = -rast.logsum.numpy().astype(np.float64) / math.log(2)
+    return int(round(per_pixel.sum())), int(round(per_pixel[unsat].sum()))
 
 
 # --- timing ----------------------------------------------------------------------------------
@@ -274,12 +285,20 @@ def bench_case(name: str, v, f, K: Intrinsics, reps: int, baselines: bool) -> li
     counts = pair_counts(uv, z, f, K)
     rows = []
     kept = None
+
+    def row(variant: str, fwd_ms: float, fwd_bwd_ms: float, ns_per_pair: float, reps: int):
+        rows.append(dict(case=name, variant=variant, faces=len(f), width=K.width,
+                         height=K.height, coverage=coverage, pairs_box=counts["box"],
+                         pairs_span=counts["span"], pairs_kept=kept, pairs_needed=needed,
+                         fwd_ms=fwd_ms, fwd_bwd_ms=fwd_bwd_ms, ns_per_pair=ns_per_pair,
+                         reps=reps))
+
     for vname, kw in WARP_VARIANTS.items():
         rast = SoftRasterizer(mesh, RasterSettings(sigma=SIGMA, eps=EPS, **kw))
         A = rast.forward([POSE_R], None, [POSE_T], views).numpy().astype(np.float64)
         g = -ref.soft_iou_ref_grad(A.reshape(K.height, K.width), mask).ravel()
         if kept is None:
-            kept = kept_pairs(rast)
+            kept, needed = kept_pairs(rast)
             coverage = float((A > 0.5).mean())
         fwd = median_ms(lambda r=rast: r.forward([POSE_R], None, [POSE_T], views), reps)
 
@@ -289,10 +308,7 @@ def bench_case(name: str, v, f, K: Intrinsics, reps: int, baselines: bool) -> li
 
         both = median_ms(fb, reps)
         visited = _visited(vname, counts["box"], counts["span"])
-        rows.append(dict(case=name, variant=vname, faces=len(f), width=K.width,
-                         height=K.height, coverage=coverage, pairs_box=counts["box"],
-                         pairs_span=counts["span"], pairs_kept=kept, fwd_ms=fwd,
-                         fwd_bwd_ms=both, ns_per_pair=1e6 * both / visited, reps=reps))
+        row(vname, fwd, both, 1e6 * both / visited, reps)
     if baselines:
         t0 = time.perf_counter()
         A = ref.render_soft_ref(v, f, POSE_R, np.zeros(3), POSE_T, K, sigma=SIGMA, eps=EPS)
@@ -301,11 +317,7 @@ def bench_case(name: str, v, f, K: Intrinsics, reps: int, baselines: bool) -> li
         ref.render_soft_ref_vjp(v, f, POSE_R, np.zeros(3), POSE_T, K, g, sigma=SIGMA, eps=EPS)
         t2 = time.perf_counter()
         n_all = len(f) * K.width * K.height
-        rows.append(dict(case=name, variant="numpy", faces=len(f), width=K.width,
-                         height=K.height, coverage=coverage, pairs_box=counts["box"],
-                         pairs_span=counts["span"], pairs_kept=kept, fwd_ms=1e3 * (t1 - t0),
-                         fwd_bwd_ms=1e3 * (t2 - t0), ns_per_pair=1e9 * (t2 - t0) / n_all,
-                         reps=1))
+        row("numpy", 1e3 * (t1 - t0), 1e3 * (t2 - t0), 1e9 * (t2 - t0) / n_all, 1)
         t = torch.tensor(POSE_T, dtype=torch.float32, requires_grad=True)
         t0 = time.perf_counter()
         with torch.no_grad():
@@ -315,11 +327,7 @@ def bench_case(name: str, v, f, K: Intrinsics, reps: int, baselines: bool) -> li
         At.backward(torch.as_tensor(g.ravel(), dtype=torch.float32))
         t2 = time.perf_counter()
         assert np.abs(At.detach().numpy() - A.ravel()).max() < 1e-3, "torch baseline differs"
-        rows.append(dict(case=name, variant="torch", faces=len(f), width=K.width,
-                         height=K.height, coverage=coverage, pairs_box=counts["box"],
-                         pairs_span=counts["span"], pairs_kept=kept, fwd_ms=1e3 * (t1 - t0),
-                         fwd_bwd_ms=1e3 * (t2 - t1), ns_per_pair=1e9 * (t2 - t1) / n_all,
-                         reps=1))
+        row("torch", 1e3 * (t1 - t0), 1e3 * (t2 - t1), 1e9 * (t2 - t1) / n_all, 1)
     return rows
 
 
@@ -332,7 +340,8 @@ def markdown(rows: list[dict], meta: dict, checks: list[tuple[str, bool, str]]) 
            f"sigma {SIGMA} px^2, cut-off {EPS}; Warp times are medians of {meta['reps']} runs, the "
            f"lowest of {meta['passes']} passes over all cases (shared cores), "
            "numpy and torch run once (marked 1).", ""]
-    out.append("| case | faces | image | cover | pairs box / span / kept | variant | fwd ms | "
+    out.append("| case | faces | image | cover | pairs box / span / kept / needed | variant | "
+               "fwd ms | "
                "fwd+bwd ms | ns/pair | vs plain | vs numpy | vs torch | runs |")
     out.append("|" + "---|" * 13)
     for case in dict.fromkeys(r["case"] for r in rows):
@@ -344,7 +353,8 @@ def markdown(rows: list[dict], meta: dict, checks: list[tuple[str, bool, str]]) 
 
             out.append(
                 f"| {case} | {r['faces']} | {r['width']}x{r['height']} | {r['coverage']:.2f} | "
-                f"{r['pairs_box']:,} / {r['pairs_span']:,} / {r['pairs_kept']:,} | "
+                f"{r['pairs_box']:,} / {r['pairs_span']:,} / {r['pairs_kept']:,} / "
+                f"{r['pairs_needed']:,} | "
                 f"{r['variant']} | {r['fwd_ms']:.2f} | {r['fwd_bwd_ms']:.2f} | "
                 f"{r['ns_per_pair']:.1f} | {ratio('plain')} | {ratio('numpy')} | "
                 f"{ratio('torch')} | {r['reps']} |")
@@ -418,7 +428,14 @@ def main(argv: list[str] | None = None) -> int:
             checks.append((f">= 300x faster than numpy at {res}^2", rn >= 300, f"{rn:.0f}x"))
             checks.append((f">= 100x faster than dense torch at {res}^2", rt >= 100, f"{rt:.0f}x"))
     r4 = get("20k faces 256^2", DEFAULT) / c256
-    checks.append(("4x the faces at equal coverage <= 1.5x the time", r4 <= 1.5, f"{r4:.2f}x"))
+
+    def pairs(case: str, key: str) -> int:
+        return next(r[key] for r in rows if r["case"] == case)
+
+    kept4 = pairs("20k faces 256^2", "pairs_kept") / pairs("car 256^2", "pairs_kept")
+    need4 = pairs("20k faces 256^2", "pairs_needed") / pairs("car 256^2", "pairs_needed")
+    checks.append(("4x the faces at equal coverage <= 1.5x the time", r4 <= 1.5,
+                   f"{r4:.2f}x; pairs kept {kept4:.2f}x, needed {need4:.2f}x"))
     md = markdown(rows, _meta(args), checks)
     print(md)
     atomic_write_text(args.out / "bench_raster.md", md)
