@@ -775,16 +775,18 @@ class SoftRasterizer:
         if not hasattr(self, "tape_alpha"):
             raise RuntimeError("backward() needs a forward() first")
         if grad_A is not None:
-            g = (
-                grad_A
-                if isinstance(grad_A, wp.array)
-                else wp.array(
-                    np.asarray(grad_A, dtype=self.np_dtype), dtype=self.scalar, device=self.device
-                )
-            )
-            if g.shape != self.A.shape:
-                raise ValueError(f"grad_A must have shape {self.A.shape}, got {g.shape}")
-            wp.copy(self.A.grad, g)
+            if isinstance(grad_A, wp.array):
+                if grad_A.shape != self.A.shape:
+                    raise ValueError(
+                        f"grad_A must have shape {self.A.shape}, got {grad_A.shape}"
+                    )
+                wp.copy(self.A.grad, grad_A)
+            else:
+                # numpy straight into the gradient buffer (no array per call)
+                g = np.asarray(grad_A, dtype=self.np_dtype)
+                if g.shape != self.A.shape:
+                    raise ValueError(f"grad_A must have shape {self.A.shape}, got {g.shape}")
+                self._fill(self.A.grad, g)
         if not self._has_grad:
             raise RuntimeError("backward() needs a forward() with requires_grad=True")
         if self.s.kernel != "custom":

@@ -232,6 +232,25 @@ def test_pair_records_grow_when_they_do_not_fit():
         rast.forward([CAR_R], None, [CAR_T], huge)
 
 
+def test_backward_takes_numpy_or_warp_grad_of_the_right_shape():
+    """dL/dA may come as numpy (copied into the gradient buffer) or as a Warp array: the
+    same gradient either way; a wrong shape is an error naming grad_A, for both."""
+    v, f = car_mesh(60)
+    views = ViewSet([CAR_K])
+    rast = SoftRasterizer(MeshBatch.pack([(v, f)]), RasterSettings())
+    g = np.random.default_rng(5).normal(size=views.n_pixels)
+    out = []
+    for grad in (g, wp.array(g.astype(np.float32))):
+        rast.forward([CAR_R], None, [CAR_T], views)
+        gt, go = rast.backward(grad)
+        out.append(np.concatenate([gt.numpy()[0], go.numpy()[0]]))
+    np.testing.assert_array_equal(out[0], out[1])
+    assert np.abs(out[0]).max() > 0
+    for bad in (g[:-1], wp.array(g[:-1].astype(np.float32))):
+        with pytest.raises(ValueError, match="grad_A must have shape"):
+            rast.backward(bad)
+
+
 def test_reused_rasterizer_equals_fresh_ones():
     """A rasteriser reused across calls (recorded launches replayed, buffers refilled in place
     and viewed at each call's size) gives what a fresh one gives, as sigma, the view's size,
