@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from types import SimpleNamespace
@@ -297,6 +298,8 @@ class _Launches:
     def __init__(self, device):
         self.device = device
         self.cmds: dict = {}
+        # per-site wall times in seconds while profiling (SoftRasterizer.launch_times)
+        self.timing: dict[str, list[float]] | None = None
 
     def __call__(self, key, kernel, dim, inputs: list, outputs: list, adj_inputs=None,
                  adj_outputs=None) -> None:
@@ -318,7 +321,14 @@ class _Launches:
                 if not isinstance(a, wp.array) and _value(a) != _value(old[i]):
                     cmd.set_param_at_index(i, a)
                     old[i] = a
+        if self.timing is None:
+            cmd.launch()
+            return
+        t0 = time.perf_counter()
         cmd.launch()
+        wp.synchronize_device(self.device)  # a GPU launch returns before the kernel ends
+        name = key if isinstance(key, str) else f"{key[0]}[{key[1]}]"
+        self.timing.setdefault(name, []).append(time.perf_counter() - t0)
 
 
 def _value(a):
@@ -425,6 +435,18 @@ class SoftRasterizer:
         """ln(eps) with the deep-interior skip (a pixel whose log-sum, or a partial sum of it,
         falls below it is saturated), else a value no log-sum reaches."""
         return math.log(self.s.eps) if self.s.interior_skip else -1.0e30
+
+    def time_launches(self, on: bool = True) -> None:
+        """From now on record the wall time of every kernel launch of the default path
+        (``on``; clears what was recorded), or stop recording. Read them with
+        :meth:`launch_times` (``experiments/profile_raster.py``). A timed launch waits for its
+        kernel to finish, so on a GPU timing slows the run."""
+        self._launch.timing = {} if on else None
+
+    def launch_times(self) -> dict[str, list[float]]:
+        """Seconds per launch by launch site since :meth:`time_launches`: ``"scatter[k]"``
+        is thread share k's scatter, a trailing ``'`` marks an adjoint (``"project'"``)."""
+        return {k: list(v) for k, v in (self._launch.timing or {}).items()}
 
     def set_sigma(self, sigma: float) -> None:
         """Use ``sigma`` (px^2) from the next :meth:`forward` on (e.g. an annealing schedule);

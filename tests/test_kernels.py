@@ -251,6 +251,31 @@ def test_backward_takes_numpy_or_warp_grad_of_the_right_shape():
             rast.backward(bad)
 
 
+def test_launch_times_cover_every_launch_of_a_call():
+    """time_launches records one wall time per launch site and call (forward and backward,
+    each thread share apart) until it is switched off; it changes no result."""
+    v, f = car_mesh(60)
+    views = ViewSet([CAR_K])
+    rast = SoftRasterizer(MeshBatch.pack([(v, f)]), RasterSettings(threads=2))
+    g = np.random.default_rng(6).normal(size=views.n_pixels)
+    assert rast.launch_times() == {}
+    rast.forward([CAR_R], None, [CAR_T], views)
+    want = np.concatenate([a.numpy()[0] for a in rast.backward(g)])
+    rast.time_launches()
+    for _ in range(2):
+        rast.forward([CAR_R], None, [CAR_T], views)
+        got = np.concatenate([a.numpy()[0] for a in rast.backward(g)])
+    np.testing.assert_array_equal(got, want)
+    times = rast.launch_times()
+    sites = {"rotations", "project", "scatter[0]", "scatter[1]", "alpha", "alpha'",
+             "scatter'[0]", "scatter'[1]", "project'", "rotations'"}
+    assert set(times) == sites
+    assert all(len(t) == 2 and min(t) > 0 for t in times.values())
+    rast.time_launches(False)
+    rast.forward([CAR_R], None, [CAR_T], views)
+    assert rast.launch_times() == {}
+
+
 def test_reused_rasterizer_equals_fresh_ones():
     """A rasteriser reused across calls (recorded launches replayed, buffers refilled in place
     and viewed at each call's size) gives what a fresh one gives, as sigma, the view's size,
