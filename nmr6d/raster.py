@@ -797,18 +797,14 @@ class SoftRasterizer:
         if not hasattr(self, "tape_alpha"):
             raise RuntimeError("backward() needs a forward() first")
         if grad_A is not None:
-            if isinstance(grad_A, wp.array):
-                if grad_A.shape != self.A.shape:
-                    raise ValueError(
-                        f"grad_A must have shape {self.A.shape}, got {grad_A.shape}"
-                    )
-                wp.copy(self.A.grad, grad_A)
+            warp_in = isinstance(grad_A, wp.array)
+            g = grad_A if warp_in else np.asarray(grad_A, dtype=self.np_dtype)
+            if g.shape != self.A.shape:
+                raise ValueError(f"grad_A must have shape {self.A.shape}, got {g.shape}")
+            if warp_in:
+                wp.copy(self.A.grad, g)
             else:
-                # numpy straight into the gradient buffer (no array per call)
-                g = np.asarray(grad_A, dtype=self.np_dtype)
-                if g.shape != self.A.shape:
-                    raise ValueError(f"grad_A must have shape {self.A.shape}, got {g.shape}")
-                self._fill(self.A.grad, g)
+                self._fill(self.A.grad, g)  # numpy straight into the buffer, no array per call
         if not self._has_grad:
             raise RuntimeError("backward() needs a forward() with requires_grad=True")
         if self.s.kernel != "custom":
