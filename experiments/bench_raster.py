@@ -230,6 +230,19 @@ def pair_counts(uv: np.ndarray, z: np.ndarray, f: np.ndarray, K: Intrinsics) -> 
     return {"box": int(box.sum()), "span": span_total}
 
 
+def pose_pair_counts(v: np.ndarray, f: np.ndarray, K: Intrinsics) -> dict:
+    """:func:`pair_counts` of the mesh at the bench pose in view K."""
+    uv, z = ref.project_ref(v, POSE_R, np.zeros(3), POSE_T, K)
+    return pair_counts(uv, z, f, K)
+
+
+def target_mask(mesh: MeshBatch, views: ViewSet) -> np.ndarray:
+    """The bench's target: the hard silhouette (views' layout, float64 0/1) of the mesh
+    shifted from the bench pose by (0.05, 0.03, 0.4) m, so the soft IoU loss has a gradient."""
+    shifted = POSE_T + [0.05, 0.03, 0.4]
+    return (hard_rasterize(mesh, [POSE_R], [shifted], views).instance[0] >= 0).astype(np.float64)
+
+
 def kept_pairs(rast: SoftRasterizer) -> tuple[int, int]:
     """(kept, needed): the pairs that contribute (D_f >= eps), and those of them at pixels
     that end unsaturated (log-sum >= ln eps, so A < 1 - eps and the gradient is not zero).
@@ -279,10 +292,8 @@ def _visited(variant: str, box: int, span: int) -> int:
 def bench_case(name: str, v, f, K: Intrinsics, reps: int, baselines: bool) -> list[dict]:
     views = ViewSet([K])
     mesh = MeshBatch.pack([(v, f)])
-    mask = (hard_rasterize(mesh, [POSE_R], [POSE_T + [0.05, 0.03, 0.4]], views).instance[0]
-            >= 0).astype(np.float64)
-    uv, z = ref.project_ref(v, POSE_R, np.zeros(3), POSE_T, K)
-    counts = pair_counts(uv, z, f, K)
+    mask = target_mask(mesh, views)
+    counts = pose_pair_counts(v, f, K)
     rows = []
     kept = None
 
@@ -341,8 +352,7 @@ def markdown(rows: list[dict], meta: dict, checks: list[tuple[str, bool, str]]) 
            f"lowest of {meta['passes']} passes over all cases (shared cores), "
            "numpy and torch run once (marked 1).", ""]
     out.append("| case | faces | image | cover | pairs box / span / kept / needed | variant | "
-               "fwd ms | "
-               "fwd+bwd ms | ns/pair | vs plain | vs numpy | vs torch | runs |")
+               "fwd ms | fwd+bwd ms | ns/pair | vs plain | vs numpy | vs torch | runs |")
     out.append("|" + "---|" * 13)
     for case in dict.fromkeys(r["case"] for r in rows):
         rs = [r for r in rows if r["case"] == case]

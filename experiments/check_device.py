@@ -60,8 +60,7 @@ def soft_case(v, f, res: int, device: str, dtype: str = "float32", kernel: str =
     K = br.framed_view(v, f, res)
     views = ViewSet([K])
     mesh = MeshBatch.pack([(v, f)])
-    mask = (hard_rasterize(mesh, [br.POSE_R], [br.POSE_T + [0.05, 0.03, 0.4]], views)
-            .instance[0] >= 0).astype(np.float64)
+    mask = br.target_mask(mesh, views)
     rast = SoftRasterizer(mesh, RasterSettings(dtype=dtype, kernel=kernel, device=device))
     iou, gt, go = rast.loss_and_grad([br.POSE_R], [[0.01, -0.02, 0.015]], [br.POSE_T], views,
                                      mask.ravel())

@@ -50,10 +50,9 @@ def profile_case(name: str, v, f, res: int, reps: int) -> dict:
     views = ViewSet([K])
     mesh = MeshBatch.pack([(v, f)])
     rast = SoftRasterizer(mesh, RasterSettings(sigma=br.SIGMA, eps=br.EPS, threads=1))
-    shifted = br.POSE_T + [0.05, 0.03, 0.4]
-    mask = (br.hard_rasterize(mesh, [br.POSE_R], [shifted], views).instance[0] >= 0)
     A = rast.forward([br.POSE_R], None, [br.POSE_T], views).numpy().astype(np.float64)
-    g = -ref.soft_iou_ref_grad(A.reshape(K.height, K.width), mask.astype(np.float64)).ravel()
+    mask = br.target_mask(mesh, views)
+    g = -ref.soft_iou_ref_grad(A.reshape(K.height, K.width), mask).ravel()
 
     def call() -> None:
         rast.forward([br.POSE_R], None, [br.POSE_T], views)
@@ -70,8 +69,7 @@ def profile_case(name: str, v, f, res: int, reps: int) -> dict:
     times = rast.launch_times()
     rast.time_launches(False)
     records = int(rast.face_rec.numpy()[:, 1].sum())
-    uv, z = ref.project_ref(v, br.POSE_R, np.zeros(3), br.POSE_T, K)
-    span = br.pair_counts(uv, z, f, K)["span"]
+    span = br.pose_pair_counts(v, f, K)["span"]
     kept, needed = br.kept_pairs(rast)
     sites = {k: 1e3 * float(np.median(t)) for k, t in times.items()}
     total = 1e3 * float(np.median(totals))
