@@ -38,8 +38,7 @@ SITES = {
     "project": "vertices to pixels and depth",
     "scatter[0]": "soft scatter: pair terms into the log-sums, pair records",
     "alpha": "A = 1 - exp(logsum) and dA/dlogsum",
-    "alpha'": "adjoint of alpha: one multiply per pixel",
-    "scatter'[0]": "adjoint of the scatter: one pass over the pair records",
+    "scatter'[0]": "adjoint of the scatter and of alpha: one pass over the pair records",
     "project'": "Warp's generated adjoint of the projection",
     "rotations'": "Warp's generated adjoint of so3_exp",
 }

@@ -493,15 +493,18 @@ def _make(scalar):
         rec_pix: wp.array(dtype=wp.int32),
         share: wp.int32,
         nshares: wp.int32,
-        logsum_adj: wp.array(dtype=scalar),
+        A_adj: wp.array(dtype=scalar),
+        dA: wp.array(dtype=scalar),
         uv_adj: wp.array(dtype=vec2),
     ):
-        """Adjoint of ``scatter_rec`` (logsum_adj: dL/dlogsum of this share's buffer):
-        uv_adj += dL/duv, from the face's records (``pair_add_lanes``): the record of pixel
-        p (centre p_c) and nearest edge a-b gives the foot s* and q = p_c - a - s* (b - a),
-        w = (2 v / sigma) q, and adds logsum_adj[p] (1 - s*) w to a and logsum_adj[p] s* w
-        to b. Pixels whose adjoint is 0 are skipped (the saturated ones: ``alpha_rec`` holds
-        A = 1 there)."""
+        """Adjoint of ``scatter_rec`` and of ``alpha_rec`` in one pass: uv_adj += dL/duv, given
+        A_adj = dL/dA and ``alpha_rec``'s dA = dA/dlogsum (every share's log-sum adjoint is
+        their product, dL/dlogsum, taken per record here instead of in a pass over the
+        pixels). From the face's records (``pair_add_lanes``): the record of pixel p (centre
+        p_c) and nearest edge a-b gives the foot s* and q = p_c - a - s* (b - a),
+        w = (2 v / sigma) q, and adds g (1 - s*) w to a and g s* w to b,
+        g = A_adj[p] dA[p]. Pixels with dA = 0 are skipped (the saturated ones: ``alpha_rec``
+        holds A = 1 there)."""
         f = wp.tid() * nshares + share
         if f >= faces.shape[0]:
             return
@@ -518,8 +521,10 @@ def _make(scalar):
         a2 = vec2()
         for q in range(fr[0], fr[0] + fr[1]):
             pk = rec_pix[q]
-            g = logsum_adj[pk >> 2]
+            pp = pk >> 2
+            g = dA[pp]
             if g != scalar(0.0):
+                g *= A_adj[pp]
                 rv = rec[q]
                 e = pk & 3
                 a = wp.where(e == 2, p2, wp.where(e == 1, p1, p0))
@@ -624,8 +629,9 @@ def _make(scalar):
     ):
         """``combine`` and ``alpha`` in one pass for the default path: logsum = the sum of the
         shares' buffers (rows of ``parts``), A = 1 - exp(logsum), and dA/dlogsum =
-        -(1 - A) (0 where saturated) for ``alpha_rec_grad``; pixels no pair reached
-        (logsum = 0) need no exp."""
+        -(1 - A) (0 where saturated), which ``scatter_rec_grad`` reads (it takes this pass's
+        adjoint per record: the tests hold the result equal to the generated adjoints of
+        ``combine`` and ``alpha``); pixels no pair reached (logsum = 0) need no exp."""
         p = wp.tid()
         ls = parts[0, p]
         for s in range(1, parts.shape[0]):
@@ -641,19 +647,6 @@ def _make(scalar):
             da = -e
         A[p] = a
         dA[p] = da
-
-    @wp.kernel(enable_backward=False)
-    def alpha_rec_grad(
-        A_adj: wp.array(dtype=scalar),
-        dA: wp.array(dtype=scalar),
-        parts_adj: wp.array2d(dtype=scalar),
-    ):
-        """Adjoint of ``alpha_rec``: every share's logsum adjoint is A_adj * dA/dlogsum (held
-        equal to the generated adjoints of ``combine`` and ``alpha`` by the tests)."""
-        p = wp.tid()
-        g = A_adj[p] * dA[p]
-        for s in range(parts_adj.shape[0]):
-            parts_adj[s, p] = g
 
     def make_gtab(device=None) -> wp.array:
         """The g table the scatter reads (``common.g_table``; float64 computes g exactly and
@@ -674,7 +667,6 @@ def _make(scalar):
         sat_cols=sat_cols,
         alpha=alpha,
         alpha_rec=alpha_rec,
-        alpha_rec_grad=alpha_rec_grad,
         combine=combine,
     )
 

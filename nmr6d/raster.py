@@ -16,8 +16,9 @@ Gradients come from Warp's autodiff tape: the projection, the soft scatter (one 
 thread's share of the faces) and the final ``A = 1 - exp(logsum)`` are recorded on tapes whose
 ``backward`` runs in reverse order. Nothing here hand-derives a gradient: the projection's
 adjoint is Warp's generated one; the default scatter and alpha are forward-only Warp kernels
-whose adjoints are Warp kernels too (``scatter_rec_grad``, over the per-pair records the forward
-stored, and ``alpha_rec_grad``; kernels/soft.py), recorded with ``tape.record_func`` and held
+whose adjoints are one Warp kernel (``scatter_rec_grad``, over the per-pair records the forward
+stored, with alpha's per-pixel factor dA/dlogsum; kernels/soft.py), recorded with
+``tape.record_func`` and held
 equal to Warp's generated adjoints (the "generated" variant) and to finite differences by the
 tests.
 
@@ -479,7 +480,6 @@ class SoftRasterizer:
             }
             self._insum_parts_base = wp.zeros((nb, cap), dtype=sc, device=d)
             self.parts_k = [self._parts_base[k] for k in range(nb)]
-            self.parts_grad_k = [self._parts_base.grad[k] for k in range(nb)]
             self._pix_cap = cap
         if ns > self._sat_cap:
             self._satsum_base = wp.zeros(ns + ns // 4, dtype=wp.int32, device=d)
@@ -678,17 +678,11 @@ class SoftRasterizer:
                 run_bands(self.nb, scatter)
             self.tape_alpha = wp.Tape()
             if s.kernel == "custom":
-                # the shares' sum, A and dA/dlogsum in one pass; the adjoint is then one
-                # multiply per pixel
-                n = views.n_pixels
-                L("alpha", ks.alpha_rec, n, [self.logsum_parts, self.sat, sc(self.log_eps)],
-                  [self.logsum, self.A, self.dA])
-
-                def alpha_grad() -> None:
-                    L("alpha'", ks.alpha_rec_grad, n, [self.A.grad, self.dA],
-                      [self.logsum_parts.grad])
-
-                self.tape_alpha.record_func(alpha_grad, arrays=[self.A, self.logsum_parts])
+                # the shares' sum, A and dA/dlogsum in one pass; its adjoint (A.grad * dA per
+                # pixel) is taken by the scatter's adjoint as it reads each record, so
+                # tape_alpha stays empty on this path
+                L("alpha", ks.alpha_rec, views.n_pixels,
+                  [self.logsum_parts, self.sat, sc(self.log_eps)], [self.logsum, self.A, self.dA])
             else:
                 if self.nb > 1:
                     record(
@@ -736,14 +730,15 @@ class SoftRasterizer:
             if need <= self.rec.shape[1]:
                 break
             self._grow_records(need + need // 4)
+        A = self.A  # (a fresh output array per call for the torch bridge)
         for k in range(nb):
 
             def grad(k: int = k, rec=rec_k[k]) -> None:
                 self._launch(("scatter'", k), ks.scatter_rec_grad, n_share,
                              [self.uv_k[k], self.faces, self.face_rec, rec[0], rec[1], k, nb,
-                              self.parts_grad_k[k]], [self.uv_grad_k[k]])
+                              A.grad, self.dA], [self.uv_grad_k[k]])
 
-            self.tapes_band[k].record_func(grad, arrays=[self.parts_k[k], self.uv_k[k]])
+            self.tapes_band[k].record_func(grad, arrays=[A, self.uv_k[k]])
 
     def _grow_records(self, cap: int) -> None:
         """Per-thread pair-record buffers (``kernels.soft.scatter_rec``) with room for ``cap``
@@ -808,7 +803,7 @@ class SoftRasterizer:
         if not self._has_grad:
             raise RuntimeError("backward() needs a forward() with requires_grad=True")
         if self.s.kernel != "custom":
-            # (the custom alpha adjoint assigns the shares' logsum adjoints)
+            # (the custom path's adjoint reads A.grad and dA, not these)
             self.logsum_parts.grad.zero_()
             if self.nb > 1:
                 self.logsum.grad.zero_()

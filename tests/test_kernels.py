@@ -267,7 +267,7 @@ def test_launch_times_cover_every_launch_of_a_call():
         got = np.concatenate([a.numpy()[0] for a in rast.backward(g)])
     np.testing.assert_array_equal(got, want)
     times = rast.launch_times()
-    sites = {"rotations", "project", "scatter[0]", "scatter[1]", "alpha", "alpha'",
+    sites = {"rotations", "project", "scatter[0]", "scatter[1]", "alpha",
              "scatter'[0]", "scatter'[1]", "project'", "rotations'"}
     assert set(times) == sites
     assert all(len(t) == 2 and min(t) > 0 for t in times.values())
