@@ -9,12 +9,14 @@ Modules
 
 Every kernel family exists for float32 (speed) and float64 (gradient checks): use
 ``project.kernels(wp.float32)`` etc. Kernels are built once at import time, never per call.
-Call :func:`init` before the first launch to put Warp's kernel cache in a known folder.
+Call :func:`init` before the first launch to put Warp's kernel cache in a known folder, and
+:func:`load` before launching from several threads.
 """
 
 from __future__ import annotations
 
 import os
+import threading
 from pathlib import Path
 
 import warp as wp
@@ -48,3 +50,25 @@ def init(quiet: bool = True) -> None:
         wp.config.log_level = wp.LOG_WARNING  # no banner or per-module compile lines
     wp.init()
     _initialised = True
+
+
+_loaded: set[str] = set()
+_load_lock = threading.Lock()
+
+
+def load(device) -> None:
+    """Load every kernel module of this package on ``device`` (compiling what the cache
+    lacks), once per device. Warp loads a module lazily at its first launch, and that load is
+    not safe against a second thread launching from the same module at the same moment (a
+    segfault here, when two threads started the soft scatter together): the rasterisers call
+    this before they launch from several threads."""
+    init()
+    dev = wp.get_device(device)
+    with _load_lock:
+        if dev.alias in _loaded:
+            return
+        from . import hard, iou, project, soft
+
+        for module in (project, soft, hard, iou):
+            wp.load_module(module, device=dev)
+        _loaded.add(dev.alias)

@@ -66,6 +66,18 @@ def _make(scalar):
         if c == 0:
             depth[v] = p[2]
 
+    @wp.kernel(enable_backward=False)
+    def sum_shares(uv_adj: wp.array2d(dtype=vec2)):
+        """uv_adj[0, v] = sum over rows c of uv_adj[c, v] (launch: V). When every thread's
+        share of the faces reads row 0 of uv (the projection ran once), the shares' adjoints,
+        kept in their own rows so that concurrent threads never add into the same memory,
+        sum to row 0's adjoint (the adjoint of reading one array in several places)."""
+        v = wp.tid()
+        a = uv_adj[0, v]
+        for c in range(1, uv_adj.shape[0]):
+            a += uv_adj[c, v]
+        uv_adj[0, v] = a
+
     return SimpleNamespace(
         scalar=scalar,
         vec2=vec2,
@@ -75,6 +87,7 @@ def _make(scalar):
         so3_exp=so3_exp,
         rotations=rotations,
         project=project,
+        sum_shares=sum_shares,
     )
 
 

@@ -33,7 +33,7 @@ from __future__ import annotations
 import math
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass, field, replace
 from types import SimpleNamespace
 
@@ -355,12 +355,17 @@ def record(tape: wp.Tape, kernel, dim, inputs: list, outputs: list, device) -> N
 
 def run_bands(n: int, fn) -> None:
     """Run fn(k) for k in 0..n-1, concurrently when n > 1 (Warp releases the GIL during a
-    launch): share 0 on the calling thread, the others on the pool."""
+    launch): share 0 on the calling thread, the others on the pool. Returns when every share
+    has ended, then re-raises the first exception a share raised (so no share is still
+    writing when the caller sees an error)."""
     if n == 1:
         fn(0)
         return
     futures = [_Pool.get(n - 1).submit(fn, k) for k in range(1, n)]
-    fn(0)
+    try:
+        fn(0)
+    finally:
+        wait(futures)
     for fut in futures:
         fut.result()
 
@@ -392,6 +397,7 @@ class SoftRasterizer:
         self.device = wp.get_device(self.s.device)
         d = self.device
         self.nb = int(self.s.threads)
+        kernels.load(d)  # before any thread launches (see kernels.load)
         dev = mesh.device_arrays(d, self.np_dtype, self.kp.vec3)
         self.verts, self.faces, self.vert_inst = dev.verts, dev.faces, dev.vert_inst
         # retain_grad: keep dL/duv readable after the projection's adjoint (one write per
@@ -603,13 +609,21 @@ class SoftRasterizer:
             L = self._launch
             self.tape_proj = wp.Tape()
             rot_in, rot_out = [self.R0, self.omega], [self.R]
-            dim_p = (self.nb, len(self.mesh.vertices))
+            # The custom scatter's shares all read row 0 of uv (their adjoints write rows of
+            # their own, summed before the projection's adjoint); the generated variants'
+            # adjoints add into the gradient of what they read, so each share reads its own
+            # copy (row) there.
+            nv = len(self.mesh.vertices)
+            shared_uv = s.kernel == "custom"
+            dim_p = (1 if shared_uv else self.nb, nv)
             proj_in = [self.verts, self.vert_inst, self.inst_view, self.R, self.t, self.K]
             proj_out = [self.uv, self.depth]
             L("rotations", kp.rotations, B, rot_in, rot_out)
             L("project", kp.project, dim_p, proj_in, proj_out)
 
             def proj_back() -> None:
+                if shared_uv and self.nb > 1:
+                    L("uv'", kp.sum_shares, nv, [], [self.uv.grad])
                 # Warp's generated adjoints, in reverse order (as the tape runs them)
                 L("project'", kp.project, dim_p, proj_in, proj_out, _adjoints(proj_in),
                   _adjoints(proj_out))
@@ -735,10 +749,10 @@ class SoftRasterizer:
 
             def grad(k: int = k, rec=rec_k[k]) -> None:
                 self._launch(("scatter'", k), ks.scatter_rec_grad, n_share,
-                             [self.uv_k[k], self.faces, self.face_rec, rec[0], rec[1], k, nb,
+                             [self.uv_k[0], self.faces, self.face_rec, rec[0], rec[1], k, nb,
                               A.grad, self.dA], [self.uv_grad_k[k]])
 
-            self.tapes_band[k].record_func(grad, arrays=[A, self.uv_k[k]])
+            self.tapes_band[k].record_func(grad, arrays=[A, self.uv_k[0]])
 
     def _grow_records(self, cap: int) -> None:
         """Per-thread pair-record buffers (``kernels.soft.scatter_rec``) with room for ``cap``
@@ -753,7 +767,8 @@ class SoftRasterizer:
         current forward's buffers (kernel_r2: cut-off radius^2 px^2; skip: the 1-element
         use-skip flag; inv_sigma: 1 / sigma by default)."""
         sc, s = self.scalar, self.s
-        return [self.uv_k[share], self.depth, self.faces, self.face_view, self.view_w,
+        uv = self.uv_k[0 if self.s.kernel == "custom" else share]  # (see forward)
+        return [uv, self.depth, self.faces, self.face_view, self.view_w,
                 self.view_h, self.view_off, self.sat, self.satsum, self.sat_off, skip,
                 sc(1.0 / s.sigma) if inv_sigma is None else sc(inv_sigma), kernel_r2,
                 sc(self.log_eps), sc(s.znear), sc(s.area_eps), share, self.nb, self.gtab]
@@ -962,6 +977,7 @@ def hard_rasterize(
     kp, kh = kproject.kernels(sc), khard.kernels(sc)
     d = wp.get_device(device)
     nb = int(threads)
+    kernels.load(d)  # before any thread launches (see kernels.load)
     with wp.ScopedDevice(d):
         dev = mesh.device_arrays(d, npd, kp.vec3)
         verts = dev.verts

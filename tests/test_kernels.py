@@ -22,6 +22,7 @@ from nmr6d.raster import (
     SoftRasterizer,
     ViewSet,
     hard_rasterize,
+    run_bands,
     soft_silhouette,
 )
 
@@ -84,6 +85,31 @@ def test_forward_default_cutoff_within_eps():
     A = warp_silhouette(v, f, np.eye(3), t, SMALL_K, interior_skip=True)
     R = ref_silhouette(v, f, np.eye(3), t, SMALL_K, eps=1e-4)
     np.testing.assert_allclose(A, R, atol=1e-4 + 1e-5, rtol=0)
+
+
+def test_run_bands_runs_every_share_and_reraises():
+    """run_bands runs each share once, share 0 on the calling thread and the others on
+    other threads, and re-raises a share's exception only after every share has ended."""
+    import threading
+    import time
+
+    for n in (1, 2, 3):
+        seen: dict[int, int] = {}
+        run_bands(n, lambda k, seen=seen: seen.setdefault(k, threading.get_ident()))
+        assert sorted(seen) == list(range(n))
+        assert seen[0] == threading.get_ident()
+        assert all(seen[k] != seen[0] for k in range(1, n))
+    ended = []
+
+    def fails(k: int) -> None:
+        if k == 1:
+            raise KeyError("share 1")
+        time.sleep(0.05)
+        ended.append(k)
+
+    with pytest.raises(KeyError, match="share 1"):
+        run_bands(3, fails)
+    assert sorted(ended) == [0, 2]
 
 
 def test_threads_give_identical_results():
@@ -268,7 +294,7 @@ def test_launch_times_cover_every_launch_of_a_call():
     np.testing.assert_array_equal(got, want)
     times = rast.launch_times()
     sites = {"rotations", "project", "scatter[0]", "scatter[1]", "alpha",
-             "scatter'[0]", "scatter'[1]", "project'", "rotations'"}
+             "scatter'[0]", "scatter'[1]", "uv'", "project'", "rotations'"}
     assert set(times) == sites
     assert all(len(t) == 2 and min(t) > 0 for t in times.values())
     rast.time_launches(False)
