@@ -304,6 +304,12 @@ class _Launches:
 
     def __call__(self, key, kernel, dim, inputs: list, outputs: list, adj_inputs=None,
                  adj_outputs=None) -> None:
+        self.prepare(key, kernel, dim, inputs, outputs, adj_inputs, adj_outputs)()
+
+    def prepare(self, key, kernel, dim, inputs: list, outputs: list, adj_inputs=None,
+                adj_outputs=None):
+        """The launch as a callable, its arguments set now: a band thread then only calls it
+        (its Python work would otherwise wait for the GIL while the other threads' runs)."""
         adjoint = adj_inputs is not None
         args = list(inputs) + list(outputs)
         adj = [] if not adjoint else list(adj_inputs) + list(adj_outputs)
@@ -323,13 +329,17 @@ class _Launches:
                     cmd.set_param_at_index(i, a)
                     old[i] = a
         if self.timing is None:
-            cmd.launch()
-            return
-        t0 = time.perf_counter()
-        cmd.launch()
-        wp.synchronize_device(self.device)  # a GPU launch returns before the kernel ends
+            return cmd.launch
+        timing = self.timing
         name = key if isinstance(key, str) else f"{key[0]}[{key[1]}]"
-        self.timing.setdefault(name, []).append(time.perf_counter() - t0)
+
+        def timed() -> None:
+            t0 = time.perf_counter()
+            cmd.launch()
+            wp.synchronize_device(self.device)  # a GPU launch returns before the kernel ends
+            timing.setdefault(name, []).append(time.perf_counter() - t0)
+
+        return timed
 
 
 def _value(a):
@@ -729,12 +739,14 @@ class SoftRasterizer:
             self.cover.zero_()
             self.rec_count.zero_()
             rec_k = self.rec_k
+            cmds = [self._launch.prepare(
+                ("scatter", k), ks.scatter_rec, n_share,
+                self.scatter_inputs(k, r2, self.use_skip) + [int(store)],
+                [self.parts_k[k], self.cover, rec_k[k][0], rec_k[k][1], self.face_rec,
+                 self.rec_count_k[k]]) for k in range(nb)]
 
-            def scatter(k: int, rec_k=rec_k) -> None:
-                self._launch(("scatter", k), ks.scatter_rec, n_share,
-                             self.scatter_inputs(k, r2, self.use_skip) + [int(store)],
-                             [self.parts_k[k], self.cover, rec_k[k][0], rec_k[k][1],
-                              self.face_rec, self.rec_count_k[k]])
+            def scatter(k: int, cmds=cmds) -> None:
+                cmds[k]()
                 wp.synchronize_device(d)
 
             run_bands(nb, scatter)
@@ -746,12 +758,12 @@ class SoftRasterizer:
             self._grow_records(need + need // 4)
         A = self.A  # (a fresh output array per call for the torch bridge)
         for k in range(nb):
-
-            def grad(k: int = k, rec=rec_k[k]) -> None:
-                self._launch(("scatter'", k), ks.scatter_rec_grad, n_share,
-                             [self.uv_k[0], self.faces, self.face_rec, rec[0], rec[1], k, nb,
-                              A.grad, self.dA], [self.uv_grad_k[k]])
-
+            # prepared here, on the calling thread: the band thread that runs the tape only
+            # launches it
+            grad = self._launch.prepare(
+                ("scatter'", k), ks.scatter_rec_grad, n_share,
+                [self.uv_k[0], self.faces, self.face_rec, rec_k[k][0], rec_k[k][1], k, nb,
+                 A.grad, self.dA], [self.uv_grad_k[k]])
             self.tapes_band[k].record_func(grad, arrays=[A, self.uv_k[0]])
 
     def _grow_records(self, cap: int) -> None:
