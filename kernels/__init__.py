@@ -59,9 +59,11 @@ _load_lock = threading.Lock()
 def load(device) -> None:
     """Load every kernel module of this package on ``device`` (compiling what the cache
     lacks), once per device. Warp loads a module lazily at its first launch, and that load is
-    not safe against a second thread launching from the same module at the same moment (a
-    segfault here, when two threads started the soft scatter together): the rasterisers call
-    this before they launch from several threads."""
+    not safe against a second thread launching from the same module at the same moment: two
+    threads making a module's first ``wp.launch(..., record_cmd=True)`` together segfaulted
+    here on every try (Warp 1.19; related: NVIDIA/warp#1705, concurrent CPU module loads). The
+    rasterisers call this before they launch from several threads
+    (tests/test_kernels.py::test_two_threads_first_launches_after_load)."""
     init()
     dev = wp.get_device(device)
     with _load_lock:

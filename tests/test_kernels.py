@@ -112,6 +112,52 @@ def test_run_bands_runs_every_share_and_reraises():
     assert sorted(ended) == [0, 2]
 
 
+_FIRST_LAUNCHES = """
+import sys, threading
+import warp as wp
+import kernels
+kernels.init()
+kernels.load("cpu")
+from kernels import soft
+ks = soft.kernels(wp.float32)
+n = 1 << 16
+parts = wp.zeros((2, n), dtype=wp.float32)
+sat = wp.zeros(n, dtype=wp.int32)
+outs = [[wp.zeros(n, dtype=wp.float32) for _ in range(3)] for _ in range(2)]
+barrier = threading.Barrier(2)
+
+def first_launch(k):
+    barrier.wait()
+    wp.launch(ks.alpha_rec, dim=n, inputs=[parts, sat, -9.2], outputs=outs[k],
+              record_cmd=True).launch()
+
+threads = [threading.Thread(target=first_launch, args=(k,)) for k in range(2)]
+for th in threads:
+    th.start()
+for th in threads:
+    th.join()
+print("ok", float(outs[0][1].numpy().sum() + outs[1][1].numpy().sum()))
+"""
+
+
+def test_two_threads_first_launches_after_load():
+    """After kernels.load, two threads may make a module's first (recorded) launches at the
+    same moment. Without it this exact script segfaulted in Warp's lazy module load on every
+    run here (the soft rasteriser's band threads did this until it loaded modules first).
+    A fresh process, so the module is not loaded yet."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=str(root))
+    run = subprocess.run([sys.executable, "-c", _FIRST_LAUNCHES], capture_output=True,
+                         text=True, env=env, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert run.stdout.split() == ["ok", "0.0"]
+
+
 def test_threads_give_identical_results():
     v, f = car_mesh(50)
     rs = []
