@@ -433,8 +433,11 @@ class SoftRasterizer:
         self.R = wp.zeros(mesh.n_instances, dtype=self.kp.mat33, device=d, requires_grad=True)
         # the custom forward's pair records (grown on demand) and each face's slots in them
         self.face_rec = wp.zeros(len(mesh.faces), dtype=wp.vec2i, device=d)
-        self.rec_count = wp.zeros(self.nb, dtype=wp.int32, device=d)
-        self.rec_count_k = [self.rec_count[k : k + 1] for k in range(self.nb)]
+        # one counter per share, each on a cache line of its own (16 int32 = 64 bytes apart):
+        # every face adds to its share's counter, and counters sharing a line would bounce it
+        # between the cores
+        self.rec_count = wp.zeros(self.nb * 16, dtype=wp.int32, device=d)
+        self.rec_count_k = [self.rec_count[16 * k : 16 * k + 1] for k in range(self.nb)]
         # each face reserves its grown box's pixels (at least about (2 r + 1)^2, 28 at the
         # default sigma); 128 a face covers a car's faces in a 256 px window. The buffers are
         # allocated uninitialised, so the operating system commits only the pages written.
