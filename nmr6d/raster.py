@@ -309,7 +309,7 @@ class _Launches:
     def prepare(self, key, kernel, dim, inputs: list, outputs: list, adj_inputs=None,
                 adj_outputs=None):
         """The launch as a callable, its arguments set now: a band thread then only calls it
-        (its Python work would otherwise wait for the GIL while the other threads' runs)."""
+        (packing them there would wait for the GIL while another thread's Python runs)."""
         adjoint = adj_inputs is not None
         args = list(inputs) + list(outputs)
         adj = [] if not adjoint else list(adj_inputs) + list(adj_outputs)
@@ -455,6 +455,14 @@ class SoftRasterizer:
         """ln(eps) with the deep-interior skip (a pixel whose log-sum, or a partial sum of it,
         falls below it is saturated), else a value no log-sum reaches."""
         return math.log(self.s.eps) if self.s.interior_skip else -1.0e30
+
+    @property
+    def _shared_uv(self) -> bool:
+        """Whether all thread shares read one projection (row 0 of uv): the custom scatter's
+        adjoints write rows of their own, summed before the projection's adjoint; the
+        generated variants' adjoints add into the gradient of what they read, so there each
+        share projects and reads its own row."""
+        return self.s.kernel == "custom"
 
     def time_launches(self, on: bool = True) -> None:
         """From now on record the wall time of every kernel launch of the default path
@@ -622,12 +630,8 @@ class SoftRasterizer:
             L = self._launch
             self.tape_proj = wp.Tape()
             rot_in, rot_out = [self.R0, self.omega], [self.R]
-            # The custom scatter's shares all read row 0 of uv (their adjoints write rows of
-            # their own, summed before the projection's adjoint); the generated variants'
-            # adjoints add into the gradient of what they read, so each share reads its own
-            # copy (row) there.
             nv = len(self.mesh.vertices)
-            shared_uv = s.kernel == "custom"
+            shared_uv = self._shared_uv
             dim_p = (1 if shared_uv else self.nb, nv)
             proj_in = [self.verts, self.vert_inst, self.inst_view, self.R, self.t, self.K]
             proj_out = [self.uv, self.depth]
@@ -782,7 +786,7 @@ class SoftRasterizer:
         current forward's buffers (kernel_r2: cut-off radius^2 px^2; skip: the 1-element
         use-skip flag; inv_sigma: 1 / sigma by default)."""
         sc, s = self.scalar, self.s
-        uv = self.uv_k[0 if self.s.kernel == "custom" else share]  # (see forward)
+        uv = self.uv_k[0 if self._shared_uv else share]
         return [uv, self.depth, self.faces, self.face_view, self.view_w,
                 self.view_h, self.view_off, self.sat, self.satsum, self.sat_off, skip,
                 sc(1.0 / s.sigma) if inv_sigma is None else sc(inv_sigma), kernel_r2,
