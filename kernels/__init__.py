@@ -56,7 +56,7 @@ _loaded: set[str] = set()
 _load_lock = threading.Lock()
 
 
-def load(device) -> None:
+def load(device: wp.Device | str | None) -> None:
     """Load every kernel module of this package on ``device`` (compiling what the cache
     lacks), once per device. Warp loads a module lazily at its first launch, and that load is
     not safe against a second thread launching from the same module at the same moment: two

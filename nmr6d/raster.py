@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass, field, replace
 from types import SimpleNamespace
@@ -307,7 +308,7 @@ class _Launches:
         self.prepare(key, kernel, dim, inputs, outputs, adj_inputs, adj_outputs)()
 
     def prepare(self, key, kernel, dim, inputs: list, outputs: list, adj_inputs=None,
-                adj_outputs=None):
+                adj_outputs=None) -> Callable[[], None]:
         """The launch as a callable, its arguments set now: a band thread then only calls it
         (packing them there would wait for the GIL while another thread's Python runs)."""
         adjoint = adj_inputs is not None
@@ -363,7 +364,7 @@ def record(tape: wp.Tape, kernel, dim, inputs: list, outputs: list, device) -> N
     tape.record_launch(kernel, dim, 0, inputs, outputs, device)
 
 
-def run_bands(n: int, fn) -> None:
+def run_bands(n: int, fn: Callable[[int], object]) -> None:
     """Run fn(k) for k in 0..n-1, concurrently when n > 1 (Warp releases the GIL during a
     launch): share 0 on the calling thread, the others on the pool. Returns when every share
     has ended, then re-raises the first exception a share raised (so no share is still
