@@ -62,14 +62,6 @@ def _make(scalar):
         return wp.dot(q, q)
 
     @wp.func
-    def tri_d2_inv(p: vec2, p0: vec2, p1: vec2, p2: vec2, ie: vec3) -> scalar:
-        """tri_d2 with the inverse squared edge lengths (edges 0-1, 1-2, 2-0) precomputed."""
-        return wp.min(
-            wp.min(seg_d2_inv(p, p0, p1, ie[0]), seg_d2_inv(p, p1, p2, ie[1])),
-            seg_d2_inv(p, p2, p0, ie[2]),
-        )
-
-    @wp.func
     def inv_edge_lengths(p0: vec2, p1: vec2, p2: vec2) -> vec3:
         """1 / |edge|^2 for edges 0-1, 1-2, 2-0 (an active face has no zero-length edge)."""
         one = scalar(1.0)
@@ -265,7 +257,6 @@ def _make(scalar):
         cross2=cross2,
         seg_d2=seg_d2,
         tri_d2=tri_d2,
-        tri_d2_inv=tri_d2_inv,
         seg_d2_inv=seg_d2_inv,
         inv_edge_lengths=inv_edge_lengths,
         tri_inside=tri_inside,
