@@ -5,8 +5,10 @@ Run: ``python experiments/profile_raster.py`` (about half a minute). For the ben
 coverage, sigma 0.5 px^2, cut-off 1e-4, forward + backward of the soft IoU loss against a
 shifted silhouette) it times every launch of the default path
 (``SoftRasterizer.time_launches``) over ``--reps`` calls and prints, per launch site, the median
-milliseconds per call and its share of the call; "Python and the rest" is the median call
-minus the launches (argument checks, buffer fills, tapes, launch overhead). Per pair: the
+milliseconds per call and its share of the call. "Python" is the median of the same calls
+with every launch skipped (``SoftRasterizer.skip_kernels``: argument checks, buffer fills,
+tapes, packing the launches); "the rest" is the median call minus both, the cost of running the
+launches back to back (launch overhead, caches the launches evict from each other). Per pair: the
 forward's cost per visited row-span pixel (``span`` pairs of ``bench_raster.pair_counts``) and
 the backward's per pair record. Saves ``experiments/results/profile_raster.{md,json}``.
 """
@@ -70,10 +72,20 @@ def profile_case(name: str, v, f, res: int, reps: int) -> dict:
     records = int(rast.face_rec.numpy()[:, 1].sum())
     span = br.pose_pair_counts(v, f, K)["span"]
     kept, needed = br.kept_pairs(rast)
+    # the same calls with every launch skipped: what is left is Python and buffer fills
+    # (last: they leave the buffers stale)
+    rast.skip_kernels()
+    py = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        call()
+        py.append(time.perf_counter() - t0)
+    rast.skip_kernels(False)
     sites = {k: 1e3 * float(np.median(t)) for k, t in times.items()}
     total = 1e3 * float(np.median(totals))
-    return dict(case=name, faces=len(f), total_ms=total, sites=sites,
-                rest_ms=total - sum(sites.values()), pairs_span=span, pairs_kept=kept,
+    python = 1e3 * float(np.median(py))
+    return dict(case=name, faces=len(f), total_ms=total, sites=sites, python_ms=python,
+                rest_ms=total - sum(sites.values()) - python, pairs_span=span, pairs_kept=kept,
                 pairs_needed=needed, records=records,
                 ns_per_span_pixel=1e6 * sites.get("scatter[0]", 0.0) / max(span, 1),
                 ns_per_record=1e6 * sites.get("scatter'[0]", 0.0) / max(records, 1))
@@ -92,9 +104,14 @@ def markdown(cases: list[dict], reps: int) -> str:
             ms = c["sites"].get(site)
             cells.append("-" if ms is None else f"{ms:.3f} ms ({100 * ms / c['total_ms']:.0f} %)")
         out.append(f"| {site} | {SITES.get(site, '')} | " + " | ".join(cells) + " |")
-    out.append("| Python and the rest | checks, fills, tapes, launch overhead | "
-               + " | ".join(f"{c['rest_ms']:.3f} ms ({100 * c['rest_ms'] / c['total_ms']:.0f} %)"
-                            for c in cases) + " |")
+    for key, site, what in (
+        ("python_ms", "Python", "checks, buffer fills, tapes, packing the launches (measured "
+         "with every launch skipped)"),
+        ("rest_ms", "the rest", "the call minus the above: launch overhead, and the launches "
+         "running back to back rather than one at a time (caches)"),
+    ):
+        out.append(f"| {site} | {what} | " + " | ".join(
+            f"{c[key]:.3f} ms ({100 * c[key] / c['total_ms']:.0f} %)" for c in cases) + " |")
     out.append("| **call** | forward + backward | "
                + " | ".join(f"**{c['total_ms']:.2f} ms**" for c in cases) + " |")
     out += ["", "| case | span pixels visited | pairs kept / needed | records | "

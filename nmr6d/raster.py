@@ -302,6 +302,8 @@ class _Launches:
         self.cmds: dict = {}
         # per-site wall times in seconds while profiling (SoftRasterizer.launch_times)
         self.timing: dict[str, list[float]] | None = None
+        # profiling the Python side: launches are prepared as usual but not run
+        self.skip = False
 
     def __call__(self, key, kernel, dim, inputs: list, outputs: list, adj_inputs=None,
                  adj_outputs=None) -> None:
@@ -329,6 +331,8 @@ class _Launches:
                 if not isinstance(a, wp.array) and _value(a) != _value(old[i]):
                     cmd.set_param_at_index(i, a)
                     old[i] = a
+        if self.skip:
+            return _no_launch
         if self.timing is None:
             return cmd.launch
         timing = self.timing
@@ -341,6 +345,10 @@ class _Launches:
             timing.setdefault(name, []).append(time.perf_counter() - t0)
 
         return timed
+
+
+def _no_launch() -> None:
+    pass
 
 
 def _value(a):
@@ -471,6 +479,13 @@ class SoftRasterizer:
         :meth:`launch_times` (``experiments/profile_raster.py``). A timed launch waits for its
         kernel to finish, so on a GPU timing slows the run."""
         self._launch.timing = {} if on else None
+
+    def skip_kernels(self, on: bool = True) -> None:
+        """From now on prepare every kernel launch of the default path but do not run it
+        (``on``), or run them again. For profiling only: what is left of a call is its Python
+        (argument checks, buffer fills, tapes, packing the launches) and its buffer fills;
+        the outputs are stale meanwhile (``experiments/profile_raster.py``)."""
+        self._launch.skip = bool(on)
 
     def launch_times(self) -> dict[str, list[float]]:
         """Seconds per launch by launch site since :meth:`time_launches`: ``"scatter[k]"``

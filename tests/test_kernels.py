@@ -348,6 +348,31 @@ def test_launch_times_cover_every_launch_of_a_call():
     assert rast.launch_times() == {}
 
 
+def test_skip_kernels_runs_no_launch_and_switches_back():
+    """skip_kernels (profiling the Python side) runs no kernel: the forward's output buffer
+    keeps what the last real forward wrote, the gradients stay zero, nothing is timed; switched
+    off, the results are those of before."""
+    v, f = car_mesh(60)
+    views = ViewSet([CAR_K])
+    rast = SoftRasterizer(MeshBatch.pack([(v, f)]), RasterSettings(threads=2))
+    g = np.random.default_rng(6).normal(size=views.n_pixels)
+    A0 = rast.forward([CAR_R], None, [CAR_T], views).numpy().copy()
+    want = np.concatenate([a.numpy()[0] for a in rast.backward(g)])
+    assert np.abs(want).max() > 0
+    rast.skip_kernels()
+    rast.time_launches()
+    A = rast.forward([CAR_R], None, [CAR_T + 0.5], views)
+    np.testing.assert_array_equal(A.numpy(), A0)
+    grads = np.concatenate([a.numpy()[0] for a in rast.backward(g)])
+    assert not grads.any() and rast.launch_times() == {}
+    rast.time_launches(False)
+    rast.skip_kernels(False)
+    assert np.abs(rast.forward([CAR_R], None, [CAR_T + 0.5], views).numpy() - A0).max() > 0.5
+    np.testing.assert_array_equal(rast.forward([CAR_R], None, [CAR_T], views).numpy(), A0)
+    got = np.concatenate([a.numpy()[0] for a in rast.backward(g)])
+    np.testing.assert_array_equal(got, want)
+
+
 def test_reused_rasterizer_equals_fresh_ones():
     """A rasteriser reused across calls (recorded launches replayed, buffers refilled in place
     and viewed at each call's size) gives what a fresh one gives, as sigma, the view's size,

@@ -79,6 +79,18 @@ def _rel_err(a, b):
                                                                   1e-300))
 
 
+def _fd_pose(fn, t: np.ndarray, om: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """Central differences of fn(t, omega) (a scalar) in t (per metre) and omega (per radian),
+    step h."""
+    fd_t, fd_w = np.zeros(3), np.zeros(3)
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = h
+        fd_t[k] = (fn(t + e, om) - fn(t - e, om)) / (2 * h)
+        fd_w[k] = (fn(t, om + e) - fn(t, om - e)) / (2 * h)
+    return fd_t, fd_w
+
+
 def _eps_exact_r2(eps: float, r2: float) -> float:
     """A sigma with sigma * ln((1 - eps) / eps) == r2 exactly in float64 (as the module does)."""
     L = math.log((1.0 - eps) / eps)
@@ -309,12 +321,7 @@ def test_render_soft_vjp_vs_finite_differences(omega):
         return np.sum(g * ref.render_soft_ref(v, f, R0, ww, tt, K, eps=eps))
 
     h = 1e-6
-    fd_t, fd_w = np.zeros(3), np.zeros(3)
-    for k in range(3):
-        e = np.zeros(3)
-        e[k] = h
-        fd_t[k] = (fn(t + e, om) - fn(t - e, om)) / (2 * h)
-        fd_w[k] = (fn(t, om + e) - fn(t, om - e)) / (2 * h)
+    fd_t, fd_w = _fd_pose(fn, t, om, h)
     assert np.linalg.norm(fd_t) > 1.0 and np.linalg.norm(fd_w) > 1.0
     assert _rel_err(gt, fd_t) < 1e-6
     assert _rel_err(gw, fd_w) < 1e-6
@@ -338,12 +345,7 @@ def test_render_soft_vjp_mesh_straddling_near_plane():
         return np.sum(g * ref.render_soft_ref(v, f, R0, ww, tt, K, eps=eps))
 
     h = 1e-7
-    fd_t, fd_w = np.zeros(3), np.zeros(3)
-    for k in range(3):
-        e = np.zeros(3)
-        e[k] = h
-        fd_t[k] = (fn(t + e, om) - fn(t - e, om)) / (2 * h)
-        fd_w[k] = (fn(t, om + e) - fn(t, om - e)) / (2 * h)
+    fd_t, fd_w = _fd_pose(fn, t, om, h)
     assert np.linalg.norm(fd_t) > 1.0
     assert _rel_err(gt, fd_t) < 1e-6 and _rel_err(gw, fd_w) < 1e-6
 
@@ -393,12 +395,7 @@ def test_loss_and_grad_vs_finite_differences():
         return ref.loss_and_grad_ref(v, f, R0, ww, tt, K, mask, weight, eps=eps)[0]
 
     h = 1e-6
-    fd_t, fd_w = np.zeros(3), np.zeros(3)
-    for k in range(3):
-        e = np.zeros(3)
-        e[k] = h
-        fd_t[k] = (fn(t + e, om) - fn(t - e, om)) / (2 * h)
-        fd_w[k] = (fn(t, om + e) - fn(t, om - e)) / (2 * h)
+    fd_t, fd_w = _fd_pose(fn, t, om, h)
     assert _rel_err(gt, fd_t) < 1e-6
     assert _rel_err(gw, fd_w) < 1e-6
 
