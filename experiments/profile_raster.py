@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -62,11 +61,7 @@ def profile_case(name: str, v, f, res: int, reps: int) -> dict:
     for _ in range(3):
         call()
     rast.time_launches()
-    totals = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        call()
-        totals.append(time.perf_counter() - t0)
+    total = br.median_ms(call, reps)
     times = rast.launch_times()
     rast.time_launches(False)
     records = int(rast.face_rec.numpy()[:, 1].sum())
@@ -75,15 +70,9 @@ def profile_case(name: str, v, f, res: int, reps: int) -> dict:
     # the same calls with every launch skipped: what is left is Python and buffer fills
     # (last: they leave the buffers stale)
     rast.skip_kernels()
-    py = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        call()
-        py.append(time.perf_counter() - t0)
+    python = br.median_ms(call, reps)
     rast.skip_kernels(False)
     sites = {k: 1e3 * float(np.median(t)) for k, t in times.items()}
-    total = 1e3 * float(np.median(totals))
-    python = 1e3 * float(np.median(py))
     return dict(case=name, faces=len(f), total_ms=total, sites=sites, python_ms=python,
                 rest_ms=total - sum(sites.values()) - python, pairs_span=span, pairs_kept=kept,
                 pairs_needed=needed, records=records,
