@@ -309,6 +309,11 @@ class _Launches:
                  adj_outputs=None) -> None:
         self.prepare(key, kernel, dim, inputs, outputs, adj_inputs, adj_outputs)()
 
+    def adjoint(self, key, kernel, dim, inputs: list, outputs: list) -> None:
+        """Launch Warp's generated adjoint of a launch, with each array argument's gradient
+        as its adjoint argument (as ``wp.Tape.backward`` does for a recorded launch)."""
+        self(key, kernel, dim, inputs, outputs, _adjoints(inputs), _adjoints(outputs))
+
     def prepare(self, key, kernel, dim, inputs: list, outputs: list, adj_inputs=None,
                 adj_outputs=None) -> Callable[[], None]:
         """The launch as a callable, its arguments set now: a band thread then only calls it
@@ -658,10 +663,8 @@ class SoftRasterizer:
                 if shared_uv and self.nb > 1:
                     L("uv'", kp.sum_shares, nv, [], [self.uv.grad])
                 # Warp's generated adjoints, in reverse order (as the tape runs them)
-                L("project'", kp.project, dim_p, proj_in, proj_out, _adjoints(proj_in),
-                  _adjoints(proj_out))
-                L("rotations'", kp.rotations, B, rot_in, rot_out, _adjoints(rot_in),
-                  _adjoints(rot_out))
+                L.adjoint("project'", kp.project, dim_p, proj_in, proj_out)
+                L.adjoint("rotations'", kp.rotations, B, rot_in, rot_out)
 
             self.tape_proj.record_func(proj_back, arrays=[self.R, self.uv])
             r2 = sc(s.r2)
@@ -905,10 +908,8 @@ class SoftRasterizer:
 
         def back() -> None:
             # Warp's generated adjoints, in reverse order (as the tape runs them)
-            L("ratio'", ki.ratio, nv, sums_out, [self.iou], _adjoints(sums_out),
-              _adjoints([self.iou]))
-            L("sums'", ki.sums, dim_s, sums_in, sums_out, _adjoints(sums_in),
-              _adjoints(sums_out))
+            L.adjoint("ratio'", ki.ratio, nv, sums_out, [self.iou])
+            L.adjoint("sums'", ki.sums, dim_s, sums_in, sums_out)
 
         self.tape_iou.record_func(back, arrays=[self.A, self.inter, self.union, self.iou])
         return self.iou
