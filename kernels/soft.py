@@ -109,6 +109,7 @@ def _make(scalar):
         return vec2(term, inside)
 
     vecL = wp.types.vector(LANES, scalar)
+    mat32 = wp.types.matrix(shape=(3, 2), dtype=scalar)
 
     @wp.func
     def edge_lanes(px: vecL, py: scalar, a: vec2, e: vec2, iee: scalar, o: scalar):
@@ -516,9 +517,11 @@ def _make(scalar):
         p1 = uv[idx[1]]
         p2 = uv[idx[2]]
         ie = fn.inv_edge_lengths(p0, p1, p2)
-        a0 = vec2()
-        a1 = vec2()
-        a2 = vec2()
+        # vertices and their gradients as rows indexed by the record's edge (edge k runs
+        # from vertex k to k + 1 mod 3): dynamic row indexing, no branch on k, whose value is
+        # a coin flip per record (branching on it cost a quarter of this kernel, measured)
+        verts = mat32(p0[0], p0[1], p1[0], p1[1], p2[0], p2[1])
+        acc = mat32()
         for q in range(fr[0], fr[0] + fr[1]):
             pk = rec_pix[q]
             pp = pk >> 2
@@ -526,25 +529,18 @@ def _make(scalar):
             if g != scalar(0.0):
                 g *= A_adj[pp]
                 rv = rec[q]
-                e = pk & 3
-                a = wp.where(e == 2, p2, wp.where(e == 1, p1, p0))
-                b = wp.where(e == 2, p0, wp.where(e == 1, p2, p1))
-                iee = ie[e]
-                ed = b - a
+                ka = pk & 3
+                kb = wp.where(ka == 2, 0, ka + 1)
+                a = verts[ka]
+                ed = verts[kb] - a
                 pa = vec2(rv[1], rv[2]) - a
-                sf = wp.clamp(wp.dot(pa, ed) * iee, scalar(0.0), scalar(1.0))
+                sf = wp.clamp(wp.dot(pa, ed) * ie[ka], scalar(0.0), scalar(1.0))
                 wv = (pa - sf * ed) * (g * rv[0])
-                wa = (scalar(1.0) - sf) * wv
-                wb = sf * wv
-                if e == 0:
-                    a0 += wa
-                    a1 += wb
-                elif e == 1:
-                    a1 += wa
-                    a2 += wb
-                else:
-                    a2 += wa
-                    a0 += wb
+                acc[ka] = acc[ka] + (scalar(1.0) - sf) * wv
+                acc[kb] = acc[kb] + sf * wv
+        a0 = acc[0]
+        a1 = acc[1]
+        a2 = acc[2]
         wp.atomic_add(uv_adj, idx[0], a0)
         wp.atomic_add(uv_adj, idx[1], a1)
         wp.atomic_add(uv_adj, idx[2], a2)
