@@ -12,7 +12,7 @@ dense baselines run once, and are labelled so):
     per-pair formula, Warp's generated adjoint: the internal baseline;
   - ``spans``: + per-row spans (boxes at least 4r + 2 px wide) and exact distance shortcuts
     (generated adjoint);
-  - ``custom``: + groups of 8 pixels per row (vector arithmetic); the forward stores a
+  - ``custom``: + groups of 8 pixels per row (SIMD distances); the forward stores a
     16-byte record per pair it adds and the backward is one pass over the records (no
     replay, no pair recomputed);
   - ``custom+skip``: + the deep-interior skip (the forward stops adding to a pixel whose

@@ -56,6 +56,74 @@ from .common import FUNCS, g_table
 LANES = 8
 
 
+# The per-lane-group distances of the custom scatter as a native snippet (``seg_lanes``).
+# Warp's CPU code leaves the vectorisation of its vector types to LLVM's SLP vectoriser, which
+# vectorised one formulation of these distances and scalarised a cheaper one (measured,
+# experiments/results/bench_raster.md); clang's vector extensions make the SIMD explicit. CUDA
+# (one thread per face, no lanes to fill) gets the same arithmetic as a plain loop, as does a
+# build with NMR6D_SCALAR_SEG defined (the tests check the two against each other).
+_SEG_LANES = """
+typedef decltype(py) T;
+wp::mat_t<3, LANE_COUNT, T> r;
+#if defined(__clang__) && !defined(__CUDA_ARCH__) && !defined(NMR6D_SCALAR_SEG)
+typedef T V __attribute__((ext_vector_type(LANE_COUNT)));
+V lane;
+for (int l = 0; l < LANE_COUNT; ++l) lane[l] = T(l);
+const V zero = (V)T(0);
+V hm, dm;
+decltype(hm < hm) k;
+#define NMR6D_EDGE(A, K)                                                           \\
+    {                                                                              \\
+        const T wx = x0 - A.c[0], wy = py - A.c[1];                                \\
+        const T ux = fr.data[K][0], uy = fr.data[K][1];                            \\
+        const T nx = fr.data[K][2], ny = fr.data[K][3];                            \\
+        const V s = lane * ux + (wx * ux + wy * uy);                               \\
+        const V h = lane * nx + (wx * nx + wy * ny);                               \\
+        const V ex = s - __builtin_elementwise_min(__builtin_elementwise_max(s, zero), \\
+                                                   (V)fr.data[K][4]);              \\
+        const V d = h * h + ex * ex;                                               \\
+        if (K == 0) {                                                              \\
+            hm = h;                                                                \\
+            dm = d;                                                                \\
+            k = k ^ k;                                                             \\
+        } else {                                                                   \\
+            const auto m = d < dm; /* strict: the first nearest edge */            \\
+            k = (m & K) | (~m & k);                                                \\
+            hm = __builtin_elementwise_min(hm, h);                                 \\
+            dm = __builtin_elementwise_min(dm, d);                                 \\
+        }                                                                          \\
+    }
+NMR6D_EDGE(p0, 0)
+NMR6D_EDGE(p1, 1)
+NMR6D_EDGE(p2, 2)
+#undef NMR6D_EDGE
+const V kf = __builtin_convertvector(k, V);
+for (int l = 0; l < LANE_COUNT; ++l) {
+    r.data[0][l] = hm[l];
+    r.data[1][l] = dm[l];
+    r.data[2][l] = kf[l];
+}
+#else
+const T* verts[3] = {&p0.c[0], &p1.c[0], &p2.c[0]};
+for (int l = 0; l < LANE_COUNT; ++l) {
+    for (int K = 0; K < 3; ++K) {
+        const T wx = x0 - verts[K][0], wy = py - verts[K][1];
+        const T s = T(l) * fr.data[K][0] + (wx * fr.data[K][0] + wy * fr.data[K][1]);
+        const T h = T(l) * fr.data[K][2] + (wx * fr.data[K][2] + wy * fr.data[K][3]);
+        const T sc = s < T(0) ? T(0) : (s > fr.data[K][4] ? fr.data[K][4] : s);
+        const T d = h * h + (s - sc) * (s - sc);
+        if (K == 0 || d < r.data[1][l]) {
+            r.data[1][l] = d;
+            r.data[2][l] = T(K);
+        }
+        if (K == 0 || h < r.data[0][l]) r.data[0][l] = h;
+    }
+}
+#endif
+return r;
+""".replace("LANE_COUNT", str(LANES))
+
+
 def _make(scalar):
     fn = FUNCS[scalar]
     vec2 = fn.vec2
@@ -108,23 +176,40 @@ def _make(scalar):
                 term = -fn.g_neg(d2 * inv_sigma, gtab)
         return vec2(term, inside)
 
-    vecL = wp.types.vector(LANES, scalar)
     mat32 = wp.types.matrix(shape=(3, 2), dtype=scalar)
+    mat35 = wp.types.matrix(shape=(3, 5), dtype=scalar)
+    mat3L = wp.types.matrix(shape=(3, LANES), dtype=scalar)
 
     @wp.func
-    def edge_lanes(px: vecL, py: scalar, a: vec2, e: vec2, iee: scalar, o: scalar):
-        """One edge a -> a + e against the pixel centres (px[l], py) of a lane group:
-        (o * edge function, squared segment distance), each per lane (iee = 1 / |e|^2; o the
-        face's winding)."""
-        one = vecL(scalar(1.0))
-        zero = vecL(scalar(0.0))
-        wx = px - vecL(a[0])
-        wy = py - a[1]
-        c = vecL(e[0] * wy * o) - (e[1] * o) * wx
-        t = wp.min(wp.max((wx * e[0] + vecL(wy * e[1])) * iee, zero), one)
-        qx = wx - t * e[0]
-        qy = vecL(wy) - t * e[1]
-        return c, wp.cw_mul(qx, qx) + wp.cw_mul(qy, qy)
+    def edge_frames(p0: vec2, p1: vec2, p2: vec2, o: scalar) -> mat35:
+        """Row k: edge k (from vertex k to k + 1 mod 3) as (unit direction u, unit normal n
+        pointing into the triangle (o: its winding, +-1), length)."""
+        one = scalar(1.0)
+        e0 = p1 - p0
+        e1 = p2 - p1
+        e2 = p0 - p2
+        l0 = wp.length(e0)
+        l1 = wp.length(e1)
+        l2 = wp.length(e2)
+        u0 = e0 * (one / l0)
+        u1 = e1 * (one / l1)
+        u2 = e2 * (one / l2)
+        return mat35(
+            u0[0], u0[1], -u0[1] * o, u0[0] * o, l0,
+            u1[0], u1[1], -u1[1] * o, u1[0] * o, l1,
+            u2[0], u2[1], -u2[1] * o, u2[0] * o, l2,
+        )  # fmt: skip
+
+    @wp.func_native(_SEG_LANES)
+    def seg_lanes(x0: scalar, py: scalar, p0: vec2, p1: vec2, p2: vec2, fr: mat35) -> mat3L:
+        """The triangle (p0, p1, p2; fr: its ``edge_frames``) against the pixel centres
+        (x0 + l, py), l < LANES, of one lane group: row 0, the smallest signed distance to an
+        edge line (>= 0 exactly inside or on the triangle); row 1, the squared distance d2 to
+        the boundary (the smallest squared segment distance, which inside is the squared
+        distance to the nearest edge line); row 2, the first edge that attains it (0, 1, 2).
+        With w = p - a, s = w . u, h = w . n, edge k's squared segment distance is
+        h^2 + (s - clamp(s, 0, length))^2."""
+        ...
 
     @wp.func
     def pair_add_lanes(
@@ -132,13 +217,12 @@ def _make(scalar):
         sat: wp.array(dtype=wp.int32),
         pix0: wp.int32,
         n: wp.int32,
-        px: vecL,
+        x0: scalar,
         py: scalar,
         p0: vec2,
         p1: vec2,
         p2: vec2,
-        ie: vec3,
-        o: scalar,
+        fr: mat35,
         inv_sigma: scalar,
         r2: scalar,
         log_eps: scalar,
@@ -150,13 +234,13 @@ def _make(scalar):
         store: wp.int32,
     ) -> wp.int32:
         """logsum[pix] += log(1 - D_f) for the kept pairs of the face with the n (<= LANES)
-        pixels pix0, pix0 + 1, ... of one row (centres px, py), and their coverage; with
-        ``store``, each added pair's derivative record goes to rec[cur], rec_pix[cur]
-        (cur + 1 onwards; returns the next free slot).
+        pixels pix0, pix0 + 1, ... of one row (centres x0 + l, py; fr: the face's
+        ``edge_frames``), and their coverage; with ``store``, each added pair's derivative
+        record goes to rec[cur], rec_pix[cur] (cur + 1 onwards; returns the next free slot).
 
-        The distances are computed for all lanes at once (vector arithmetic the compiler
-        turns into SIMD), as the smallest of the three segment distances (inside and out:
-        the same d2 as :func:`pair_term`); the per-lane rest is scalar. A pixel is skipped
+        The distances are computed for all lanes at once (``seg_lanes``, SIMD), as the
+        smallest of the three segment distances (inside and out: the same d2 as
+        :func:`pair_term`); the per-lane rest is scalar. A pixel is skipped
         when marked saturated (``sat``) or when this share's partial sum is already below
         log_eps (every term is <= 0, so the final sum is too: 1 - A < eps); its coverage is
         still recorded.
@@ -174,36 +258,30 @@ def _make(scalar):
         derivatives (the edge lengths and the winding are functions of the vertices and get
         no adjoint of their own).
         """
-        c0, d0 = edge_lanes(px, py, p0, p1 - p0, ie[0], o)
-        c1, d1 = edge_lanes(px, py, p1, p2 - p1, ie[1], o)
-        c2, d2 = edge_lanes(px, py, p2, p0 - p2, ie[2], o)
-        c = wp.min(wp.min(c0, c1), c2)
-        d = wp.min(wp.min(d0, d1), d2)
-        x = d * inv_sigma
+        hd = seg_lanes(x0, py, p0, p1, p2, fr)
         out = cur
         for l in range(LANES):
             if l < n:
                 pix = pix0 + l
                 if sat[pix] == 0:
-                    ins = c[l] >= scalar(0.0)
+                    ins = hd[0, l] >= scalar(0.0)
                     if logsum[pix] >= log_eps:
-                        if ins or d[l] <= r2:
-                            gg = fn.g_pair(x[l], gtab)
+                        if ins or hd[1, l] <= r2:
+                            x = hd[1, l] * inv_sigma
+                            gg = fn.g_pair(x, gtab)
                             term = -gg[0]
                             v = gg[1]
                             if ins:
-                                term = -(x[l] + gg[0])
+                                term = -(x + gg[0])
                                 v = scalar(1.0) + gg[1]
                                 cover[pix] = 1
                             logsum[pix] += term
                             if store != 0:
-                                # the first nearest edge (the first minimum, as pair_term
-                                # scans; selects, not branches: it is a coin flip)
-                                m1 = d1[l] < d0[l]
-                                m2 = d2[l] < wp.min(d0[l], d1[l])
-                                k = wp.where(m2, 2, wp.where(m1, 1, 0))
-                                rec[out] = vec3(scalar(2.0) * v * inv_sigma, px[l], py)
-                                rec_pix[out] = pix * 4 + k
+                                # (pix - pix0, not l: Warp 1.19 retypes the unrolled loop's
+                                # constant l when it is converted to a float)
+                                rec[out] = vec3(scalar(2.0) * v * inv_sigma,
+                                                x0 + scalar(pix - pix0), py)
+                                rec_pix[out] = pix * 4 + int(hd[2, l])
                                 out += 1
                     elif ins:
                         cover[pix] = 1
@@ -469,20 +547,17 @@ def _make(scalar):
         cur = base
         w = view_w[k]
         off = view_off[k]
-        ie = fn.inv_edge_lengths(p0, p1, p2)
         o = wp.sign(fn.cross2(p1 - p0, p2 - p0))  # winding, +-1 (active faces have area)
+        fr = edge_frames(p0, p1, p2, o)
         sl = face_slopes(p0, p1, p2, box, r)
         for j in range(box[2], box[3] + 1):
             row = off + j * w
             py = scalar(j) + scalar(0.5)
             span = row_span(p0, p1, p2, sl, py, r, box, w)
             for i in range(span[0], span[1], LANES):
-                px = vecL()
-                for l in range(LANES):
-                    px[l] = scalar(i + l) + scalar(0.5)
-                cur = pair_add_lanes(logsum, sat, row + i, span[1] - i, px, py, p0, p1, p2, ie,
-                                     o, inv_sigma, r2, log_eps, gtab, cover, rec, rec_pix, cur,
-                                     st)
+                cur = pair_add_lanes(logsum, sat, row + i, span[1] - i, scalar(i) + scalar(0.5),
+                                     py, p0, p1, p2, fr, inv_sigma, r2, log_eps, gtab, cover,
+                                     rec, rec_pix, cur, st)
         face_rec[f] = wp.vec2i(base, cur - base)
 
     @wp.kernel(enable_backward=False)
@@ -656,6 +731,10 @@ def _make(scalar):
         make_gtab=make_gtab,
         pair_term=pair_term,
         scatter=scatter,
+        edge_frames=edge_frames,
+        seg_lanes=seg_lanes,
+        mat35=mat35,
+        mat3L=mat3L,
         scatter_rec=scatter_rec,
         scatter_rec_grad=scatter_rec_grad,
         mark_saturated=mark_saturated,

@@ -461,6 +461,81 @@ def test_g_table_matches_exact():
     assert np.abs(d.numpy() + 1.0 / (1.0 + np.exp(x32))).max() < 3e-6
 
 
+_S32 = kernels.soft.kernels(wp.float32)
+
+
+@wp.func_native("#define NMR6D_SCALAR_SEG\n" + kernels.soft._SEG_LANES)
+def _seg_lanes_scalar(x0: float, py: float, p0: wp.vec2, p1: wp.vec2, p2: wp.vec2,
+                      fr: _S32.mat35) -> _S32.mat3L: ...
+
+
+@wp.kernel
+def _eval_seg_lanes(tri: wp.array(dtype=wp.vec2), pix: wp.array(dtype=wp.vec2),
+                    simd: wp.array(dtype=_S32.mat3L), plain: wp.array(dtype=_S32.mat3L)):
+    i = wp.tid()
+    p0 = tri[3 * i]
+    p1 = tri[3 * i + 1]
+    p2 = tri[3 * i + 2]
+    fr = _S32.edge_frames(p0, p1, p2, wp.sign(_F32.cross2(p1 - p0, p2 - p0)))
+    simd[i] = _S32.seg_lanes(pix[i][0], pix[i][1], p0, p1, p2, fr)
+    plain[i] = _seg_lanes_scalar(pix[i][0], pix[i][1], p0, p1, p2, fr)
+
+
+def _cross2(u, v):
+    return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+
+
+def _seg_d2(p, a, b):
+    e = b - a
+    s = np.clip(((p - a) @ e) / (e @ e), 0.0, 1.0)
+    q = p - a - s[:, None] * e
+    return (q * q).sum(1)
+
+
+def test_seg_lanes_simd_and_plain_match_numpy():
+    """The lane-group distances of the default scatter (a native snippet: clang vectors on the
+    CPU, a plain loop on CUDA, checked here on the CPU) against numpy: the signed distance to
+    the nearest edge line (>= 0 exactly inside), the squared distance to the boundary and the
+    first nearest edge, for both windings, sub-pixel and long faces, pixels inside and out."""
+    kernels.init()
+    rng = np.random.default_rng(7)
+    n = 400
+    scale = rng.choice([0.3, 2.0, 12.0], size=n)[:, None, None]
+    tri = rng.normal(size=(n, 3, 2)) * scale + rng.uniform(0, 20, size=(n, 1, 2))
+    pix = rng.uniform(-4, 24, size=(n, 2)).astype(np.float32) + 0.5
+    tri = tri.astype(np.float32)
+    simd = wp.zeros(n, dtype=_S32.mat3L)
+    plain = wp.zeros(n, dtype=_S32.mat3L)
+    wp.launch(_eval_seg_lanes, dim=n, inputs=[wp.array(tri.reshape(-1, 2), dtype=wp.vec2),
+                                               wp.array(pix, dtype=wp.vec2)],
+              outputs=[simd, plain])
+    simd, plain = simd.numpy(), plain.numpy()
+    assert simd.shape == (n, 3, kernels.soft.LANES)
+    t64 = tri.astype(np.float64)
+    n_in = 0
+    for i in range(n):
+        p = np.stack([pix[i, 0] + np.arange(kernels.soft.LANES), np.full(kernels.soft.LANES,
+                                                                          pix[i, 1])], 1)
+        a, b, c = t64[i]
+        o = np.sign(_cross2(b - a, c - a))
+        h = np.stack([o * _cross2(e1 - e0, p - e0) / np.linalg.norm(e1 - e0)
+                      for e0, e1 in ((a, b), (b, c), (c, a))])
+        d2 = np.stack([_seg_d2(p, e0, e1) for e0, e1 in ((a, b), (b, c), (c, a))])
+        inside = (h >= 0).all(0)
+        n_in += inside.sum()
+        for got in (simd[i], plain[i]):
+            np.testing.assert_allclose(got[0], h.min(0), atol=2e-4 * (1 + np.abs(h).max()))
+            np.testing.assert_allclose(got[1], d2.min(0), rtol=2e-4, atol=2e-4)
+            srt = np.sort(d2, 0)
+            clear = srt[1] - srt[0] > 1e-3 * (1 + srt[0])  # no near-tie for the nearest edge
+            assert (got[2][clear] == d2.argmin(0)[clear]).all()
+            # inside, d2 is the squared distance to the nearest edge line
+            np.testing.assert_allclose(got[1][inside], (h.min(0) ** 2)[inside], rtol=2e-4,
+                                       atol=2e-4)
+        np.testing.assert_allclose(simd[i], plain[i], rtol=1e-5, atol=1e-5)
+    assert n_in > 50  # the inside branch was exercised
+
+
 def test_float32_custom_adjoint_matches_generated_and_float64():
     """In float32 (the table's family) the custom adjoint equals the generated one to float32
     rounding, and both equal the float64 gradient to 1e-4 (norm-relative)."""
