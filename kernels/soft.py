@@ -550,14 +550,21 @@ def _make(scalar):
         o = wp.sign(fn.cross2(p1 - p0, p2 - p0))  # winding, +-1 (active faces have area)
         fr = edge_frames(p0, p1, p2, o)
         sl = face_slopes(p0, p1, p2, box, r)
-        for j in range(box[2], box[3] + 1):
-            row = off + j * w
-            py = scalar(j) + scalar(0.5)
-            span = row_span(p0, p1, p2, sl, py, r, box, w)
-            for i in range(span[0], span[1], LANES):
-                cur = pair_add_lanes(logsum, sat, row + i, span[1] - i, scalar(i) + scalar(0.5),
-                                     py, p0, p1, p2, fr, inv_sigma, r2, log_eps, gtab, cover,
-                                     rec, rec_pix, cur, st)
+        j = box[2]
+        py = scalar(j) + scalar(0.5)
+        span = row_span(p0, p1, p2, sl, py, r, box, w)
+        i = span[0]
+        while j <= box[3]:
+            if i < span[1]:
+                cur = pair_add_lanes(logsum, sat, off + j * w + i, span[1] - i,
+                                     scalar(i) + scalar(0.5), py, p0, p1, p2, fr, inv_sigma, r2,
+                                     log_eps, gtab, cover, rec, rec_pix, cur, st)
+                i += LANES
+            if i >= span[1]:
+                j += 1
+                py = scalar(j) + scalar(0.5)
+                span = row_span(p0, p1, p2, sl, py, r, box, w)
+                i = span[0]
         face_rec[f] = wp.vec2i(base, cur - base)
 
     @wp.kernel(enable_backward=False)
