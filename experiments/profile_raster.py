@@ -40,7 +40,7 @@ SITES = {
     "scatter[0]": "soft scatter: pair terms into the log-sums, pair records",
     "alpha": "A = 1 - exp(logsum) and dA/dlogsum",
     "scatter'[0]": "adjoint of the scatter and of alpha: one pass over the pair records",
-    "project'": "Warp's generated adjoint of the projection",
+    "project'": "adjoint of the projection (project_grad, summed per run of vertices)",
     "rotations'": "Warp's generated adjoint of so3_exp",
 }
 

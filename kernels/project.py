@@ -67,6 +67,57 @@ def _make(scalar):
             depth[v] = p[2]
 
     @wp.kernel(enable_backward=False)
+    def project_grad(
+        verts: wp.array(dtype=vec3),
+        vert_inst: wp.array(dtype=wp.int32),
+        inst_view: wp.array(dtype=wp.int32),
+        R: wp.array(dtype=mat33),
+        t: wp.array(dtype=vec3),
+        K: wp.array(dtype=vec4),
+        chunk: wp.int32,
+        uv_adj: wp.array2d(dtype=vec2),
+        R_adj: wp.array(dtype=mat33),
+        t_adj: wp.array(dtype=vec3),
+    ):
+        """Adjoint of ``project`` for the pose (launch: copies x ceil(V / chunk)):
+        R_adj[b] += dL/dR and t_adj[b] += dL/dt from uv_adj = dL/duv. With P = R v + t and
+        z = max(P_z, 1e-4): du/dP = (fx / z, 0, -fx P_x / z^2), dv/dP = (0, fy / z,
+        -fy P_y / z^2) (no z terms where the floor holds), dL/dt = sum of dL/dP over the
+        instance's vertices and dL/dR = sum of dL/dP v^T. A thread sums a run of ``chunk``
+        vertices and adds once per instance it meets, where the generated adjoint adds per
+        vertex (the vertices and the intrinsics get no gradient; depth, which only decides
+        which faces are active, has none). The tests hold it equal to the generated adjoint."""
+        c, n = wp.tid()
+        v0 = n * chunk
+        v1 = wp.min(v0 + chunk, verts.shape[0])
+        b = vert_inst[v0]
+        gR = mat33()
+        gt = vec3()
+        for v in range(v0, v1):
+            bv = vert_inst[v]
+            if bv != b:
+                wp.atomic_add(R_adj, b, gR)
+                wp.atomic_add(t_adj, b, gt)
+                gR = mat33()
+                gt = vec3()
+                b = bv
+            k = K[inst_view[b]]
+            x = verts[v]
+            p = R[b] * x + t[b]
+            g = uv_adj[c, v]
+            zc = wp.max(p[2], scalar(1.0e-4))
+            gu = g[0] * k[0] / zc
+            gv = g[1] * k[1] / zc
+            gz = scalar(0.0)
+            if p[2] > scalar(1.0e-4):
+                gz = -(gu * p[0] + gv * p[1]) / zc
+            gp = vec3(gu, gv, gz)
+            gt += gp
+            gR += wp.outer(gp, x)
+        wp.atomic_add(R_adj, b, gR)
+        wp.atomic_add(t_adj, b, gt)
+
+    @wp.kernel(enable_backward=False)
     def sum_shares(uv_adj: wp.array2d(dtype=vec2)):
         """uv_adj[0, v] = sum over rows c of uv_adj[c, v] (launch: V). When every thread's
         share of the faces reads row 0 of uv (the projection ran once), the shares' adjoints,
@@ -87,6 +138,7 @@ def _make(scalar):
         so3_exp=so3_exp,
         rotations=rotations,
         project=project,
+        project_grad=project_grad,
         sum_shares=sum_shares,
     )
 

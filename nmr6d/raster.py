@@ -14,13 +14,14 @@ Shapes and conventions
 
 Gradients come from Warp's autodiff tape: the projection, the soft scatter (one tape per
 thread's share of the faces) and the final ``A = 1 - exp(logsum)`` are recorded on tapes whose
-``backward`` runs in reverse order. Nothing here hand-derives a gradient: the projection's
-adjoint is Warp's generated one; the default scatter and alpha are forward-only Warp kernels
-whose adjoints are one Warp kernel (``scatter_rec_grad``, over the per-pair records the forward
-stored, with alpha's per-pixel factor dA/dlogsum; kernels/soft.py), recorded with
-``tape.record_func`` and held
-equal to Warp's generated adjoints (the "generated" variant) and to finite differences by the
-tests.
+``backward`` runs in reverse order. Nothing here hand-derives a gradient: the rotations'
+adjoint is Warp's generated one; the projection's is a Warp kernel that sums a run of vertices
+before it adds to the pose's gradient (``project_grad``, kernels/project.py; the generated one
+adds per vertex); the default scatter and alpha are forward-only Warp kernels whose adjoints
+are one Warp kernel (``scatter_rec_grad``, over the per-pair records the forward stored, with
+alpha's per-pixel factor dA/dlogsum; kernels/soft.py). These are recorded with
+``tape.record_func`` and held equal to Warp's generated adjoints (for the scatter: the
+"generated" variant) and to finite differences by the tests.
 
 Buffers: per-pixel buffers grow (with slack) and are viewed at each call's size; the pose,
 intrinsics, mask and weight arrays are refilled in place. So the arrays a call returns (``A``,
@@ -445,6 +446,9 @@ class SoftRasterizer:
         self.gtab = self.ks.make_gtab(d)
         # the instances' rotations so3_exp(omega) @ R0, formed per forward (kernels/project)
         self.R = wp.zeros(mesh.n_instances, dtype=self.kp.mat33, device=d, requires_grad=True)
+        # vertices per thread of the projection's adjoint: a CPU thread sums a long run and adds
+        # once; a GPU takes one vertex a thread (atomics are cheap there, parallelism is not)
+        self._proj_chunk = 256 if d.is_cpu else 1
         # the custom forward's pair records (grown on demand) and each face's slots in them
         self.face_rec = wp.zeros(len(mesh.faces), dtype=wp.vec2i, device=d)
         # one counter per share, each on a cache line of its own (16 int32 = 64 bytes apart):
@@ -662,8 +666,11 @@ class SoftRasterizer:
             def proj_back() -> None:
                 if shared_uv and self.nb > 1:
                     L("uv'", kp.sum_shares, nv, [], [self.uv.grad])
-                # Warp's generated adjoints, in reverse order (as the tape runs them)
-                L.adjoint("project'", kp.project, dim_p, proj_in, proj_out)
+                # in reverse order (as the tape runs them): the projection's adjoint (summed
+                # per run of vertices, held equal to Warp's generated one by the tests), then
+                # Warp's generated adjoint of the rotations
+                L("project'", kp.project_grad, (dim_p[0], -(-nv // self._proj_chunk)),
+                  proj_in + [self._proj_chunk], [self.uv.grad, self.R.grad, self.t.grad])
                 L.adjoint("rotations'", kp.rotations, B, rot_in, rot_out)
 
             self.tape_proj.record_func(proj_back, arrays=[self.R, self.uv])

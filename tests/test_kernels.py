@@ -788,3 +788,48 @@ def test_so3_kernel_matches_numpy():
     A1 = warp_silhouette(v, f, R0, [0, 0, 5.0], SMALL_K, omega=omega, dtype="float64")
     A2 = warp_silhouette(v, f, so3_exp(omega) @ R0, [0, 0, 5.0], SMALL_K, dtype="float64")
     np.testing.assert_allclose(A1, A2, atol=1e-12)
+
+
+@pytest.mark.parametrize("chunk", [1, 7, 256])
+def test_projection_adjoint_matches_generated(chunk):
+    """``project_grad`` (the projection's adjoint, summed per run of ``chunk`` vertices) equals
+    Warp's generated adjoint of ``project`` in float64: three instances of uneven sizes, two
+    uv copies, two views, and vertices at or behind the depth floor (no z gradient there)."""
+    kernels.init()
+    kp = kernels.project.kernels(wp.float64)
+    rng = np.random.default_rng(3)
+    counts = [5, 11, 17]
+    nv = sum(counts)
+    verts = rng.normal(size=(nv, 3))
+    vert_inst = np.repeat(np.arange(3), counts).astype(np.int32)
+    R = np.stack([euler_to_matrix(rng.uniform(-1, 1, 3)) for _ in range(3)])
+    t = np.array([[0.1, -0.2, 6.0], [0.3, 0.1, 4.0], [0.0, 0.0, 0.0]])  # the last straddles z=0
+    K = np.array([[200.0, 210.0, 32.0, 24.0], [120.0, 120.0, 16.0, 16.0]])
+    uv_adj = rng.normal(size=(2, nv, 2))
+
+    def arrays():
+        return dict(
+            verts=wp.array(verts, dtype=kp.vec3), vert_inst=wp.array(vert_inst),
+            inst_view=wp.array(np.array([0, 1, 0], np.int32)),
+            R=wp.array(R, dtype=kp.mat33, requires_grad=True),
+            t=wp.array(t, dtype=kp.vec3, requires_grad=True),
+            K=wp.array(K, dtype=kp.vec4),
+            uv=wp.zeros((2, nv), dtype=kp.vec2, requires_grad=True),
+            depth=wp.zeros(nv, dtype=wp.float64),
+        )
+
+    a = arrays()
+    ins = [a["verts"], a["vert_inst"], a["inst_view"], a["R"], a["t"], a["K"]]
+    tape = wp.Tape()
+    with tape:
+        wp.launch(kp.project, dim=(2, nv), inputs=ins, outputs=[a["uv"], a["depth"]])
+    assert (a["depth"].numpy()[vert_inst == 2] < 1e-4).any()  # the floor is exercised
+    tape.backward(grads={a["uv"]: wp.array(uv_adj, dtype=kp.vec2)})
+    b = arrays()
+    wp.launch(kp.project_grad, dim=(2, -(-nv // chunk)),
+              inputs=[b["verts"], b["vert_inst"], b["inst_view"], b["R"], b["t"], b["K"], chunk],
+              outputs=[wp.array(uv_adj, dtype=kp.vec2), b["R"].grad, b["t"].grad])
+    for name in ("R", "t"):
+        want, got = a[name].grad.numpy(), b[name].grad.numpy()
+        assert np.abs(want).max() > 1.0
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
