@@ -31,6 +31,14 @@ def g_table() -> np.ndarray:
     return np.stack([g0, d0, c2, c3], 1).astype(np.float32)
 
 
+@wp.func_native("__builtin_assume(i >= 0);\nreturn i;")
+def nonneg(i: wp.int32) -> wp.int32:
+    """i, promised to be >= 0 (for indices that are so by construction; breaking the promise
+    is undefined). Warp wraps a negative array index (i += length) on every access; with the
+    promise the compiler drops that (measured: a quarter of the soft scatter's adjoint)."""
+    ...
+
+
 def _make(scalar):
     vec2 = wp.types.vector(2, scalar)
     vec3 = wp.types.vector(3, scalar)

@@ -49,7 +49,7 @@ from types import SimpleNamespace
 import numpy as np
 import warp as wp
 
-from .common import FUNCS, g_table
+from .common import FUNCS, g_table, nonneg
 
 # Pixels per lane group in the custom scatter: the row spans of a car's small faces are a few
 # pixels long; 8 measured faster than 4 or 16 (AVX-width float32 vectors).
@@ -262,7 +262,7 @@ def _make(scalar):
         out = cur
         for l in range(LANES):
             if l < n:
-                pix = pix0 + l
+                pix = nonneg(pix0 + l)
                 if sat[pix] == 0:
                     ins = hd[0, l] >= scalar(0.0)
                     if logsum[pix] >= log_eps:
@@ -279,9 +279,10 @@ def _make(scalar):
                             if store != 0:
                                 # (pix - pix0, not l: Warp 1.19 retypes the unrolled loop's
                                 # constant l when it is converted to a float)
-                                rec[out] = vec3(scalar(2.0) * v * inv_sigma,
+                                q = nonneg(out)
+                                rec[q] = vec3(scalar(2.0) * v * inv_sigma,
                                                 x0 + scalar(pix - pix0), py)
-                                rec_pix[out] = pix * 4 + int(hd[2, l])
+                                rec_pix[q] = pix * 4 + int(hd[2, l])
                                 out += 1
                     elif ins:
                         cover[pix] = 1
@@ -604,9 +605,10 @@ def _make(scalar):
         # a coin flip per record (branching on it cost a quarter of this kernel, measured)
         verts = mat32(p0[0], p0[1], p1[0], p1[1], p2[0], p2[1])
         acc = mat32()
-        for q in range(fr[0], fr[0] + fr[1]):
+        for qq in range(fr[0], fr[0] + fr[1]):
+            q = nonneg(qq)
             pk = rec_pix[q]
-            pp = pk >> 2
+            pp = nonneg(pk >> 2)
             g = dA[pp]
             if g != scalar(0.0):
                 g *= A_adj[pp]
