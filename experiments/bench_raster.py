@@ -251,7 +251,7 @@ def kept_pairs(rast: SoftRasterizer) -> tuple[int, int]:
     pair adds exactly -log 2 (the cut-off radius unchanged). Call after a forward (its
     log-sum tells the saturated pixels); the log-sum is overwritten."""
     assert rast.nb == 1, "count with a one-thread rasteriser"
-    unsat = rast.logsum.numpy() >= math.log(rast.s.eps)
+    unsat = rast.log_sum() >= math.log(rast.s.eps)
     rast.logsum.zero_()
     wp.launch(rast.ks.scatter["generated"], dim=len(rast.mesh.faces),
               inputs=rast.scatter_inputs(0, rast.scalar(rast.s.r2), rast.no_skip, 1e-30),

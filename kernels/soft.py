@@ -4,21 +4,26 @@ For pixel centre p and an active face f (see ``common.face_active``):
 ``d2 = squared distance from p to f's boundary``, ``x = +d2 / sigma`` inside, ``-d2 / sigma``
 outside (sigma in px^2), ``D_f = sigmoid(x)``, and
 ``A(p) = 1 - prod_f (1 - D_f) = 1 - exp(logsum(p))``, ``logsum(p) = sum_f -softplus(x_f)``.
-The sum is accumulated with ``+=`` only (no running product: the tape's adjoint of a dynamic loop
-sees no loop-carried state); the exponential is taken in a later kernel. With ``x = d2 / sigma``
-the term is ``-(x + g(x))`` inside and ``-g(x)`` outside, ``g(x) = log(1 + exp(-x))``: float32
-reads g from a table of cubics (``common.g_table``; error < 1e-8, slope error < 3e-6; about a
-third of the cost of exp + log), float64 computes it exactly (gradient checks).
+The kernels with Warp's generated adjoint (the "generated" and "plain" variants) accumulate the
+sum with ``+=`` only (no running product: the tape's adjoint of a dynamic loop sees no
+loop-carried state) and take the exponential in a later kernel. With ``x = d2 / sigma`` the
+term is ``-(x + g(x))`` inside and ``-g(x)`` outside, ``g(x) = log(1 + exp(-x))``: their
+float32 reads g from a table of cubics (``common.g_table``; error < 1e-8, slope error < 3e-6),
+float64 computes it exactly (gradient checks). The default forward (``scatter_rec``), which
+has a hand-written adjoint and no tape replay, multiplies the transmittance
+``prod_f (1 - D_f)`` directly: each factor is ``exp(-x) sigmoid(x)`` inside and ``sigmoid(x)``
+outside, one exp and one division per pair, computed for 8 pixels at once (``seg_lanes``).
 
 Work is bounded two ways, both exact to within the cut-off ``eps``:
 * an outside pair whose ``D_f < eps`` (``d2 > r2 = sigma * ln((1 - eps) / eps)``) is dropped, so
   a face visits only the pixels of its box grown by ``r = sqrt(r2)``;
 * the deep-interior skip: a pixel with ``logsum < ln(eps)`` has ``1 - A < eps`` and a gradient
   of the same order, so ``A = 1`` there and its adjoint is 0. The default forward
-  (``scatter_rec``) skips a pixel once its partial sum (this share's terms so far) is below
-  ``ln(eps)``: every term is <= 0, so the final sum is below it too, and ``alpha_rec`` sets
-  ``A = 1`` wherever ``logsum < ln(eps)``; the result does not depend on the face order or the
-  thread count (a pixel either saturates, or all its terms were added). The generated variants
+  (``scatter_rec``) skips a pixel once its partial product (this share's factors so far) is
+  below ``eps``: every factor is <= 1, so the final product is below it too, and ``alpha_rec``
+  sets ``A = 1`` wherever the transmittance is below ``eps``; the result does not depend on the
+  face order or the thread count (a pixel either saturates, or all its factors were taken).
+  The generated variants
   instead mark the saturated pixels after the forward (``mark_saturated``) and their replayed
   adjoints skip them, and whole faces whose grown box holds only saturated pixels, in O(1)
   through a summed-area table of the unsaturated pixels (``sat_rows``, ``sat_cols``).
@@ -35,10 +40,11 @@ forward have no record, and records of pixels that saturated later meet a zero a
 tests hold it equal to Warp's generated adjoint of the "generated" scatter (float64 to 1e-9) and
 to finite differences.
 
-Threads: a launch takes one share of the faces (f = share, share + nshares, ...) and adds into
-its own log-sum buffer (and record buffer), so concurrent launches (Warp releases the GIL during
-a launch) never write the same memory; ``alpha_rec`` (``combine`` for the generated variants)
-sums the buffers. Interleaving keeps the shares balanced.
+Threads: a launch takes one share of the faces (f = share, share + nshares, ...) and writes
+its own log-sum or transmittance buffer (and record buffer), so concurrent launches (Warp
+releases the GIL during a launch) never write the same memory; ``alpha_rec`` multiplies the
+shares' transmittances (``combine`` sums the generated variants' log-sums). Interleaving keeps
+the shares balanced.
 
 Pixel buffers are flat: view k occupies ``[view_off[k], view_off[k] + view_h[k] * view_w[k])``,
 row-major. Summed-area tables are flat too, ``(h + 1) * (w + 1)`` ints at ``sat_off[k]``.
@@ -56,22 +62,24 @@ from .common import FUNCS, g_table, nonneg
 LANES = 8
 
 
-# The per-lane-group distances of the custom scatter as a native snippet (``seg_lanes``).
-# Warp's CPU code leaves the vectorisation of its vector types to LLVM's SLP vectoriser, which
-# vectorised one formulation of these distances and scalarised a cheaper one (measured,
-# experiments/results/bench_raster.md); clang's vector extensions make the SIMD explicit. CUDA
+# The per-lane-group work of the custom scatter as a native snippet (``seg_lanes``): the edge
+# distances and each pair's factor 1 - D. Warp's CPU code leaves the vectorisation of its vector
+# types to LLVM's SLP vectoriser, which vectorised one formulation of the distances and
+# scalarised a cheaper one (measured); clang's vector extensions make the SIMD explicit. CUDA
 # (one thread per face, no lanes to fill) gets the same arithmetic as a plain loop, as does a
 # build with NMR6D_SCALAR_SEG defined (the tests check the two against each other).
 _SEG_LANES = """
 typedef decltype(py) T;
-wp::mat_t<3, LANE_COUNT, T> r;
+wp::mat_t<5, LANE_COUNT, T> r;
 #if defined(__clang__) && !defined(__CUDA_ARCH__) && !defined(NMR6D_SCALAR_SEG)
 typedef T V __attribute__((ext_vector_type(LANE_COUNT)));
 V lane;
 for (int l = 0; l < LANE_COUNT; ++l) lane[l] = T(l);
 const V zero = (V)T(0);
+const V one = (V)T(1);
 V hm, dm;
-decltype(hm < hm) k;
+typedef decltype(hm < hm) M;
+M k;
 #define NMR6D_EDGE(A, K)                                                           \\
     {                                                                              \\
         const T wx = x0 - A.c[0], wy = py - A.c[1];                                \\
@@ -87,7 +95,7 @@ decltype(hm < hm) k;
             dm = d;                                                                \\
             k = k ^ k;                                                             \\
         } else {                                                                   \\
-            const auto m = d < dm; /* strict: the first nearest edge */            \\
+            const M m = d < dm; /* strict: the first nearest edge */               \\
             k = (m & K) | (~m & k);                                                \\
             hm = __builtin_elementwise_min(hm, h);                                 \\
             dm = __builtin_elementwise_min(dm, d);                                 \\
@@ -97,11 +105,25 @@ NMR6D_EDGE(p0, 0)
 NMR6D_EDGE(p1, 1)
 NMR6D_EDGE(p2, 2)
 #undef NMR6D_EDGE
+// y = exp(-x), x = d2 / sigma (floored at -80: no denormals)
+const V x = __builtin_elementwise_min(dm * inv_sigma, (V)T(80));
+V y;
+EXP_NEG_LANES
+const V sg = one / (one + y);  // sigmoid(x)
+const M ins = hm >= zero;
+// inside: 1 - D = 1 - sigmoid(x) = y sigmoid(x), v = sigmoid(x);
+// outside: 1 - D = sigmoid(x), v = sigmoid(x) - 1 (bitwise selects: exact)
+const V f = __builtin_bit_cast(V, (ins & __builtin_bit_cast(M, y * sg))
+                                      | (~ins & __builtin_bit_cast(M, sg)));
+const V v = __builtin_bit_cast(V, (ins & __builtin_bit_cast(M, sg))
+                                      | (~ins & __builtin_bit_cast(M, sg - one)));
 const V kf = __builtin_convertvector(k, V);
 for (int l = 0; l < LANE_COUNT; ++l) {
     r.data[0][l] = hm[l];
     r.data[1][l] = dm[l];
     r.data[2][l] = kf[l];
+    r.data[3][l] = f[l];
+    r.data[4][l] = v[l];
 }
 #else
 const T* verts[3] = {&p0.c[0], &p1.c[0], &p2.c[0]};
@@ -118,10 +140,45 @@ for (int l = 0; l < LANE_COUNT; ++l) {
         }
         if (K == 0 || h < r.data[0][l]) r.data[0][l] = h;
     }
+    const T x = r.data[1][l] * inv_sigma;
+    const T y = wp::exp(-(x < T(80) ? x : T(80)));
+    const T sg = T(1) / (T(1) + y);
+    const bool ins = r.data[0][l] >= T(0);
+    r.data[3][l] = ins ? y * sg : sg;
+    r.data[4][l] = ins ? sg : sg - T(1);
 }
 #endif
 return r;
 """.replace("LANE_COUNT", str(LANES))
+
+# exp(-x) for x in [0, 80], all lanes at once. float32: Cephes' expf (range reduction by
+# ln 2 in two parts, a degree-7 polynomial, 2^n through the exponent bits; within 2 ulp,
+# tests/test_kernels.py); float64 (the gradient checks) calls exp per lane.
+_EXP_NEG_F32 = """
+{
+    typedef int VI __attribute__((ext_vector_type(LANE_COUNT)));
+    const V z = -x;
+    const V n = __builtin_elementwise_floor(z * T(1.44269504088896341) + T(0.5));
+    const V u = (z - n * T(0.693359375)) + n * T(2.12194440e-4);
+    V p = (V)T(1.9875691500e-4);
+    p = p * u + T(1.3981999507e-3);
+    p = p * u + T(8.3334519073e-3);
+    p = p * u + T(4.1665795894e-2);
+    p = p * u + T(1.6666665459e-1);
+    p = p * u + T(5.0000001201e-1);
+    p = p * u * u + u + T(1);
+    y = p * __builtin_bit_cast(V, (__builtin_convertvector(n, VI) + 127) << 23);
+}
+""".replace("LANE_COUNT", str(LANES))
+_EXP_NEG_F64 = """
+for (int l = 0; l < LANE_COUNT; ++l) y[l] = wp::exp(-x[l]);
+""".replace("LANE_COUNT", str(LANES))
+
+
+def seg_lanes_snippet(scalar) -> str:
+    """``seg_lanes``' native code for ``scalar`` (wp.float32 or wp.float64)."""
+    return _SEG_LANES.replace("EXP_NEG_LANES",
+                              _EXP_NEG_F32 if scalar == wp.float32 else _EXP_NEG_F64)
 
 
 def _make(scalar):
@@ -178,7 +235,7 @@ def _make(scalar):
 
     mat32 = wp.types.matrix(shape=(3, 2), dtype=scalar)
     mat35 = wp.types.matrix(shape=(3, 5), dtype=scalar)
-    mat3L = wp.types.matrix(shape=(3, LANES), dtype=scalar)
+    mat5L = wp.types.matrix(shape=(5, LANES), dtype=scalar)
 
     @wp.func
     def edge_frames(p0: vec2, p1: vec2, p2: vec2, o: scalar) -> mat35:
@@ -200,20 +257,26 @@ def _make(scalar):
             u2[0], u2[1], -u2[1] * o, u2[0] * o, l2,
         )  # fmt: skip
 
-    @wp.func_native(_SEG_LANES)
-    def seg_lanes(x0: scalar, py: scalar, p0: vec2, p1: vec2, p2: vec2, fr: mat35) -> mat3L:
+    @wp.func_native(seg_lanes_snippet(scalar))
+    def seg_lanes(
+        x0: scalar, py: scalar, p0: vec2, p1: vec2, p2: vec2, fr: mat35, inv_sigma: scalar
+    ) -> mat5L:
         """The triangle (p0, p1, p2; fr: its ``edge_frames``) against the pixel centres
-        (x0 + l, py), l < LANES, of one lane group: row 0, the smallest signed distance to an
-        edge line (>= 0 exactly inside or on the triangle); row 1, the squared distance d2 to
-        the boundary (the smallest squared segment distance, which inside is the squared
-        distance to the nearest edge line); row 2, the first edge that attains it (0, 1, 2).
+        (x0 + l, py), l < LANES, of one lane group, per lane: row 0, the smallest signed
+        distance to an edge line (>= 0 exactly inside or on the triangle); row 1, the squared
+        distance d2 to the boundary (the smallest squared segment distance, which inside is
+        the squared distance to the nearest edge line); row 2, the first edge that attains it
+        (0, 1, 2); row 3, the pair's factor 1 - D_f; row 4, v = -sigma d log(1 - D_f) / d d2.
         With w = p - a, s = w . u, h = w . n, edge k's squared segment distance is
-        h^2 + (s - clamp(s, 0, length))^2."""
+        h^2 + (s - clamp(s, 0, length))^2. With x = d2 / sigma, y = exp(-x) and
+        sg = sigmoid(x) = 1 / (1 + y): inside, 1 - D_f = 1 - sigmoid(x) = y sg and v = sg;
+        outside, 1 - D_f = sigmoid(x) = sg and v = sg - 1 (x is floored at 80: e^-80 is
+        saturated whatever eps)."""
         ...
 
     @wp.func
     def pair_add_lanes(
-        logsum: wp.array(dtype=scalar),
+        trans: wp.array(dtype=scalar),
         sat: wp.array(dtype=wp.int32),
         pix0: wp.int32,
         n: wp.int32,
@@ -225,29 +288,30 @@ def _make(scalar):
         fr: mat35,
         inv_sigma: scalar,
         r2: scalar,
-        log_eps: scalar,
-        gtab: wp.array(dtype=vec4),
+        eps_sat: scalar,
         cover: wp.array(dtype=wp.int32),
         rec: wp.array(dtype=vec3),
         rec_pix: wp.array(dtype=wp.int32),
         cur: wp.int32,
         store: wp.int32,
     ) -> wp.int32:
-        """logsum[pix] += log(1 - D_f) for the kept pairs of the face with the n (<= LANES)
-        pixels pix0, pix0 + 1, ... of one row (centres x0 + l, py; fr: the face's
-        ``edge_frames``), and their coverage; with ``store``, each added pair's derivative
-        record goes to rec[cur], rec_pix[cur] (cur + 1 onwards; returns the next free slot).
+        """trans[pix] *= 1 - D_f for the kept pairs of the face with the n (<= LANES) pixels
+        pix0, pix0 + 1, ... of one row (centres x0 + l, py; fr: the face's ``edge_frames``),
+        and their coverage; with ``store``, each added pair's derivative record goes to
+        rec[cur], rec_pix[cur] (cur + 1 onwards; returns the next free slot).
 
-        The distances are computed for all lanes at once (``seg_lanes``, SIMD), as the
-        smallest of the three segment distances (inside and out: the same d2 as
-        :func:`pair_term`); the per-lane rest is scalar. A pixel is skipped
-        when marked saturated (``sat``) or when this share's partial sum is already below
-        log_eps (every term is <= 0, so the final sum is too: 1 - A < eps); its coverage is
-        still recorded.
+        ``seg_lanes`` computes the distances and the factors for all lanes at once (SIMD): d2
+        is the smallest of the three segment distances (inside and out: the same d2 as
+        :func:`pair_term`); the per-lane rest is scalar. A pixel is skipped when marked
+        saturated (``sat``) or when this share's partial product is already below eps_sat
+        (eps, or 0 without the interior skip: every factor is <= 1, so the final product is
+        too, and 1 - A < eps); its coverage is still recorded. (A product here, where the
+        generated variants sum logs: this kernel has no generated adjoint to confuse, and a
+        product needs no log per pair.)
 
-        The record (see ``scatter_rec_grad``): with x = d2 / sigma the term is
-        -(x + g(x)) inside and -g(x) outside (g as in pair_term), so
-        d term / d d2 = -v / sigma, v = 1 + g'(x) inside and g'(x) outside. d2 is the
+        The record (see ``scatter_rec_grad``): the pair's term log(1 - D_f) has
+        d term / d d2 = -v / sigma (v from ``seg_lanes``: 1 + g'(x) inside and g'(x)
+        outside, x = d2 / sigma, g as in pair_term). d2 is the
         minimum over the edges a-b and over s of |p - a - s (b - a)|^2; at the minimiser
         (the first nearest edge k, foot s*, q = p - a - s* (b - a)) the envelope theorem
         gives dd2/da = -2 q (1 - s*), dd2/db = -2 q s*. So the pair's gradient is
@@ -258,29 +322,24 @@ def _make(scalar):
         derivatives (the edge lengths and the winding are functions of the vertices and get
         no adjoint of their own).
         """
-        hd = seg_lanes(x0, py, p0, p1, p2, fr)
+        hd = seg_lanes(x0, py, p0, p1, p2, fr, inv_sigma)
         out = cur
         for l in range(LANES):
             if l < n:
                 pix = nonneg(pix0 + l)
                 if sat[pix] == 0:
                     ins = hd[0, l] >= scalar(0.0)
-                    if logsum[pix] >= log_eps:
+                    tp = trans[pix]
+                    if tp >= eps_sat:
                         if ins or hd[1, l] <= r2:
-                            x = hd[1, l] * inv_sigma
-                            gg = fn.g_pair(x, gtab)
-                            term = -gg[0]
-                            v = gg[1]
                             if ins:
-                                term = -(x + gg[0])
-                                v = scalar(1.0) + gg[1]
                                 cover[pix] = 1
-                            logsum[pix] += term
+                            trans[pix] = tp * hd[3, l]
                             if store != 0:
                                 # (pix - pix0, not l: Warp 1.19 retypes the unrolled loop's
                                 # constant l when it is converted to a float)
                                 q = nonneg(out)
-                                rec[q] = vec3(scalar(2.0) * v * inv_sigma,
+                                rec[q] = vec3(scalar(2.0) * hd[4, l] * inv_sigma,
                                                 x0 + scalar(pix - pix0), py)
                                 rec_pix[q] = pix * 4 + int(hd[2, l])
                                 out += 1
@@ -503,22 +562,23 @@ def _make(scalar):
         use_skip: wp.array(dtype=wp.int32),
         inv_sigma: scalar,
         r2: scalar,
-        log_eps: scalar,
+        eps_sat: scalar,
         znear: scalar,
         area_eps: scalar,
         share: wp.int32,
         nshares: wp.int32,
-        gtab: wp.array(dtype=vec4),
         store: wp.int32,
-        logsum: wp.array(dtype=scalar),
+        trans: wp.array(dtype=scalar),
         cover: wp.array(dtype=wp.int32),
         rec: wp.array(dtype=vec3),
         rec_pix: wp.array(dtype=wp.int32),
         face_rec: wp.array(dtype=wp.vec2i),
         rec_count: wp.array(dtype=wp.int32),
     ):
-        """The default ("custom") forward: row spans in groups of ``LANES`` pixels (vector
-        arithmetic) with the partial-sum skip (``pair_add_lanes``). With ``store`` each face
+        """The default ("custom") forward: row spans in groups of ``LANES`` pixels (SIMD)
+        with the partial-product skip (``pair_add_lanes``): trans (this share's row, filled
+        with 1) gets the product of the kept pairs' 1 - D_f (the transmittance
+        exp(logsum)); eps_sat is eps, or 0 without the interior skip. With ``store`` each face
         reserves as many record slots as its grown box has pixels (rec_count[0] counts them;
         when they do not fit in ``rec`` nothing is stored and the caller grows ``rec`` and
         runs again), writes the records of the pairs it added there and its (first slot,
@@ -557,9 +617,9 @@ def _make(scalar):
         i = span[0]
         while j <= box[3]:
             if i < span[1]:
-                cur = pair_add_lanes(logsum, sat, off + j * w + i, span[1] - i,
+                cur = pair_add_lanes(trans, sat, off + j * w + i, span[1] - i,
                                      scalar(i) + scalar(0.5), py, p0, p1, p2, fr, inv_sigma, r2,
-                                     log_eps, gtab, cover, rec, rec_pix, cur, st)
+                                     eps_sat, cover, rec, rec_pix, cur, st)
                 i += LANES
             if i >= span[1]:
                 j += 1
@@ -702,29 +762,27 @@ def _make(scalar):
     def alpha_rec(
         parts: wp.array2d(dtype=scalar),
         sat: wp.array(dtype=wp.int32),
-        log_eps: scalar,
-        logsum: wp.array(dtype=scalar),
+        eps_sat: scalar,
+        trans: wp.array(dtype=scalar),
         A: wp.array(dtype=scalar),
         dA: wp.array(dtype=scalar),
     ):
-        """``combine`` and ``alpha`` in one pass for the default path: logsum = the sum of the
-        shares' buffers (rows of ``parts``), A = 1 - exp(logsum), and dA/dlogsum =
-        -(1 - A) (0 where saturated), which ``scatter_rec_grad`` reads (it takes this pass's
-        adjoint per record: the tests hold the result equal to the generated adjoints of
-        ``combine`` and ``alpha``); pixels no pair reached (logsum = 0) need no exp."""
+        """The default path's per-pixel pass: trans = the product of the shares'
+        transmittances (rows of ``parts``, from ``scatter_rec``), A = 1 - trans, and
+        dA/dlogsum = -trans, which ``scatter_rec_grad`` reads (it takes this pass's adjoint
+        per record: the tests hold the result equal to the generated adjoints of ``combine``
+        and ``alpha``). Saturated pixels (marked, or trans < eps_sat) get A = 1 and dA = 0,
+        as ``alpha`` gives them."""
         p = wp.tid()
-        ls = parts[0, p]
+        tr = parts[0, p]
         for s in range(1, parts.shape[0]):
-            ls += parts[s, p]
-        logsum[p] = ls
+            tr *= parts[s, p]
+        trans[p] = tr
         a = scalar(1.0)
         da = scalar(0.0)
-        if sat[p] == 0 and ls >= log_eps:
-            e = scalar(1.0)
-            if ls < scalar(0.0):
-                e = wp.exp(wp.max(ls, scalar(-80.0)))  # no denormals
-            a = scalar(1.0) - e
-            da = -e
+        if sat[p] == 0 and tr >= eps_sat:
+            a = scalar(1.0) - tr
+            da = -tr
         A[p] = a
         dA[p] = da
 
@@ -743,7 +801,7 @@ def _make(scalar):
         edge_frames=edge_frames,
         seg_lanes=seg_lanes,
         mat35=mat35,
-        mat3L=mat3L,
+        mat5L=mat5L,
         scatter_rec=scatter_rec,
         scatter_rec_grad=scatter_rec_grad,
         mark_saturated=mark_saturated,

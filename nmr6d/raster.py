@@ -13,7 +13,8 @@ Shapes and conventions
   :meth:`ViewSet.split` to get (h, w) images.
 
 Gradients come from Warp's autodiff tape: the projection, the soft scatter (one tape per
-thread's share of the faces) and the final ``A = 1 - exp(logsum)`` are recorded on tapes whose
+thread's share of the faces) and the final ``A = 1 - exp(logsum)`` (the default path: 1 minus
+the transmittance) are recorded on tapes whose
 ``backward`` runs in reverse order. Nothing here hand-derives a gradient: the rotations'
 adjoint is Warp's generated one; the projection's is a Warp kernel that sums a run of vertices
 before it adds to the pose's gradient (``project_grad``, kernels/project.py; the generated one
@@ -475,6 +476,20 @@ class SoftRasterizer:
         return math.log(self.s.eps) if self.s.interior_skip else -1.0e30
 
     @property
+    def eps_sat(self) -> float:
+        """The same level for a transmittance (the custom path): eps, or 0 without the skip."""
+        return self.s.eps if self.s.interior_skip else 0.0
+
+    def log_sum(self) -> np.ndarray:
+        """The last forward's per-pixel log-sum, sum over faces of log(1 - D_f) (flat, float64;
+        -inf where the custom path's product reached 0). Where the forward stopped adding to a
+        saturated pixel this is its partial sum, already below ln(eps)."""
+        if self.s.kernel != "custom":
+            return self.logsum.numpy().astype(np.float64)
+        with np.errstate(divide="ignore"):
+            return np.log(self.trans.numpy().astype(np.float64))
+
+    @property
     def _shared_uv(self) -> bool:
         """Whether all thread shares read one projection (row 0 of uv): the custom scatter's
         adjoints write rows of their own, summed before the projection's adjoint; the
@@ -519,7 +534,8 @@ class SoftRasterizer:
         d, sc, nb = self.device, self.scalar, self.nb
         if n > self._pix_cap:
             cap = n + n // 4
-            # one log-sum buffer per thread's share of the faces (rows), and their sum
+            # one buffer per thread's share of the faces (rows), and their total: log-sums
+            # for the generated variants, transmittances (their exp) for the custom path
             self._parts_base = wp.zeros((nb, cap), dtype=sc, device=d, requires_grad=True)
             self._sum_base = (
                 None if nb == 1 else wp.zeros(cap, dtype=sc, device=d, requires_grad=True)
@@ -539,6 +555,8 @@ class SoftRasterizer:
         # the rows of the per-share buffers stay whole (the kernels index below n)
         self.logsum_parts = self._parts_base
         self.logsum = (self._parts_base[0] if nb == 1 else self._sum_base)[:n]
+        # the custom path's names for the same buffers (a rasteriser takes one path)
+        self.trans_parts, self.trans = self.logsum_parts, self.logsum
         self._A_view = self._A_base[:n]
         pb = self._pix_base
         self.dA = pb["dA"]  # dA/dlogsum (custom path; kernels index below n)
@@ -739,7 +757,7 @@ class SoftRasterizer:
                 # pixel) is taken by the scatter's adjoint as it reads each record, so
                 # tape_alpha stays empty on this path
                 L("alpha", ks.alpha_rec, views.n_pixels,
-                  [self.logsum_parts, self.sat, sc(self.log_eps)], [self.logsum, self.A, self.dA])
+                  [self.trans_parts, self.sat, sc(self.eps_sat)], [self.trans, self.A, self.dA])
             else:
                 if self.nb > 1:
                     record(
@@ -768,13 +786,13 @@ class SoftRasterizer:
         (the first call, or larger views)."""
         d, ks, nb = self.device, self.ks, self.nb
         while True:
-            self.logsum_parts.zero_()
+            self.trans_parts.fill_(1.0)
             self.cover.zero_()
             self.rec_count.zero_()
             rec_k = self.rec_k
             cmds = [self._launch.prepare(
                 ("scatter", k), ks.scatter_rec, n_share,
-                self.scatter_inputs(k, r2, self.use_skip) + [int(store)],
+                self.scatter_inputs(k, r2, self.use_skip, custom=True) + [int(store)],
                 [self.parts_k[k], self.cover, rec_k[k][0], rec_k[k][1], self.face_rec,
                  self.rec_count_k[k]]) for k in range(nb)]
 
@@ -807,16 +825,21 @@ class SoftRasterizer:
         self.rec_pix = wp.empty((self.nb, cap), dtype=wp.int32, device=d)
         self.rec_k = [(self.rec[k], self.rec_pix[k]) for k in range(self.nb)]
 
-    def scatter_inputs(self, share: int, kernel_r2, skip: wp.array, inv_sigma=None) -> list:
+    def scatter_inputs(self, share: int, kernel_r2, skip: wp.array, inv_sigma=None,
+                       custom: bool = False) -> list:
         """The soft scatter kernel's inputs for one thread's share of the faces, from the
         current forward's buffers (kernel_r2: cut-off radius^2 px^2; skip: the 1-element
-        use-skip flag; inv_sigma: 1 / sigma by default)."""
+        use-skip flag; inv_sigma: 1 / sigma by default). ``custom``: for ``scatter_rec``
+        (the saturation level as a transmittance, no g table), else for the generated
+        scatter (as a log-sum)."""
         sc, s = self.scalar, self.s
         uv = self.uv_k[0 if self._shared_uv else share]
-        return [uv, self.depth, self.faces, self.face_view, self.view_w,
+        args = [uv, self.depth, self.faces, self.face_view, self.view_w,
                 self.view_h, self.view_off, self.sat, self.satsum, self.sat_off, skip,
                 sc(1.0 / s.sigma) if inv_sigma is None else sc(inv_sigma), kernel_r2,
-                sc(self.log_eps), sc(s.znear), sc(s.area_eps), share, self.nb, self.gtab]
+                sc(self.eps_sat if custom else self.log_eps), sc(s.znear), sc(s.area_eps),
+                share, self.nb]
+        return args if custom else args + [self.gtab]
 
     def _mark_saturated(self, logsum_bound: wp.array) -> None:
         """sat |= (logsum_bound < ln eps), then the summed-area table of unsaturated pixels."""

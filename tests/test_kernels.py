@@ -121,14 +121,14 @@ kernels.load("cpu")
 from kernels import soft
 ks = soft.kernels(wp.float32)
 n = 1 << 16
-parts = wp.zeros((2, n), dtype=wp.float32)
+parts = wp.ones((2, n), dtype=wp.float32)  # transmittance 1: nothing covered, A = 0
 sat = wp.zeros(n, dtype=wp.int32)
 outs = [[wp.zeros(n, dtype=wp.float32) for _ in range(3)] for _ in range(2)]
 barrier = threading.Barrier(2)
 
 def first_launch(k):
     barrier.wait()
-    wp.launch(ks.alpha_rec, dim=n, inputs=[parts, sat, -9.2], outputs=outs[k],
+    wp.launch(ks.alpha_rec, dim=n, inputs=[parts, sat, 1e-4], outputs=outs[k],
               record_cmd=True).launch()
 
 threads = [threading.Thread(target=first_launch, args=(k,)) for k in range(2)]
@@ -189,7 +189,7 @@ def test_interior_skip_saturates_big_faces():
         rast = SoftRasterizer(MeshBatch.pack([(v, f)]), settings)
         views = ViewSet([K])
         A = rast.forward([np.eye(3)], None, [t], views).numpy().copy()
-        logsum = rast.logsum.numpy().copy()
+        logsum = rast.log_sum()
         gt, _ = rast.backward(np.ones(views.n_pixels))
         skipped = (rast.sat.numpy() > 0) | (logsum < np.log(1e-4))
         out[skip] = (A, gt.numpy().copy(), skipped.sum() / (A > 0.5).sum(), logsum)
@@ -419,7 +419,7 @@ def test_partial_sum_skip_is_exact_to_the_cutoff():
         rast = SoftRasterizer(MeshBatch.pack([(v, f)]), RasterSettings(kernel=kernel,
                                                                        threads=threads))
         A = rast.forward([R], None, [t], views).numpy().copy()
-        logsum = rast.logsum.numpy().copy()
+        logsum = rast.log_sum()
         gt, go = rast.backward(gA)
         out[kernel, threads] = (A, logsum, rast.cover.numpy().copy(),
                                 np.concatenate([gt.numpy()[0], go.numpy()[0]]))
@@ -464,21 +464,22 @@ def test_g_table_matches_exact():
 _S32 = kernels.soft.kernels(wp.float32)
 
 
-@wp.func_native("#define NMR6D_SCALAR_SEG\n" + kernels.soft._SEG_LANES)
+@wp.func_native("#define NMR6D_SCALAR_SEG\n" + kernels.soft.seg_lanes_snippet(wp.float32))
 def _seg_lanes_scalar(x0: float, py: float, p0: wp.vec2, p1: wp.vec2, p2: wp.vec2,
-                      fr: _S32.mat35) -> _S32.mat3L: ...
+                      fr: _S32.mat35, inv_sigma: float) -> _S32.mat5L: ...
 
 
 @wp.kernel
 def _eval_seg_lanes(tri: wp.array(dtype=wp.vec2), pix: wp.array(dtype=wp.vec2),
-                    simd: wp.array(dtype=_S32.mat3L), plain: wp.array(dtype=_S32.mat3L)):
+                    inv_sigma: float,
+                    simd: wp.array(dtype=_S32.mat5L), plain: wp.array(dtype=_S32.mat5L)):
     i = wp.tid()
     p0 = tri[3 * i]
     p1 = tri[3 * i + 1]
     p2 = tri[3 * i + 2]
     fr = _S32.edge_frames(p0, p1, p2, wp.sign(_F32.cross2(p1 - p0, p2 - p0)))
-    simd[i] = _S32.seg_lanes(pix[i][0], pix[i][1], p0, p1, p2, fr)
-    plain[i] = _seg_lanes_scalar(pix[i][0], pix[i][1], p0, p1, p2, fr)
+    simd[i] = _S32.seg_lanes(pix[i][0], pix[i][1], p0, p1, p2, fr, inv_sigma)
+    plain[i] = _seg_lanes_scalar(pix[i][0], pix[i][1], p0, p1, p2, fr, inv_sigma)
 
 
 def _cross2(u, v):
@@ -493,10 +494,11 @@ def _seg_d2(p, a, b):
 
 
 def test_seg_lanes_simd_and_plain_match_numpy():
-    """The lane-group distances of the default scatter (a native snippet: clang vectors on the
-    CPU, a plain loop on CUDA, checked here on the CPU) against numpy: the signed distance to
-    the nearest edge line (>= 0 exactly inside), the squared distance to the boundary and the
-    first nearest edge, for both windings, sub-pixel and long faces, pixels inside and out."""
+    """The lane-group work of the default scatter (a native snippet: clang vectors on the CPU,
+    a plain loop on CUDA, checked here on the CPU) against numpy: the signed distance to the
+    nearest edge line (>= 0 exactly inside), the squared distance to the boundary, the first
+    nearest edge, the factor 1 - D and v = -sigma d log(1 - D) / d d2, for both windings,
+    sub-pixel and long faces, pixels inside and out (the SIMD path's exp is a polynomial)."""
     kernels.init()
     rng = np.random.default_rng(7)
     n = 400
@@ -504,13 +506,14 @@ def test_seg_lanes_simd_and_plain_match_numpy():
     tri = rng.normal(size=(n, 3, 2)) * scale + rng.uniform(0, 20, size=(n, 1, 2))
     pix = rng.uniform(-4, 24, size=(n, 2)).astype(np.float32) + 0.5
     tri = tri.astype(np.float32)
-    simd = wp.zeros(n, dtype=_S32.mat3L)
-    plain = wp.zeros(n, dtype=_S32.mat3L)
+    sigma = 0.5
+    simd = wp.zeros(n, dtype=_S32.mat5L)
+    plain = wp.zeros(n, dtype=_S32.mat5L)
     wp.launch(_eval_seg_lanes, dim=n, inputs=[wp.array(tri.reshape(-1, 2), dtype=wp.vec2),
-                                               wp.array(pix, dtype=wp.vec2)],
+                                               wp.array(pix, dtype=wp.vec2), 1.0 / sigma],
               outputs=[simd, plain])
     simd, plain = simd.numpy(), plain.numpy()
-    assert simd.shape == (n, 3, kernels.soft.LANES)
+    assert simd.shape == (n, 5, kernels.soft.LANES)
     t64 = tri.astype(np.float64)
     n_in = 0
     for i in range(n):
@@ -532,7 +535,15 @@ def test_seg_lanes_simd_and_plain_match_numpy():
             # inside, d2 is the squared distance to the nearest edge line
             np.testing.assert_allclose(got[1][inside], (h.min(0) ** 2)[inside], rtol=2e-4,
                                        atol=2e-4)
-        np.testing.assert_allclose(simd[i], plain[i], rtol=1e-5, atol=1e-5)
+            # the factor and v from the kernel's own d2 (float64 here)
+            x = np.minimum(got[1].astype(np.float64) / sigma, 80.0)
+            sg = 1.0 / (1.0 + np.exp(-x))
+            ins = got[0] >= 0
+            np.testing.assert_allclose(got[3], np.where(ins, np.exp(-x) * sg, sg), rtol=1e-6,
+                                       atol=1e-30)
+            np.testing.assert_allclose(got[4], np.where(ins, sg, sg - 1.0), rtol=1e-6,
+                                       atol=1e-7)
+        np.testing.assert_allclose(simd[i][:3], plain[i][:3], rtol=1e-5, atol=1e-5)
     assert n_in > 50  # the inside branch was exercised
 
 
