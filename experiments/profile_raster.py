@@ -37,8 +37,8 @@ from nmr6d.raster import MeshBatch, RasterSettings, SoftRasterizer, ViewSet  # n
 SITES = {
     "rotations": "so3_exp(omega) R0 per instance",
     "project": "vertices to pixels and depth",
-    "scatter[0]": "soft scatter: pair terms into the log-sums, pair records",
-    "alpha": "A = 1 - exp(logsum) and dA/dlogsum",
+    "scatter[0]": "soft scatter: pair factors 1 - D into the transmittances, pair records",
+    "alpha": "A = 1 - transmittance and dA/dlogsum",
     "scatter'[0]": "adjoint of the scatter and of alpha: one pass over the pair records",
     "project'": "adjoint of the projection (project_grad, summed per run of vertices)",
     "rotations'": "Warp's generated adjoint of so3_exp",
