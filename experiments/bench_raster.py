@@ -16,7 +16,7 @@ dense baselines run once, and are labelled so):
     16-byte record per pair it adds and the backward is one pass over the records (no
     replay, no pair recomputed);
   - ``custom+skip``: + the deep-interior skip (the forward stops adding to a pixel whose
-    partial sum is saturated; saturated pixels have a zero adjoint, so their records are
+    partial product is saturated; saturated pixels have a zero adjoint, so their records are
     skipped): the DEFAULT settings;
   - ``custom+skip+bound``: + the forward bound pass (skip_radius 0.75 px);
   - ``custom+skip x2``: the default settings with two threads (interleaved face shares);

@@ -6,8 +6,8 @@ of the window) with the soft rasteriser on both devices and compares, per case:
 
 * the soft silhouette A (float32; max |difference|), the hard coverage by-product, and the
   gradient of the soft IoU loss w.r.t. t and omega (norm-relative difference) at 128^2 and
-  256^2 (on a GPU the log-sums are added in another order: equal to float32 rounding, and the
-  partial-sum skip may stop at other faces, within the cut-off);
+  256^2 (on a GPU the factors are multiplied in another order: equal to float32 rounding, and
+  the partial-product skip may stop at other faces, within the cut-off);
 * float64: the custom kernel's gradient against Warp's generated adjoint on the device;
 * the hard z-buffer (depth, instance ids) of two overlapping cars;
 * timing of forward and forward + backward at 256^2 on both devices (medians).

@@ -70,11 +70,11 @@ class RasterSettings:
     vertex at depth <= znear are dropped; area_eps: px^2, faces with a smaller doubled screen
     area are dropped; threads: shares of the faces rasterised concurrently; interior_skip: the
     deep-interior skip: saturated pixels (1 - A < eps) get A = 1 and no gradient, and the
-    forward stops adding to a pixel once its partial sum shows it saturated; skip_radius
+    forward stops adding to a pixel once its partial product shows it saturated; skip_radius
     (px): when > 0, a forward-only bound pass over the pairs within this radius also finds
     saturated pixels before the soft pass, which skips them (off by default: on the small
     faces of real car meshes it costs more than it saves, see experiments/bench_raster.py);
-    kernel: "custom" (row spans in 8-pixel lane groups, the partial-sum skip, and an adjoint
+    kernel: "custom" (row spans in 8-pixel lane groups, the partial-product skip, and an adjoint
     over the per-pair records the forward stored: no pair is recomputed), "generated" (row
     spans one pixel at a time, Warp's generated adjoint, which replays every iteration) or
     "plain" (every pixel of each face's grown box, the plain formula, generated adjoint: the

@@ -398,9 +398,10 @@ def test_reused_rasterizer_equals_fresh_ones():
 
 
 def test_partial_sum_skip_is_exact_to_the_cutoff():
-    """Many layers of small faces (as in a car's wheels): the custom forward stops adding to a
-    pixel once its partial sum is below ln(eps). A, the coverage and the gradient equal the
-    generated kernel's (which adds every pair), for one and two threads."""
+    """Many layers of small faces (as in a car's wheels): the custom forward stops multiplying
+    into a pixel once its partial transmittance is below eps (its log, the partial log-sum,
+    below ln(eps)). A, the coverage and the gradient equal the generated kernel's (which adds
+    every pair), for one and two threads."""
     n = 6
     g = np.stack(np.meshgrid(np.linspace(-1, 1, n + 1), np.linspace(-1, 1, n + 1)), -1)
     g = g.reshape(-1, 2)
