@@ -105,7 +105,7 @@ NMR6D_EDGE(p0, 0)
 NMR6D_EDGE(p1, 1)
 NMR6D_EDGE(p2, 2)
 #undef NMR6D_EDGE
-// y = exp(-x), x = d2 / sigma (floored at -80: no denormals)
+// y = exp(-x), x = d2 / sigma capped at 80 (no denormals)
 const V x = __builtin_elementwise_min(dm * inv_sigma, (V)T(80));
 V y;
 EXP_NEG_LANES
@@ -270,8 +270,9 @@ def _make(scalar):
         With w = p - a, s = w . u, h = w . n, edge k's squared segment distance is
         h^2 + (s - clamp(s, 0, length))^2. With x = d2 / sigma, y = exp(-x) and
         sg = sigmoid(x) = 1 / (1 + y): inside, 1 - D_f = 1 - sigmoid(x) = y sg and v = sg;
-        outside, 1 - D_f = sigmoid(x) = sg and v = sg - 1 (x is floored at 80: e^-80 is
-        saturated whatever eps)."""
+        outside, 1 - D_f = sigmoid(x) = sg and v = sg - 1. x is capped at 80 (no denormals;
+        for any eps >= 1e-30, which ``RasterSettings`` requires, a capped pair saturates its
+        pixel if inside and is beyond the cut-off if outside)."""
         ...
 
     @wp.func

@@ -96,8 +96,9 @@ class RasterSettings:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.sigma) and self.sigma > 0):
             raise ValueError(f"sigma must be positive and finite (px^2), got {self.sigma!r}")
-        if not (0.0 < self.eps < 0.5):
-            raise ValueError(f"eps (cut-off) must lie in (0, 0.5), got {self.eps!r}")
+        # (below 1e-30 float32 has no room: the default forward caps x = d^2 / sigma at 80)
+        if not (1e-30 <= self.eps < 0.5):
+            raise ValueError(f"eps (cut-off) must lie in [1e-30, 0.5), got {self.eps!r}")
         if not (math.isfinite(self.znear) and self.znear > 0):
             raise ValueError(f"znear must be positive (metres), got {self.znear!r}")
         if not (math.isfinite(self.skip_radius) and self.skip_radius >= 0):

@@ -768,6 +768,8 @@ def test_bad_settings_and_poses():
         RasterSettings(sigma=-1.0)
     with pytest.raises(ValueError, match="eps"):
         RasterSettings(eps=0.0)
+    with pytest.raises(ValueError, match="eps"):
+        RasterSettings(eps=1e-40)
     with pytest.raises(ValueError, match="fx"):
         Intrinsics(-1.0, 10.0, 0.0, 0.0, 8, 8)
     with pytest.raises(ValueError, match="fy"):
