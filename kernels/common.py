@@ -114,9 +114,8 @@ def _make(scalar):
             scalar(1.0) + wp.exp(wp.max(-wp.abs(x), scalar(-80.0)))
         )
 
-    # The default forward reads g and g' from one table row (g_pair: it stores g' in the pair
-    # record); the generated variants' forward needs only g, so g_neg keeps its own lookup
-    # (the generated adjoint would otherwise also differentiate the g' it does not use)
+    # g for the kernels with a generated adjoint (the default forward computes its factors
+    # with exp in seg_lanes); g_neg_d is the slope that adjoint differentiates to (tests)
     if scalar == wp.float32:
 
         @wp.func
@@ -132,24 +131,16 @@ def _make(scalar):
             return out
 
         @wp.func
-        def g_pair(x: scalar, tab: wp.array(dtype=vec4)) -> vec2:
-            """(g(x), g'(x)) from one table row (the custom forward needs both per pair)."""
+        def g_neg_d(x: scalar, tab: wp.array(dtype=vec4)) -> scalar:
+            """g'(x) = -sigmoid(-x), the derivative of the table's interpolant."""
             t = x * scalar(G_RES)
-            out = vec2()
+            out = scalar(0.0)
             if t < scalar(G_N):
                 k = wp.int32(t)
                 u = t - scalar(k)
                 c = tab[k]
-                out = vec2(
-                    c[0] + u * (c[1] + u * (c[2] + u * c[3])),
-                    (c[1] + u * (scalar(2.0) * c[2] + scalar(3.0) * u * c[3])) * scalar(G_RES),
-                )
+                out = (c[1] + u * (scalar(2.0) * c[2] + scalar(3.0) * u * c[3])) * scalar(G_RES)
             return out
-
-        @wp.func
-        def g_neg_d(x: scalar, tab: wp.array(dtype=vec4)) -> scalar:
-            """g'(x) = -sigmoid(-x), the derivative of the table's interpolant."""
-            return g_pair(x, tab)[1]
 
     else:
 
@@ -164,11 +155,6 @@ def _make(scalar):
         def g_neg_d(x: scalar, tab: wp.array(dtype=vec4)) -> scalar:
             """g'(x) = -sigmoid(-x), exactly."""
             return -scalar(1.0) / (scalar(1.0) + wp.exp(wp.min(x, scalar(80.0))))
-
-        @wp.func
-        def g_pair(x: scalar, tab: wp.array(dtype=vec4)) -> vec2:
-            """(g(x), g'(x)), exactly."""
-            return vec2(g_neg(x, tab), g_neg_d(x, tab))
 
     @wp.func
     def pixel_range(lo: scalar, hi: scalar, n: wp.int32) -> wp.vec2i:
@@ -261,7 +247,6 @@ def _make(scalar):
         vec4=vec4,
         g_neg=g_neg,
         g_neg_d=g_neg_d,
-        g_pair=g_pair,
         cross2=cross2,
         seg_d2=seg_d2,
         tri_d2=tri_d2,
