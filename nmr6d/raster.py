@@ -14,15 +14,14 @@ Shapes and conventions
 
 Gradients come from Warp's autodiff tape: the projection, the soft scatter (one tape per
 thread's share of the faces) and the final ``A = 1 - exp(logsum)`` (the default path: 1 minus
-the transmittance) are recorded on tapes whose
-``backward`` runs in reverse order. Nothing here hand-derives a gradient: the rotations'
-adjoint is Warp's generated one; the projection's is a Warp kernel that sums a run of vertices
-before it adds to the pose's gradient (``project_grad``, kernels/project.py; the generated one
-adds per vertex); the default scatter and alpha are forward-only Warp kernels whose adjoints
-are one Warp kernel (``scatter_rec_grad``, over the per-pair records the forward stored, with
-alpha's per-pixel factor dA/dlogsum; kernels/soft.py). These are recorded with
-``tape.record_func`` and held equal to Warp's generated adjoints (for the scatter: the
-"generated" variant) and to finite differences by the tests.
+the transmittance) are recorded on tapes whose ``backward`` runs in reverse order. Nothing here
+hand-derives a gradient: the rotations' adjoint is Warp's generated one; the projection's is a
+Warp kernel that sums a run of vertices before it adds to the pose's gradient (``project_grad``,
+kernels/project.py; the generated one adds per vertex); the default scatter and alpha are
+forward-only Warp kernels whose adjoints are one Warp kernel (``scatter_rec_grad``, over the
+per-pair records the forward stored, with alpha's per-pixel factor dA/dlogsum; kernels/soft.py).
+These are recorded with ``tape.record_func`` and held equal to Warp's generated adjoints (for
+the scatter: the "generated" variant) and to finite differences by the tests.
 
 Buffers: per-pixel buffers grow (with slack) and are viewed at each call's size; the pose,
 intrinsics, mask and weight arrays are refilled in place. So the arrays a call returns (``A``,
