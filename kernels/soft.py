@@ -278,7 +278,6 @@ def _make(scalar):
     @wp.func
     def pair_add_lanes(
         trans: wp.array(dtype=scalar),
-        sat: wp.array(dtype=wp.int32),
         pix0: wp.int32,
         n: wp.int32,
         x0: scalar,
@@ -303,12 +302,12 @@ def _make(scalar):
 
         ``seg_lanes`` computes the distances and the factors for all lanes at once (SIMD): d2
         is the smallest of the three segment distances (inside and out: the same d2 as
-        :func:`pair_term`); the per-lane rest is scalar. A pixel is skipped when marked
-        saturated (``sat``) or when this share's partial product is already below eps_sat
-        (eps, or 0 without the interior skip: every factor is <= 1, so the final product is
-        too, and 1 - A < eps); its coverage is still recorded. (A product here, where the
-        generated variants sum logs: this kernel has no generated adjoint to confuse, and a
-        product needs no log per pair.)
+        :func:`pair_term`); the per-lane rest is scalar. A pixel is skipped when this
+        share's partial product is already below eps_sat (eps, or 0 without the interior skip:
+        every factor is <= 1, so the final product is too, and 1 - A < eps; the pixels a bound
+        pass marked saturated start at 0, ``trans_start``); its coverage is still recorded.
+        (A product here, where the generated variants sum logs: this kernel has no generated
+        adjoint to confuse, and a product needs no log per pair.)
 
         The record (see ``scatter_rec_grad``): the pair's term log(1 - D_f) has
         d term / d d2 = -v / sigma (v from ``seg_lanes``: 1 + g'(x) inside and g'(x)
@@ -328,24 +327,23 @@ def _make(scalar):
         for l in range(LANES):
             if l < n:
                 pix = nonneg(pix0 + l)
-                if sat[pix] == 0:
-                    ins = hd[0, l] >= scalar(0.0)
-                    tp = trans[pix]
-                    if tp >= eps_sat:
-                        if ins or hd[1, l] <= r2:
-                            if ins:
-                                cover[pix] = 1
-                            trans[pix] = tp * hd[3, l]
-                            if store != 0:
-                                # (pix - pix0, not l: Warp 1.19 retypes the unrolled loop's
-                                # constant l when it is converted to a float)
-                                q = nonneg(out)
-                                rec[q] = vec3(scalar(2.0) * hd[4, l] * inv_sigma,
-                                                x0 + scalar(pix - pix0), py)
-                                rec_pix[q] = pix * 4 + int(hd[2, l])
-                                out += 1
-                    elif ins:
-                        cover[pix] = 1
+                ins = hd[0, l] >= scalar(0.0)
+                tp = trans[pix]
+                if tp >= eps_sat:
+                    if ins or hd[1, l] <= r2:
+                        if ins:
+                            cover[pix] = 1
+                        trans[pix] = tp * hd[3, l]
+                        if store != 0:
+                            # (pix - pix0, not l: Warp 1.19 retypes the unrolled loop's
+                            # constant l when it is converted to a float)
+                            q = nonneg(out)
+                            rec[q] = vec3(scalar(2.0) * hd[4, l] * inv_sigma,
+                                          x0 + scalar(pix - pix0), py)
+                            rec_pix[q] = pix * 4 + int(hd[2, l])
+                            out += 1
+                elif ins:
+                    cover[pix] = 1
         return out
 
     @wp.func
@@ -557,7 +555,6 @@ def _make(scalar):
         view_w: wp.array(dtype=wp.int32),
         view_h: wp.array(dtype=wp.int32),
         view_off: wp.array(dtype=wp.int32),
-        sat: wp.array(dtype=wp.int32),
         satsum: wp.array(dtype=wp.int32),
         sat_off: wp.array(dtype=wp.int32),
         use_skip: wp.array(dtype=wp.int32),
@@ -618,7 +615,7 @@ def _make(scalar):
         i = span[0]
         while j <= box[3]:
             if i < span[1]:
-                cur = pair_add_lanes(trans, sat, off + j * w + i, span[1] - i,
+                cur = pair_add_lanes(trans, off + j * w + i, span[1] - i,
                                      scalar(i) + scalar(0.5), py, p0, p1, p2, fr, inv_sigma, r2,
                                      eps_sat, cover, rec, rec_pix, cur, st)
                 i += LANES
@@ -760,9 +757,20 @@ def _make(scalar):
         A[p] = a
 
     @wp.kernel(enable_backward=False)
+    def trans_start(sat: wp.array(dtype=wp.int32), parts: wp.array2d(dtype=scalar)):
+        """The default forward's starting transmittances after a bound pass (launch: shares x
+        pixels): 1, but 0 in share 0's row where the pass marked the pixel saturated, so
+        ``scatter_rec`` skips it and ``alpha_rec`` gives it A = 1 (without a bound pass the
+        rows are filled with 1)."""
+        s, p = wp.tid()
+        v = scalar(1.0)
+        if s == 0 and sat[p] != 0:
+            v = scalar(0.0)
+        parts[s, p] = v
+
+    @wp.kernel(enable_backward=False)
     def alpha_rec(
         parts: wp.array2d(dtype=scalar),
-        sat: wp.array(dtype=wp.int32),
         eps_sat: scalar,
         trans: wp.array(dtype=scalar),
         A: wp.array(dtype=scalar),
@@ -772,8 +780,8 @@ def _make(scalar):
         transmittances (rows of ``parts``, from ``scatter_rec``), A = 1 - trans, and
         dA/dlogsum = -trans, which ``scatter_rec_grad`` reads (it takes this pass's adjoint
         per record: the tests hold the result equal to the generated adjoints of ``combine``
-        and ``alpha``). Saturated pixels (marked, or trans < eps_sat) get A = 1 and dA = 0,
-        as ``alpha`` gives them."""
+        and ``alpha``). Saturated pixels (trans < eps_sat, which includes those a bound pass
+        marked: ``trans_start``) get A = 1 and dA = 0, as ``alpha`` gives them."""
         p = wp.tid()
         tr = parts[0, p]
         for s in range(1, parts.shape[0]):
@@ -781,7 +789,7 @@ def _make(scalar):
         trans[p] = tr
         a = scalar(1.0)
         da = scalar(0.0)
-        if sat[p] == 0 and tr >= eps_sat:
+        if tr >= eps_sat:
             a = scalar(1.0) - tr
             da = -tr
         A[p] = a
@@ -810,6 +818,7 @@ def _make(scalar):
         sat_cols=sat_cols,
         alpha=alpha,
         alpha_rec=alpha_rec,
+        trans_start=trans_start,
         combine=combine,
     )
 

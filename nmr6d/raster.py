@@ -757,7 +757,7 @@ class SoftRasterizer:
                 # pixel) is taken by the scatter's adjoint as it reads each record, so
                 # tape_alpha stays empty on this path
                 L("alpha", ks.alpha_rec, views.n_pixels,
-                  [self.trans_parts, self.sat, sc(self.eps_sat)], [self.trans, self.A, self.dA])
+                  [self.trans_parts, sc(self.eps_sat)], [self.trans, self.A, self.dA])
             else:
                 if self.nb > 1:
                     record(
@@ -786,7 +786,11 @@ class SoftRasterizer:
         (the first call, or larger views)."""
         d, ks, nb = self.device, self.ks, self.nb
         while True:
-            self.trans_parts.fill_(1.0)
+            if self._sat_dirty:  # a bound pass marked pixels: they start at 0
+                wp.launch(ks.trans_start, dim=(nb, self.views.n_pixels), inputs=[self.sat],
+                          outputs=[self.trans_parts], device=d, record_tape=False)
+            else:
+                self.trans_parts.fill_(1.0)
             self.cover.zero_()
             self.rec_count.zero_()
             rec_k = self.rec_k
@@ -830,16 +834,18 @@ class SoftRasterizer:
         """The soft scatter kernel's inputs for one thread's share of the faces, from the
         current forward's buffers (kernel_r2: cut-off radius^2 px^2; skip: the 1-element
         use-skip flag; inv_sigma: 1 / sigma by default). ``custom``: for ``scatter_rec``
-        (the saturation level as a transmittance, no g table), else for the generated
-        scatter (as a log-sum)."""
+        (the saturation level as a transmittance; no marks array, no g table), else for the
+        generated scatter (as a log-sum)."""
         sc, s = self.scalar, self.s
         uv = self.uv_k[0 if self._shared_uv else share]
-        args = [uv, self.depth, self.faces, self.face_view, self.view_w,
-                self.view_h, self.view_off, self.sat, self.satsum, self.sat_off, skip,
+        front = [uv, self.depth, self.faces, self.face_view, self.view_w, self.view_h,
+                 self.view_off]
+        rest = [self.satsum, self.sat_off, skip,
                 sc(1.0 / s.sigma) if inv_sigma is None else sc(inv_sigma), kernel_r2,
                 sc(self.eps_sat if custom else self.log_eps), sc(s.znear), sc(s.area_eps),
                 share, self.nb]
-        return args if custom else args + [self.gtab]
+        # (the custom scatter reads the saturated marks from its starting transmittances)
+        return front + rest if custom else front + [self.sat] + rest + [self.gtab]
 
     def _mark_saturated(self, logsum_bound: wp.array) -> None:
         """sat |= (logsum_bound < ln eps), then the summed-area table of unsaturated pixels."""
