@@ -1,12 +1,14 @@
 """Benchmark the soft silhouette: Warp kernels vs the numpy reference vs dense torch autograd.
 
-Run: ``python experiments/bench_raster.py`` (about 12 minutes on 2 cores; ``--quick`` skips the
+Run: ``python experiments/bench_raster.py`` (about 15 minutes on 2 cores; ``--quick`` skips the
 slow dense baselines at 256^2). Prints a markdown table and saves it with a JSON twin under
 ``experiments/results/bench_raster.{md,json}``.
 
 What is measured (one thread unless stated; median of ``--reps`` runs after a warm-up, and of
 ``--passes`` such passes over all the cases, minutes apart, the lowest median; the slow
-dense baselines run once, and are labelled so):
+dense baselines run once, and are labelled so). Three passes by default: the cores are shared
+with other tenants, and one run measured the two-thread 256^2 case at 4.05, 4.22 and 6.19 ms
+in three passes a minute apart:
 * forward, and forward + backward (dL/dA given, back to t and omega), of
   - ``plain``: per-face scatter over each face's box grown by the cut-off radius, plain
     per-pair formula, Warp's generated adjoint: the internal baseline;
@@ -395,7 +397,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--reps", type=int, default=15)
     ap.add_argument("--quick", action="store_true", help="dense baselines at 128^2 only")
-    ap.add_argument("--passes", type=int, default=2,
+    ap.add_argument("--passes", type=int, default=3,
                     help="timing passes over all cases; each Warp time is the lowest pass median")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
