@@ -7,8 +7,8 @@ slow dense baselines at 256^2). Prints a markdown table and saves it with a JSON
 What is measured (one thread unless stated; median of ``--reps`` runs after a warm-up, and of
 ``--passes`` such passes over all the cases, minutes apart, the lowest median; the slow
 dense baselines run once, and are labelled so). Three passes by default: the cores are shared
-with other tenants, and one run measured the two-thread 256^2 case at 4.05, 4.22 and 6.19 ms
-in three passes a minute apart:
+with other tenants, and one quick run measured the two-thread 256^2 case at 4.22, 4.05 and
+6.19 ms (medians of 41 calls, seconds apart):
 * forward, and forward + backward (dL/dA given, back to t and omega), of
   - ``plain``: per-face scatter over each face's box grown by the cut-off radius, plain
     per-pair formula, Warp's generated adjoint: the internal baseline;
