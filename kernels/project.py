@@ -17,6 +17,10 @@ from types import SimpleNamespace
 
 import warp as wp
 
+# The depth floor of the perspective divide (metres): ``project`` divides by max(P_z, Z_FLOOR)
+# and ``project_grad`` differentiates exactly that, so both read it from here.
+Z_FLOOR = 1.0e-4
+
 
 def _make(scalar):
     vec2 = wp.types.vector(2, scalar)
@@ -61,7 +65,7 @@ def _make(scalar):
         p = R[b] * verts[v] + t[b]
         # A vertex at or behind the camera gets a finite (meaningless) uv; its faces are
         # inactive (depth <= znear), and the floor keeps 0 * inf out of the backward.
-        zc = wp.max(p[2], scalar(1.0e-4))
+        zc = wp.max(p[2], scalar(Z_FLOOR))
         uv[c, v] = vec2(k[0] * p[0] / zc + k[2], k[1] * p[1] / zc + k[3])
         if c == 0:
             depth[v] = p[2]
@@ -81,7 +85,7 @@ def _make(scalar):
     ):
         """Adjoint of ``project`` for the pose (launch: copies x ceil(V / chunk)):
         R_adj[b] += dL/dR and t_adj[b] += dL/dt from uv_adj = dL/duv. With P = R v + t and
-        z = max(P_z, 1e-4): du/dP = (fx / z, 0, -fx P_x / z^2), dv/dP = (0, fy / z,
+        z = max(P_z, Z_FLOOR): du/dP = (fx / z, 0, -fx P_x / z^2), dv/dP = (0, fy / z,
         -fy P_y / z^2) (no z terms where the floor holds), dL/dt = sum of dL/dP over the
         instance's vertices and dL/dR = sum of dL/dP v^T. A thread sums a run of ``chunk``
         vertices and adds once per instance it meets, where the generated adjoint adds per
@@ -105,11 +109,11 @@ def _make(scalar):
             x = verts[v]
             p = R[b] * x + t[b]
             g = uv_adj[c, v]
-            zc = wp.max(p[2], scalar(1.0e-4))
+            zc = wp.max(p[2], scalar(Z_FLOOR))
             gu = g[0] * k[0] / zc
             gv = g[1] * k[1] / zc
             gz = scalar(0.0)
-            if p[2] > scalar(1.0e-4):
+            if p[2] > scalar(Z_FLOOR):
                 gz = -(gu * p[0] + gv * p[1]) / zc
             gp = vec3(gu, gv, gz)
             gt += gp

@@ -30,7 +30,8 @@ Work is bounded two ways, both exact to within the cut-off ``eps``:
   Optionally (front end: ``skip_radius``) a cheap forward-only bound pass (the generated
   scatter with the radius cut to a smaller ``rb``) sums, per pixel, a subset of the terms
   (inside pairs and outside pairs within ``rb``); every term is <= 0, so the partial sum bounds
-  ``logsum`` from above and the forward skips the pixels it saturates.
+  ``logsum`` from above and the forward skips the pixels it saturates (the default forward
+  starts their transmittance at 0, ``trans_start``).
 
 The default backward reads what the forward stored: per added pair a 16-byte record (the
 derivative of its term with respect to d2, the pixel centre, the pixel and the nearest edge,
