@@ -54,8 +54,9 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from nmr6d.data import KaggleDataset, load_kaggle  # noqa: E402
+from nmr6d.detections import ImageDetections, to_submission  # noqa: E402
 from nmr6d.geometry import euler_to_matrix, quat_to_matrix, rotation_angle_deg  # noqa: E402
-from nmr6d.predict import ImageDetections, predict_dataset, to_submission  # noqa: E402
+from nmr6d.predict import predict_dataset  # noqa: E402
 from nmr6d.train import TrainConfig, load_checkpoint, load_detector, train  # noqa: E402
 
 RESULTS = ROOT / "experiments" / "results"

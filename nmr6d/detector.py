@@ -64,6 +64,7 @@ from torch import nn
 from nmr6d.geometry import KAGGLE_HEIGHT, KAGGLE_TOP_CROP, Intrinsics
 
 NUM_CLASSES = 79
+TOP_K_CLASSES = 5  # sub-class candidates kept per detection (detections.json top_models)
 INST_NAMES = ("shape", "rot", "trans")
 PAPER_INIT_WEIGHTS = (1.0, 8.0, 2.0)
 LOG_VAR_RANGE = (-10.0, 10.0)  # clamp of s = log sigma^2: weights exp(-s) in [4.5e-5, 2.2e4]
@@ -598,8 +599,9 @@ class DualHeadsDetector(nn.Module):
             n = len(boxes[i])
             sl = slice(start, start + n)
             start += n
-            res.append(Detections(boxes[i], scores[i], prob[sl].argmax(-1), prob[sl].amax(-1),
-                                  q[sl], t[sl], out.mask_logits[sl].sigmoid()))
+            top_p, top_i = prob[sl].topk(min(TOP_K_CLASSES, prob.shape[-1]), -1)
+            res.append(Detections(boxes[i], scores[i], top_i[:, 0], top_p[:, 0],
+                                  q[sl], t[sl], out.mask_logits[sl].sigmoid(), top_i, top_p))
         return res
 
     def _refine_boxes(self, dense: DenseOutput, boxes: list[torch.Tensor], K: torch.Tensor,
@@ -658,7 +660,9 @@ class Detections:
     boxes (n, 4) (u0, v0, u1, v1) px; scores (n,) heatmap peak in [0, 1]; model_ids (n,) int64
     (0..78); class_probs (n,) the softmax probability of that id; quats (n, 4) unit (w, x, y, z),
     w >= 0, camera frame; t (n, 3) metres, camera frame; masks (n, M, M) probabilities in the
-    box's frame (M = 28 by default: mask pixel (i, j) covers the box's (j, i)-th 1/M x 1/M cell).
+    box's frame (M = 28 by default: mask pixel (i, j) covers the box's (j, i)-th 1/M x 1/M cell);
+    top_ids / top_probs (n, k): the k = ``TOP_K_CLASSES`` most probable sub-classes, best first
+    (the first column is model_ids / class_probs).
     """
 
     boxes: torch.Tensor
@@ -668,6 +672,8 @@ class Detections:
     quats: torch.Tensor
     t: torch.Tensor
     masks: torch.Tensor
+    top_ids: torch.Tensor | None = None
+    top_probs: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return int(self.boxes.shape[0])

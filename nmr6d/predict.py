@@ -1,32 +1,10 @@
 """Run the trained detector: ``nmr6d predict --data DIR --ckpt CKPT --out DIR``.
 
-Outputs (in ``--out``)
-----------------------
-* ``submission.csv``: Kaggle submission (``ImageId,PredictionString`` with ``a b c x y z
-  confidence`` per car, :func:`nmr6d.formats.write_submission_csv`): every detection with
-  score >= the threshold, best first. The model id is not part of that format.
-* ``detections.json`` (:func:`write_detections` / :func:`read_detections`), for the refiner::
-
-    {"format": "nmr6d-detections", "version": 1, "checkpoint": "...", "score_threshold": 0.3,
-     "mask_threshold": 0.5,
-     "images": {"<ImageId>": {"width": W, "height": H,
-                              "intrinsics": {"fx": .., "fy": .., "cx": .., "cy": ..},
-                              "detections": [DET, ...]}}}
-
-  with one DET per car, best score first::
-
-    {"box": [u0, v0, u1, v1],   # px, corner-origin, data-image frame (the images of --data)
-     "score": s,                # heatmap peak, [0, 1]
-     "model_id": m, "class_prob": p,   # sub-class 0..78 and its softmax probability
-     "quat": [w, x, y, z],      # unit, w >= 0, of R = Rz(c) Ry(b) Rx(a), camera frame
-     "pose": [a, b, c, x, y, z],# radians (|a| <= pi/2 branch) and metres, camera frame
-     "mask": {"origin": [u, v], "size": [h, w], "counts": [n0, n1, ...]}}
-
-  The mask is the detector's 28 x 28 box-frame mask pasted into the image at the data-image
-  resolution (bilinear at pixel centres, thresholded at 0.5), stored for the window of whole
-  pixels covering the box only: ``origin`` = (u, v) of its top-left pixel, ``size`` = (h, w),
-  ``counts`` = run lengths of the window flattened ROW-major (unlike COCO's column-major),
-  alternating 0s and 1s and starting with 0s (the first run may be 0).
+Outputs (in ``--out``): the stage contract of :mod:`nmr6d.detections`
+(:func:`~nmr6d.detections.write_stage_outputs`): ``detections.json`` (boxes, scores, RLE masks
+pasted at the data-image resolution, the top-5 sub-classes, rotation as quaternion and Kaggle
+Euler angles, translation, full-resolution mask areas), the Kaggle ``submission.csv`` (every
+detection with score >= the threshold, best first) and the ApolloScape ``results/`` folder.
 
 Zero-copy hand-over to Warp: :class:`DetectionBatch` holds a batch of detections as contiguous
 torch tensors and :func:`detections_to_warp` returns Warp arrays that are DLPack views of that
@@ -36,11 +14,10 @@ memory (:func:`nmr6d.bridge.to_warp`); nothing is copied.
 from __future__ import annotations
 
 import argparse
-import json
-import math
+import functools
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -48,165 +25,23 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from nmr6d import formats, fsutil
 from nmr6d.data import KaggleDataset, load_kaggle
+from nmr6d.detections import (
+    DETECTIONS_NAME,
+    MASK_THRESHOLD,
+    SUBMISSION_NAME,
+    DetectionRecord,
+    Frame,
+    ImageDetections,
+    image_from_json,
+    image_to_json,
+    quat_to_label_euler,
+    write_stage_outputs,
+)
 from nmr6d.detector import DualHeadsDetector, net_intrinsics, paste_mask, prepare_image
-from nmr6d.formats import CarPose
-from nmr6d.geometry import Intrinsics, quat_to_euler
+from nmr6d.geometry import KAGGLE_FX, Intrinsics
+from nmr6d.runner import add_parallel_arguments, map_images, report_failures
 from nmr6d.train import load_detector
-
-DETECTIONS_FORMAT = "nmr6d-detections"
-DETECTIONS_VERSION = 1
-DETECTIONS_NAME = "detections.json"
-SUBMISSION_NAME = "submission.csv"
-MASK_THRESHOLD = 0.5
-
-# --------------------------------------------------------------------------------------------
-# Records and the RLE
-# --------------------------------------------------------------------------------------------
-
-
-def rle_encode(mask: np.ndarray) -> list[int]:
-    """Run lengths of a 2-D bool mask flattened row-major, starting with the 0s run."""
-    flat = np.asarray(mask, dtype=bool).ravel()
-    if flat.size == 0:
-        return []
-    change = np.flatnonzero(flat[1:] != flat[:-1]) + 1
-    bounds = np.concatenate([[0], change, [flat.size]])
-    runs = np.diff(bounds).tolist()
-    return ([0] + runs) if flat[0] else runs
-
-
-def rle_decode(counts: Sequence[int], h: int, w: int) -> np.ndarray:
-    """Inverse of :func:`rle_encode` -> bool (h, w). ValueError when the runs do not sum to h w."""
-    c = np.asarray(counts, dtype=np.int64)
-    if np.any(c < 0) or int(c.sum()) != h * w:
-        raise ValueError(f"RLE runs sum to {int(c.sum())}, expected {h} x {w} = {h * w}")
-    vals = (np.arange(len(c)) % 2).astype(bool)
-    return np.repeat(vals, c).reshape(h, w)
-
-
-def _wrap(x: float) -> float:
-    return float(math.atan2(math.sin(x), math.cos(x)))
-
-
-def quat_to_label_euler(q: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) -> (a, b, c) radians with |a| <= pi/2 (the labels' branch:
-    a small tilt, b the heading in (-pi, pi], c near +-pi)."""
-    a, b, c = quat_to_euler(np.asarray(q, dtype=np.float64))
-    if abs(a) > math.pi / 2:  # the other Euler triple of the same rotation
-        a, b, c = a + math.pi, math.pi - b, c + math.pi
-    return np.array([_wrap(a), _wrap(b), _wrap(c)])
-
-
-@dataclass
-class DetectionRecord:
-    """One detected car in the data-image frame (see the module docs for units and frames)."""
-
-    box: tuple[float, float, float, float]
-    score: float
-    model_id: int
-    class_prob: float
-    quat: np.ndarray
-    pose: np.ndarray
-    mask_window: np.ndarray = field(repr=False)
-    mask_origin: tuple[int, int] = (0, 0)
-
-    def full_mask(self, width: int, height: int) -> np.ndarray:
-        """The mask in the whole ``width x height`` image, bool (H, W)."""
-        out = np.zeros((int(height), int(width)), dtype=bool)
-        u, v = self.mask_origin
-        h, w = self.mask_window.shape
-        out[v:v + h, u:u + w] = self.mask_window[:max(0, min(h, height - v)),
-                                                 :max(0, min(w, width - u))]
-        return out
-
-    def car_pose(self) -> CarPose:
-        """As a :class:`CarPose` (model id, a b c x y z, score). ``area`` stays None:
-        CarPose areas are full-resolution pixels, the mask is at the data-image resolution
-        (scale its pixel count by the frame's scale^-2 for A3DP-Abs)."""
-        return CarPose(int(self.model_id), np.asarray(self.pose, dtype=np.float64),
-                       float(self.score))
-
-    def to_json(self) -> dict[str, Any]:
-        h, w = self.mask_window.shape
-        return {"box": [float(x) for x in self.box], "score": float(self.score),
-                "model_id": int(self.model_id), "class_prob": float(self.class_prob),
-                "quat": [float(x) for x in self.quat], "pose": [float(x) for x in self.pose],
-                "mask": {"origin": [int(self.mask_origin[0]), int(self.mask_origin[1])],
-                         "size": [int(h), int(w)], "counts": rle_encode(self.mask_window)}}
-
-
-@dataclass
-class ImageDetections:
-    """Detections of one image: its size (px), intrinsics and the cars (best first)."""
-
-    width: int
-    height: int
-    intrinsics: Intrinsics
-    detections: list[DetectionRecord]
-
-
-def write_detections(path: str | os.PathLike, results: Mapping[str, ImageDetections],
-                     meta: Mapping[str, Any] | None = None) -> None:
-    """Write a detections file (format in the module docs) atomically."""
-    images = {}
-    for iid, r in results.items():
-        K = r.intrinsics
-        images[iid] = {"width": int(r.width), "height": int(r.height),
-                       "intrinsics": {"fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy},
-                       "detections": [d.to_json() for d in r.detections]}
-    doc = {"format": DETECTIONS_FORMAT, "version": DETECTIONS_VERSION,
-           "mask_threshold": MASK_THRESHOLD, **(dict(meta) if meta else {}), "images": images}
-    fsutil.atomic_write_text(path, json.dumps(doc, separators=(",", ":")) + "\n")
-
-
-def read_detections(path: str | os.PathLike) -> dict[str, ImageDetections]:
-    """Load a detections file -> ImageId -> :class:`ImageDetections` (masks decoded).
-
-    Raises FileNotFoundError naming the file when missing, ValueError naming the file (and the
-    image / detection) when it is not a valid detections file.
-    """
-    p = Path(path)
-    if p.is_dir():
-        p = p / DETECTIONS_NAME
-    if not p.is_file():
-        raise FileNotFoundError(f"{p}: detections file not found")
-    try:
-        doc = json.loads(p.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{p} line {e.lineno}: invalid JSON ({e.msg})") from None
-    if not isinstance(doc, dict) or doc.get("format") != DETECTIONS_FORMAT:
-        raise ValueError(f"{p}: not an nmr6d detections file")
-    if doc.get("version") != DETECTIONS_VERSION:
-        raise ValueError(f"{p}: detections version {doc.get('version')!r} is not supported")
-    out: dict[str, ImageDetections] = {}
-    for iid, im in doc.get("images", {}).items():
-        try:
-            k = im["intrinsics"]
-            W, H = int(im["width"]), int(im["height"])
-            recs = []
-            for j, d in enumerate(im["detections"]):
-                where = f"{p}, image {iid}, detection {j + 1}"
-                m = d["mask"]
-                mh, mw = (int(x) for x in m["size"])
-                try:
-                    win = rle_decode(m["counts"], mh, mw)
-                except ValueError as e:
-                    raise ValueError(f"{where}, field mask: {e}") from None
-                recs.append(DetectionRecord(
-                    tuple(float(x) for x in d["box"]), float(d["score"]), int(d["model_id"]),
-                    float(d.get("class_prob", 1.0)), np.array(d["quat"], dtype=np.float64),
-                    np.array(d["pose"], dtype=np.float64), win,
-                    (int(m["origin"][0]), int(m["origin"][1]))))
-            out[iid] = ImageDetections(W, H, Intrinsics(float(k["fx"]), float(k["fy"]),
-                                                        float(k["cx"]), float(k["cy"]), W, H),
-                                       recs)
-        except (KeyError, TypeError, IndexError) as e:
-            raise ValueError(f"{p}, image {iid}: malformed entry ({type(e).__name__}: {e})"
-                             ) from None
-    return out
-
 
 # --------------------------------------------------------------------------------------------
 # Zero-copy hand-over to Warp
@@ -288,9 +123,17 @@ def detections_to_warp(batch: DetectionBatch) -> dict[str, Any]:
 # --------------------------------------------------------------------------------------------
 
 
+def frame_of(K: Intrinsics) -> Frame:
+    """Where a data image with intrinsics ``K`` sits in the full-resolution camera frame: the
+    scale is ``K.fx / KAGGLE_FX`` (Kaggle and ApolloScape share camera 5; a data folder's camera
+    file gives the intrinsics of its own, possibly downscaled, images), no crop."""
+    return Frame(float(K.fx / KAGGLE_FX), (0.0, 0.0))
+
+
 def predict_image(model: DualHeadsDetector, image: np.ndarray, K: Intrinsics,
                   score_threshold: float | None = None) -> ImageDetections:
-    """Detect the cars of one RGB uint8 (H, W, 3) image with intrinsics ``K`` (its own frame)."""
+    """Detect the cars of one RGB uint8 (H, W, 3) image with intrinsics ``K`` (its own frame).
+    Boxes and masks in that frame (px); poses in the camera frame (radians, metres)."""
     cfg = model.cfg
     x, tf = prepare_image(image, cfg)
     Kn = net_intrinsics(K, tf)
@@ -298,23 +141,30 @@ def predict_image(model: DualHeadsDetector, image: np.ndarray, K: Intrinsics,
     det = model.detect(x[None], Kt, valid_size=[(tf.width, tf.height)],
                        score_threshold=score_threshold)[0]
     H, W = image.shape[:2]
+    frame = frame_of(K)
     boxes = tf.boxes_to_image(det.boxes.double()).numpy()
     recs = []
     for i in range(len(det)):
         win, origin = paste_mask(det.masks[i], boxes[i], W, H, MASK_THRESHOLD)
         q = det.quats[i].double().numpy()
         t = det.t[i].double().numpy()
+        top = ([] if det.top_ids is None else
+               [(int(m), float(p)) for m, p in zip(det.top_ids[i].tolist(),
+                                                     det.top_probs[i].tolist(), strict=True)])
+        win = win.numpy()
         recs.append(DetectionRecord(tuple(float(v) for v in boxes[i]), float(det.scores[i]),
                                     int(det.model_ids[i]), float(det.class_probs[i]), q,
                                     np.concatenate([quat_to_label_euler(q), t]),
-                                    win.numpy(), origin))
-    return ImageDetections(W, H, K.with_size(W, H), recs)
+                                    win, origin, top,
+                                    float(win.sum()) * frame.area_factor()))
+    return ImageDetections(W, H, K.with_size(W, H), recs, frame)
 
 
 def predict_dataset(model: DualHeadsDetector, ds: KaggleDataset,
                     image_ids: Sequence[str] | None = None, score_threshold: float | None = None,
                     progress: bool = True) -> dict[str, ImageDetections]:
-    """:func:`predict_image` over the images of ``ds`` (default all), in data-set order."""
+    """:func:`predict_image` over the images of ``ds`` (default all), in data-set order, in
+    this process (``predict`` runs the same per image, in processes or on Ray)."""
     ids = list(ds.image_ids if image_ids is None else image_ids)
     out = {}
     model.eval()
@@ -325,26 +175,56 @@ def predict_dataset(model: DualHeadsDetector, ds: KaggleDataset,
     return out
 
 
-def to_submission(results: Mapping[str, ImageDetections]) -> dict[str, list[CarPose]]:
-    """ImageId -> cars (model id, pose, score), best first."""
-    return {iid: [d.car_pose() for d in r.detections] for iid, r in results.items()}
+@functools.lru_cache(maxsize=4)
+def _cached_detector(ckpt: str) -> DualHeadsDetector:
+    model = load_detector(ckpt)
+    model.eval()
+    return model
+
+
+@functools.lru_cache(maxsize=4)
+def _cached_dataset(data: str, part: str) -> KaggleDataset:
+    return load_kaggle(data, part=part)
+
+
+def predict_task(context: Mapping[str, Any], image_id: str) -> dict:
+    """One image of ``predict`` (a :mod:`nmr6d.runner` task): context keys ``data``, ``part``,
+    ``ckpt``, ``score_threshold`` -> ``{"image": <detections.json image entry>}``."""
+    model = _cached_detector(context["ckpt"])
+    ds = _cached_dataset(context["data"], context["part"])
+    img = ds.load_image(image_id)
+    r = predict_image(model, img, ds.intrinsics((img.shape[1], img.shape[0])),
+                      context["score_threshold"])
+    return {"image": image_to_json(r)}
 
 
 def predict(data: str | os.PathLike, ckpt: str | os.PathLike, out: str | os.PathLike, *,
             part: str = "train", image_ids: Sequence[str] | None = None,
-            score_threshold: float | None = None, progress: bool = True
-            ) -> dict[str, ImageDetections]:
-    """Load ``ckpt``, detect on ``data`` and write ``out/submission.csv`` and
-    ``out/detections.json``; returns the detections."""
-    model = load_detector(ckpt)
-    ds = load_kaggle(data, part=part)
+            score_threshold: float | None = None, progress: bool = True, workers: int = 1,
+            ray: str | None = None) -> dict[str, ImageDetections]:
+    """Load ``ckpt``, detect on ``data`` (per image, resumable, in ``workers`` processes or on
+    Ray, :func:`nmr6d.runner.map_images`) and write the stage's outputs into ``out``
+    (:func:`nmr6d.detections.write_stage_outputs`); returns the detections. An image that
+    fails (e.g. an unreadable file) is reported and left out."""
+    model = _cached_detector(os.fspath(ckpt))  # errors about the checkpoint surface here
+    ds = _cached_dataset(os.fspath(data), part)
     thr = model.cfg.score_threshold if score_threshold is None else float(score_threshold)
-    res = predict_dataset(model, ds, image_ids, thr, progress)
-    o = Path(out)
-    o.mkdir(parents=True, exist_ok=True)
-    formats.write_submission_csv(o / SUBMISSION_NAME, to_submission(res))
-    write_detections(o / DETECTIONS_NAME, res, {"checkpoint": os.fspath(ckpt),
-                                                "score_threshold": thr})
+    ids = list(ds.image_ids if image_ids is None else image_ids)
+    context = {"data": os.fspath(data), "part": part, "ckpt": os.fspath(ckpt),
+               "score_threshold": thr}
+    raw = map_images(predict_task, context, ids, stage_dir=out, workers=workers, ray=ray,
+                     desc="predict", progress=progress)
+    res, failed, secs = {}, {}, []
+    for iid, r in raw.items():
+        if "error" in r:
+            failed[iid] = r["error"]
+            continue
+        res[iid] = image_from_json(r["image"], f"predict {iid}")
+        secs.append(r.get("seconds", 0.0))
+    report_failures("predict", failed)
+    write_stage_outputs(out, res, {"stage": "predict", "checkpoint": os.fspath(ckpt),
+                                   "score_threshold": thr, "failed": failed,
+                                   "seconds_per_image": float(np.mean(secs)) if secs else 0.0})
     return res
 
 
@@ -352,7 +232,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     res = predict(args.data, args.ckpt, args.out, part=args.part,
-                  score_threshold=args.score_threshold, progress=not args.no_progress)
+                  score_threshold=args.score_threshold, progress=not args.no_progress,
+                  workers=args.workers, ray=args.ray)
     n = sum(len(r.detections) for r in res.values())
     print(f"{len(res)} images, {n} detections -> {Path(args.out) / SUBMISSION_NAME}, "
           f"{Path(args.out) / DETECTIONS_NAME}")
@@ -374,14 +255,13 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--score-threshold", type=float, default=None,
                    help="minimum detection score (default: the checkpoint's, 0.3)")
     p.add_argument("--threads", type=int, default=None, help="torch threads")
+    add_parallel_arguments(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
     return p
 
 
 __all__ = [
-    "DETECTIONS_NAME", "SUBMISSION_NAME", "DetectionBatch", "DetectionRecord", "ImageDetections",
-    "detections_to_warp", "predict", "predict_dataset", "predict_image", "quat_to_label_euler",
-    "read_detections", "register", "rle_decode", "rle_encode", "to_submission",
-    "write_detections",
+    "DetectionBatch", "detections_to_warp", "frame_of", "predict", "predict_dataset",
+    "predict_image", "predict_task", "register",
 ]

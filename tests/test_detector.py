@@ -15,6 +15,7 @@ import torch
 
 from nmr6d import formats
 from nmr6d.data import write_camera_file
+from nmr6d.detections import quat_to_label_euler, read_detections, rle_decode, rle_encode
 from nmr6d.detector import (
     DetectorConfig,
     DetectorLoss,
@@ -34,14 +35,7 @@ from nmr6d.detector import (
 )
 from nmr6d.formats import CarPose
 from nmr6d.geometry import Intrinsics, euler_to_matrix, euler_to_quat, quat_to_matrix
-from nmr6d.predict import (
-    DetectionBatch,
-    detections_to_warp,
-    quat_to_label_euler,
-    read_detections,
-    rle_decode,
-    rle_encode,
-)
+from nmr6d.predict import DetectionBatch, detections_to_warp
 from nmr6d.predict import register as register_predict
 from nmr6d.train import (
     CheckpointError,

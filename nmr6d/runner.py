@@ -1,0 +1,200 @@
+"""Per-image work of a data-set stage, on one process, N processes or an existing Ray cluster.
+
+A stage's work is a task ``task(context, image_id) -> dict`` (a module-level function, so it
+pickles): ``context`` is a small JSON-able dict of paths and settings, from which the task
+loads what it needs (cached per process). :func:`map_images` runs it over the images:
+
+* serially (``workers=1``), in ``workers`` processes (``spawn``ed: Warp's CPU launches run on
+  one thread, so images in processes is what scales), or as Ray tasks (``ray=ADDRESS``:
+  ``"auto"`` for a running cluster, ``"local"`` or ``""`` to start a local instance; ``ray``
+  is an optional extra). The results do not depend on how they are run: each image is
+  computed alone, with one torch thread, in the same order of operations.
+* resumably: each finished image is written atomically to ``<stage_dir>/images/<id>.json``
+  together with a key of the context; a rerun with the same context skips it.
+* robustly: an exception in one image becomes that image's ``{"error": message}`` result
+  (reported, never fatal); nothing already finished is lost.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing
+import os
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from nmr6d import fsutil
+from nmr6d.errors import UsageError
+
+Task = Callable[[Mapping[str, Any], str], dict]
+
+IMAGES_DIR = "images"
+
+
+def context_key(context: Mapping[str, Any]) -> str:
+    """A short hash of a task's context (what a finished image was computed with)."""
+    blob = json.dumps(context, sort_keys=True, default=str).encode("utf-8")
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def _safe_file_name(image_id: str) -> str:
+    if not image_id or "/" in image_id or "\\" in image_id or image_id in (".", ".."):
+        raise ValueError(f"image id {image_id!r} cannot be a file name")
+    return f"{image_id}.json"
+
+
+def run_task(task: Task, context: Mapping[str, Any], image_id: str) -> dict:
+    """``task(context, image_id)`` with one torch thread and flushed denormals, timed; an
+    exception becomes ``{"error": ...}`` (one image never kills a run)."""
+    t0 = time.perf_counter()
+    try:
+        _one_thread()
+        out = dict(task(context, image_id))
+    except Exception as e:  # noqa: BLE001 -- reported per image, the run goes on
+        out = {"error": f"{type(e).__name__}: {e}"}
+    out["seconds"] = time.perf_counter() - t0
+    return out
+
+
+def _one_thread() -> None:
+    # Same arithmetic whether an image runs alone or beside others (torch's reductions split
+    # by thread count), and no oversubscription of the cores by worker processes.
+    import sys
+
+    if "torch" in sys.modules:
+        import torch
+
+        if torch.get_num_threads() != 1:
+            torch.set_num_threads(1)
+
+
+def _load_done(stage_dir: Path | None, key: str, ids: Sequence[str]) -> dict[str, dict]:
+    done: dict[str, dict] = {}
+    if stage_dir is None:
+        return done
+    folder = stage_dir / IMAGES_DIR
+    if not folder.is_dir():
+        return done
+    for iid in ids:
+        p = folder / _safe_file_name(iid)
+        if not p.is_file():
+            continue
+        try:
+            doc = json.loads(p.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue  # unreadable leftover: recompute it
+        if isinstance(doc, dict) and doc.get("key") == key and "result" in doc:
+            done[iid] = doc["result"]
+    return done
+
+
+def _save(stage_dir: Path | None, key: str, iid: str, result: dict) -> None:
+    if stage_dir is None or "error" in result:  # failed images are retried on a rerun
+        return
+    fsutil.atomic_write_text(stage_dir / IMAGES_DIR / _safe_file_name(iid),
+                             json.dumps({"key": key, "result": result},
+                                        separators=(",", ":")) + "\n", fsync=False)
+
+
+def _serial(task: Task, context: Mapping[str, Any], ids: Sequence[str]
+            ) -> Iterator[tuple[str, dict]]:
+    for iid in ids:
+        yield iid, run_task(task, context, iid)
+
+
+def _processes(task: Task, context: Mapping[str, Any], ids: Sequence[str], workers: int
+               ) -> Iterator[tuple[str, dict]]:
+    ctx = multiprocessing.get_context("spawn")  # no fork of an initialised Warp / torch
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        futures = [pool.submit(run_task, task, context, iid) for iid in ids]
+        for iid, f in zip(ids, futures, strict=True):
+            yield iid, f.result()
+
+
+def ray_init(address: str | None) -> Any:
+    """Connect to a Ray cluster (``"auto"`` or ``host:port``), or start a local instance
+    (``None``, ``""`` or ``"local"``). UsageError when ray is not installed."""
+    try:
+        import ray
+    except ImportError:
+        raise UsageError("--ray needs the optional extra: pip install -e '.[ray]'") from None
+    if not ray.is_initialized():
+        if address in (None, "", "local"):
+            ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)
+        else:
+            ray.init(address=address, log_to_driver=False)
+    return ray
+
+
+def _ray(task: Task, context: Mapping[str, Any], ids: Sequence[str], address: str | None
+         ) -> Iterator[tuple[str, dict]]:
+    ray = ray_init(address)
+    remote = ray.remote(num_cpus=1)(run_task)
+    refs = [remote.remote(task, dict(context), iid) for iid in ids]
+    for iid, ref in zip(ids, refs, strict=True):
+        yield iid, ray.get(ref)
+
+
+def map_images(task: Task, context: Mapping[str, Any], image_ids: Sequence[str], *,
+               stage_dir: str | os.PathLike | None = None, workers: int = 1,
+               ray: str | None = None, desc: str = "images", progress: bool = True,
+               postfix: Callable[[dict[str, dict]], Mapping[str, Any]] | None = None
+               ) -> dict[str, dict]:
+    """Run ``task`` over ``image_ids`` (see the module docs) -> ImageId -> result, in the
+    given order. ``ray`` (None: no Ray) is a cluster address, or ``"local"``; ``postfix``
+    maps the results so far to the progress bar's postfix (e.g. the running mean IoU gain)."""
+    if workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {workers}")
+    ids = list(image_ids)
+    sd = None if stage_dir is None else Path(stage_dir)
+    key = context_key(context)
+    results = _load_done(sd, key, ids)
+    todo = [i for i in ids if i not in results]
+    if ray is not None:
+        stream = _ray(task, context, todo, ray)
+    elif workers > 1 and len(todo) > 1:
+        stream = _processes(task, context, todo, min(workers, len(todo)))
+    else:
+        stream = _serial(task, context, todo)
+    bar = tqdm(total=len(ids), initial=len(ids) - len(todo), desc=desc, unit="img",
+               disable=not progress)
+    with bar:
+        for iid, res in stream:
+            _save(sd, key, iid, res)
+            results[iid] = res
+            bar.update(1)
+            if postfix is not None:
+                bar.set_postfix(postfix(results), refresh=False)
+    return {i: results[i] for i in ids}
+
+
+def report_failures(stage: str, failed: Mapping[str, str], shown: int = 3) -> None:
+    """Say on stderr how many images a stage could not process, with the first few reasons."""
+    import sys
+
+    if not failed:
+        return
+    first = "; ".join(f"{i}: {m}" for i, m in list(failed.items())[:shown])
+    more = f" (and {len(failed) - shown} more)" if len(failed) > shown else ""
+    print(f"nmr6d {stage}: warning: {len(failed)} image(s) failed and were left out: "
+          f"{first}{more}", file=sys.stderr)
+
+
+def add_parallel_arguments(p: Any) -> None:
+    """``--workers N`` and ``--ray [ADDRESS]`` on an argparse parser."""
+    p.add_argument("--workers", type=int, default=1,
+                   help="images in this many processes (default 1; results are identical)")
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="run the per-image work as Ray tasks on the cluster at ADDRESS "
+                        "('auto': the running one; no address: start a local instance); "
+                        "needs pip install -e '.[ray]'")
+
+
+__all__ = ["IMAGES_DIR", "Task", "add_parallel_arguments", "context_key", "map_images",
+           "ray_init", "report_failures", "run_task"]
