@@ -22,6 +22,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("nmr6d.synth", "write a synthetic Kaggle-format data set"),
     "train": ("nmr6d.train", "train the dual-heads detector on a Kaggle-format folder"),
     "predict": ("nmr6d.predict", "detect cars with a trained detector"),
+    "refine": ("nmr6d.refine_stage", "GSI + NMR: refine detections' translations against "
+               "their masks"),
+    "run": ("nmr6d.pipeline", "the whole pipeline: predict, GSI, NMR, GWME, outputs, metrics"),
     "eval": ("nmr6d.evaluate", "A3DP-Abs / A3DP-Rel of predictions against ground truth"),
 }
 

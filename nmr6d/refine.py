@@ -156,6 +156,35 @@ R_SMALL_MASK = "mask_too_small"
 R_BEHIND = "behind_camera"
 
 
+def as_mask(mask: np.ndarray, name: str = "mask") -> np.ndarray:
+    """A 2-D mask as the refiner takes it: bool, or float in [0, 1] (a fraction of each pixel).
+
+    Accepted: bool; integers 0/1 (kept); integers 0/255 (an 8-bit image: converted to bool,
+    255 = car); floats in [0, 1]. Anything else (other value ranges, NaN, not 2-D) is a
+    ValueError naming ``name``."""
+    m = np.asarray(mask)
+    if m.ndim != 2:
+        raise ValueError(f"{name} must be a 2-D (H, W) array, got shape {m.shape}")
+    if m.dtype == bool or m.size == 0:
+        return m
+    if np.issubdtype(m.dtype, np.integer):
+        lo, hi = int(m.min()), int(m.max())
+        if lo >= 0 and hi <= 1:
+            return m
+        if lo >= 0 and hi == 255 and np.all((m == 0) | (m == 255)):
+            return m == 255
+        raise ValueError(f"{name}: integer masks must hold 0/1 or 0/255, got values "
+                         f"{lo}..{hi}")
+    if np.issubdtype(m.dtype, np.floating):
+        if not np.all(np.isfinite(m)):
+            raise ValueError(f"{name} holds NaN or inf")
+        if m.min() < 0 or m.max() > 1:
+            raise ValueError(f"{name}: float masks must lie in [0, 1], got "
+                             f"{float(m.min()):g}..{float(m.max()):g}")
+        return m
+    raise ValueError(f"{name} must be bool, integer or float, got {m.dtype}")
+
+
 @dataclass
 class CarInput:
     """One car to refine.
@@ -182,9 +211,7 @@ class CarInput:
         self.faces = np.asarray(self.faces)
         self.R = np.asarray(self.R, dtype=np.float64).reshape(3, 3)
         self.t = np.asarray(self.t, dtype=np.float64).reshape(3)
-        self.mask = np.asarray(self.mask)
-        if self.mask.ndim != 2:
-            raise ValueError(f"mask must be a 2-D (H, W) array, got shape {self.mask.shape}")
+        self.mask = as_mask(self.mask, "mask")
         if not (np.all(np.isfinite(self.R)) and np.all(np.isfinite(self.t))):
             raise ValueError("CarInput: R and t must be finite")
         if self.box is not None:

@@ -1,0 +1,300 @@
+"""``nmr6d run``: the paper's whole system on a data folder, from images to scores.
+
+predict (one detector per checkpoint) -> GSI -> NMR -> GWME (when several checkpoints) ->
+``submission.csv`` + ApolloScape ``results/`` per stage -> A3DP-Rel / A3DP-Abs when the folder
+has labels, printed as one table (a row per stage, both metrics, seconds per image per stage)
+and saved as ``metrics.md`` / ``metrics.json``.
+
+Each stage's outputs (the :mod:`nmr6d.detections` contract) are kept under ``--out/<stage>/``
+(``predict_<k>``, ``gsi_<k>``, ``refine_<k>`` for checkpoint k, ``ensemble``). A stage that
+finished with the same inputs and settings is skipped on a rerun (its ``stage.json`` holds
+their key); an interrupted one resumes image by image; ``--from STAGE`` reruns from a stage.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from nmr6d import fsutil
+from nmr6d.detections import DETECTIONS_NAME, ImageDetections, read_detections_doc
+from nmr6d.errors import UsageError
+from nmr6d.runner import IMAGES_DIR, add_parallel_arguments, context_key
+
+STAGE_KINDS = ("predict", "gsi", "refine", "ensemble")
+STAGE_FILE = "stage.json"
+
+
+@dataclass
+class StageRun:
+    """One stage of a run: its name (its folder under ``--out``), kind, the seconds per image
+    of its per-image work by part (e.g. gsi, nmr) and of the whole stage (wall, incl. writing),
+    and whether this invocation skipped it as already done."""
+
+    name: str
+    kind: str
+    folder: Path
+    seconds: dict[str, float] = field(default_factory=dict)
+    skipped: bool = False
+
+
+def _done(folder: Path, key: str) -> bool:
+    p = folder / STAGE_FILE
+    if not (p.is_file() and (folder / DETECTIONS_NAME).is_file()):
+        return False
+    try:
+        return json.loads(p.read_text(encoding="utf-8")).get("key") == key
+    except (OSError, ValueError):
+        return False
+
+
+def _run_stage(name: str, kind: str, out: Path, key_parts: Mapping[str, Any],
+               fn: Callable[[Path], Any], rerun: bool, n_images: int) -> StageRun:
+    folder = out / name
+    key = context_key(key_parts)
+    if rerun and folder.exists():
+        shutil.rmtree(folder / IMAGES_DIR, ignore_errors=True)
+        (folder / STAGE_FILE).unlink(missing_ok=True)
+    if _done(folder, key):
+        meta = json.loads((folder / STAGE_FILE).read_text(encoding="utf-8"))
+        return StageRun(name, kind, folder, meta.get("seconds", {}), skipped=True)
+    tic = time.perf_counter()
+    fn(folder)
+    wall = (time.perf_counter() - tic) / max(1, n_images)
+    _, doc = read_detections_doc(folder / DETECTIONS_NAME)
+    per = doc.get("seconds_per_image", {})
+    seconds = dict(per) if isinstance(per, dict) else {"work": float(per)}
+    seconds["wall"] = wall
+    fsutil.atomic_write_text(folder / STAGE_FILE, json.dumps(
+        {"name": name, "kind": kind, "key": key, "seconds": seconds}, indent=1) + "\n")
+    return StageRun(name, kind, folder, seconds)
+
+
+def _downstream(name: str, kind: str, from_stage: str | None) -> bool:
+    """Whether ``--from from_stage`` reruns the stage ``name`` (of ``kind``): a kind reruns
+    every stage of it and of the kinds after it; a folder name (``refine_0``) reruns that
+    stage, the later ones of its checkpoint, and the ensemble."""
+    if from_stage is None:
+        return False
+    order = STAGE_KINDS.index
+    if from_stage in STAGE_KINDS:
+        return order(kind) >= order(from_stage)
+    if kind == "ensemble":
+        return True
+    f_kind, _, f_index = from_stage.rpartition("_")
+    return name.rpartition("_")[2] == f_index and order(kind) >= order(f_kind)
+
+
+def _file_id(path: str) -> dict[str, Any]:
+    """A checkpoint's identity for a stage key: its path, size and modification time."""
+    p = Path(path)
+    f = p / "last.pt" if p.is_dir() else p
+    st = f.stat() if f.is_file() else None
+    return {"path": os.path.abspath(path), "size": st.st_size if st else None,
+            "mtime": st.st_mtime_ns if st else None}
+
+
+def _stage_key(folder: Path) -> str:
+    """The key of a finished stage (what a later stage's key includes)."""
+    try:
+        return json.loads((folder / STAGE_FILE).read_text(encoding="utf-8"))["key"]
+    except (OSError, ValueError, KeyError):
+        return ""
+
+
+def run(data: str | os.PathLike, ckpts: Sequence[str | os.PathLike], out: str | os.PathLike,
+        *, part: str = "train", refine_config: Any = None, workers: int = 1,
+        ray: str | None = None, from_stage: str | None = None, score_threshold: float | None
+        = None, votes: int | None = None, progress: bool = True,
+        image_ids: Sequence[str] | None = None) -> tuple[list[StageRun], dict[str, Any] | None]:
+    """The whole pipeline (see the module docs). ``refine_config``: a
+    :class:`nmr6d.refine_stage.StageConfig` (its GSI and NMR run as two stages); ``from_stage``:
+    a stage kind (or a stage folder name) to rerun from. Returns the stages and the metrics
+    (None when the folder has no labels)."""
+    from nmr6d.predict import predict
+    from nmr6d.refine_stage import default_config, refine
+
+    if not ckpts:
+        raise UsageError("--ckpt: give at least one checkpoint")
+    if from_stage is not None and from_stage not in STAGE_KINDS and not any(
+            from_stage == f"{k}_{i}" for k in STAGE_KINDS for i in range(len(ckpts))):
+        raise UsageError(f"--from must be one of {', '.join(STAGE_KINDS)} (or a stage folder "
+                         f"such as refine_0), got {from_stage!r}")
+    cfg = refine_config or default_config()
+    o = Path(out)
+    o.mkdir(parents=True, exist_ok=True)
+    data = os.fspath(data)
+
+    def rerun_from(name: str, kind: str) -> bool:
+        return _downstream(name, kind, from_stage)
+
+    n = len(image_ids) if image_ids is not None else _count_images(data, part)
+    common = {"data": os.path.abspath(data), "part": part,
+              "images": None if image_ids is None else list(image_ids)}
+    par = {"workers": workers, "ray": ray, "progress": progress}
+    stages: list[StageRun] = []
+    finals = []
+    for k, ck in enumerate(ckpts):
+        ck = os.fspath(ck)
+        names = {s: f"{s}_{k}" for s in ("predict", "gsi", "refine")}
+        pk = {**common, "ckpt": _file_id(ck), "score_threshold": score_threshold}
+        s = _run_stage(names["predict"], "predict", o, pk, lambda f, ck=ck: predict(
+            data, ck, f, part=part, image_ids=image_ids, score_threshold=score_threshold,
+            **par), rerun_from(names["predict"], "predict"), n)
+        stages.append(s)
+        g_cfg = replace(cfg, nmr=False)
+        gk = {"input": _stage_key(s.folder), "config": g_cfg.to_json()}
+        s = _run_stage(names["gsi"], "gsi", o, gk, lambda f, src=s.folder: refine(
+            data, src, f, g_cfg, **par), rerun_from(names["gsi"], "gsi"), n)
+        stages.append(s)
+        r_cfg = replace(cfg, gsi="off")
+        rk = {"input": _stage_key(s.folder), "config": r_cfg.to_json()}
+        s = _run_stage(names["refine"], "refine", o, rk, lambda f, src=s.folder: refine(
+            data, src, f, r_cfg, **par), rerun_from(names["refine"], "refine"), n)
+        stages.append(s)
+        finals.append(s.folder)
+    if len(ckpts) > 1:
+        from nmr6d.ensemble import ensemble
+
+        ek = {"inputs": [_stage_key(f) for f in finals], "votes": votes}
+        stages.append(_run_stage("ensemble", "ensemble", o, ek, lambda f: ensemble(
+            [x / DETECTIONS_NAME for x in finals], data, f, votes=votes, **par),
+            rerun_from("ensemble", "ensemble"), n))
+    metrics = score_run(data, part, stages)
+    if metrics is not None:
+        fsutil.atomic_write_text(o / "metrics.json", json.dumps(metrics, indent=1) + "\n")
+        fsutil.atomic_write_text(o / "metrics.md", metrics_table(metrics, stages) + "\n")
+    return stages, metrics
+
+
+def _count_images(data: str, part: str) -> int:
+    from nmr6d.data import load_kaggle
+
+    return len(load_kaggle(data, part=part).image_ids)
+
+
+def score_run(data: str, part: str, stages: Sequence[StageRun]) -> dict[str, Any] | None:
+    """A3DP-Rel and A3DP-Abs of every stage's output against the folder's labels (None when it
+    has none, e.g. a test part). Ground-truth areas (for AP small / medium / large) come from
+    the folder's per-image meta when it has them."""
+    from nmr6d.data import load_kaggle
+    from nmr6d.metrics import evaluate_abs, evaluate_rel
+    from nmr6d.refine_stage import load_models
+    from nmr6d.similarity import similarity_matrix
+
+    if part != "train":
+        return None
+    ds = load_kaggle(data, part=part)
+    if not any(ds.labels.values()):
+        return None
+    sim = similarity_matrix(load_models(data), Path(data) / "car_models_json" / "sim_mat.npy")
+    out: dict[str, Any] = {}
+    for s in stages:
+        res = read_detections_doc(s.folder / DETECTIONS_NAME)[0]
+        gt = {i: ds.cars(i) for i in res}
+        pred = {i: [d.car_pose() for d in r.detections] for i, r in res.items()}
+        has_area = all(c.area is not None for t in (gt, pred) for cars in t.values()
+                       for c in cars)
+        rel = evaluate_rel(gt, pred)
+        ab = evaluate_abs(gt, pred, sim, require_area=has_area)
+        out[s.name] = {"rel": rel.to_dict(), "abs": ab.to_dict(), "seconds": s.seconds,
+                       "iou": _iou_summary(res)}
+    return out
+
+
+def _iou_summary(res: Mapping[str, ImageDetections]) -> dict[str, float | None]:
+    after = [d.refine.iou_after for r in res.values() for d in r.detections
+             if d.refine.iou_after is not None]
+    before = [d.refine.iou_before for r in res.values() for d in r.detections
+              if d.refine.iou_before is not None and d.refine.iou_after is not None]
+    return {"mean_after": float(np.mean(after)) if after else None,
+            "mean_gain": (float(np.mean(after) - np.mean(before)) if before else None)}
+
+
+_ROW = {"predict": "base (detector)", "gsi": "+ GSI", "refine": "+ GSI + NMR",
+        "ensemble": "+ GSI + NMR + GWME"}
+
+
+def metrics_table(metrics: Mapping[str, Any], stages: Sequence[StageRun]) -> str:
+    """The run's table: a row per stage, A3DP-Rel mAP, A3DP-Abs mAP / c0 / c5, the mean
+    mesh-mask IoU, and seconds per image of the stage's work."""
+    lines = ["| stage | row | A3DP-Rel mAP | A3DP-Abs mAP | Abs c0 | Abs c5 | mean mesh-mask IoU "
+             "| s / image |", "|---|---|---|---|---|---|---|---|"]
+    for s in stages:
+        m = metrics.get(s.name)
+        if m is None:
+            continue
+        a, r = m["abs"], m["rel"]
+        c = a["AP_per_criterion"]
+        iou = m["iou"]["mean_after"]
+        secs = s.seconds.get("total", s.seconds.get("work", s.seconds.get("wall", 0.0)))
+        lines.append(f"| {s.name} | {_ROW[s.kind]} | {r['mAP']:.4f} | {a['AP']:.4f} | "
+                     f"{c[0]:.4f} | {c[5]:.4f} | {'-' if iou is None else f'{iou:.3f}'} | "
+                     f"{secs:.3f} |")
+    return "\n".join(lines)
+
+
+def timing_table(stages: Sequence[StageRun]) -> str:
+    """Seconds per image of every stage: its per-image parts and its wall time."""
+    lines = ["| stage | per-image parts (s) | wall s / image |", "|---|---|---|"]
+    for s in stages:
+        parts = ", ".join(f"{k} {v:.3f}" for k, v in s.seconds.items() if k != "wall")
+        lines.append(f"| {s.name}{' (done before)' if s.skipped else ''} | {parts or '-'} | "
+                     f"{s.seconds.get('wall', 0.0):.3f} |")
+    return "\n".join(lines)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from nmr6d.refine_stage import config_from_args
+
+    stages, metrics = run(args.data, args.ckpt, args.out, part=args.part,
+                          refine_config=config_from_args(args), workers=args.workers,
+                          ray=args.ray, from_stage=args.from_stage,
+                          score_threshold=args.score_threshold, votes=args.votes,
+                          progress=not args.no_progress)
+    print(timing_table(stages))
+    if metrics is not None:
+        print()
+        print(metrics_table(metrics, stages))
+    print(f"\noutputs: {Path(args.out)}/<stage>/ (detections.json, submission.csv, results/)")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the ``run`` sub-command (sets ``func``)."""
+    from nmr6d.refine_stage import add_refine_arguments
+
+    p = subparsers.add_parser(
+        "run", help="the whole pipeline: predict, GSI, NMR, GWME, outputs and metrics",
+        description=__doc__.split("\n\n")[1],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--data", required=True, help="Kaggle-format data folder")
+    p.add_argument("--ckpt", required=True, nargs="+",
+                   help="detector checkpoint(s); several are merged by GWME")
+    p.add_argument("--out", required=True, help="output folder (a rerun resumes it)")
+    p.add_argument("--part", choices=("train", "test"), default="train",
+                   help="train_images (scored when labelled) or test_images")
+    p.add_argument("--from", dest="from_stage", default=None, metavar="STAGE",
+                   help=f"rerun from this stage ({', '.join(STAGE_KINDS)})")
+    p.add_argument("--score-threshold", type=float, default=None,
+                   help="minimum detection score (default: the checkpoint's)")
+    p.add_argument("--votes", type=int, default=None,
+                   help="GWME: distinct models a cluster needs (default: all of them)")
+    add_refine_arguments(p)
+    add_parallel_arguments(p)
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=_run)
+    return p
+
+
+__all__ = ["STAGE_KINDS", "StageRun", "metrics_table", "register", "run", "score_run",
+           "timing_table"]

@@ -1,0 +1,413 @@
+"""``nmr6d refine``: Geometric State Initialisation (GSI) then the Neural 6-DoF Mesh Refiner
+(NMR) on a detections file, image by image.
+
+Reads a stage's ``detections.json`` (:mod:`nmr6d.detections`), and for every image: checks
+each detection (a bad one -- empty mask, mask outside the frame, unknown model id, non-finite
+pose, score under ``min_score`` -- is kept unrefined with its reason), runs GSI on all of the
+image's cars together (:func:`nmr6d.gsi.geometric_state_init`), then NMR on all of them
+together (:func:`nmr6d.refine.refine_image`: one batched render per step, occlusion aware when
+set, keep best, stop at IoU 0.95), and records per detection the hard mesh-mask IoU before and
+after, the iterations and a status / reason. With ``top_k > 1`` each car is refined with each
+of its k most probable sub-class meshes and keeps the one whose refined silhouette matches the
+mask best (the paper's geometric criterion, applied to the model choice).
+
+Poses: rotation R = Rz(c) Ry(b) Rx(a) held fixed unless ``rotation``; translation in metres,
+OpenCV camera frame; masks and boxes in the data-image frame (px, corner origin).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import math
+import os
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from nmr6d.detections import (
+    S_REFINED,
+    S_SKIPPED,
+    S_UNCHANGED,
+    DetectionRecord,
+    ImageDetections,
+    RefineInfo,
+    image_from_json,
+    image_to_json,
+    quat_to_label_euler,
+    read_detections_doc,
+    write_stage_outputs,
+)
+from nmr6d.errors import UsageError
+from nmr6d.runner import add_parallel_arguments, map_images, report_failures
+
+GSI_MODES = ("paper", "code", "off")  # "code": the released code's rule (nmr6d.gsi "release")
+
+# Reasons a detection is not refined.
+K_EMPTY_MASK = "empty_mask"
+K_OUTSIDE = "mask_outside_frame"
+K_UNKNOWN_MODEL = "unknown_model"
+K_BAD_POSE = "invalid_pose"
+K_LOW_SCORE = "below_min_score"
+K_BAD_MASK = "invalid_mask"
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    """What ``nmr6d refine`` does: gsi "paper" | "code" | "off"; nmr: run the refiner (off:
+    GSI alone); refine: the refiner's settings as :class:`nmr6d.refine.RefineConfig` keywords
+    (its defaults: the paper's); min_score: detections below it are kept as they are; top_k:
+    sub-class meshes tried per car (1: the predicted one)."""
+
+    gsi: str = "paper"
+    nmr: bool = True
+    refine: Mapping[str, Any] = field(default_factory=dict)
+    min_score: float = 0.0
+    top_k: int = 1
+
+    def __post_init__(self) -> None:
+        if self.gsi not in GSI_MODES:
+            raise UsageError(f"--gsi must be one of {', '.join(GSI_MODES)}, got {self.gsi!r}")
+        if self.top_k < 1:
+            raise UsageError(f"--top-k must be >= 1, got {self.top_k}")
+        if not math.isfinite(self.min_score):
+            raise UsageError(f"--min-score must be finite, got {self.min_score!r}")
+        self.refine_config()  # validate the refiner's settings now, not in every image
+
+    def refine_config(self) -> Any:
+        from nmr6d.refine import RefineConfig
+
+        try:
+            return RefineConfig(**dict(self.refine))
+        except (TypeError, ValueError) as e:
+            raise UsageError(f"refiner settings: {e}") from None
+
+    def to_json(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["refine"] = {k: (list(v) if isinstance(v, tuple) else v)
+                       for k, v in dict(self.refine).items()}
+        return d
+
+
+# The refiner settings by name. "paper": the paper's (SGD, lr 0.05, 20 iterations, stop at IoU
+# 0.95, keep best, rotation fixed). DEFAULT: what measured best on detector output so far
+# (docs/pipeline.md, "Which settings"): the paper's SGD refining the rotation too (NMR w. R).
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "default": {"rotation": True},
+}
+DEFAULT_PRESET = "default"
+
+
+def paper_config() -> StageConfig:
+    """The paper's GSI and NMR settings."""
+    return StageConfig(gsi="paper", refine=PRESETS["paper"])
+
+
+def default_config() -> StageConfig:
+    """Our default (``DEFAULT_PRESET``)."""
+    return StageConfig(gsi="paper", refine=PRESETS[DEFAULT_PRESET])
+
+
+# --------------------------------------------------------------------------------------------
+# One image
+# --------------------------------------------------------------------------------------------
+
+
+def check_detection(d: DetectionRecord, im: ImageDetections, models: Mapping[int, Any],
+                    min_score: float) -> str:
+    """Why ``d`` cannot (or should not) be refined, or "" when it can."""
+    if d.score < min_score:
+        return K_LOW_SCORE
+    if not (np.all(np.isfinite(d.pose)) and np.all(np.isfinite(d.quat))):
+        return K_BAD_POSE
+    if int(d.model_id) not in models:
+        return K_UNKNOWN_MODEL
+    if d.mask_window.size == 0 or not d.mask_window.any():
+        return K_EMPTY_MASK
+    u, v = d.mask_origin
+    h, w = d.mask_window.shape
+    if u >= im.width or v >= im.height or u + w <= 0 or v + h <= 0 or u < 0 or v < 0:
+        return K_OUTSIDE
+    return ""
+
+
+def _car(d: DetectionRecord, model: Any) -> Any:
+    from nmr6d.geometry import quat_to_matrix
+    from nmr6d.refine import CarInput
+
+    return CarInput(model.pose_vertices(), model.faces, quat_to_matrix(d.quat), d.t,
+                    d.mask_window, d.box, int(model.model_id), d.mask_origin)
+
+
+def _gsi_config(mode: str, occlusion: bool) -> Any:
+    from nmr6d.gsi import GSIConfig
+
+    return GSIConfig(rule="release" if mode == "code" else "paper", occlusion=occlusion)
+
+
+@dataclass
+class _Outcome:
+    t: np.ndarray
+    R: np.ndarray
+    iou_start: float
+    iou_after: float
+    iterations: int
+    changed: bool
+    reason: str
+
+
+def _refine_cars(cars: list[Any], K: Any, cfg: StageConfig, rc: Any,
+                 timing: dict[str, float]) -> list[_Outcome]:
+    """GSI then NMR for the cars of one image (one mesh each)."""
+    from nmr6d.gsi import geometric_state_init
+    from nmr6d.refine import native_ious, refine_image
+
+    t0 = np.stack([c.t for c in cars])
+    R0 = np.stack([c.R for c in cars])
+    tic = time.perf_counter()
+    if cfg.gsi != "off":
+        g = geometric_state_init(cars, K, _gsi_config(cfg.gsi, rc.occlusion))
+        t_start = np.stack([r.t for r in g])
+        iou_start = np.array([r.iou_new if r.replaced else r.iou_old for r in g])
+        reasons = [f"gsi_{r.reason}" for r in g]
+    else:  # NMR measures its start itself; GSI alone off: nothing moves, measure it here
+        t_start = t0
+        iou_start = (np.full(len(cars), np.nan) if cfg.nmr else
+                     native_ious(cars, K, R0, t0, occlusion=rc.occlusion))
+        reasons = ["" for _ in cars]
+    timing["gsi"] += time.perf_counter() - tic
+    tic = time.perf_counter()
+    out = []
+    if cfg.nmr:
+        starts = [dataclasses.replace(c, t=t_start[i]) for i, c in enumerate(cars)]
+        res = refine_image(starts, K, rc)
+        for i, r in enumerate(res):
+            start = r.iou_start if np.isnan(iou_start[i]) else float(iou_start[i])
+            out.append(_Outcome(r.t, r.R, start, float(r.iou_best), r.iterations,
+                                bool(np.any(r.t != t0[i]) or np.any(r.R != R0[i])),
+                                r.reason or reasons[i]))
+    else:
+        for i in range(len(cars)):
+            out.append(_Outcome(t_start[i], R0[i], float(iou_start[i]), float(iou_start[i]), 0,
+                                bool(np.any(t_start[i] != t0[i])), reasons[i]))
+    timing["nmr"] += time.perf_counter() - tic
+    return out
+
+
+def refine_detections(im: ImageDetections, models: Mapping[int, Any],
+                      config: StageConfig | None = None) -> tuple[ImageDetections,
+                                                                   dict[str, float]]:
+    """GSI + NMR on one image's detections (see the module docs); ``models``: id ->
+    :class:`nmr6d.corpus.CarModel`. Returns the refined detections (same order) and the
+    seconds spent in GSI and NMR."""
+    from nmr6d.geometry import matrix_to_quat
+
+    cfg = config or default_config()
+    rc = cfg.refine_config()
+    timing = {"gsi": 0.0, "nmr": 0.0}
+    dets = list(im.detections)
+    why = [check_detection(d, im, models, cfg.min_score) for d in dets]
+    cars, idx = [], []
+    for j, d in enumerate(dets):
+        if why[j]:
+            continue
+        try:
+            cars.append([_car(d, models[m]) for m in d.candidate_models(cfg.top_k)
+                         if m in models])
+            idx.append(j)
+        except ValueError as e:  # e.g. a mask with values outside {0, 1}
+            why[j] = f"{K_BAD_MASK}: {e}"
+    out = list(dets)
+    for j, d in enumerate(dets):
+        if why[j]:
+            info = RefineInfo(d.refine.iou_before, d.refine.iou_after, 0,
+                              S_UNCHANGED if why[j] == K_LOW_SCORE else S_SKIPPED, why[j])
+            out[j] = dataclasses.replace(d, refine=info)
+    if cars:
+        best: list[tuple[_Outcome, Any] | None] = [None] * len(cars)
+        for k in range(max(len(c) for c in cars)):
+            # the k-th candidate mesh of every car (cars with fewer candidates: their last)
+            batch = [c[min(k, len(c) - 1)] for c in cars]
+            for i, o in enumerate(_refine_cars(batch, im.intrinsics, cfg, rc, timing)):
+                if best[i] is None or o.iou_after > best[i][0].iou_after:
+                    best[i] = (o, batch[i])
+        for i, j in enumerate(idx):
+            o, car = best[i]
+            d = dets[j]
+            before = d.refine.iou_before
+            before = o.iou_start if before is None else before
+            model_changed = car.model_id != d.model_id
+            status = S_REFINED if (o.changed or model_changed) else S_UNCHANGED
+            info = RefineInfo(float(before), float(o.iou_after),
+                              d.refine.iterations + o.iterations, status, o.reason)
+            q = matrix_to_quat(o.R)
+            pose = np.concatenate([quat_to_label_euler(q), o.t])
+            prob = dict(d.top_models).get(int(car.model_id), d.class_prob)
+            out[j] = dataclasses.replace(d, pose=pose, quat=q, model_id=int(car.model_id),
+                                         class_prob=float(prob), refine=info)
+    return im.replace_detections(out), timing
+
+
+# --------------------------------------------------------------------------------------------
+# The stage
+# --------------------------------------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=4)
+def load_models(data: str) -> dict[int, Any]:
+    """The car meshes of a data folder (``car_models_json/``), id -> CarModel (cached)."""
+    from nmr6d.corpus import load_corpus
+
+    folder = Path(data) / "car_models_json"
+    if not folder.is_dir():
+        raise FileNotFoundError(2, "no car_models_json folder (the car meshes)", str(folder))
+    return load_corpus(folder)
+
+
+@functools.lru_cache(maxsize=4)
+def _cached_detections(path: str) -> dict[str, ImageDetections]:
+    return read_detections_doc(path)[0]
+
+
+def refine_task(context: Mapping[str, Any], image_id: str) -> dict:
+    """One image of ``refine`` (a :mod:`nmr6d.runner` task): context keys ``data``,
+    ``detections`` (a file), ``config`` (:meth:`StageConfig.to_json`)."""
+    c = dict(context["config"])
+    c["refine"] = {k: (tuple(v) if isinstance(v, list) else v) for k, v in c["refine"].items()}
+    cfg = StageConfig(**c)
+    im = _cached_detections(context["detections"])[image_id]
+    res, timing = refine_detections(im, load_models(context["data"]), cfg)
+    return {"image": image_to_json(res), "seconds_gsi": timing["gsi"],
+            "seconds_nmr": timing["nmr"]}
+
+
+def _gain(results: Mapping[str, dict]) -> dict[str, str]:
+    gains = [d["refine"]["iou_after"] - d["refine"]["iou_before"]
+             for r in results.values() if "image" in r for d in r["image"]["detections"]
+             if d["refine"]["iou_after"] is not None and d["refine"]["iou_before"] is not None]
+    return {"mean IoU gain": f"{np.mean(gains):+.4f}" if gains else "-"}
+
+
+def refine(data: str | os.PathLike, detections: str | os.PathLike, out: str | os.PathLike,
+           config: StageConfig | None = None, *, workers: int = 1, ray: str | None = None,
+           progress: bool = True, image_ids: Sequence[str] | None = None
+           ) -> dict[str, ImageDetections]:
+    """GSI + NMR over a detections file; writes the stage's outputs into ``out``
+    (:func:`nmr6d.detections.write_stage_outputs`, per-image results resumable under
+    ``out/images``) and returns the refined detections. ``data``: the data folder (its
+    ``car_models_json`` meshes)."""
+    cfg = config or default_config()
+    load_models(os.fspath(data))  # a missing mesh folder is a usage error, raised here
+    src = Path(detections)
+    src = src / "detections.json" if src.is_dir() else src
+    inputs = _cached_detections(os.fspath(src))
+    ids = list(inputs) if image_ids is None else list(image_ids)
+    context = {"data": os.fspath(data), "detections": os.fspath(src.resolve()),
+               "config": cfg.to_json()}
+    raw = map_images(refine_task, context, ids, stage_dir=out, workers=workers, ray=ray,
+                     desc="refine", progress=progress, postfix=_gain)
+    res, failed = {}, {}
+    secs = {"gsi": [], "nmr": [], "total": []}
+    for iid, r in raw.items():
+        if "error" in r:  # kept as it came, with the reason on every car
+            failed[iid] = r["error"]
+            im = inputs[iid]
+            res[iid] = im.replace_detections([dataclasses.replace(
+                d, refine=RefineInfo(d.refine.iou_before, d.refine.iou_after, 0, S_SKIPPED,
+                                     f"error: {r['error']}")) for d in im.detections])
+            continue
+        res[iid] = image_from_json(r["image"], f"refine {iid}")
+        secs["gsi"].append(r["seconds_gsi"])
+        secs["nmr"].append(r["seconds_nmr"])
+        secs["total"].append(r["seconds"])
+    report_failures("refine", failed)
+    write_stage_outputs(out, res, {
+        "stage": "refine" if cfg.nmr else "gsi", "input": os.fspath(src),
+        "config": cfg.to_json(), "failed": failed,
+        "seconds_per_image": {k: float(np.mean(v)) if v else 0.0 for k, v in secs.items()}})
+    return res
+
+
+def config_from_args(args: argparse.Namespace) -> StageConfig:
+    """The :class:`StageConfig` of parsed ``refine`` (or ``run``) arguments."""
+    preset = "paper" if args.paper else DEFAULT_PRESET
+    kw = dict(PRESETS[preset])
+    if args.optimizer is not None:
+        kw["optimizer"] = args.optimizer
+        if args.optimizer != "sgd":
+            from nmr6d.refine import ours_settings
+
+            kw.update(ours_settings(args.optimizer))
+    if args.rotation is not None:
+        kw["rotation"] = args.rotation
+    if args.iterations is not None:
+        kw["iterations"] = args.iterations
+    if args.occlusion:
+        kw["occlusion"] = True
+    return StageConfig(gsi=args.gsi or "paper", nmr=kw.get("iterations", 1) != 0, refine=kw,
+                       min_score=args.min_score, top_k=args.top_k)
+
+
+def add_refine_arguments(p: argparse.ArgumentParser) -> None:
+    """The refiner's options (shared by ``refine`` and ``run``)."""
+    p.add_argument("--gsi", choices=GSI_MODES, default=None,
+                   help="GSI rule: the paper's (default), the released code's, or off")
+    p.add_argument("--optimizer", choices=("sgd", "rprop", "adam"), default=None,
+                   help="NMR optimiser (default sgd, the paper's; rprop / adam anneal sigma)")
+    p.add_argument("--rotation", action=argparse.BooleanOptionalAction, default=None,
+                   help=f"also refine the rotation (NMR w. R; default: on in the "
+                        f"{DEFAULT_PRESET!r} preset, off with --paper)")
+    p.add_argument("--iterations", type=int, default=None,
+                   help="NMR iterations (default 20; 0: GSI only)")
+    p.add_argument("--occlusion", action="store_true",
+                   help="leave out target pixels that nearer cars' masks cover")
+    p.add_argument("--top-k", type=int, default=1,
+                   help="refine each car with its k most probable sub-class meshes and keep "
+                        "the best-matching one (default 1)")
+    p.add_argument("--min-score", type=float, default=0.0,
+                   help="keep detections below this score unrefined (default 0; the released "
+                        "code refined only > 0.8)")
+    p.add_argument("--paper", action="store_true",
+                   help="the paper's settings: GSI (paper rule), SGD lr 0.05, 20 iterations, "
+                        "stop at IoU 0.95, rotation fixed")
+
+
+def _run(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    res = refine(args.data, args.detections, args.out, cfg, workers=args.workers,
+                 ray=args.ray, progress=not args.no_progress)
+    n = sum(len(r.detections) for r in res.values())
+    moved = sum(d.refine.status == S_REFINED for r in res.values() for d in r.detections)
+    print(f"{len(res)} images, {n} detections, {moved} refined -> "
+          f"{Path(args.out) / 'detections.json'}")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the ``refine`` sub-command (sets ``func``)."""
+    p = subparsers.add_parser(
+        "refine", help="GSI + NMR: refine the detections' translations against their masks",
+        description=__doc__.split("\n\n")[1],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--data", required=True, help="data folder (its car_models_json meshes)")
+    p.add_argument("--detections", required=True,
+                   help="detections.json (or a stage's output folder) to refine")
+    p.add_argument("--out", required=True, help="output folder (a rerun resumes it)")
+    add_refine_arguments(p)
+    add_parallel_arguments(p)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run)
+    return p
+
+
+__all__ = [
+    "DEFAULT_PRESET", "GSI_MODES", "PRESETS", "StageConfig", "add_refine_arguments",
+    "check_detection", "config_from_args", "default_config", "load_models", "paper_config",
+    "refine", "refine_detections", "refine_task", "register",
+]
