@@ -22,6 +22,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("nmr6d.synth", "write a synthetic Kaggle-format data set"),
     "train": ("nmr6d.train", "train the dual-heads detector on a Kaggle-format folder"),
     "predict": ("nmr6d.predict", "detect cars with a trained detector"),
+    "ensemble": ("nmr6d.ensemble", "merge several models' detections (Geometric Weighted "
+                 "Model Ensemble)"),
     "eval": ("nmr6d.evaluate", "A3DP-Abs / A3DP-Rel of predictions against ground truth"),
 }
 
