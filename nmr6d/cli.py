@@ -24,6 +24,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "predict": ("nmr6d.predict", "detect cars with a trained detector"),
     "refine": ("nmr6d.refine_stage", "GSI + NMR: refine detections' translations against "
                "their masks"),
+    "ensemble": ("nmr6d.ensemble", "merge several models' detections (Geometric Weighted "
+                 "Model Ensemble)"),
     "run": ("nmr6d.pipeline", "the whole pipeline: predict, GSI, NMR, GWME, outputs, metrics"),
     "eval": ("nmr6d.evaluate", "A3DP-Abs / A3DP-Rel of predictions against ground truth"),
 }

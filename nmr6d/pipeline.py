@@ -143,6 +143,7 @@ def run(data: str | os.PathLike, ckpts: Sequence[str | os.PathLike], out: str | 
     par = {"workers": workers, "ray": ray, "progress": progress}
     stages: list[StageRun] = []
     finals = []
+    g_cfg, r_cfg = replace(cfg, nmr=False), replace(cfg, gsi="off")  # GSI, then NMR alone
     for k, ck in enumerate(ckpts):
         ck = os.fspath(ck)
         names = {s: f"{s}_{k}" for s in ("predict", "gsi", "refine")}
@@ -151,12 +152,10 @@ def run(data: str | os.PathLike, ckpts: Sequence[str | os.PathLike], out: str | 
             data, ck, f, part=part, image_ids=image_ids, score_threshold=score_threshold,
             **par), rerun_from(names["predict"], "predict"), n)
         stages.append(s)
-        g_cfg = replace(cfg, nmr=False)
         gk = {"input": _stage_key(s.folder), "config": g_cfg.to_json()}
         s = _run_stage(names["gsi"], "gsi", o, gk, lambda f, src=s.folder: refine(
             data, src, f, g_cfg, **par), rerun_from(names["gsi"], "gsi"), n)
         stages.append(s)
-        r_cfg = replace(cfg, gsi="off")
         rk = {"input": _stage_key(s.folder), "config": r_cfg.to_json()}
         s = _run_stage(names["refine"], "refine", o, rk, lambda f, src=s.folder: refine(
             data, src, f, r_cfg, **par), rerun_from(names["refine"], "refine"), n)
