@@ -35,6 +35,7 @@ from nmr6d.errors import UsageError
 Task = Callable[[Mapping[str, Any], str], dict]
 
 IMAGES_DIR = "images"
+LOCAL_RAY_CPUS = 2  # a local Ray instance's CPUs (None: all cores); --workers is the local knob
 
 
 def context_key(context: Mapping[str, Any]) -> str:
@@ -126,7 +127,8 @@ def ray_init(address: str | None) -> Any:
         raise UsageError("--ray needs the optional extra: pip install -e '.[ray]'") from None
     if not ray.is_initialized():
         if address in (None, "", "local"):
-            ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)
+            ray.init(num_cpus=LOCAL_RAY_CPUS or os.cpu_count(), include_dashboard=False,
+                     log_to_driver=False)
         else:
             ray.init(address=address, log_to_driver=False)
     return ray

@@ -1,0 +1,253 @@
+"""The stage contract, the per-image runner and the refine stage, end to end on a tiny set."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nmr6d import synth
+from nmr6d.cli import main
+from nmr6d.corpus import builtin_corpus
+from nmr6d.data import load_kaggle
+from nmr6d.detections import (
+    S_REFINED,
+    S_SKIPPED,
+    S_UNCHANGED,
+    Frame,
+    ImageDetections,
+    read_detections,
+    read_detections_doc,
+    write_detections,
+    write_stage_outputs,
+)
+from nmr6d.formats import read_apollo_dir, read_submission_csv
+from nmr6d.gt_detections import gt_image_detections
+from nmr6d.refine import CarInput, as_mask
+from nmr6d.refine_stage import StageConfig, refine, refine_detections
+from nmr6d.runner import map_images
+
+IDS = [2, 20]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> Path:
+    full = builtin_corpus()
+    return synth.generate_dataset(tmp_path_factory.mktemp("pipe") / "data", 3, 11, 0.2,
+                                  models={i: full[i] for i in IDS}, model_ids=IDS,
+                                  progress=False)
+
+
+@pytest.fixture(scope="module")
+def gt_dets(data, tmp_path_factory) -> Path:
+    ds = load_kaggle(data)
+    rng = np.random.default_rng(4)
+    res = {i: gt_image_detections(ds, i, rng, 0.06, 0.15, min_pixels=40) for i in ds.image_ids}
+    out = tmp_path_factory.mktemp("gtdet")
+    write_stage_outputs(out, res, {"stage": "gt"})
+    return out
+
+
+# ---------------------------------------------------------------------------- the format
+
+
+def test_detections_round_trip(gt_dets, tmp_path):
+    res, meta = read_detections_doc(gt_dets)
+    assert meta["stage"] == "gt" and meta["version"] == 2
+    write_detections(tmp_path / "d.json", res, {"stage": "copy"})
+    again = read_detections(tmp_path / "d.json")
+    assert list(again) == list(res)
+    for iid in res:
+        a, b = res[iid], again[iid]
+        assert (a.width, a.height, a.frame) == (b.width, b.height, b.frame)
+        assert a.frame == Frame(0.2, (0.0, 0.0)) or a.frame.scale == pytest.approx(0.2)
+        for x, y in zip(a.detections, b.detections, strict=True):
+            np.testing.assert_array_equal(x.mask_window, y.mask_window)
+            np.testing.assert_array_equal(x.pose, y.pose)
+            assert x.area == y.area and x.top_models == y.top_models
+            assert x.area == pytest.approx(x.mask_window.sum() / 0.04)
+    # beside it: the Kaggle submission and the ApolloScape results
+    sub = read_submission_csv(gt_dets / "submission.csv")
+    apollo = read_apollo_dir(gt_dets / "results")
+    assert set(sub) == set(apollo) == set(res)
+    first = next(iter(res))
+    assert [c.model_id for c in apollo[first]] == [d.model_id for d in res[first].detections]
+
+
+def test_detections_errors_name_file_and_field(gt_dets, tmp_path):
+    doc = json.loads((gt_dets / "detections.json").read_text())
+    iid = next(iter(doc["images"]))
+    doc["images"][iid]["detections"][0]["pose"] = [1, 2, 3]
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match=r"bad\.json, image .*, detection 1, field pose"):
+        read_detections(bad)
+    doc["version"] = 99
+    bad.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match="version 99"):
+        read_detections(bad)
+    bad.write_text("{")
+    with pytest.raises(ValueError, match="bad.json line 1"):
+        read_detections(bad)
+    with pytest.raises(FileNotFoundError):
+        read_detections(tmp_path / "none.json")
+
+
+# ---------------------------------------------------------------------------- masks
+
+
+def test_mask_value_ranges():
+    assert as_mask(np.array([[0, 255]], np.uint8)).dtype == bool
+    assert as_mask(np.array([[0, 255]], np.uint8))[0, 1]
+    np.testing.assert_array_equal(as_mask(np.array([[0, 1]], np.int32)), [[0, 1]])
+    assert as_mask(np.array([[0.25, 1.0]])).dtype == np.float64
+    for bad, msg in [(np.array([[0, 7]], np.uint8), "0/1 or 0/255"),
+                     (np.array([[0.0, 2.0]]), r"\[0, 1\]"),
+                     (np.array([[np.nan, 1.0]]), "NaN"), (np.zeros(3), "2-D")]:
+        with pytest.raises(ValueError, match=msg):
+            as_mask(bad, "target")
+    with pytest.raises(ValueError, match="mask: integer"):
+        CarInput(np.zeros((3, 3)), np.zeros((1, 3), int), np.eye(3), [0, 0, 10],
+                 np.full((4, 4), 3, np.uint8))
+
+
+# ---------------------------------------------------------------------------- the runner
+
+
+def _square(context, image_id):
+    if image_id == "boom":
+        raise RuntimeError("bad image")
+    return {"v": int(image_id) ** 2 + context["add"]}
+
+
+def test_runner_isolates_errors_resumes_and_matches_processes(tmp_path):
+    ids = ["1", "2", "boom", "3"]
+    r1 = map_images(_square, {"add": 1}, ids, stage_dir=tmp_path / "s", progress=False)
+    assert [r1[i].get("v") for i in ids] == [2, 5, None, 10]
+    assert "bad image" in r1["boom"]["error"]
+    assert sorted(p.name for p in (tmp_path / "s" / "images").iterdir()) == [
+        "1.json", "2.json", "3.json"]  # failures are not stored: retried on a rerun
+    # a rerun resumes: stored results are read, not recomputed (marked by editing one)
+    p = tmp_path / "s" / "images" / "2.json"
+    doc = json.loads(p.read_text())
+    doc["result"]["v"] = -7
+    p.write_text(json.dumps(doc))
+    r2 = map_images(_square, {"add": 1}, ids, stage_dir=tmp_path / "s", progress=False)
+    assert r2["2"]["v"] == -7
+    # another context recomputes
+    r3 = map_images(_square, {"add": 2}, ids, stage_dir=tmp_path / "s", progress=False)
+    assert r3["2"]["v"] == 6
+    # processes give the same results
+    r4 = map_images(_square, {"add": 1}, ids, workers=2, progress=False)
+    assert [r4[i].get("v") for i in ids] == [r1[i].get("v") for i in ids]
+
+
+# ---------------------------------------------------------------------------- refine
+
+
+def test_refine_detections_improves_iou_and_keeps_bad_ones(data, gt_dets):
+    from nmr6d.refine_stage import load_models
+
+    res = read_detections(gt_dets)
+    iid = max(res, key=lambda i: len(res[i].detections))
+    im = res[iid]
+    dets = list(im.detections)
+    import dataclasses
+
+    dets.append(dataclasses.replace(dets[0], model_id=77))  # no mesh for it
+    dets.append(dataclasses.replace(dets[0], mask_window=np.zeros((3, 3), bool)))
+    dets.append(dataclasses.replace(dets[0], pose=np.r_[dets[0].pose[:5], np.nan]))
+    out, timing = refine_detections(im.replace_detections(dets), load_models(str(data)),
+                                    StageConfig(refine={"optimizer": "rprop",
+                                                        "iterations": 8}))
+    reasons = [d.refine.reason for d in out.detections[-3:]]
+    assert reasons == ["unknown_model", "empty_mask", "invalid_pose"]
+    assert all(d.refine.status == S_SKIPPED for d in out.detections[-3:])
+    good = out.detections[:-3]
+    assert all(d.refine.iou_after >= d.refine.iou_before - 1e-9 for d in good)
+    assert np.mean([d.refine.iou_after - d.refine.iou_before for d in good]) > 0.02
+    assert any(d.refine.status == S_REFINED for d in good)
+    assert timing["nmr"] > 0 and timing["gsi"] > 0
+
+
+def test_refine_stage_cli_resume_and_workers(data, gt_dets, tmp_path, capsys):
+    args = ["refine", "--data", str(data), "--detections", str(gt_dets), "--iterations", "4",
+            "--no-progress"]
+    assert main(args + ["--out", str(tmp_path / "a")]) == 0
+    a = read_detections(tmp_path / "a")
+    assert (tmp_path / "a" / "submission.csv").is_file()
+    assert (tmp_path / "a" / "results").is_dir()
+    # workers give the same result, bit for bit
+    assert main(args + ["--out", str(tmp_path / "b"), "--workers", "2"]) == 0
+    b = read_detections(tmp_path / "b")
+    for iid in a:
+        for x, y in zip(a[iid].detections, b[iid].detections, strict=True):
+            np.testing.assert_array_equal(x.pose, y.pose)
+            assert x.refine == y.refine
+    # an interrupted run (one image's result gone, the merged file gone) resumes to the same
+    first = sorted((tmp_path / "a" / "images").iterdir())[0]
+    first.unlink()
+    (tmp_path / "a" / "detections.json").unlink()
+    assert main(args + ["--out", str(tmp_path / "a")]) == 0
+    c = read_detections(tmp_path / "a")
+    assert list(c) == list(a)
+    for iid in a:
+        for x, y in zip(a[iid].detections, c[iid].detections, strict=True):
+            np.testing.assert_array_equal(x.pose, y.pose)
+
+
+def test_refine_gsi_only_and_paper(data, gt_dets, tmp_path):
+    res = refine(data, gt_dets, tmp_path / "g", StageConfig(gsi="paper", nmr=False),
+                 progress=False)
+    for r in res.values():
+        for d in r.detections:
+            assert d.refine.iterations == 0
+            assert d.refine.status in (S_REFINED, S_UNCHANGED)
+            assert d.refine.reason.startswith("gsi_")
+    _, meta = read_detections_doc(tmp_path / "g")
+    assert meta["stage"] == "gsi" and meta["config"]["nmr"] is False
+
+
+def test_refine_cli_errors(data, gt_dets, tmp_path, capsys):
+    base = ["refine", "--detections", str(gt_dets), "--out", str(tmp_path / "o")]
+    assert main(base + ["--data", str(tmp_path / "nodata")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "car_models_json" in err[0]
+    assert main(["refine", "--data", str(data), "--detections", str(tmp_path / "x.json"),
+                 "--out", str(tmp_path / "o")]) == 2
+    assert "x.json" in capsys.readouterr().err
+    assert main(base + ["--data", str(data), "--top-k", "0"]) == 2
+    assert "--top-k" in capsys.readouterr().err
+    bad = tmp_path / "d"
+    shutil.copytree(gt_dets, bad)
+    (bad / "detections.json").write_text('{"format": "nmr6d-detections", "version": 2, '
+                                         '"images": {"a": {"width": 1}}}')
+    assert main(["refine", "--data", str(data), "--detections", str(bad), "--out",
+                 str(tmp_path / "o")]) == 2
+    assert "image a" in capsys.readouterr().err
+
+
+def test_image_detections_frame_defaults():
+    from nmr6d.geometry import Intrinsics
+
+    im = ImageDetections(4, 4, Intrinsics(1, 1, 2, 2, 4, 4), [])
+    assert im.frame.area_factor() == 1.0
+
+
+def test_ray_local_instance_equals_serial(data, gt_dets, tmp_path):
+    import ray  # the dev extra installs it; the project's own code needs it only for --ray
+    cfg = StageConfig(refine={"iterations": 3})
+    a = refine(data, gt_dets, tmp_path / "serial", cfg, progress=False)
+    try:
+        b = refine(data, gt_dets, tmp_path / "ray", cfg, ray="local", progress=False)
+        assert ray.is_initialized()
+        assert ray.cluster_resources().get("CPU") == 2
+    finally:
+        ray.shutdown()
+    for iid in a:
+        for x, y in zip(a[iid].detections, b[iid].detections, strict=True):
+            np.testing.assert_array_equal(x.pose, y.pose)
+            assert x.refine == y.refine
