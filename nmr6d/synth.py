@@ -234,6 +234,61 @@ def render_alone(meshes: Sequence[tuple[np.ndarray, np.ndarray]], poses: np.ndar
     return out
 
 
+@dataclass
+class SceneRender:
+    """Cars of one image rendered together (hard z-buffer, they occlude each other) and alone.
+
+    instance (H, W) int32: index of the nearest car at each pixel, -1 none; face (H, W) int32:
+    its face; alone: per car what :func:`render_alone` returns; visible_pixels (n,) int64:
+    pixels where the car is the nearest; bboxes: per car (u0, v0, u1, v1) of those pixels (px,
+    corner-origin, u1 / v1 exclusive) or None when it has none.
+    """
+
+    instance: np.ndarray
+    face: np.ndarray
+    alone: list[tuple[np.ndarray, int, int, np.ndarray]]
+    visible_pixels: np.ndarray
+    bboxes: list[tuple[int, int, int, int] | None]
+
+    def instance_png(self, labelled: Sequence[int]) -> np.ndarray:
+        """uint16 (H, W) instance image: labelled[j] -> j + 1, everything else 0."""
+        out = np.zeros(self.instance.shape, np.uint16)
+        for j, k in enumerate(labelled):
+            out[self.instance == k] = j + 1
+        return out
+
+    def visibility(self, k: int, scale: float) -> dict[str, Any]:
+        """Car k's meta fields: visible_pixels, alone_pixels (inside the frame),
+        visible_fraction, area (visible / scale^2: full-resolution px, ``scale`` = this frame's
+        size over the 3384 x 2710 Kaggle frame) and bbox (see the module docs)."""
+        vis, alone = int(self.visible_pixels[k]), int(self.alone[k][0].sum())
+        box = self.bboxes[k]
+        return {"visible_pixels": vis, "alone_pixels": alone,
+                "visible_fraction": (vis / alone) if alone else 0.0,
+                "area": vis / scale ** 2, "bbox": list(box) if box else None}
+
+
+def render_scene(meshes: Sequence[tuple[np.ndarray, np.ndarray]], poses: np.ndarray,
+                 K: Intrinsics, threads: int = 1) -> SceneRender:
+    """All cars into one view (:func:`render_instances`) and each alone (:func:`render_alone`),
+    with per-car visible pixel counts and boxes. The one renderer of instance masks: ``synth``
+    and ``prepare`` both use it. Arguments as :func:`render_instances` (pose-frame vertices;
+    poses (n, 6) a b c radians, x y z metres, camera frame)."""
+    hr = render_instances(meshes, poses, K, threads)
+    inst, fid = hr.instance[0], hr.face[0]
+    alone = render_alone(meshes, poses, K, threads)
+    n = len(meshes)
+    counts = np.bincount(inst[inst >= 0], minlength=n).astype(np.int64)
+    bboxes: list[tuple[int, int, int, int] | None] = []
+    for k in range(n):
+        if not counts[k]:
+            bboxes.append(None)
+            continue
+        ys, xs = np.nonzero(inst == k)
+        bboxes.append((int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1))
+    return SceneRender(inst, fid, alone, counts, bboxes)
+
+
 def _noise(rng: np.random.Generator, h: int, w: int, cell: float) -> np.ndarray:
     """Smooth value noise (h, w) float32, unit-ish amplitude, features of ~cell px."""
     gh, gw = max(2, int(h / cell) + 2), max(2, int(w / cell) + 2)
@@ -609,22 +664,13 @@ def _generate_image(index: int, seed: int, scale: float, mds: Sequence[_ModelDat
     rgb_f, hor = _background(rng, K, road)
     labelled: list[int] = []
     ignored: list[int] = []
-    vis_px: list[int] = []
-    alone_px: list[int] = []
-    bboxes: list[tuple[int, int, int, int] | None] = []
     ignore = None
     if cars:
-        meshes = [(c.md.verts, c.md.faces) for c in cars]
-        poses = np.stack([c.pose for c in cars])
-        hr = render_instances(meshes, poses, K, threads)
-        inst, fid = hr.instance[0], hr.face[0]
-        alone = render_alone(meshes, poses, K, threads)
+        scene = render_scene([(c.md.verts, c.md.faces) for c in cars],
+                             np.stack([c.pose for c in cars]), K, threads)
+        inst, fid, alone = scene.instance, scene.face, scene.alone
         n = len(cars)
-        counts = np.bincount(inst[inst >= 0], minlength=n)
-        for k in range(n):
-            ys, xs = np.nonzero(inst == k) if counts[k] else (np.zeros(0, int), np.zeros(0, int))
-            bboxes.append((int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
-                          if counts[k] else None)
+        counts, bboxes = scene.visible_pixels, scene.bboxes
         present = [k for k in range(n) if counts[k] > 0]
         # ignore regions and the cars they take out of the labels
         region = _ignore_regions(rng, K, road, cars, bboxes)
@@ -658,10 +704,7 @@ def _generate_image(index: int, seed: int, scale: float, mds: Sequence[_ModelDat
             for k in labelled:
                 ign &= inst != k
             ignore = ign if ign.any() else None
-        for j, k in enumerate(labelled):
-            instance[inst == k] = j + 1
-        vis_px = [int(c) for c in counts]
-        alone_px = [int(a[0].sum()) for a in alone]
+        instance = scene.instance_png(labelled)
         _shadows(rgb_f, cars, road, K)
         col = _face_colours(rng, cars, hor)
         cov = fid >= 0
@@ -672,12 +715,8 @@ def _generate_image(index: int, seed: int, scale: float, mds: Sequence[_ModelDat
 
     def car_doc(k: int) -> dict[str, Any]:
         c = cars[k]
-        a = alone_px[k]
         return {"model_id": c.model_id, "pose": [float(x) for x in c.pose],
-                "visible_pixels": vis_px[k], "alone_pixels": a,
-                "visible_fraction": (vis_px[k] / a) if a else 0.0,
-                "area": vis_px[k] / scale ** 2,
-                "bbox": list(bboxes[k]) if bboxes[k] else None, "group": c.group}
+                **scene.visibility(k, scale), "group": c.group}
 
     iid = image_id_for(seed, index)
     meta = {"format": _FORMAT, "version": _VERSION, "image_id": iid, "index": int(index),
