@@ -16,6 +16,7 @@ Call :func:`init` before the first launch to put Warp's kernel cache in a known 
 from __future__ import annotations
 
 import os
+import sys
 import threading
 from pathlib import Path
 
@@ -48,8 +49,35 @@ def init(quiet: bool = True) -> None:
     wp.config.kernel_cache_dir = str(path)
     if quiet:
         wp.config.log_level = wp.LOG_WARNING  # no banner or per-module compile lines
-    wp.init()
+    _init_without_driver_warning()
     _initialised = True
+    if os.environ.get("NMR6D_VERBOSE"):
+        print(f"nmr6d: Warp {wp.config.version} runs on {wp.get_preferred_device()} "
+              f"({wp.get_cuda_device_count()} CUDA device(s))", file=sys.stderr)
+
+
+_NO_DRIVER = "Could not find or load the NVIDIA CUDA driver"
+
+
+def _init_without_driver_warning() -> None:
+    """``wp.init()``, dropping the native "no CUDA driver" line it prints to fd 2 on machines
+    without a GPU (expected on the CPU; any other output is passed on)."""
+    import tempfile
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            wp.init()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        tmp.seek(0)
+        text = tmp.read().decode("utf-8", "replace")
+    rest = "".join(line for line in text.splitlines(True) if _NO_DRIVER not in line)
+    if rest:
+        sys.stderr.write(rest)
 
 
 _loaded: set[str] = set()
