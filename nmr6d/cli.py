@@ -20,6 +20,7 @@ from nmr6d.errors import EXIT_USAGE, USER_ERRORS, user_message
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("nmr6d.demo", "refine one built-in car's translation and show the result"),
     "synth": ("nmr6d.synth", "write a synthetic Kaggle-format data set"),
+    "prepare": ("nmr6d.prepare", "render instance masks of a real Kaggle / ApolloScape set"),
     "train": ("nmr6d.train", "train the dual-heads detector on a Kaggle-format folder"),
     "predict": ("nmr6d.predict", "detect cars with a trained detector"),
     "eval": ("nmr6d.evaluate", "A3DP-Abs / A3DP-Rel of predictions against ground truth"),

@@ -49,7 +49,7 @@ import numpy as np
 
 from nmr6d import formats
 from nmr6d.formats import CarPose, PoseTable
-from nmr6d.geometry import KAGGLE_HEIGHT, KAGGLE_WIDTH, Intrinsics
+from nmr6d.geometry import KAGGLE_FX, KAGGLE_HEIGHT, KAGGLE_WIDTH, Intrinsics
 
 CAMERA_FILE = Path("camera") / "camera_intrinsic.txt"
 PathLike = str | os.PathLike
@@ -394,9 +394,113 @@ def load_kaggle(root: PathLike, part: str = "train", strict: bool = True,
     return KaggleDataset(root, "train", ids, {i: table[i] for i in ids}, skipped, errors)
 
 
+def frame_scale(K: Intrinsics) -> float:
+    """How much smaller than the full-resolution Kaggle frame the images of ``K`` are:
+    ``K.fx / 2304.5479`` (the Kaggle camera's fx). Full-resolution pixel areas are areas at
+    this resolution times ``frame_scale(K) ** -2``. Exact for Kaggle and synthetic sets; for
+    ApolloScape's Camera_6 (fx 2300.39) 0.2 % off."""
+    return float(K.fx) / KAGGLE_FX
+
+
 # --------------------------------------------------------------------------------------------
 # ApolloScape
 # --------------------------------------------------------------------------------------------
+
+#: Full-frame (3384 x 2710) intrinsics of ApolloScape's two cameras (its dataset-api ``data.py``
+#: values); Camera_5 is the Kaggle camera.
+APOLLO_CAMERAS: dict[str, tuple[float, float, float, float]] = {
+    "Camera_5": (2304.54786556982, 2305.875668062, 1686.23787612802, 1354.98486439791),
+    "Camera_6": (2300.39065314361, 2301.31478860597, 1713.21615190657, 1342.91100799715),
+}
+
+
+def is_apollo_instance_folder(root: PathLike) -> bool:
+    """True for an ApolloScape car-instance folder (it has ``car_poses/`` and ``images/``)."""
+    r = Path(root)
+    return (r / "car_poses").is_dir() and (r / "images").is_dir()
+
+
+def _apollo_camera(root: Path, camera: str) -> Intrinsics:
+    """The camera's intrinsics: a file under ``camera/`` whose name holds the camera name
+    (case-insensitive, e.g. ``intrinsic_Camera_5.txt``, ``fx = ...;`` lines as Kaggle's), else the
+    built-in :data:`APOLLO_CAMERAS` values; the full 3384 x 2710 frame unless the file says."""
+    folder = root / "camera"
+    if folder.is_dir():
+        for p in sorted(folder.iterdir()):
+            if p.is_file() and camera.lower() in p.name.lower():
+                return read_camera_file(p)[0]
+    if camera not in APOLLO_CAMERAS:
+        raise ValueError(f"{folder}: no intrinsics file for {camera} (known without one: "
+                         f"{', '.join(APOLLO_CAMERAS)})")
+    return Intrinsics(*APOLLO_CAMERAS[camera], KAGGLE_WIDTH, KAGGLE_HEIGHT)
+
+
+@dataclass
+class ApolloInstanceDataset:
+    """An ApolloScape 3D car-instance folder, one camera's images.
+
+    Layout: ``images/<name>.jpg``, ``car_poses/<name>.json`` (a list of ``{"car_id", "pose":
+    [roll, pitch, yaw, x, y, z], "area", "visible_rate"}``; roll, pitch, yaw are nmr6d's a, b,
+    c: radians, R = Rz(c) Ry(b) Rx(a); x, y, z metres, camera frame), optional
+    ``ignore_mask/<name>.jpg``, ``split/train.txt`` / ``val.txt`` (image names, one a line, with
+    or without ``.jpg``), ``camera/`` (see :func:`_apollo_camera`), ``car_models_json/`` (the
+    Kaggle JSON meshes; ApolloScape's own ``car_models/*.pkl`` are not read). Image names hold
+    the camera (``180116_053947113_Camera_5``).
+
+    Attributes: root; camera; intrinsics (full frame); image_ids (sorted, this camera, with a
+    pose file); labels; other_cameras (ids of pose files of other cameras); errors (bad pose
+    files skipped by a lenient load); splits (split name -> ids, when ``split/`` exists).
+    """
+
+    root: Path
+    camera: str
+    intrinsics: Intrinsics
+    image_ids: list[str]
+    labels: dict[str, list[CarPose]]
+    other_cameras: list[str] = field(default_factory=list)
+    errors: list[str] = field(default_factory=list)
+    splits: dict[str, list[str]] = field(default_factory=dict)
+
+    def image_path(self, image_id: str) -> Path:
+        return self.root / "images" / f"{image_id}.jpg"
+
+    def pose_path(self, image_id: str) -> Path:
+        return self.root / "car_poses" / f"{image_id}.json"
+
+    def ignore_path(self, image_id: str) -> Path:
+        return self.root / "ignore_mask" / f"{image_id}.jpg"
+
+    def images_without_poses(self) -> list[Path]:
+        """This camera's images that have no pose file."""
+        return [p for p in sorted((self.root / "images").glob("*.jpg"))
+                if self.camera in p.stem and not self.pose_path(p.stem).is_file()]
+
+
+def load_apollo_instance(root: PathLike, camera: str = "Camera_5",
+                         strict: bool = True) -> ApolloInstanceDataset:
+    """Load an ApolloScape car-instance folder (see :class:`ApolloInstanceDataset`).
+
+    Pose files go through :func:`nmr6d.formats.read_apollo_dir` (errors name the file, car and
+    field); ``strict=False`` skips bad files and lists them in ``errors``.
+    """
+    root = Path(root)
+    if not is_apollo_instance_folder(root):
+        raise FileNotFoundError(f"{root}: not an ApolloScape car-instance folder (needs images/ "
+                                "and car_poses/)")
+    K = _apollo_camera(root, camera)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the caller reports ``errors``
+        table = formats.read_apollo_dir(root / "car_poses", strict=strict)
+    ids = [i for i in table if camera in i]
+    other = [i for i in table if camera not in i]
+    splits = {}
+    for p in sorted((root / "split").glob("*.txt")) if (root / "split").is_dir() else []:
+        names = [Path(x.strip()).stem if x.strip().endswith(".jpg") else x.strip()
+                 for x in p.read_text(encoding="utf-8").splitlines() if x.strip()]
+        splits[p.stem] = [n for n in names if n in table]
+    return ApolloInstanceDataset(root, camera, K, ids, {i: table[i] for i in ids}, other,
+                                 list(table.errors), splits)
+
 
 
 def load_apollo_poses(folder: PathLike, strict: bool = True) -> PoseTable:
@@ -410,6 +514,8 @@ def load_apollo_poses(folder: PathLike, strict: bool = True) -> PoseTable:
 
 
 __all__ = [
-    "CAMERA_FILE", "KaggleDataset", "format_camera_file", "intrinsics_for_size",
-    "load_apollo_poses", "load_kaggle", "read_camera_file", "write_camera_file",
+    "APOLLO_CAMERAS", "CAMERA_FILE", "ApolloInstanceDataset", "KaggleDataset",
+    "format_camera_file", "frame_scale", "intrinsics_for_size", "is_apollo_instance_folder",
+    "load_apollo_instance", "load_apollo_poses", "load_kaggle", "read_camera_file",
+    "write_camera_file",
 ]
