@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 import os
 import re
@@ -76,8 +75,7 @@ def read_camera_file(path: PathLike) -> tuple[Intrinsics, bool]:
     """
     src = os.fspath(path)
     vals: dict[str, float] = {}
-    with open(src, encoding="utf-8-sig") as fh:
-        lines = fh.read().splitlines()
+    lines = formats.read_text(src).splitlines()
     for lineno, line in enumerate(lines, 1):
         if not line.strip() or line.strip().startswith("#"):
             continue
@@ -147,12 +145,11 @@ def intrinsics_for_size(frame: Intrinsics, width: int, height: int) -> Intrinsic
 def _csv_lines(path: Path) -> dict[str, int]:
     """ImageId -> line number of its row in a CSV (first occurrence), best effort."""
     out: dict[str, int] = {}
-    with open(path, newline="", encoding="utf-8-sig") as fh:
-        reader = csv.reader(io.StringIO(fh.read(), newline=""))
-        next(reader, None)
-        for row in reader:
-            if row and row[0].strip() and row[0].strip() not in out:
-                out[row[0].strip()] = reader.line_num
+    reader = csv.reader(io.StringIO(formats.read_text(path), newline=""))
+    next(reader, None)
+    for row in reader:
+        if row and row[0].strip() and row[0].strip() not in out:
+            out[row[0].strip()] = reader.line_num
     return out
 
 
@@ -294,10 +291,7 @@ class KaggleDataset:
         p = self.meta_path(image_id)
         if not p.is_file():
             return None
-        try:
-            return json.loads(p.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{p} line {e.lineno}: invalid JSON ({e.msg})") from None
+        return formats.load_json(p)
 
     # -- camera ----------------------------------------------------------------------------
     def camera_frame(self) -> Intrinsics:
@@ -496,7 +490,7 @@ def load_apollo_instance(root: PathLike, camera: str = "Camera_5",
     splits = {}
     for p in sorted((root / "split").glob("*.txt")) if (root / "split").is_dir() else []:
         names = [Path(x.strip()).stem if x.strip().endswith(".jpg") else x.strip()
-                 for x in p.read_text(encoding="utf-8").splitlines() if x.strip()]
+                 for x in formats.read_text(p).splitlines() if x.strip()]
         splits[p.stem] = [n for n in names if n in table]
     return ApolloInstanceDataset(root, camera, K, ids, {i: table[i] for i in ids}, other,
                                  list(table.errors), splits)

@@ -2,8 +2,8 @@
 
 Usage::
 
-    nmr6d eval --gt train.csv|apollo_gt_dir --pred submission.csv|results_dir \\
-               --metric abs|rel|both [--sim-mat F] [--official-acos] [--json OUT]
+    nmr6d eval [--data DIR] --gt train.csv|apollo_gt_dir --pred submission.csv|results_dir \\
+               --metric abs|rel|both [--sim-mat F] [--official] [--json OUT]
 
 Inputs (:mod:`nmr6d.formats`): a ``.csv`` ground truth is read as Kaggle ``train.csv``
 (``model_id a b c x y z`` per car), a ``.csv`` prediction file as a Kaggle submission
@@ -13,14 +13,21 @@ Inputs (:mod:`nmr6d.formats`): a ``.csv`` ground truth is read as Kaggle ``train
 * A3DP-Abs needs the car model of every prediction, which a Kaggle submission does not carry:
   pass ApolloScape-format predictions for ``--metric abs|both``. It also needs the 79 x 79 shape
   similarity matrix, ``--sim-mat`` (``.npy`` or whitespace-separated text, e.g. ApolloScape's
-  ``sim_mat.txt``), indexed ``sim_mat[pred_id, gt_id]``. AP/AR for small / medium / large cars
-  need every car's mask ``area``; when some car has none (a ``train.csv`` ground truth never
-  has), those six values are reported as n/a and the rest is computed.
+  ``sim_mat.txt``), indexed ``sim_mat[pred_id, gt_id]``, or ``--data DIR``: the matrix of
+  ``DIR/car_models_json`` (computed once, then cached, :mod:`nmr6d.similarity`).
+  AP/AR for small / medium / large cars need every car's mask ``area`` (full-resolution px).
+  A ``train.csv`` has none; with ``--data DIR`` they are counted from ``DIR/train_instances``
+  (pixels at the data resolution times ``frame_scale ** -2``, the scale of the folder's camera
+  against the Kaggle frame). When some car still has none, those six values are n/a.
+* ``--data DIR`` alone makes ``--gt`` default to ``DIR/train.csv``.
+* ``--official`` reproduces the official ApolloScape evaluator's rotation distance: poses cast
+  to float32 first and no clip of the acos argument (``--official-acos``: the missing clip
+  alone, in float64).
 * Every prediction image must be a ground-truth image (else exit 2); a ground-truth image
-  without predictions counts as all missed.
+  without predictions counts as all missed; no predictions at all is a warning.
 
 Errors (missing file, malformed row, unknown image, bad similarity matrix) print one message
-naming the file / line / field on stderr and return exit code 2.
+naming the file / line / field on stderr and return exit code 2 (:mod:`nmr6d.errors`).
 """
 
 from __future__ import annotations
@@ -28,12 +35,14 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from nmr6d.errors import UsageError
 from nmr6d.formats import (
     N_CAR_MODELS,
     PoseTable,
@@ -44,26 +53,33 @@ from nmr6d.formats import (
 )
 from nmr6d.metrics import check_sim_mat, evaluate_abs, evaluate_rel
 
-EXIT_ERROR = 2
 
-
-class EvalError(Exception):
+class EvalError(UsageError):
     """A user-facing error of ``nmr6d eval`` (exit code 2)."""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Add the ``eval`` options to ``p``."""
-    p.add_argument("--gt", required=True, type=Path,
-                   help="ground truth: Kaggle train.csv or an ApolloScape folder of <ImageId>.json")
+    p.add_argument("--data", type=Path, default=None, metavar="DIR",
+                   help="Kaggle-format folder: similarity matrix from DIR/car_models_json, "
+                        "ground-truth areas from DIR/train_instances, --gt default "
+                        "DIR/train.csv")
+    p.add_argument("--gt", type=Path, default=None,
+                   help="ground truth: Kaggle train.csv or an ApolloScape folder of "
+                        "<ImageId>.json (default with --data: DIR/train.csv)")
     p.add_argument("--pred", required=True, type=Path,
                    help="predictions: Kaggle submission .csv or an ApolloScape results folder")
     p.add_argument("--metric", choices=("abs", "rel", "both"), required=True,
                    help="A3DP-Abs (ApolloScape), A3DP-Rel (Kaggle) or both")
     p.add_argument("--sim-mat", type=Path, default=None,
-                   help="79x79 shape similarity matrix (.npy or text), required for abs")
+                   help="79x79 shape similarity matrix (.npy or text); abs needs it or --data")
+    p.add_argument("--official", action="store_true",
+                   help="A3DP-Abs rotation distance exactly as the official ApolloScape code: "
+                        "poses cast to float32, acos argument not clipped (so copies of a "
+                        "rotation 2 pi apart can give NaN, i.e. no match)")
     p.add_argument("--official-acos", action="store_true",
-                   help="A3DP-Abs rotation distance exactly as the official code (no clip of "
-                        "the acos argument: NaN, i.e. no match, for some +pi/-pi pairs)")
+                   help="only the missing clip, in float64 (identical rotations written with "
+                        "+pi and -pi then never match)")
     p.add_argument("--json", type=Path, default=None, metavar="OUT",
                    help="also write the results as JSON to OUT")
 
@@ -107,74 +123,119 @@ def load_sim_mat(path: Path) -> np.ndarray:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run ``nmr6d eval`` on parsed arguments; returns the exit code (0 ok, 2 error)."""
-    try:
-        report = _run(args)
-    except BrokenPipeError:  # stdout closed by the reader (e.g. ``| head``)
-        return 0
-    except (EvalError, ValueError, OSError) as e:
-        print(f"nmr6d eval: error: {e}", file=sys.stderr)
-        return EXIT_ERROR
+    """Run ``nmr6d eval`` on parsed arguments; returns 0. Mistakes raise :class:`EvalError` /
+    ValueError / OSError naming the file, which ``nmr6d.cli`` prints as one line (exit 2)."""
+    report = _run(args)
     if args.json is not None:
-        try:
-            atomic_write_text(args.json, json.dumps(report, indent=2) + "\n")
-        except OSError as e:
-            print(f"nmr6d eval: error: cannot write {args.json}: {e}", file=sys.stderr)
-            return EXIT_ERROR
+        atomic_write_text(args.json, json.dumps(report, indent=2) + "\n")
     return 0
+
+
+def _sim_mat_of(data: Path) -> np.ndarray:
+    from nmr6d.corpus import load_corpus
+    from nmr6d.similarity import similarity_matrix
+
+    models = load_corpus(data / "car_models_json")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # border notes of the 10 views are not the user's
+        return similarity_matrix(models)
+
+
+def gt_areas_from_instances(data: Path, gt: PoseTable) -> int:
+    """Fill in ``area`` (full-resolution px) of ground-truth cars from ``data/train_instances``:
+    pixels of instance k + 1 at the data resolution times ``frame_scale ** -2``. Cars that
+    already have an area keep it; returns the number of images filled in."""
+    from nmr6d.data import frame_scale, load_kaggle
+
+    if not (data / "train_instances").is_dir():
+        return 0
+    ds = load_kaggle(data, check_images=False)
+    done, scale = 0, None
+    for iid, cars in gt.items():
+        if not cars or iid not in ds.labels or not ds.instance_path(iid).is_file():
+            continue
+        inst = ds.instance_mask(iid)
+        if scale is None:
+            scale = frame_scale(ds.intrinsics((inst.shape[1], inst.shape[0])))
+        counts = np.bincount(inst.ravel(), minlength=len(cars) + 1)
+        for k, c in enumerate(cars, 1):
+            if c.area is None:
+                c.area = float(counts[k]) / scale ** 2
+        done += 1
+    return done
 
 
 def _run(args: argparse.Namespace) -> dict[str, Any]:
     want_abs = args.metric in ("abs", "both")
     want_rel = args.metric in ("rel", "both")
+    data = args.data
+    if data is not None and not data.is_dir():
+        raise EvalError(f"--data {data}: no such folder")
+    gt_path = args.gt if args.gt is not None else (data / "train.csv" if data else None)
+    if gt_path is None:
+        raise EvalError("--gt is required (or --data DIR, whose train.csv is the default)")
     sim_mat = None
     if want_abs:
-        if args.sim_mat is None:
+        if args.sim_mat is not None:
+            sim_mat = load_sim_mat(args.sim_mat)
+        elif data is not None:
+            sim_mat = _sim_mat_of(data)
+        else:
             raise EvalError(
-                "A3DP-Abs needs the 79x79 shape similarity matrix (--sim-mat F, .npy or text; "
-                "sim_mat[pred_id, gt_id] = mean silhouette IoU of the two car models over 10 "
-                "views, ApolloScape's sim_mat.txt; an nmr6d module will compute it). "
-                "Use --metric rel to evaluate without it.")
-        sim_mat = load_sim_mat(args.sim_mat)
-    gt = _load(args.gt, "ground truth")
+                "A3DP-Abs needs the 79x79 shape similarity matrix: --data DIR (computed from "
+                "DIR/car_models_json and cached) or --sim-mat F (.npy or text, e.g. "
+                "ApolloScape's sim_mat.txt). Use --metric rel to evaluate without it.")
+    gt = _load(gt_path, "ground truth")
     pred = _load(args.pred, "predictions")
+    if not any(pred.values()):
+        print(f"nmr6d eval: warning: {args.pred} holds no predictions "
+              f"({'no <ImageId>.json file' if not pred else 'no car'}); every ground-truth car "
+              "counts as missed", file=sys.stderr)
     unknown = sorted(set(pred) - set(gt))
     if unknown:
         shown = ", ".join(unknown[:5]) + (", ..." if len(unknown) > 5 else "")
         raise EvalError(f"{len(unknown)} prediction image(s) of {args.pred} are not in the "
-                        f"ground truth {args.gt}: {shown}")
-    report: dict[str, Any] = {"gt": str(args.gt), "pred": str(args.pred)}
-    if want_abs:
-        no_model = [i for i, cars in pred.items() if any(c.model_id is None for c in cars)]
-        if no_model:
-            raise EvalError(
-                f"A3DP-Abs needs the car model of every prediction, and {args.pred} has none "
-                f"(image {no_model[0]}): Kaggle submission rows carry no model id; pass an "
-                "ApolloScape results folder (<ImageId>.json with car_id, pose, area, score)")
-        missing = any(c.area is None for t in (gt, pred) for cars in t.values() for c in cars)
-        if missing:
-            print("nmr6d eval: note: some cars have no mask area; AP/AR small/medium/large are "
-                  "not computed (ApolloScape-format files with 'area' provide them)",
-                  file=sys.stderr)
-        res = evaluate_abs(gt, pred, sim_mat, official_acos=args.official_acos,
-                           require_area=not missing)
-        print(res.table())
-        report["abs"] = res.to_dict()
-    if want_rel:
+                        f"ground truth {gt_path}: {shown}")
+    report: dict[str, Any] = {"gt": str(gt_path), "pred": str(args.pred)}
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # absurd poses: no match
         if want_abs:
-            print()
-        res_rel = evaluate_rel(gt, pred)
-        print(res_rel.table())
-        report["rel"] = res_rel.to_dict()
+            report["abs"] = _abs(args, data, gt, pred, sim_mat)
+        if want_rel:
+            if want_abs:
+                print()
+            res_rel = evaluate_rel(gt, pred)
+            print(res_rel.table())
+            report["rel"] = res_rel.to_dict()
     return report
 
 
+def _abs(args: argparse.Namespace, data: Path | None, gt: PoseTable, pred: PoseTable,
+         sim_mat: np.ndarray) -> dict[str, Any]:
+    no_model = [i for i, cars in pred.items() if any(c.model_id is None for c in cars)]
+    if no_model:
+        raise EvalError(
+            f"A3DP-Abs needs the car model of every prediction, and {args.pred} has none "
+            f"(image {no_model[0]}): Kaggle submission rows carry no model id; pass an "
+            "ApolloScape results folder (<ImageId>.json with car_id, pose, area, score)")
+    if data is not None:
+        gt_areas_from_instances(data, gt)
+    missing = any(c.area is None for t in (gt, pred) for cars in t.values() for c in cars)
+    if missing:
+        print("nmr6d eval: note: some cars have no mask area; AP/AR small/medium/large are "
+              "not computed (ApolloScape-format files with 'area', or --data DIR with "
+              "train_instances/, provide them)", file=sys.stderr)
+    res = evaluate_abs(gt, pred, sim_mat, official_acos=args.official or args.official_acos,
+                       official_float32=args.official, require_area=not missing)
+    print(res.table())
+    return res.to_dict()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Standalone entry point: ``python -m nmr6d.evaluate --gt ... --pred ...``."""
-    p = argparse.ArgumentParser(prog="nmr6d eval", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_arguments(p)
-    return run(p.parse_args(None if argv is None else list(argv)))
+    """Standalone entry point: ``python -m nmr6d.evaluate --gt ... --pred ...`` (the same
+    error path as ``nmr6d eval``)."""
+    from nmr6d.cli import main as cli_main
+
+    return cli_main(["eval", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

@@ -205,10 +205,35 @@ def format_prediction_string(cars: Iterable[CarPose], *,
 # --------------------------------------------------------------------------- reading
 
 
+def read_text(path: PathLike, encoding: str = "utf-8-sig") -> str:
+    """A text file's contents (newlines kept as written); ValueError naming the file and the
+    byte offset when it is not valid UTF-8."""
+    src = os.fspath(path)
+    with open(src, "rb") as f:
+        raw = f.read()
+    try:
+        return raw.decode(encoding)
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{src}: not UTF-8 text (invalid byte 0x{raw[e.start]:02x} at offset "
+                         f"{e.start})") from None
+
+
+def load_json(path: PathLike) -> Any:
+    """Decode a JSON file; ValueError naming the file for invalid UTF-8, invalid JSON (with its
+    line) or JSON nested too deeply to decode."""
+    src = os.fspath(path)
+    text = read_text(src, "utf-8")
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{src} line {e.lineno}: invalid JSON ({e.msg})") from None
+    except RecursionError:
+        raise ValueError(f"{src}: JSON nested too deeply to read") from None
+
+
 def _read_csv(path: PathLike, kind: Literal["train", "submission"], strict: bool) -> PoseTable:
     src = os.fspath(path)
-    with open(src, newline="", encoding="utf-8-sig") as f:
-        text = f.read()
+    text = read_text(src)
     reader = csv.reader(io.StringIO(text, newline=""))
     table = PoseTable()
     header = next(reader, None)
@@ -320,11 +345,7 @@ def read_apollo_dir(folder: PathLike, strict: bool = True) -> PoseTable:
         if p.suffix != ".json" or not p.is_file():
             continue
         try:
-            try:
-                data = json.loads(p.read_text(encoding="utf-8"))
-            except json.JSONDecodeError as e:
-                raise ValueError(f"{p} line {e.lineno}: invalid JSON ({e.msg})") from None
-            table[p.stem] = parse_apollo_cars(data, str(p))
+            table[p.stem] = parse_apollo_cars(load_json(p), str(p))
         except ValueError as e:
             if strict:
                 raise
@@ -398,7 +419,8 @@ def write_apollo_dir(folder: PathLike, preds: Mapping[str, Sequence[CarPose]]) -
 
 __all__ = [
     "CSV_HEADER", "N_CAR_MODELS", "SUBMISSION_FIELDS", "TRAIN_FIELDS", "CarPose", "PoseTable",
-    "atomic_write_text", "car_to_apollo", "format_prediction_string", "parse_apollo_cars",
+    "atomic_write_text", "car_to_apollo", "format_prediction_string", "load_json",
+    "parse_apollo_cars", "read_text",
     "parse_prediction_string", "read_apollo_dir", "read_submission_csv", "read_train_csv",
     "write_apollo_dir", "write_submission_csv", "write_train_csv",
 ]
