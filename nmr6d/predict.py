@@ -330,14 +330,39 @@ def to_submission(results: Mapping[str, ImageDetections]) -> dict[str, list[CarP
     return {iid: [d.car_pose() for d in r.detections] for iid, r in results.items()}
 
 
+def split_ids(ds: KaggleDataset, ckpt: str | os.PathLike, split: str) -> list[str]:
+    """The images of ``ds`` in the training run's ``split`` ("val": held out, "train": trained
+    on), recomputed from the checkpoint's val_fraction and seed (``KaggleDataset.split``)."""
+    from nmr6d.errors import UsageError
+    from nmr6d.train import load_checkpoint
+
+    if split not in ("train", "val"):
+        raise UsageError(f"--split must be 'train' or 'val', got {split!r}")
+    tc = load_checkpoint(ckpt).get("train_config", {})
+    vf = float(tc.get("val_fraction", 0.0) or 0.0)
+    if vf <= 0:
+        raise UsageError(f"--split {split}: {ckpt} was trained without --val-fraction, so it "
+                         "has no held-out images")
+    train_part, val_part = ds.split(vf, int(tc.get("seed", 0)))
+    return list((val_part if split == "val" else train_part).image_ids)
+
+
 def predict(data: str | os.PathLike, ckpt: str | os.PathLike, out: str | os.PathLike, *,
-            part: str = "train", image_ids: Sequence[str] | None = None,
-            score_threshold: float | None = None, progress: bool = True
-            ) -> dict[str, ImageDetections]:
+            part: str = "train", split: str | None = None,
+            image_ids: Sequence[str] | None = None, score_threshold: float | None = None,
+            progress: bool = True) -> dict[str, ImageDetections]:
     """Load ``ckpt``, detect on ``data`` and write ``out/submission.csv`` and
-    ``out/detections.json``; returns the detections."""
+    ``out/detections.json``; returns the detections. The input scale and crop are the
+    checkpoint's (what training used). ``split`` ("val" / "train", train part only): the
+    training run's held-out / trained-on images (:func:`split_ids`)."""
     model = load_detector(ckpt)
     ds = load_kaggle(data, part=part)
+    if split is not None:
+        if part != "train":
+            from nmr6d.errors import UsageError
+
+            raise UsageError(f"--split {split} needs --part train (test images are never split)")
+        image_ids = split_ids(ds, ckpt, split)
     thr = model.cfg.score_threshold if score_threshold is None else float(score_threshold)
     res = predict_dataset(model, ds, image_ids, thr, progress)
     o = Path(out)
@@ -351,7 +376,7 @@ def predict(data: str | os.PathLike, ckpt: str | os.PathLike, out: str | os.Path
 def _run(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
-    res = predict(args.data, args.ckpt, args.out, part=args.part,
+    res = predict(args.data, args.ckpt, args.out, part=args.part, split=args.split,
                   score_threshold=args.score_threshold, progress=not args.no_progress)
     n = sum(len(r.detections) for r in res.values())
     print(f"{len(res)} images, {n} detections -> {Path(args.out) / SUBMISSION_NAME}, "
@@ -365,12 +390,16 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "predict", help="detect cars with a trained detector",
         description="Run the dual-heads detector on a Kaggle-format folder; write a Kaggle "
                     "submission CSV and detections.json (boxes, scores, RLE masks, model ids, "
-                    "poses) for the refiner.")
+                    "poses) for the refiner. Input scale and crop come from the checkpoint.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--data", required=True, help="Kaggle-format folder")
     p.add_argument("--ckpt", required=True, help="checkpoint file or folder (its last.pt)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--part", choices=("train", "test"), default="train",
-                   help="which images: train_images (default) or test_images")
+                   help="which images: train_images or test_images")
+    p.add_argument("--split", choices=("train", "val"), default=None,
+                   help="only the training run's held-out (val) or trained-on images "
+                        "(default: all)")
     p.add_argument("--score-threshold", type=float, default=None,
                    help="minimum detection score (default: the checkpoint's, 0.3)")
     p.add_argument("--threads", type=int, default=None, help="torch threads")

@@ -7,13 +7,22 @@ What it does
   boxes and the mask targets. Cars with fewer than ``min_pixels`` visible pixels (data
   resolution) are not trained on; their boxes and the ignore masks are "don't care" for the
   heatmap. ``--val-fraction F`` holds out a seeded split (``KaggleDataset.split(F, seed)``) and
-  trains on the rest.
+  trains on the rest; at the end of training the held-out images are scored (box recall at IoU
+  0.5, median mask IoU, median rotation error, A3DP-Rel; :func:`score_validation`) into
+  ``CKPT/val_metrics.json``, and ``CKPT/val_ids.json`` lists them (``nmr6d predict --split val``
+  runs on exactly those).
+* Input: ``--input-scale`` (network px per data px) and ``--crop-top`` (fraction of the rows
+  cut at the top) override the model preset's; they are saved in the checkpoint's model
+  config, so ``predict`` uses what training used.
 * Optimiser: AdamW (no weight decay on norms, biases and the log-variances), linear warm-up then
-  cosine decay to 2 % over the planned steps, gradient-norm clipping.
+  cosine decay to 2 % over the planned steps (``epochs`` x steps per epoch, or ``--max-steps``
+  when fewer: it shortens the schedule), gradient-norm clipping.
 * Checkpoints: ``CKPT/last.pt`` every ``--save-every`` steps, at the end of each epoch and at the
   end, written atomically (temporary file + ``os.replace``). A rerun with the same ``--out``
-  resumes from it (same seed, batch size, world size and model required; ``--restart`` starts
-  over). The data order of epoch e is ``numpy.random.default_rng([seed, e])``'s permutation and
+  resumes from it (same seed, batch size, world size, model and schedule -- ``--epochs``,
+  ``--lr``, ``--max-steps`` -- required, else an error naming what differs; ``--restart``
+  starts over; ``stop_after`` ends a run early without changing the schedule). The data
+  order of epoch e is ``numpy.random.default_rng([seed, e])``'s permutation and
   the box jitter of step k is seeded by (seed, k, rank), so an interrupted and resumed run gives
   the same weights as an uninterrupted one, and the same seed gives the same weights (one
   process, same thread count).
@@ -66,6 +75,8 @@ from nmr6d.detector import (
 from nmr6d.geometry import euler_to_quat
 
 CHECKPOINT_NAME = "last.pt"
+VAL_IDS_NAME = "val_ids.json"
+VAL_METRICS_NAME = "val_metrics.json"
 CHECKPOINT_FORMAT = "nmr6d-detector"
 CHECKPOINT_VERSION = 1
 LOG_FIELDS = ("step", "epoch", "lr", "loss", "heatmap", "size", "offset", "mask", "shape", "rot",
@@ -90,7 +101,10 @@ class TrainConfig:
     (None: leave torch's default); model: "base" or "tiny" (:meth:`DetectorConfig.tiny`);
     device: "cpu" or "cuda"; channels_last: NHWC memory format (about 8 % faster on the
     CPU); progress: tqdm bar; dump_rank_weights: every rank writes its final
-    parameters to ``out/rank<r>_params.pt`` (a testing aid for the DDP check).
+    parameters to ``out/rank<r>_params.pt`` (a testing aid for the DDP check);
+    input_scale / crop_top: override the preset's ``DetectorConfig.input_scale`` /
+    ``crop_top_frac`` (None: keep); stop_after: stop (and save) after this many steps in
+    total without changing the schedule (a run in parts; not a resume key).
     """
 
     data: str
@@ -116,14 +130,29 @@ class TrainConfig:
     progress: bool = True
     dump_rank_weights: bool = False
     restart: bool = False
+    input_scale: float | None = None
+    crop_top: float | None = None
+    stop_after: int | None = None
 
-    #: fields that must match when resuming
-    RESUME_KEYS = ("seed", "batch_size", "world_size", "lr", "weight_decay", "warmup",
-                   "bayesian", "val_fraction", "min_pixels", "grad_clip")
+    #: fields that must match when resuming (the schedule included)
+    RESUME_KEYS = ("seed", "batch_size", "world_size", "epochs", "lr", "max_steps",
+                   "weight_decay", "warmup", "bayesian", "val_fraction", "min_pixels",
+                   "grad_clip")
+
+    def detector_config(self) -> DetectorConfig:
+        """The preset with this run's input scale / crop."""
+        cfg = detector_config_for(self.model)
+        if self.input_scale is not None:
+            cfg = replace(cfg, input_scale=float(self.input_scale))
+        if self.crop_top is not None:
+            cfg = replace(cfg, crop_top_frac=float(self.crop_top))
+        return cfg
 
 
 def detector_config_for(name: str) -> DetectorConfig:
-    """The model preset ``name``: "base" (the default) or "tiny" (tests)."""
+    """The model preset ``name``: "base" (the default: ~1.7 M parameters, widths 16-128) or
+    "tiny" (:meth:`DetectorConfig.tiny`: a few thousand parameters for tests and smoke runs;
+    it learns little)."""
     if name == "base":
         return DetectorConfig()
     if name == "tiny":
@@ -162,7 +191,8 @@ def load_sample(ds: KaggleDataset, image_id: str, cfg: DetectorConfig,
     inst = ds.instance_mask(image_id)
     if inst is None:
         raise FileNotFoundError(f"{ds.instance_path(image_id)}: instance mask not found "
-                                "(training needs train_instances/<id>.png, see nmr6d synth)")
+                                "(training needs train_instances/<id>.png: run nmr6d prepare "
+                                f"--data {ds.root})")
     if inst.shape != (H, W):
         raise ValueError(f"{ds.instance_path(image_id)}: size {inst.shape[::-1]} differs from "
                          f"the image's {W}x{H}")
@@ -361,12 +391,14 @@ def _train_ids(ds: KaggleDataset, cfg: TrainConfig) -> list[str]:
 
 def _check_resume(ck: dict[str, Any], cfg: TrainConfig, dcfg: DetectorConfig, path: Path) -> None:
     old = ck.get("train_config", {})
-    diff = [k for k in TrainConfig.RESUME_KEYS if k in old and old[k] != getattr(cfg, k)]
+    diff = [f"{k} {old[k]!r} -> {getattr(cfg, k)!r}" for k in TrainConfig.RESUME_KEYS
+            if k in old and old[k] != getattr(cfg, k)]
     if DetectorConfig.from_dict(ck["config"]) != dcfg:
-        diff.append("model")
+        diff.append("model (preset, input scale or crop)")
     if diff:
         raise ValueError(f"{path}: cannot resume, the checkpoint was trained with other "
-                         f"settings ({', '.join(diff)} differ); use another --out or --restart")
+                         f"settings ({'; '.join(diff)}); use the same ones, another --out or "
+                         "--restart")
 
 
 def _worker(rank: int, cfg: TrainConfig, init_file: str | None) -> dict[str, Any]:
@@ -389,7 +421,7 @@ def _worker(rank: int, cfg: TrainConfig, init_file: str | None) -> dict[str, Any
 def _train_loop(rank: int, cfg: TrainConfig, device: torch.device) -> dict[str, Any]:
     out = Path(cfg.out)
     ws = int(cfg.world_size)
-    dcfg = detector_config_for(cfg.model)
+    dcfg = cfg.detector_config()
     ds = load_kaggle(cfg.data)
     ids = _train_ids(ds, cfg)
     gb = cfg.batch_size * ws
@@ -398,6 +430,8 @@ def _train_loop(rank: int, cfg: TrainConfig, device: torch.device) -> dict[str, 
                          f"batch ({cfg.batch_size} x {ws} processes)")
     steps_per_epoch = len(ids) // gb
     total = steps_per_epoch * cfg.epochs
+    if cfg.max_steps is not None:
+        total = min(total, int(cfg.max_steps))
 
     torch.manual_seed(cfg.seed)
     model = DualHeadsDetector(dcfg)
@@ -436,7 +470,7 @@ def _train_loop(rank: int, cfg: TrainConfig, device: torch.device) -> dict[str, 
 
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
-    stop_at = total if cfg.max_steps is None else min(total, int(cfg.max_steps))
+    stop_at = total if cfg.stop_after is None else min(total, int(cfg.stop_after))
     bar = tqdm(total=stop_at, initial=min(step, stop_at), desc="train", unit="step",
                disable=not (cfg.progress and rank == 0))
     t_start = time.perf_counter()
@@ -503,8 +537,90 @@ def _train_loop(rank: int, cfg: TrainConfig, device: torch.device) -> dict[str, 
         torch.save({k: v.detach().cpu() for k, v in module.named_parameters()},
                    out / f"rank{rank}_params.pt")
     elapsed = time.perf_counter() - t_start
-    return {"steps": step, "steps_run": steps_run, "seconds": elapsed,
-            "step_s": elapsed / max(1, steps_run), "checkpoint": str(ck_path)}
+    summary = {"steps": step, "steps_run": steps_run, "seconds": elapsed,
+               "step_s": elapsed / max(1, steps_run), "checkpoint": str(ck_path)}
+    if rank == 0 and cfg.val_fraction > 0 and step >= total:
+        val = ds.split(cfg.val_fraction, cfg.seed)[1]
+        fsutil.atomic_write_text(out / VAL_IDS_NAME, json.dumps(val.image_ids) + "\n")
+        model.eval()
+        scores = score_validation(model, val, progress=cfg.progress)
+        model.train()
+        fsutil.atomic_write_text(out / VAL_METRICS_NAME, json.dumps(scores, indent=1) + "\n")
+        summary["val"] = scores
+    return summary
+
+
+def _box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU matrix of boxes a (n, 4) and b (m, 4), (u0, v0, u1, v1) px."""
+    a, b = a.reshape(-1, 4)[:, None], b.reshape(-1, 4)[None]
+    iw = np.clip(np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0]), 0, None)
+    ih = np.clip(np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1]), 0, None)
+    inter = iw * ih
+    area_a = (a[..., 2] - a[..., 0]) * (a[..., 3] - a[..., 1])
+    area_b = (b[..., 2] - b[..., 0]) * (b[..., 3] - b[..., 1])
+    return inter / np.maximum(area_a + area_b - inter, 1e-9)
+
+
+def score_validation(model: DualHeadsDetector, ds: KaggleDataset, min_pixels: int = 200,
+                     progress: bool = False) -> dict[str, Any]:
+    """Score the detector on the images of ``ds`` (with instance masks).
+
+    Detections (the model's score threshold) are matched greedily by score to ground-truth
+    boxes (tight boxes of the instance masks) at box IoU >= 0.5. Reported: ``box_recall`` of
+    cars with more than ``min_pixels`` visible pixels (data resolution), ``precision``,
+    ``median_mask_iou`` and ``median_rot_err_deg`` (geodesic angle between the rotations) of
+    the matched such cars, and ``a3dp_rel`` (:func:`nmr6d.metrics.evaluate_rel` mAP over all
+    detections and labelled cars), plus the counts.
+    """
+    from nmr6d.geometry import euler_to_matrix, quat_to_matrix, rotation_angle_deg
+    from nmr6d.metrics import evaluate_rel
+    from nmr6d.predict import predict_dataset, to_submission
+
+    res = predict_dataset(model, ds, progress=progress)
+    n_elig = n_hit = n_det = n_det_hit = 0
+    mask_iou: list[float] = []
+    rot_err: list[float] = []
+    for iid, r in res.items():
+        inst = ds.instance_mask(iid)
+        cars = ds.labels[iid]
+        if inst is None:
+            raise FileNotFoundError(f"{ds.instance_path(iid)}: instance mask not found")
+        boxes, px = [], []
+        for k in range(1, len(cars) + 1):
+            ys, xs = np.nonzero(inst == k)
+            px.append(len(ys))
+            boxes.append([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1] if len(ys) else
+                         [0, 0, 0, 0])
+        elig = np.array(px) > min_pixels
+        n_elig += int(elig.sum())
+        n_det += len(r.detections)
+        hit = np.zeros(len(cars), bool)
+        if r.detections and cars:
+            iou = _box_iou(np.array([d.box for d in r.detections]), np.array(boxes, float))
+            for i, d in enumerate(r.detections):
+                cand = np.where(hit, -1.0, iou[i])
+                j = int(np.argmax(cand))
+                if cand[j] < 0.5:
+                    continue
+                hit[j] = True
+                if elig[j]:
+                    pm, gm = d.full_mask(r.width, r.height), inst == j + 1
+                    mask_iou.append(float((pm & gm).sum() / max(1, (pm | gm).sum())))
+                    rot_err.append(float(rotation_angle_deg(
+                        quat_to_matrix(d.quat), euler_to_matrix(cars[j].angles))))
+        n_hit += int((hit & elig).sum())
+        n_det_hit += int(hit.sum())
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        rel = evaluate_rel({i: ds.labels[i] for i in res}, to_submission(res))
+
+    def med(x: list[float]) -> float | None:
+        return float(np.median(x)) if x else None
+
+    return {"images": len(res), "eligible_cars": n_elig, "detections": n_det,
+            "box_recall": n_hit / n_elig if n_elig else None,
+            "precision": n_det_hit / n_det if n_det else None,
+            "median_mask_iou": med(mask_iou), "median_rot_err_deg": med(rot_err),
+            "a3dp_rel": float(rel.map), "min_pixels": min_pixels}
 
 
 def _cfg_dict(cfg: TrainConfig) -> dict[str, Any]:
@@ -526,7 +642,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         raise ValueError(f"epochs must be >= 1, got {cfg.epochs}")
     if cfg.batch_size < 1 or cfg.world_size < 1:
         raise ValueError("batch_size and world_size must be >= 1")
-    detector_config_for(cfg.model)
+    cfg.detector_config()  # a bad preset / scale / crop fails before any work
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     if cfg.world_size == 1:
@@ -547,23 +663,37 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", required=True, help="Kaggle-format folder with train_instances/")
+    p.add_argument("--data", required=True,
+                   help="Kaggle-format folder with train_instances/ (nmr6d synth, or nmr6d "
+                        "prepare for a real download)")
     p.add_argument("--out", required=True, help="checkpoint folder (a rerun resumes it)")
     p.add_argument("--epochs", type=int, default=1, help="passes over the training images")
-    p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of weights, data order, jitter")
     p.add_argument("--batch-size", type=int, default=4, help="images per process and step")
     p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (AdamW)")
     p.add_argument("--val-fraction", type=float, default=0.0,
-                   help="hold out this seeded fraction of the images (not trained on)")
+                   help="hold out this seeded fraction of the images; scored at the end into "
+                        "OUT/val_metrics.json")
     p.add_argument("--fixed-weights", action="store_true",
                    help="fixed loss weights 1, 8, 2 instead of the Bayesian ones (w/o BWL)")
-    p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="train this many steps at most: shortens the lr schedule (default: "
+                        "all epochs)")
+    p.add_argument("--input-scale", type=float, default=None,
+                   help="network px per data-image px (default: the preset's, 1.0; e.g. 0.25 "
+                        "for full-resolution 3384x2710 frames)")
+    p.add_argument("--crop-top", type=float, default=None,
+                   help="fraction of the image rows cut at the top (default: the preset's, "
+                        "1480/2710 as the paper)")
     p.add_argument("--save-every", type=int, default=200, help="steps between checkpoints")
     p.add_argument("--world-size", type=int, default=1,
-                   help="local processes for DistributedDataParallel (default 1)")
-    p.add_argument("--threads", type=int, default=None, help="torch threads per process")
-    p.add_argument("--model", choices=("base", "tiny"), default="base", help="model preset")
-    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+                   help="local processes for DistributedDataParallel")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads per process (default: torch's)")
+    p.add_argument("--model", choices=("base", "tiny"), default="base",
+                   help="model preset: base (~1.7 M parameters) or tiny (tests and smoke runs; "
+                        "learns little)")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="torch device")
     p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -574,7 +704,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                        bayesian=not args.fixed_weights, max_steps=args.max_steps,
                        save_every=args.save_every, world_size=args.world_size,
                        threads=args.threads, model=args.model, device=args.device,
-                       restart=args.restart, progress=not args.no_progress)
+                       restart=args.restart, progress=not args.no_progress,
+                       input_scale=args.input_scale, crop_top=args.crop_top)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -588,7 +719,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "train", help="train the dual-heads detector on a Kaggle-format folder",
         description="Train the Dual Heads Base Model (CenterNet detector + mask and 6-DoF RoI "
-                    "heads, Bayesian loss weighting) on the CPU; resumes from --out/last.pt.")
+                    "heads, Bayesian loss weighting) on the CPU; resumes from --out/last.pt.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     add_arguments(p)
     p.set_defaults(func=_run)
     return p
@@ -597,5 +729,5 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
 __all__ = [
     "CHECKPOINT_NAME", "CheckpointError", "Sample", "TrainConfig", "atomic_torch_save",
     "collate", "detector_config_for", "load_checkpoint", "load_detector", "load_sample",
-    "plot_weights", "register", "train", "write_logs",
+    "plot_weights", "register", "score_validation", "train", "write_logs",
 ]

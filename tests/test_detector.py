@@ -4,6 +4,7 @@ resume, DDP), checkpoints, prediction files and the zero-copy Warp hand-over."""
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import re
 from pathlib import Path
@@ -14,7 +15,8 @@ import pytest
 import torch
 
 from nmr6d import formats
-from nmr6d.data import write_camera_file
+from nmr6d.cli import main as cli_main
+from nmr6d.data import load_kaggle, write_camera_file
 from nmr6d.detector import (
     DetectorConfig,
     DetectorLoss,
@@ -46,6 +48,7 @@ from nmr6d.predict import register as register_predict
 from nmr6d.train import (
     CheckpointError,
     TrainConfig,
+    _lr_at,
     load_checkpoint,
     load_detector,
     train,
@@ -407,16 +410,47 @@ def test_same_seed_same_weights_and_resume(folder, trained, tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
     # interrupted after 3 of 4 steps, then resumed: the same weights
     part = tmp_path / "part"
-    train(_cfg(folder, part, epochs=2, max_steps=3))
+    train(_cfg(folder, part, epochs=2, stop_after=3))
     assert load_checkpoint(part)["step"] == 3
     res = train(_cfg(folder, part, epochs=2))
     assert res["steps_run"] == 1
     c = _params(part)
     assert all(torch.equal(a[k], c[k]) for k in a)
     assert len(load_checkpoint(part)["history"]) == 4
-    # a changed setting refuses to resume
+    # a changed setting refuses to resume, the schedule included, naming what differs
     with pytest.raises(ValueError, match="cannot resume"):
         train(_cfg(folder, part, epochs=2, seed=4))
+    for kw, name in ((dict(epochs=3), "epochs 2 -> 3"), (dict(epochs=2, lr=2e-3), "lr"),
+                     (dict(epochs=2, max_steps=3), "max_steps None -> 3"),
+                     (dict(epochs=2, input_scale=0.5), "input scale")):
+        with pytest.raises(ValueError, match=f"cannot resume.*{name}"):
+            train(_cfg(folder, part, **kw))
+
+
+def test_max_steps_shortens_the_schedule(folder, tmp_path):
+    out = tmp_path / "short"
+    cfg = _cfg(folder, out, epochs=2, max_steps=3, warmup=1)  # 4 steps in 2 epochs, cut to 3
+    train(cfg)
+    lrs = [r["lr"] for r in load_checkpoint(out)["history"]]
+    assert lrs == [_lr_at(k, 3, cfg) for k in range(3)]  # the cosine over 3 steps, not 4
+    assert lrs[2] == pytest.approx(1e-3 * (0.02 + 0.98 * 0.5))
+
+
+def test_val_split_scored_and_predicted(folder, tmp_path):
+    out = tmp_path / "val"
+    res = train(_cfg(folder, out, epochs=1, batch_size=1, val_fraction=0.25, input_scale=0.5,
+                     crop_top=0.1))
+    val = json.loads((out / "val_metrics.json").read_text())
+    assert val == res["val"] and val["images"] == 1
+    assert set(val) >= {"box_recall", "median_mask_iou", "median_rot_err_deg", "a3dp_rel"}
+    held = json.loads((out / "val_ids.json").read_text())
+    assert held == load_kaggle(folder).split(0.25, 3)[1].image_ids
+    cfg = load_detector(out).cfg  # the input options travel with the checkpoint
+    assert (cfg.input_scale, cfg.crop_top_frac) == (0.5, 0.1)
+    pred = tmp_path / "pv"
+    assert cli_main(["predict", "--data", str(folder), "--ckpt", str(out), "--out", str(pred),
+                     "--split", "val", "--score-threshold", "0", "--no-progress"]) == 0
+    assert sorted(read_detections(pred / "detections.json")) == sorted(held)
 
 
 def test_checkpoint_errors_name_the_file(tmp_path):
