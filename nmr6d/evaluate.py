@@ -138,7 +138,11 @@ def _sim_mat_of(data: Path) -> np.ndarray:
     models = load_corpus(data / "car_models_json")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # border notes of the 10 views are not the user's
-        return similarity_matrix(models)
+        sim = similarity_matrix(models)
+    # ids without a mesh in the folder: similarity 0 (never a shape match), except to itself
+    sim = np.where(np.isfinite(sim), sim, 0.0)
+    np.fill_diagonal(sim, 1.0)
+    return sim
 
 
 def gt_areas_from_instances(data: Path, gt: PoseTable) -> int:

@@ -12,6 +12,8 @@ Output folder (laid out like the Kaggle PKU/Baidu set; see ../shared/REFERENCE.m
     train_instances/<id>.png      EXTRA: uint16, 0 = background, k = k-th car of the csv row
     train_meta/<id>.json          EXTRA: per-car visible pixels / fraction, see below
     synth_config.json             EXTRA: the settings the folder was generated with
+    test_images/<id>.jpg          with ``--test-images N``: a test part, no labels
+    test_masks/<id>.jpg           its ignore masks
 
 Frames: the 3384 x 2710 Kaggle frame scaled by ``scale`` (default 0.25: 846 x 678), intrinsics
 ``Intrinsics.kaggle(scale)`` (corner-origin pixels). ``camera_intrinsic.txt`` holds Kaggle's
@@ -104,6 +106,7 @@ FOOTPRINT_MARGIN = 0.3  # metres added around each car's footprint rectangle
 Z_RANGE = (5.0, 120.0)  # metres, car centre depth
 MAX_CARS = 15
 FAR_Z = 40.0  # metres: cars beyond may be put in an ignore region
+TEST_OFFSET = 1_000_000  # image index of the first test-part image
 
 # Car paint colours (RGB) and how common they are.
 _PAINTS = np.array([[235, 235, 232], [20, 20, 22], [170, 172, 176], [100, 102, 106],
@@ -784,7 +787,7 @@ def _done_meta(out: Path, iid: str, index: int, seed: int) -> dict[str, Any] | N
 
 def _clean_temps(out: Path) -> None:
     for sub in ("train_images", "train_masks", "train_instances", "train_meta", "camera",
-                "car_models_json", "."):
+                "car_models_json", "test_images", "test_masks", "."):
         d = out / sub
         if d.is_dir():
             for q in d.iterdir():
@@ -796,7 +799,8 @@ def generate_dataset(out: str | os.PathLike, n_images: int, seed: int = 0,
                      scale: float = 0.25, *, models: Mapping[int, CarModel] | None = None,
                      model_ids: Sequence[int] | None = None, progress: bool = True,
                      threads: int = 1,
-                     on_image: Callable[[int, str], None] | None = None) -> Path:
+                     on_image: Callable[[int, str], None] | None = None,
+                     n_test: int = 0) -> Path:
     """Write (or finish) a synthetic Kaggle-format folder ``out`` with ``n_images`` images.
 
     Args:
@@ -810,6 +814,9 @@ def generate_dataset(out: str | os.PathLike, n_images: int, seed: int = 0,
         progress: show a tqdm bar.
         threads: rasteriser row bands.
         on_image: called (index, image id) after each image is written (tests use it).
+        n_test: also write a test part of this many images: ``test_images/<id>.jpg`` (and
+            ``test_masks/``), no labels, image k being index ``TEST_OFFSET + k`` of the same
+            generator (ids never collide with the train part's).
 
     Returns the folder. Reruns resume (see the module docstring); ValueError when the folder
     holds a set generated with another seed, scale, model list or corpus.
@@ -869,6 +876,18 @@ def generate_dataset(out: str | os.PathLike, n_images: int, seed: int = 0,
                 on_image(index, iid)
         rows[iid] = [CarPose(c["model_id"], c["pose"]) for c in meta["cars"]]
     formats.write_train_csv(out / "train.csv", rows)
+    for k in tqdm(range(int(n_test)), desc="synth test", unit="img", disable=not progress):
+        index = TEST_OFFSET + k
+        iid = image_id_for(seed, index)
+        if (out / "test_images" / f"{iid}.jpg").is_file():
+            continue
+        im = _generate_image(index, int(seed), float(scale), mds, ids, threads)
+        if im.ignore is not None:
+            _write(out / "test_masks" / f"{iid}.jpg", _encode(
+                ".jpg", im.ignore.astype(np.uint8) * 255, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]))
+        _write(out / "test_images" / f"{iid}.jpg", _encode(  # last: marks the image done
+            ".jpg", cv2.cvtColor(im.rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY,
+                                                               JPEG_QUALITY]))
     return out
 
 
@@ -892,7 +911,8 @@ def _parse_ids(text: str) -> list[int] | None:
 def _run(args: argparse.Namespace) -> int:
     models = load_corpus(args.corpus) if args.corpus else None
     generate_dataset(args.out, args.images, args.seed, args.scale, models=models,
-                     model_ids=args.models, progress=not args.no_progress, threads=args.threads)
+                     model_ids=args.models, progress=not args.no_progress, threads=args.threads,
+                     n_test=args.test_images)
     return 0
 
 
@@ -905,6 +925,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                     "(uint16 PNG) and train_meta (JSON) extras.")
     p.add_argument("--out", required=True, help="output folder (a rerun resumes it)")
     p.add_argument("--images", type=int, required=True, help="number of images")
+    p.add_argument("--test-images", type=int, default=0,
+                   help="also write a test part (test_images/, no labels) of this many images")
     p.add_argument("--seed", type=int, default=0, help="data-set seed (default 0)")
     p.add_argument("--scale", type=float, default=0.25,
                    help="scale of the 3384x2710 Kaggle frame (default 0.25: 846x678)")
