@@ -1,7 +1,7 @@
 """Data-set loaders: Kaggle PKU/Baidu folders (real or synthetic) and ApolloScape pose folders.
 
-Kaggle folder layout (see ../shared/REFERENCE.md and :mod:`nmr6d.synth`)
-------------------------------------------------------------------------
+Kaggle folder layout (see docs/formats.md and :mod:`nmr6d.synth`)
+-----------------------------------------------------------------
 ::
 
     train.csv                    ImageId,PredictionString (model_id a b c x y z per car)

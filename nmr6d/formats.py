@@ -1,7 +1,7 @@
 """Kaggle PKU/Baidu and ApolloScape pose-row formats: parsing, reading and atomic writing.
 
-Formats (see ../shared/REFERENCE.md, "Kaggle PKU/Baidu dataset layout")
-----------------------------------------------------------------------
+Formats (see docs/formats.md)
+-----------------------------
 * Kaggle ``train.csv``: header ``ImageId,PredictionString``; the string holds 7 numbers per car,
   ``model_id a b c x y z``, space separated; an empty string means no car.
 * Kaggle submission CSV: same header, 7 numbers per car ``a b c x y z confidence`` (no model id).

@@ -1,6 +1,6 @@
 """A3DP-Abs (ApolloScape 3D car instance) and A3DP-Rel (Kaggle PKU/Baidu) metrics.
 
-Both follow ../shared/REFERENCE.md ("A3DP-Abs", "A3DP-Rel") rule for rule; the matching loops are
+Both follow docs/metrics.md ("A3DP-Abs", "A3DP-Rel") rule for rule; the matching loops are
 vectorised over images, area ranges and criteria, so 2,000 images of 12 cars evaluate in well
 under a second per metric on one core (``experiments/bench_metrics.py``).
 
@@ -218,7 +218,7 @@ def _abs_match_batch(S: np.ndarray, Tr: np.ndarray, Rot: np.ndarray, gt_ig: np.n
         crit: (T,) shape, translation, rotation thresholds.
         carryover: keep the best-so-far distances from one prediction to the next (the
             dataset-api revision that resets them per criterion only); default: reset to the
-            criterion for every prediction (REFERENCE.md).
+            criterion for every prediction (docs/metrics.md).
 
     Returns:
         (n, A, T, D) int: index (original GT order) of the GT matched by each prediction, or -1.
@@ -507,7 +507,7 @@ def evaluate_abs(gt: Mapping[str, Sequence[CarPose]], pred: Mapping[str, Sequenc
             released (revision 1b422030), which resets the best-so-far distances per criterion
             and not per prediction, so a later prediction of the same image must be at least as
             close as the previous match to match at all. Default: the reset per prediction of
-            REFERENCE.md (also COCO's rule and the paper authors' copy of the evaluator).
+            docs/metrics.md (also COCO's rule and the paper authors' copy of the evaluator).
         require_area: every car needs ``area`` (px, full resolution) for the small / medium /
             large ranges (:func:`mesh_area` computes one from a mesh). With ``False``, missing
             areas are allowed: the 'all' range counts every car and the S / M / L values are

@@ -1,7 +1,7 @@
 """Shape similarity matrix of a car corpus, as ApolloScape's A3DP metric uses it.
 
 ``sim[i, j]`` = mean over 10 views of the silhouette IoU of models i and j, each rendered alone
-with the same pose (see ../shared/REFERENCE.md, "A3DP-Abs"). Views: t = (0, 0, 5.5) m (camera
+with the same pose (see docs/metrics.md, "A3DP-Abs"). Views: t = (0, 0, 5.5) m (camera
 frame, OpenCV), a = c = 0 and the heading b at ``np.linspace(0, pi, 10)`` radians, rotation
 R = Rz(c) @ Ry(b) @ Rx(a) = Ry(b) applied to :meth:`CarModel.pose_vertices` (the stored frame
 with x and y flipped, as every pose in nmr6d). With a = c = 0 the roof points to +y (image down):

@@ -1,7 +1,7 @@
 """Synthetic Kaggle-format scenes: ``nmr6d synth --out DIR --images N --seed S --scale 0.25``.
 
-Output folder (laid out like the Kaggle PKU/Baidu set; see ../shared/REFERENCE.md)
--------------------------------------------------------------------------------
+Output folder (laid out like the Kaggle PKU/Baidu set; see docs/formats.md)
+---------------------------------------------------------------------------
 ::
 
     train.csv                     ImageId,PredictionString; 7 numbers per car model_id a b c x y z
