@@ -9,6 +9,8 @@ shows the traceback instead.
 
 from __future__ import annotations
 
+import argparse
+
 EXIT_USAGE = 2
 
 
@@ -32,3 +34,14 @@ def user_message(exc: BaseException) -> str:
         return "input nested too deeply to read (RecursionError)"
     msg = str(exc).strip() or type(exc).__name__
     return " ".join(msg.split())  # one line
+
+
+class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """``--help`` shows every default: appended as ``(default: X)`` unless the help text
+    already says it (a default of None or False is explained there or means "off")."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if "default" in text or action.default in (None, False, argparse.SUPPRESS):
+            return text
+        return super()._get_help_string(action)

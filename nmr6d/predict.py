@@ -386,12 +386,14 @@ def _run(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``predict`` sub-command (sets ``func``)."""
+    from nmr6d.errors import DefaultsHelpFormatter
+
     p = subparsers.add_parser(
         "predict", help="detect cars with a trained detector",
         description="Run the dual-heads detector on a Kaggle-format folder; write a Kaggle "
                     "submission CSV and detections.json (boxes, scores, RLE masks, model ids, "
                     "poses) for the refiner. Input scale and crop come from the checkpoint.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=DefaultsHelpFormatter)
     p.add_argument("--data", required=True, help="Kaggle-format folder")
     p.add_argument("--ckpt", required=True, help="checkpoint file or folder (its last.pt)")
     p.add_argument("--out", required=True, help="output folder")

@@ -64,7 +64,7 @@ from nmr6d.data import (
     read_camera_file,
     write_camera_file,
 )
-from nmr6d.errors import UsageError
+from nmr6d.errors import DefaultsHelpFormatter, UsageError
 from nmr6d.fsutil import atomic_write_bytes, atomic_write_text
 from nmr6d.geometry import Intrinsics
 from nmr6d.synth import render_scene
@@ -342,7 +342,7 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                     "labels and the meshes of a Kaggle PKU/Baidu folder, in place, or of an "
                     "ApolloScape car-instance folder, converted into --out first. Resumable; "
                     "bad rows and files are reported and skipped.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=DefaultsHelpFormatter)
     p.add_argument("--data", required=True, help="Kaggle-format or ApolloScape folder")
     p.add_argument("--out", default=None,
                    help="ApolloScape only: the Kaggle-format folder to write (default DATA/kaggle)")

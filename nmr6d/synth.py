@@ -926,7 +926,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder (a rerun resumes it)")
     p.add_argument("--images", type=int, required=True, help="number of images")
     p.add_argument("--test-images", type=int, default=0,
-                   help="also write a test part (test_images/, no labels) of this many images")
+                   help="also write a test part (test_images/, no labels) of this many images "
+                        "(default 0)")
     p.add_argument("--seed", type=int, default=0, help="data-set seed (default 0)")
     p.add_argument("--scale", type=float, default=0.25,
                    help="scale of the 3384x2710 Kaggle frame (default 0.25: 846x678)")

@@ -72,6 +72,7 @@ from nmr6d.detector import (
     prepare_array,
     prepare_image,
 )
+from nmr6d.errors import DefaultsHelpFormatter
 from nmr6d.geometry import euler_to_quat
 
 CHECKPOINT_NAME = "last.pt"
@@ -720,7 +721,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "train", help="train the dual-heads detector on a Kaggle-format folder",
         description="Train the Dual Heads Base Model (CenterNet detector + mask and 6-DoF RoI "
                     "heads, Bayesian loss weighting) on the CPU; resumes from --out/last.pt.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=DefaultsHelpFormatter)
     add_arguments(p)
     p.set_defaults(func=_run)
     return p
