@@ -11,10 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from nmr6d.data import KaggleDataset
-from nmr6d.detections import DetectionRecord, ImageDetections
+from nmr6d.data import KaggleDataset, frame_scale
+from nmr6d.detections import DetectionRecord, Frame, ImageDetections
 from nmr6d.geometry import euler_to_quat
-from nmr6d.predict import frame_of
 
 
 def gt_image_detections(ds: KaggleDataset, image_id: str, rng: np.random.Generator | None = None,
@@ -33,7 +32,7 @@ def gt_image_detections(ds: KaggleDataset, image_id: str, rng: np.random.Generat
                                 str(ds.instance_path(image_id)))
     H, W = inst.shape
     K = ds.intrinsics((W, H))
-    frame = frame_of(K)
+    frame = Frame(frame_scale(K))
     recs = []
     for k, car in enumerate(ds.labels[image_id]):
         m = inst == k + 1

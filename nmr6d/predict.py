@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from nmr6d.data import KaggleDataset, load_kaggle
+from nmr6d.data import KaggleDataset, frame_scale, load_kaggle
 from nmr6d.detections import (
     DETECTIONS_NAME,
     MASK_THRESHOLD,
@@ -39,7 +39,7 @@ from nmr6d.detections import (
     write_stage_outputs,
 )
 from nmr6d.detector import DualHeadsDetector, net_intrinsics, paste_mask, prepare_image
-from nmr6d.geometry import KAGGLE_FX, Intrinsics
+from nmr6d.geometry import Intrinsics
 from nmr6d.runner import add_parallel_arguments, map_images, report_failures
 from nmr6d.train import load_detector
 
@@ -123,13 +123,6 @@ def detections_to_warp(batch: DetectionBatch) -> dict[str, Any]:
 # --------------------------------------------------------------------------------------------
 
 
-def frame_of(K: Intrinsics) -> Frame:
-    """Where a data image with intrinsics ``K`` sits in the full-resolution camera frame: the
-    scale is ``K.fx / KAGGLE_FX`` (Kaggle and ApolloScape share camera 5; a data folder's camera
-    file gives the intrinsics of its own, possibly downscaled, images), no crop."""
-    return Frame(float(K.fx / KAGGLE_FX), (0.0, 0.0))
-
-
 def predict_image(model: DualHeadsDetector, image: np.ndarray, K: Intrinsics,
                   score_threshold: float | None = None) -> ImageDetections:
     """Detect the cars of one RGB uint8 (H, W, 3) image with intrinsics ``K`` (its own frame).
@@ -141,7 +134,7 @@ def predict_image(model: DualHeadsDetector, image: np.ndarray, K: Intrinsics,
     det = model.detect(x[None], Kt, valid_size=[(tf.width, tf.height)],
                        score_threshold=score_threshold)[0]
     H, W = image.shape[:2]
-    frame = frame_of(K)
+    frame = Frame(frame_scale(K))
     boxes = tf.boxes_to_image(det.boxes.double()).numpy()
     recs = []
     for i in range(len(det)):
@@ -198,16 +191,42 @@ def predict_task(context: Mapping[str, Any], image_id: str) -> dict:
     return {"image": image_to_json(r)}
 
 
+def split_ids(ds: KaggleDataset, ckpt: str | os.PathLike, split: str) -> list[str]:
+    """The images of ``ds`` in the training run's ``split`` ("val": held out, "train": trained
+    on), recomputed from the checkpoint's val_fraction and seed (``KaggleDataset.split``)."""
+    from nmr6d.errors import UsageError
+    from nmr6d.train import load_checkpoint
+
+    if split not in ("train", "val"):
+        raise UsageError(f"--split must be 'train' or 'val', got {split!r}")
+    tc = load_checkpoint(ckpt).get("train_config", {})
+    vf = float(tc.get("val_fraction", 0.0) or 0.0)
+    if vf <= 0:
+        raise UsageError(f"--split {split}: {ckpt} was trained without --val-fraction, so it "
+                         "has no held-out images")
+    train_part, val_part = ds.split(vf, int(tc.get("seed", 0)))
+    return list((val_part if split == "val" else train_part).image_ids)
+
+
 def predict(data: str | os.PathLike, ckpt: str | os.PathLike, out: str | os.PathLike, *,
-            part: str = "train", image_ids: Sequence[str] | None = None,
-            score_threshold: float | None = None, progress: bool = True, workers: int = 1,
-            ray: str | None = None) -> dict[str, ImageDetections]:
+            part: str = "train", split: str | None = None,
+            image_ids: Sequence[str] | None = None, score_threshold: float | None = None,
+            progress: bool = True, workers: int = 1, ray: str | None = None
+            ) -> dict[str, ImageDetections]:
     """Load ``ckpt``, detect on ``data`` (per image, resumable, in ``workers`` processes or on
     Ray, :func:`nmr6d.runner.map_images`) and write the stage's outputs into ``out``
-    (:func:`nmr6d.detections.write_stage_outputs`); returns the detections. An image that
+    (:func:`nmr6d.detections.write_stage_outputs`); returns the detections. The input scale
+    and crop are the checkpoint's (what training used). ``split`` ("val" / "train", train part
+    only): the training run's held-out / trained-on images (:func:`split_ids`). An image that
     fails (e.g. an unreadable file) is reported and left out."""
     model = _cached_detector(os.fspath(ckpt))  # errors about the checkpoint surface here
     ds = _cached_dataset(os.fspath(data), part)
+    if split is not None:
+        if part != "train":
+            from nmr6d.errors import UsageError
+
+            raise UsageError(f"--split {split} needs --part train (test images are never split)")
+        image_ids = split_ids(ds, ckpt, split)
     thr = model.cfg.score_threshold if score_threshold is None else float(score_threshold)
     ids = list(ds.image_ids if image_ids is None else image_ids)
     context = {"data": os.fspath(data), "part": part, "ckpt": os.fspath(ckpt),
@@ -231,7 +250,7 @@ def predict(data: str | os.PathLike, ckpt: str | os.PathLike, out: str | os.Path
 def _run(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
-    res = predict(args.data, args.ckpt, args.out, part=args.part,
+    res = predict(args.data, args.ckpt, args.out, part=args.part, split=args.split,
                   score_threshold=args.score_threshold, progress=not args.no_progress,
                   workers=args.workers, ray=args.ray)
     n = sum(len(r.detections) for r in res.values())
@@ -242,16 +261,22 @@ def _run(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``predict`` sub-command (sets ``func``)."""
+    from nmr6d.errors import DefaultsHelpFormatter
+
     p = subparsers.add_parser(
         "predict", help="detect cars with a trained detector",
         description="Run the dual-heads detector on a Kaggle-format folder; write a Kaggle "
                     "submission CSV and detections.json (boxes, scores, RLE masks, model ids, "
-                    "poses) for the refiner.")
+                    "poses) for the refiner. Input scale and crop come from the checkpoint.",
+        formatter_class=DefaultsHelpFormatter)
     p.add_argument("--data", required=True, help="Kaggle-format folder")
     p.add_argument("--ckpt", required=True, help="checkpoint file or folder (its last.pt)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--part", choices=("train", "test"), default="train",
-                   help="which images: train_images (default) or test_images")
+                   help="which images: train_images or test_images")
+    p.add_argument("--split", choices=("train", "val"), default=None,
+                   help="only the training run's held-out (val) or trained-on images "
+                        "(default: all)")
     p.add_argument("--score-threshold", type=float, default=None,
                    help="minimum detection score (default: the checkpoint's, 0.3)")
     p.add_argument("--threads", type=int, default=None, help="torch threads")
@@ -262,6 +287,6 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 __all__ = [
-    "DetectionBatch", "detections_to_warp", "frame_of", "predict", "predict_dataset",
+    "DetectionBatch", "detections_to_warp", "predict", "predict_dataset",
     "predict_image", "predict_task", "register",
 ]

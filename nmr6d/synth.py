@@ -1,7 +1,7 @@
 """Synthetic Kaggle-format scenes: ``nmr6d synth --out DIR --images N --seed S --scale 0.25``.
 
-Output folder (laid out like the Kaggle PKU/Baidu set; see ../shared/REFERENCE.md)
--------------------------------------------------------------------------------
+Output folder (laid out like the Kaggle PKU/Baidu set; see docs/formats.md)
+---------------------------------------------------------------------------
 ::
 
     train.csv                     ImageId,PredictionString; 7 numbers per car model_id a b c x y z
@@ -12,6 +12,8 @@ Output folder (laid out like the Kaggle PKU/Baidu set; see ../shared/REFERENCE.m
     train_instances/<id>.png      EXTRA: uint16, 0 = background, k = k-th car of the csv row
     train_meta/<id>.json          EXTRA: per-car visible pixels / fraction, see below
     synth_config.json             EXTRA: the settings the folder was generated with
+    test_images/<id>.jpg          with ``--test-images N``: a test part, no labels
+    test_masks/<id>.jpg           its ignore masks
 
 Frames: the 3384 x 2710 Kaggle frame scaled by ``scale`` (default 0.25: 846 x 678), intrinsics
 ``Intrinsics.kaggle(scale)`` (corner-origin pixels). ``camera_intrinsic.txt`` holds Kaggle's
@@ -104,6 +106,7 @@ FOOTPRINT_MARGIN = 0.3  # metres added around each car's footprint rectangle
 Z_RANGE = (5.0, 120.0)  # metres, car centre depth
 MAX_CARS = 15
 FAR_Z = 40.0  # metres: cars beyond may be put in an ignore region
+TEST_OFFSET = 1_000_000  # image index of the first test-part image
 
 # Car paint colours (RGB) and how common they are.
 _PAINTS = np.array([[235, 235, 232], [20, 20, 22], [170, 172, 176], [100, 102, 106],
@@ -232,6 +235,61 @@ def render_alone(meshes: Sequence[tuple[np.ndarray, np.ndarray]], poses: np.ndar
         u0, v0 = boxes[k][0], boxes[k][1]
         out[k] = (hr.instance[j] >= 0, u0, v0, hr.depth[j])
     return out
+
+
+@dataclass
+class SceneRender:
+    """Cars of one image rendered together (hard z-buffer, they occlude each other) and alone.
+
+    instance (H, W) int32: index of the nearest car at each pixel, -1 none; face (H, W) int32:
+    its face; alone: per car what :func:`render_alone` returns; visible_pixels (n,) int64:
+    pixels where the car is the nearest; bboxes: per car (u0, v0, u1, v1) of those pixels (px,
+    corner-origin, u1 / v1 exclusive) or None when it has none.
+    """
+
+    instance: np.ndarray
+    face: np.ndarray
+    alone: list[tuple[np.ndarray, int, int, np.ndarray]]
+    visible_pixels: np.ndarray
+    bboxes: list[tuple[int, int, int, int] | None]
+
+    def instance_png(self, labelled: Sequence[int]) -> np.ndarray:
+        """uint16 (H, W) instance image: labelled[j] -> j + 1, everything else 0."""
+        out = np.zeros(self.instance.shape, np.uint16)
+        for j, k in enumerate(labelled):
+            out[self.instance == k] = j + 1
+        return out
+
+    def visibility(self, k: int, scale: float) -> dict[str, Any]:
+        """Car k's meta fields: visible_pixels, alone_pixels (inside the frame),
+        visible_fraction, area (visible / scale^2: full-resolution px, ``scale`` = this frame's
+        size over the 3384 x 2710 Kaggle frame) and bbox (see the module docs)."""
+        vis, alone = int(self.visible_pixels[k]), int(self.alone[k][0].sum())
+        box = self.bboxes[k]
+        return {"visible_pixels": vis, "alone_pixels": alone,
+                "visible_fraction": (vis / alone) if alone else 0.0,
+                "area": vis / scale ** 2, "bbox": list(box) if box else None}
+
+
+def render_scene(meshes: Sequence[tuple[np.ndarray, np.ndarray]], poses: np.ndarray,
+                 K: Intrinsics, threads: int = 1) -> SceneRender:
+    """All cars into one view (:func:`render_instances`) and each alone (:func:`render_alone`),
+    with per-car visible pixel counts and boxes. The one renderer of instance masks: ``synth``
+    and ``prepare`` both use it. Arguments as :func:`render_instances` (pose-frame vertices;
+    poses (n, 6) a b c radians, x y z metres, camera frame)."""
+    hr = render_instances(meshes, poses, K, threads)
+    inst, fid = hr.instance[0], hr.face[0]
+    alone = render_alone(meshes, poses, K, threads)
+    n = len(meshes)
+    counts = np.bincount(inst[inst >= 0], minlength=n).astype(np.int64)
+    bboxes: list[tuple[int, int, int, int] | None] = []
+    for k in range(n):
+        if not counts[k]:
+            bboxes.append(None)
+            continue
+        ys, xs = np.nonzero(inst == k)
+        bboxes.append((int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1))
+    return SceneRender(inst, fid, alone, counts, bboxes)
 
 
 def _noise(rng: np.random.Generator, h: int, w: int, cell: float) -> np.ndarray:
@@ -609,22 +667,13 @@ def _generate_image(index: int, seed: int, scale: float, mds: Sequence[_ModelDat
     rgb_f, hor = _background(rng, K, road)
     labelled: list[int] = []
     ignored: list[int] = []
-    vis_px: list[int] = []
-    alone_px: list[int] = []
-    bboxes: list[tuple[int, int, int, int] | None] = []
     ignore = None
     if cars:
-        meshes = [(c.md.verts, c.md.faces) for c in cars]
-        poses = np.stack([c.pose for c in cars])
-        hr = render_instances(meshes, poses, K, threads)
-        inst, fid = hr.instance[0], hr.face[0]
-        alone = render_alone(meshes, poses, K, threads)
+        scene = render_scene([(c.md.verts, c.md.faces) for c in cars],
+                             np.stack([c.pose for c in cars]), K, threads)
+        inst, fid, alone = scene.instance, scene.face, scene.alone
         n = len(cars)
-        counts = np.bincount(inst[inst >= 0], minlength=n)
-        for k in range(n):
-            ys, xs = np.nonzero(inst == k) if counts[k] else (np.zeros(0, int), np.zeros(0, int))
-            bboxes.append((int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
-                          if counts[k] else None)
+        counts, bboxes = scene.visible_pixels, scene.bboxes
         present = [k for k in range(n) if counts[k] > 0]
         # ignore regions and the cars they take out of the labels
         region = _ignore_regions(rng, K, road, cars, bboxes)
@@ -658,10 +707,7 @@ def _generate_image(index: int, seed: int, scale: float, mds: Sequence[_ModelDat
             for k in labelled:
                 ign &= inst != k
             ignore = ign if ign.any() else None
-        for j, k in enumerate(labelled):
-            instance[inst == k] = j + 1
-        vis_px = [int(c) for c in counts]
-        alone_px = [int(a[0].sum()) for a in alone]
+        instance = scene.instance_png(labelled)
         _shadows(rgb_f, cars, road, K)
         col = _face_colours(rng, cars, hor)
         cov = fid >= 0
@@ -672,12 +718,8 @@ def _generate_image(index: int, seed: int, scale: float, mds: Sequence[_ModelDat
 
     def car_doc(k: int) -> dict[str, Any]:
         c = cars[k]
-        a = alone_px[k]
         return {"model_id": c.model_id, "pose": [float(x) for x in c.pose],
-                "visible_pixels": vis_px[k], "alone_pixels": a,
-                "visible_fraction": (vis_px[k] / a) if a else 0.0,
-                "area": vis_px[k] / scale ** 2,
-                "bbox": list(bboxes[k]) if bboxes[k] else None, "group": c.group}
+                **scene.visibility(k, scale), "group": c.group}
 
     iid = image_id_for(seed, index)
     meta = {"format": _FORMAT, "version": _VERSION, "image_id": iid, "index": int(index),
@@ -745,7 +787,7 @@ def _done_meta(out: Path, iid: str, index: int, seed: int) -> dict[str, Any] | N
 
 def _clean_temps(out: Path) -> None:
     for sub in ("train_images", "train_masks", "train_instances", "train_meta", "camera",
-                "car_models_json", "."):
+                "car_models_json", "test_images", "test_masks", "."):
         d = out / sub
         if d.is_dir():
             for q in d.iterdir():
@@ -757,7 +799,8 @@ def generate_dataset(out: str | os.PathLike, n_images: int, seed: int = 0,
                      scale: float = 0.25, *, models: Mapping[int, CarModel] | None = None,
                      model_ids: Sequence[int] | None = None, progress: bool = True,
                      threads: int = 1,
-                     on_image: Callable[[int, str], None] | None = None) -> Path:
+                     on_image: Callable[[int, str], None] | None = None,
+                     n_test: int = 0) -> Path:
     """Write (or finish) a synthetic Kaggle-format folder ``out`` with ``n_images`` images.
 
     Args:
@@ -771,6 +814,9 @@ def generate_dataset(out: str | os.PathLike, n_images: int, seed: int = 0,
         progress: show a tqdm bar.
         threads: rasteriser row bands.
         on_image: called (index, image id) after each image is written (tests use it).
+        n_test: also write a test part of this many images: ``test_images/<id>.jpg`` (and
+            ``test_masks/``), no labels, image k being index ``TEST_OFFSET + k`` of the same
+            generator (ids never collide with the train part's).
 
     Returns the folder. Reruns resume (see the module docstring); ValueError when the folder
     holds a set generated with another seed, scale, model list or corpus.
@@ -830,6 +876,18 @@ def generate_dataset(out: str | os.PathLike, n_images: int, seed: int = 0,
                 on_image(index, iid)
         rows[iid] = [CarPose(c["model_id"], c["pose"]) for c in meta["cars"]]
     formats.write_train_csv(out / "train.csv", rows)
+    for k in tqdm(range(int(n_test)), desc="synth test", unit="img", disable=not progress):
+        index = TEST_OFFSET + k
+        iid = image_id_for(seed, index)
+        if (out / "test_images" / f"{iid}.jpg").is_file():
+            continue
+        im = _generate_image(index, int(seed), float(scale), mds, ids, threads)
+        if im.ignore is not None:
+            _write(out / "test_masks" / f"{iid}.jpg", _encode(
+                ".jpg", im.ignore.astype(np.uint8) * 255, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]))
+        _write(out / "test_images" / f"{iid}.jpg", _encode(  # last: marks the image done
+            ".jpg", cv2.cvtColor(im.rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY,
+                                                               JPEG_QUALITY]))
     return out
 
 
@@ -853,7 +911,8 @@ def _parse_ids(text: str) -> list[int] | None:
 def _run(args: argparse.Namespace) -> int:
     models = load_corpus(args.corpus) if args.corpus else None
     generate_dataset(args.out, args.images, args.seed, args.scale, models=models,
-                     model_ids=args.models, progress=not args.no_progress, threads=args.threads)
+                     model_ids=args.models, progress=not args.no_progress, threads=args.threads,
+                     n_test=args.test_images)
     return 0
 
 
@@ -866,6 +925,9 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                     "(uint16 PNG) and train_meta (JSON) extras.")
     p.add_argument("--out", required=True, help="output folder (a rerun resumes it)")
     p.add_argument("--images", type=int, required=True, help="number of images")
+    p.add_argument("--test-images", type=int, default=0,
+                   help="also write a test part (test_images/, no labels) of this many images "
+                        "(default 0)")
     p.add_argument("--seed", type=int, default=0, help="data-set seed (default 0)")
     p.add_argument("--scale", type=float, default=0.25,
                    help="scale of the 3384x2710 Kaggle frame (default 0.25: 846x678)")
