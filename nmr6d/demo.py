@@ -1,13 +1,11 @@
-"""``nmr6d demo``: refine one car's translation on built-in data (no download).
+"""``nmr6d demo``: the whole system on built-in data (no download).
 
-A corpus car at a realistic Kaggle pose is rendered with the hard z-buffer into the
-quarter-scale Kaggle frame; its silhouette is the target mask. The translation is perturbed the
-way a regressor errs (depth by ``--z-error``, about 10%, plus a lateral offset) and refined by
-gradient descent on -IoU through the Warp kernels (:func:`nmr6d.refine.refine_car`): once with
-the paper's settings (plain SGD, lr 0.05, 20 iterations) and once with our rprop optimiser
-(sign-based steps in image-aligned units). The demo prints the hard IoU and the translation
-error before and after each, and writes an overlay PNG: the target mask in grey, the start
-pose's outline in red, the paper-SGD result in yellow and the rprop result in green.
+Generates a fresh held-out synthetic set (``--images``, default 20, seed ``DEMO_SEED``, which
+nothing else uses) and runs ``nmr6d run`` over it with the small pretrained detector shipped in
+the package (``nmr6d/assets/``, how it was made: ``nmr6d/assets/README.md``): predict, GSI, NMR,
+outputs, metrics; then writes one overlay per image in the manner of the paper's Fig. 5 and
+prints the metrics table. ``--one-car`` instead refines a single car's translation and compares
+the paper's SGD with our rprop (:mod:`nmr6d.demo_one_car`).
 """
 
 from __future__ import annotations
@@ -16,141 +14,94 @@ import argparse
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
-import cv2
-import numpy as np
-
-from .corpus import builtin_corpus
-from .fsutil import atomic_write_image
-from .geometry import Intrinsics, euler_to_matrix
-from .raster import MeshBatch, ViewSet, hard_rasterize
-from .refine import OPTIMIZERS, CarInput, RefineConfig, ours_settings, refine_car
+ASSETS = Path(__file__).resolve().parent / "assets"
+DEMO_CHECKPOINT = ASSETS / "detector_demo.pt"
+DEMO_SEED = 424242  # the demo's held-out set: used for nothing else
+DEMO_SCALE = 0.25
 
 
 @dataclass
-class DemoRun:
-    """One optimiser's outcome: refined translation (3,) metres (camera frame), hard IoU,
-    iterations taken and wall time."""
+class PipelineDemo:
+    """What the pipeline demo made: the data folder, the run's folder, its stages and
+    metrics (``nmr6d.pipeline.run``), the overlay files and the wall time (s)."""
 
-    optimizer: str
-    t: np.ndarray
-    iou: float
-    iterations: int
+    data: Path
+    run: Path
+    stages: list[Any]
+    metrics: dict[str, Any] | None
+    overlays: list[Path]
     seconds: float
 
 
-@dataclass
-class DemoResult:
-    """What the demo found: true and start translations (3,) metres, the start's hard IoU and
-    one :class:`DemoRun` per optimiser."""
+def run_pipeline_demo(out: Path = Path("demo_out"), images: int = 20, seed: int = DEMO_SEED,
+                      ckpt: Path = DEMO_CHECKPOINT, workers: int = 2, progress: bool = True,
+                      refine_config: Any = None) -> PipelineDemo:
+    """Synthesize the held-out set, run the pipeline, write the overlays (see module docs)."""
+    from nmr6d import synth
+    from nmr6d.data import load_kaggle
+    from nmr6d.detections import read_detections
+    from nmr6d.overlay import write_overlays
+    from nmr6d.pipeline import run
+    from nmr6d.refine_stage import load_models
 
-    t_true: np.ndarray
-    t_start: np.ndarray
-    iou_start: float
-    runs: list[DemoRun]
-    overlay: Path | None
-
-
-def render_mask(vertices: np.ndarray, faces: np.ndarray, R: np.ndarray, t: np.ndarray,
-                K: Intrinsics) -> np.ndarray:
-    """Hard silhouette (K.height, K.width) bool of one car at (R, t), t in metres."""
-    out = hard_rasterize(MeshBatch.pack([(vertices, faces)]), [R], [t], ViewSet([K]))
-    return out.instance[0] >= 0
-
-
-def _outline(mask: np.ndarray) -> np.ndarray:
-    m = mask.astype(np.uint8)
-    return (cv2.dilate(m, np.ones((3, 3), np.uint8)) - m).astype(bool)
-
-
-OUTLINE_BGR = [(40, 40, 255), (40, 220, 240), (60, 220, 60)]  # red, yellow, green
+    tic = time.perf_counter()
+    out = Path(out)
+    data = synth.generate_dataset(out / "data", images, seed, DEMO_SCALE, progress=progress)
+    stages, metrics = run(data, [ckpt], out / "run", refine_config=refine_config,
+                          workers=workers, progress=progress)
+    before = read_detections(out / "run" / "predict_0")
+    after = read_detections(out / "run" / "refine_0")
+    ds = load_kaggle(data)
+    paths = write_overlays(out / "overlays", {i: ds.load_image(i) for i in ds.image_ids},
+                           before, after, load_models(str(data)),
+                           {i: ds.cars(i) for i in ds.image_ids})
+    return PipelineDemo(data, out / "run", stages, metrics, paths, time.perf_counter() - tic)
 
 
-def write_overlay(path: Path, target: np.ndarray, outlines: list[np.ndarray],
-                  margin: int = 20) -> Path:
-    """PNG crop around the car: target mask grey, then each mask's outline in OUTLINE_BGR order
-    (start red, paper SGD yellow, rprop green). Written atomically (temporary file, rename)."""
-    img = np.full(target.shape + (3,), 30, np.uint8)
-    img[target] = (150, 150, 150)
-    union = target.copy()
-    for m, colour in zip(outlines, OUTLINE_BGR, strict=False):
-        img[_outline(m)] = colour
-        union |= m
-    ys, xs = np.nonzero(union)
-    if len(ys):
-        y0, y1 = max(ys.min() - margin, 0), min(ys.max() + margin + 1, target.shape[0])
-        x0, x1 = max(xs.min() - margin, 0), min(xs.max() + margin + 1, target.shape[1])
-        img = img[y0:y1, x0:x1]
-    scale = max(1, int(400 / max(img.shape[:2])))
-    img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
-    return atomic_write_image(path, img)
+def _report(d: PipelineDemo) -> str:
+    from nmr6d.overlay import legend
+    from nmr6d.pipeline import metrics_table, timing_table
 
-
-def run_demo(model_id: int = 20, seed: int = 0, z_error: float = 0.10, lateral: float = 0.3,
-             scale: float = 0.25, optimizers: tuple[str, ...] = ("sgd", "rprop"),
-             iterations: int = 20, out: Path | None = Path("demo_out")) -> DemoResult:
-    """Run the demo; see the module docstring. ``z_error`` is relative, ``lateral`` in metres."""
-    corpus = builtin_corpus()
-    if model_id not in corpus:
-        raise ValueError(f"--model must be a corpus id 0..78, got {model_id}")
-    car = corpus[model_id]
-    v, f = car.pose_vertices(), car.faces
-    rng = np.random.default_rng(seed)
-    K = Intrinsics.kaggle(scale)
-    z = 16.0
-    t_true = np.array([1.5, 1.5 + 0.17 * z - 0.8, z])  # on the road, which tilts with the camera
-    R = euler_to_matrix([0.16, 0.35, np.pi - 0.02])  # tilt, heading, c near pi
-    target = render_mask(v, f, R, t_true, K)
-    sign = rng.choice([-1.0, 1.0], size=2)
-    t_start = t_true + np.array([sign[0] * lateral, 0.0, sign[1] * z_error * z])
-    runs, iou_start = [], 0.0
-    for name in optimizers:
-        cfg = RefineConfig(optimizer=name, iterations=iterations, **ours_settings(name))
-        t0 = time.perf_counter()
-        res = refine_car(CarInput(v, f, R, t_start, target, model_id=model_id), K, cfg)
-        runs.append(DemoRun(name, res.t, res.iou_best, res.iterations, time.perf_counter() - t0))
-        iou_start = res.iou_start
-    overlay = None
-    if out is not None:
-        masks = [render_mask(v, f, R, t, K) for t in [t_start] + [r.t for r in runs]]
-        overlay = write_overlay(Path(out) / "demo_overlay.png", target, masks)
-    return DemoResult(t_true, t_start, iou_start, runs, overlay)
-
-
-def _report(r: DemoResult) -> str:
-    def err(t: np.ndarray) -> str:
-        d = t - r.t_true
-        return (f"|dt| {np.linalg.norm(d):.3f} m (x {d[0]:+.3f}, y {d[1]:+.3f}, z {d[2]:+.3f}), "
-                f"relative {np.linalg.norm(d) / np.linalg.norm(r.t_true):.4f}")
-
-    lines = [
-        f"true t      = {np.array2string(r.t_true, precision=3)} m (camera frame)",
-        f"start       : hard IoU {r.iou_start:.4f}  {err(r.t_start)}",
-    ]
-    for run in r.runs:
-        lines.append(f"{run.optimizer:<5} ({run.iterations:2d} it): hard IoU {run.iou:.4f}  "
-                     f"{err(run.t)}  [{run.seconds * 1e3:.0f} ms]")
-    if r.overlay is not None:
-        lines.append(f"overlay     : {r.overlay} (grey target, red start, yellow sgd, "
-                     "green rprop)")
+    lines = [f"data     : {d.data} ({len(d.overlays)} held-out synthetic images)",
+             f"outputs  : {d.run}/<stage>/ (detections.json, submission.csv, results/)", "",
+             timing_table(d.stages), ""]
+    if d.metrics is not None:
+        lines += [metrics_table(d.metrics, d.stages), ""]
+    lines += [f"overlays : {d.overlays[0].parent}/<ImageId>.png ({legend()})" if d.overlays
+              else "overlays : none", f"wall time: {d.seconds:.0f} s"]
     return "\n".join(lines)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="refine one built-in car's translation and show the result",
-                       description=__doc__.split("\n\n")[1])
-    p.add_argument("--model", type=int, default=20, help="corpus model id (0-78)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--z-error", type=float, default=0.10, help="relative depth error")
-    p.add_argument("--lateral", type=float, default=0.3, help="lateral error, metres")
-    p.add_argument("--optimizers", nargs="+", choices=OPTIMIZERS, default=["sgd", "rprop"])
-    p.add_argument("--iterations", type=int, default=20)
-    p.add_argument("--out", type=Path, default=Path("demo_out"), help="folder for the PNG")
+    from nmr6d.demo_one_car import add_arguments
+
+    p = sub.add_parser("demo", help="the whole pipeline on built-in data (--one-car: one car)",
+                       description=__doc__.split("\n\n")[1],
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--one-car", action="store_true",
+                   help="refine one car's translation instead (SGD vs rprop)")
+    p.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder")
+    p.add_argument("--images", type=int, default=20, help="held-out synthetic images")
+    p.add_argument("--seed", type=int, default=None,
+                   help=f"data seed (default {DEMO_SEED}; --one-car: 0)")
+    p.add_argument("--ckpt", type=Path, default=DEMO_CHECKPOINT, help="detector checkpoint")
+    p.add_argument("--workers", type=int, default=2, help="processes for the per-image work")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_arguments(p)
     p.set_defaults(func=_main)
 
 
 def _main(args: argparse.Namespace) -> int:
-    r = run_demo(args.model, args.seed, args.z_error, args.lateral,
-                 optimizers=tuple(args.optimizers), iterations=args.iterations, out=args.out)
-    print(_report(r))
+    if args.one_car:
+        from nmr6d.demo_one_car import main
+
+        return main(args)
+    d = run_pipeline_demo(args.out, args.images, DEMO_SEED if args.seed is None else args.seed,
+                          args.ckpt, args.workers, not args.no_progress)
+    print(_report(d))
     return 0
+
+
+__all__ = ["DEMO_CHECKPOINT", "DEMO_SEED", "PipelineDemo", "register", "run_pipeline_demo"]

@@ -297,6 +297,20 @@ def load_detector(path: str | os.PathLike) -> DualHeadsDetector:
     return model.eval()
 
 
+def export_checkpoint(src: str | os.PathLike, dst: str | os.PathLike,
+                      half: bool = True) -> Path:
+    """A checkpoint for inference only: the model's weights (fp16 with ``half``; loaded back
+    into fp32 by :func:`load_detector`), its config, step and training settings, without the
+    optimiser or the loss weights' state (what ships in ``nmr6d/assets``). Written atomically."""
+    ck = load_checkpoint(src)
+    model = {k: (v.half() if half and v.is_floating_point() else v)
+             for k, v in ck["model"].items()}
+    keep = {k: ck[k] for k in ("format", "version", "config", "train_config", "step", "epoch",
+                               "iteration") if k in ck}
+    atomic_torch_save({**keep, "model": model, "exported": {"half": bool(half)}}, dst)
+    return Path(dst)
+
+
 # --------------------------------------------------------------------------------------------
 # Logs and the weight plot
 # --------------------------------------------------------------------------------------------
@@ -730,6 +744,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 __all__ = [
     "CHECKPOINT_NAME", "CheckpointError", "Sample", "TrainConfig", "atomic_torch_save",
+    "export_checkpoint",
     "collate", "detector_config_for", "load_checkpoint", "load_detector", "load_sample",
     "plot_weights", "register", "score_validation", "train", "write_logs",
 ]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from nmr6d.cli import main
-from nmr6d.demo import run_demo
+from nmr6d.demo_one_car import run_demo
 
 
 def test_demo_refines_and_writes_overlay(tmp_path):
@@ -19,7 +19,7 @@ def test_demo_refines_and_writes_overlay(tmp_path):
 
 
 def test_cli_demo(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path), "--optimizers", "rprop"]) == 0
+    assert main(["demo", "--one-car", "--out", str(tmp_path), "--optimizers", "rprop"]) == 0
     out = capsys.readouterr().out
     assert "rprop" in out and "hard IoU" in out
     assert (tmp_path / "demo_overlay.png").exists()

@@ -1,0 +1,125 @@
+"""Per-image overlays in the manner of the paper's Fig. 5: the image, each detection's mask,
+and its mesh outline before (thin, white) and after refinement (thick), the latter coloured by
+the strictest A3DP-Rel criterion the refined car meets against its ground truth (red: none;
+orange to green: criterion c0 .. c9, i.e. relative translation < 0.10 .. 0.01 and rotation
+< 50 .. 5 degrees). Without ground truth the refined outline is cyan.
+
+Poses a b c (radians, R = Rz(c) Ry(b) Rx(a)) x y z (metres, OpenCV camera frame); the image and
+the masks share the data-image frame (px, corner origin).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from nmr6d.detections import ImageDetections
+from nmr6d.formats import CarPose
+from nmr6d.fsutil import atomic_write_image
+from nmr6d.metrics import REL_ROT_THRS, REL_TRANS_THRS, rel_pair_distances
+
+NO_CRITERION_BGR = (40, 40, 230)
+NO_GT_BGR = (230, 220, 40)
+BEFORE_BGR = (235, 235, 235)
+MASK_BGR = (200, 120, 40)
+
+
+def criterion_colour(i: int) -> tuple[int, int, int]:
+    """BGR colour of criterion ``i`` (-1: none met, red; 0 .. 9: orange to green)."""
+    if i < 0:
+        return NO_CRITERION_BGR
+    f = i / 9.0
+    return (40, int(140 + 100 * f), int(240 * (1 - f) + 40 * f))
+
+
+def strictest_criteria(pred: Sequence[CarPose], gt: Sequence[CarPose]) -> list[int]:
+    """Per prediction, the strictest A3DP-Rel criterion (0 loosest .. 9) it meets against the
+    ground-truth car nearest to it by relative translation (-1: none, or no ground truth)."""
+    if not pred:
+        return []
+    if not gt:
+        return [-1] * len(pred)
+    tr, rot = rel_pair_distances(np.stack([p.pose for p in pred]),
+                                 np.stack([g.pose for g in gt]))
+    out = []
+    for k in range(len(pred)):
+        j = int(np.argmin(tr[k]))
+        met = [i for i in range(10) if tr[k, j] < REL_TRANS_THRS[i] and rot[k, j] < REL_ROT_THRS[i]]
+        out.append(max(met) if met else -1)
+    return out
+
+
+def _silhouettes(im: ImageDetections, models: Mapping[int, object]) -> list[np.ndarray | None]:
+    """Each detection's hard mesh silhouette alone in the image, bool (H, W) (None: no mesh)."""
+    from nmr6d.geometry import quat_to_matrix
+    from nmr6d.raster import MeshBatch, ViewSet, hard_rasterize
+
+    keep = [j for j, d in enumerate(im.detections) if d.model_id in models
+            and np.all(np.isfinite(d.pose)) and d.pose[5] > 0.1]
+    out: list[np.ndarray | None] = [None] * len(im.detections)
+    if not keep:
+        return out
+    views = ViewSet([im.intrinsics] * len(keep))
+    mesh = MeshBatch.pack([(models[im.detections[j].model_id].pose_vertices(),
+                            models[im.detections[j].model_id].faces) for j in keep])
+    R = [quat_to_matrix(im.detections[j].quat) for j in keep]
+    t = [im.detections[j].t for j in keep]
+    hr = hard_rasterize(mesh, R, t, views, np.arange(len(keep)))
+    for k, j in enumerate(keep):
+        out[j] = hr.instance[k] == k
+    return out
+
+
+def _outline(mask: np.ndarray, width: int) -> np.ndarray:
+    m = mask.astype(np.uint8)
+    k = np.ones((2 * width + 1, 2 * width + 1), np.uint8)
+    return (cv2.dilate(m, k) > 0) & ~(cv2.erode(m, np.ones((3, 3), np.uint8)) > 0)
+
+
+def draw_overlay(image_rgb: np.ndarray, before: ImageDetections, after: ImageDetections,
+                 models: Mapping[int, object], gt: Sequence[CarPose] | None = None
+                 ) -> np.ndarray:
+    """The overlay (BGR uint8, the image's size) of one image: ``before`` / ``after`` are the
+    same detections before and after refinement (same order), ``models`` id -> CarModel."""
+    img = (0.55 * np.asarray(image_rgb, np.float32)[:, :, ::-1]).astype(np.uint8)
+    H, W = img.shape[:2]
+    for d in after.detections:  # the detector's masks, translucent
+        m = d.full_mask(W, H)
+        img[m] = (0.6 * img[m] + 0.4 * np.array(MASK_BGR)).astype(np.uint8)
+    crit = (strictest_criteria([d.car_pose() for d in after.detections], gt)
+            if gt is not None else [None] * len(after.detections))
+    for m in _silhouettes(before, models):
+        if m is not None:
+            img[_outline(m, 0)] = BEFORE_BGR
+    for m, c in zip(_silhouettes(after, models), crit, strict=True):
+        if m is not None:
+            img[_outline(m, 1)] = NO_GT_BGR if c is None else criterion_colour(c)
+    return img
+
+
+def write_overlays(folder: str | os.PathLike, images: Mapping[str, np.ndarray],
+                   before: Mapping[str, ImageDetections], after: Mapping[str, ImageDetections],
+                   models: Mapping[int, object],
+                   gt: Mapping[str, Sequence[CarPose]] | None = None) -> list[Path]:
+    """:func:`draw_overlay` for every image id of ``images``, written atomically as
+    ``folder/<id>.png``; returns the paths."""
+    out = []
+    for iid, rgb in images.items():
+        ov = draw_overlay(rgb, before[iid], after[iid], models,
+                          None if gt is None else gt.get(iid, []))
+        out.append(atomic_write_image(Path(folder) / f"{iid}.png", ov, fsync=False))
+    return out
+
+
+def legend() -> str:
+    """One line saying what the colours mean."""
+    return ("white: mesh before refinement; thick: after, red = no A3DP-Rel criterion met, "
+            "orange -> green = criterion c0 -> c9 met; blue fill: the detector's mask")
+
+
+__all__ = ["criterion_colour", "draw_overlay", "legend", "strictest_criteria",
+           "write_overlays"]
