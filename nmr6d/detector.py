@@ -427,15 +427,22 @@ class BasicBlock(nn.Module):
         self.bn1 = nn.BatchNorm2d(cout)
         self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
         self.bn2 = nn.BatchNorm2d(cout)
+        self.stride = stride
         self.short = None
         if stride != 1 or cin != cout:
-            self.short = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False),
+            # The 1x1 strided shortcut as a stride-1 1x1 conv of x[..., ::stride, ::stride] (the
+            # same map, the same parameters): torch's oneDNN 1x1 backward-weights kernel for a
+            # stride > 1 on channels_last input with fewer than 16 input channels writes past
+            # its workspace (heap corruption; uxlfoundation/oneDNN#6035).
+            self.short = nn.Sequential(nn.Conv2d(cin, cout, 1, bias=False),
                                        nn.BatchNorm2d(cout))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = F.relu(self.bn1(self.conv1(x)), inplace=True)
         y = self.bn2(self.conv2(y))
-        return F.relu(y + (x if self.short is None else self.short(x)), inplace=True)
+        s = self.stride
+        return F.relu(y + (x if self.short is None else self.short(x[:, :, ::s, ::s])),
+                      inplace=True)
 
 
 class Backbone(nn.Module):
