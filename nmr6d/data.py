@@ -507,9 +507,33 @@ def load_apollo_poses(folder: PathLike, strict: bool = True) -> PoseTable:
     return formats.read_apollo_dir(folder, strict=strict)
 
 
+def gt_areas_from_instances(data: PathLike, gt: PoseTable) -> int:
+    """Fill in ``area`` (full-resolution px) of ground-truth cars from ``data/train_instances``:
+    pixels of instance k + 1 at the data resolution times ``frame_scale ** -2``. Cars that
+    already have an area keep it; returns the number of images filled in."""
+    data = Path(data)
+    if not (data / "train_instances").is_dir():
+        return 0
+    ds = load_kaggle(data, check_images=False)
+    done, scale = 0, None
+    for iid, cars in gt.items():
+        if not cars or iid not in ds.labels or not ds.instance_path(iid).is_file():
+            continue
+        inst = ds.instance_mask(iid)
+        if scale is None:
+            scale = frame_scale(ds.intrinsics((inst.shape[1], inst.shape[0])))
+        counts = np.bincount(inst.ravel(), minlength=len(cars) + 1)
+        for k, c in enumerate(cars, 1):
+            if c.area is None:
+                c.area = float(counts[k]) / scale ** 2
+        done += 1
+    return done
+
+
 __all__ = [
     "APOLLO_CAMERAS", "CAMERA_FILE", "ApolloInstanceDataset", "KaggleDataset",
-    "format_camera_file", "frame_scale", "intrinsics_for_size", "is_apollo_instance_folder",
+    "format_camera_file", "frame_scale", "gt_areas_from_instances", "intrinsics_for_size",
+    "is_apollo_instance_folder",
     "load_apollo_instance", "load_apollo_poses", "load_kaggle", "read_camera_file",
     "write_camera_file",
 ]

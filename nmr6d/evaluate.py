@@ -35,7 +35,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -131,44 +130,6 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _sim_mat_of(data: Path) -> np.ndarray:
-    from nmr6d.corpus import load_corpus
-    from nmr6d.similarity import similarity_matrix
-
-    models = load_corpus(data / "car_models_json")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # border notes of the 10 views are not the user's
-        sim = similarity_matrix(models)
-    # ids without a mesh in the folder: similarity 0 (never a shape match), except to itself
-    sim = np.where(np.isfinite(sim), sim, 0.0)
-    np.fill_diagonal(sim, 1.0)
-    return sim
-
-
-def gt_areas_from_instances(data: Path, gt: PoseTable) -> int:
-    """Fill in ``area`` (full-resolution px) of ground-truth cars from ``data/train_instances``:
-    pixels of instance k + 1 at the data resolution times ``frame_scale ** -2``. Cars that
-    already have an area keep it; returns the number of images filled in."""
-    from nmr6d.data import frame_scale, load_kaggle
-
-    if not (data / "train_instances").is_dir():
-        return 0
-    ds = load_kaggle(data, check_images=False)
-    done, scale = 0, None
-    for iid, cars in gt.items():
-        if not cars or iid not in ds.labels or not ds.instance_path(iid).is_file():
-            continue
-        inst = ds.instance_mask(iid)
-        if scale is None:
-            scale = frame_scale(ds.intrinsics((inst.shape[1], inst.shape[0])))
-        counts = np.bincount(inst.ravel(), minlength=len(cars) + 1)
-        for k, c in enumerate(cars, 1):
-            if c.area is None:
-                c.area = float(counts[k]) / scale ** 2
-        done += 1
-    return done
-
-
 def _run(args: argparse.Namespace) -> dict[str, Any]:
     want_abs = args.metric in ("abs", "both")
     want_rel = args.metric in ("rel", "both")
@@ -183,7 +144,9 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         if args.sim_mat is not None:
             sim_mat = load_sim_mat(args.sim_mat)
         elif data is not None:
-            sim_mat = _sim_mat_of(data)
+            from nmr6d.similarity import folder_similarity
+
+            sim_mat = folder_similarity(data)
         else:
             raise EvalError(
                 "A3DP-Abs needs the 79x79 shape similarity matrix: --data DIR (computed from "
@@ -222,6 +185,8 @@ def _abs(args: argparse.Namespace, data: Path | None, gt: PoseTable, pred: PoseT
             f"(image {no_model[0]}): Kaggle submission rows carry no model id; pass an "
             "ApolloScape results folder (<ImageId>.json with car_id, pose, area, score)")
     if data is not None:
+        from nmr6d.data import gt_areas_from_instances
+
         gt_areas_from_instances(data, gt)
     missing = any(c.area is None for t in (gt, pred) for cars in t.values() for c in cars)
     if missing:

@@ -185,21 +185,23 @@ def score_run(data: str, part: str, stages: Sequence[StageRun]) -> dict[str, Any
     """A3DP-Rel and A3DP-Abs of every stage's output against the folder's labels (None when it
     has none, e.g. a test part). Ground-truth areas (for AP small / medium / large) come from
     the folder's per-image meta when it has them."""
-    from nmr6d.data import load_kaggle
+    from nmr6d.data import gt_areas_from_instances, load_kaggle
+    from nmr6d.formats import PoseTable
     from nmr6d.metrics import evaluate_abs, evaluate_rel
-    from nmr6d.refine_stage import load_models
-    from nmr6d.similarity import similarity_matrix
+    from nmr6d.similarity import folder_similarity
 
     if part != "train":
         return None
     ds = load_kaggle(data, part=part)
     if not any(ds.labels.values()):
         return None
-    sim = similarity_matrix(load_models(data), Path(data) / "car_models_json" / "sim_mat.npy")
+    sim = folder_similarity(data)
+    gt_all = PoseTable({i: ds.cars(i) for i in ds.image_ids})
+    gt_areas_from_instances(data, gt_all)  # where the folder has no meta
     out: dict[str, Any] = {}
     for s in stages:
         res = read_detections_doc(s.folder / DETECTIONS_NAME)[0]
-        gt = {i: ds.cars(i) for i in res}
+        gt = {i: gt_all[i] for i in res}
         pred = {i: [d.car_pose() for d in r.detections] for i, r in res.items()}
         has_area = all(c.area is not None for t in (gt, pred) for cars in t.values()
                        for c in cars)

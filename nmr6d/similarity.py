@@ -154,7 +154,22 @@ def corpus_similarity(folder: str | os.PathLike, threads: int = 1) -> np.ndarray
     return similarity_matrix(load_corpus(folder), Path(folder) / SIM_FILE, threads)
 
 
+def folder_similarity(data: str | os.PathLike) -> np.ndarray:
+    """The similarity matrix of a data folder's meshes (``data/car_models_json``), cached; ids
+    without a mesh there get similarity 0 to every other id (never a shape match), 1 to
+    themselves."""
+    models = load_corpus(Path(data) / "car_models_json")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # border notes of the 10 views are not the user's
+        sim = similarity_matrix(models)
+    # ids without a mesh in the folder: similarity 0 (never a shape match), except to itself
+    sim = np.where(np.isfinite(sim), sim, 0.0)
+    np.fill_diagonal(sim, 1.0)
+    return sim
+
+
 __all__ = [
     "SIM_HEADINGS", "SIM_INTRINSICS", "SIM_TRANSLATION", "compute_similarity", "corpus_hash",
-    "corpus_similarity", "default_cache_dir", "silhouettes", "similarity_matrix",
+    "corpus_similarity", "default_cache_dir", "folder_similarity", "silhouettes",
+    "similarity_matrix",
 ]

@@ -251,3 +251,64 @@ def test_ray_local_instance_equals_serial(data, gt_dets, tmp_path):
         for x, y in zip(a[iid].detections, b[iid].detections, strict=True):
             np.testing.assert_array_equal(x.pose, y.pose)
             assert x.refine == y.refine
+
+
+# ---------------------------------------------------------------------------- run and demo
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(data, tmp_path_factory) -> Path:
+    from nmr6d.train import TrainConfig, train
+
+    out = tmp_path_factory.mktemp("tinyck")
+    train(TrainConfig(data=str(data), out=str(out), epochs=1, seed=1, batch_size=1,
+                      model="tiny", progress=False, warmup=1, save_every=1000, threads=1))
+    return out
+
+
+def test_run_end_to_end_resumes_and_reruns_from_a_stage(data, tiny_ckpt, tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["run", "--data", str(data), "--ckpt", str(tiny_ckpt), str(tiny_ckpt), "--out",
+            str(out), "--score-threshold", "0.2", "--iterations", "2", "--no-progress"]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    for stage in ("predict_0", "gsi_0", "refine_0", "predict_1", "refine_1", "ensemble"):
+        assert (out / stage / "detections.json").is_file(), stage
+        assert (out / stage / "submission.csv").is_file() and (out / stage / "results").is_dir()
+        assert stage in printed
+    assert "A3DP-Rel" in printed and "+ GSI + NMR + GWME" in printed
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics) >= {"predict_0", "gsi_0", "refine_0", "ensemble"}
+    assert 0.0 <= metrics["refine_0"]["rel"]["mAP"] <= 1.0
+    before = read_detections(out / "refine_0")
+    # a rerun skips every finished stage
+    assert main(args) == 0
+    assert capsys.readouterr().out.count("(done before)") == 7
+    # --from refine reruns refine and ensemble only, with the same result
+    assert main(args + ["--from", "refine"]) == 0
+    assert capsys.readouterr().out.count("(done before)") == 4
+    after = read_detections(out / "refine_0")
+    for iid in before:
+        for x, y in zip(before[iid].detections, after[iid].detections, strict=True):
+            np.testing.assert_array_equal(x.pose, y.pose)
+            assert x.refine == y.refine
+    # the ensemble of two copies of one model keeps every refined car
+    ens = read_detections(out / "ensemble")
+    ref = read_detections(out / "refine_0")
+    assert sum(len(r.detections) for r in ens.values()) <= sum(
+        len(r.detections) for r in ref.values())
+    assert main(args + ["--from", "nope"]) == 2
+    assert "--from" in capsys.readouterr().err
+
+
+def test_pipeline_demo_writes_overlays_and_table(tiny_ckpt, tmp_path, capsys):
+    assert main(["demo", "--out", str(tmp_path), "--images", "2", "--ckpt", str(tiny_ckpt),
+                 "--workers", "1", "--no-progress", "--seed", "77"]) == 0
+    out = capsys.readouterr().out
+    assert "A3DP-Rel mAP" in out and "overlays" in out
+    pngs = sorted((tmp_path / "overlays").glob("*.png"))
+    assert len(pngs) == 2
+    import cv2
+
+    img = cv2.imread(str(pngs[0]))
+    assert img.shape[:2] == (678, 846)
