@@ -4,6 +4,8 @@ Image coordinates are pixels, corner-origin: pixel (i, j) has its centre at (i +
 Triangles are tested without regard to orientation (no back-face culling).
 """
 
+import os
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -31,12 +33,37 @@ def g_table() -> np.ndarray:
     return np.stack([g0, d0, c2, c3], 1).astype(np.float32)
 
 
-@wp.func_native("__builtin_assume(i >= 0);\nreturn i;")
-def nonneg(i: wp.int32) -> wp.int32:
-    """i, promised to be >= 0 (for indices that are so by construction; breaking the promise
-    is undefined). Warp wraps a negative array index (i += length) on every access; with the
-    promise the compiler drops that (measured: a quarter of the soft scatter's adjoint)."""
-    ...
+NATIVE_DIR = Path(__file__).resolve().parent / "native"
+
+# NMR6D_NO_NATIVE=1 (read once, at import) replaces every native snippet by a pure-Warp
+# function: the fallback for a Warp whose internal type layout or native-function support
+# changed. Slower (the default scatter loses its SIMD), same results to float rounding; CI runs
+# the kernel tests once with it (.ci/run).
+USE_NATIVE = os.environ.get("NMR6D_NO_NATIVE", "").strip() in ("", "0")
+
+
+def native_source(name: str) -> str:
+    """The text of the native snippet ``kernels/native/<name>`` (C++ pasted into a
+    ``wp.func_native`` body)."""
+    return (NATIVE_DIR / name).read_text()
+
+
+if USE_NATIVE:
+
+    @wp.func_native(native_source("nonneg.h"))
+    def nonneg(i: wp.int32) -> wp.int32:
+        """i, promised to be >= 0 (for indices that are so by construction; breaking the
+        promise is undefined). Warp wraps a negative array index (i += length) on every
+        access; with the promise the compiler drops that (measured: a quarter of the soft
+        scatter's adjoint)."""
+        ...
+
+else:
+
+    @wp.func
+    def nonneg(i: wp.int32) -> wp.int32:
+        """i (the pure-Warp fallback of the native ``nonneg``: no promise to the compiler)."""
+        return i
 
 
 def _make(scalar):

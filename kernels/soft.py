@@ -56,124 +56,28 @@ from types import SimpleNamespace
 import numpy as np
 import warp as wp
 
-from .common import FUNCS, g_table, nonneg
+from .common import FUNCS, USE_NATIVE, g_table, native_source, nonneg
 
 # Pixels per lane group in the custom scatter: the row spans of a car's small faces are a few
 # pixels long; 8 measured faster than 4 or 16 (AVX-width float32 vectors).
 LANES = 8
 
+# How the default forward accumulates a pixel's factors (``make_scatter_rec``)
+ACCUMULATE = ("product", "logsum")
 
-# The per-lane-group work of the custom scatter as a native snippet (``seg_lanes``): the edge
-# distances and each pair's factor 1 - D. Warp's CPU code leaves the vectorisation of its vector
-# types to LLVM's SLP vectoriser, which vectorised one formulation of the distances and
-# scalarised a cheaper one (measured); clang's vector extensions make the SIMD explicit. CUDA
-# (one thread per face, no lanes to fill) gets the same arithmetic as a plain loop, as does a
-# build with NMR6D_SCALAR_SEG defined (the tests check the two against each other).
-_SEG_LANES = """
-typedef decltype(py) T;
-wp::mat_t<5, LANE_COUNT, T> r;
-#if defined(__clang__) && !defined(__CUDA_ARCH__) && !defined(NMR6D_SCALAR_SEG)
-typedef T V __attribute__((ext_vector_type(LANE_COUNT)));
-V lane;
-for (int l = 0; l < LANE_COUNT; ++l) lane[l] = T(l);
-const V zero = (V)T(0);
-const V one = (V)T(1);
-V hm, dm;
-typedef decltype(hm < hm) M;
-M k;
-#define NMR6D_EDGE(A, K)                                                           \\
-    {                                                                              \\
-        const T wx = x0 - A.c[0], wy = py - A.c[1];                                \\
-        const T ux = fr.data[K][0], uy = fr.data[K][1];                            \\
-        const T nx = fr.data[K][2], ny = fr.data[K][3];                            \\
-        const V s = lane * ux + (wx * ux + wy * uy);                               \\
-        const V h = lane * nx + (wx * nx + wy * ny);                               \\
-        const V ex = s - __builtin_elementwise_min(__builtin_elementwise_max(s, zero), \\
-                                                   (V)fr.data[K][4]);              \\
-        const V d = h * h + ex * ex;                                               \\
-        if (K == 0) {                                                              \\
-            hm = h;                                                                \\
-            dm = d;                                                                \\
-            k = k ^ k;                                                             \\
-        } else {                                                                   \\
-            const M m = d < dm; /* strict: the first nearest edge */               \\
-            k = (m & K) | (~m & k);                                                \\
-            hm = __builtin_elementwise_min(hm, h);                                 \\
-            dm = __builtin_elementwise_min(dm, d);                                 \\
-        }                                                                          \\
-    }
-NMR6D_EDGE(p0, 0)
-NMR6D_EDGE(p1, 1)
-NMR6D_EDGE(p2, 2)
-#undef NMR6D_EDGE
-// y = exp(-x), x = d2 / sigma capped at 80 (no denormals)
-const V x = __builtin_elementwise_min(dm * inv_sigma, (V)T(80));
-V y;
-EXP_NEG_LANES
-const V sg = one / (one + y);  // sigmoid(x)
-const M ins = hm >= zero;
-// inside: 1 - D = 1 - sigmoid(x) = y sigmoid(x), v = sigmoid(x);
-// outside: 1 - D = sigmoid(x), v = sigmoid(x) - 1 (bitwise selects: exact)
-const V f = __builtin_bit_cast(V, (ins & __builtin_bit_cast(M, y * sg))
-                                      | (~ins & __builtin_bit_cast(M, sg)));
-const V v = __builtin_bit_cast(V, (ins & __builtin_bit_cast(M, sg))
-                                      | (~ins & __builtin_bit_cast(M, sg - one)));
-const V kf = __builtin_convertvector(k, V);
-for (int l = 0; l < LANE_COUNT; ++l) {
-    r.data[0][l] = hm[l];
-    r.data[1][l] = dm[l];
-    r.data[2][l] = kf[l];
-    r.data[3][l] = f[l];
-    r.data[4][l] = v[l];
-}
-#else
-const T* verts[3] = {&p0.c[0], &p1.c[0], &p2.c[0]};
-for (int l = 0; l < LANE_COUNT; ++l) {
-    for (int K = 0; K < 3; ++K) {
-        const T wx = x0 - verts[K][0], wy = py - verts[K][1];
-        const T s = T(l) * fr.data[K][0] + (wx * fr.data[K][0] + wy * fr.data[K][1]);
-        const T h = T(l) * fr.data[K][2] + (wx * fr.data[K][2] + wy * fr.data[K][3]);
-        const T sc = s < T(0) ? T(0) : (s > fr.data[K][4] ? fr.data[K][4] : s);
-        const T d = h * h + (s - sc) * (s - sc);
-        if (K == 0 || d < r.data[1][l]) {
-            r.data[1][l] = d;
-            r.data[2][l] = T(K);
-        }
-        if (K == 0 || h < r.data[0][l]) r.data[0][l] = h;
-    }
-    const T x = r.data[1][l] * inv_sigma;
-    const T y = wp::exp(-(x < T(80) ? x : T(80)));
-    const T sg = T(1) / (T(1) + y);
-    const bool ins = r.data[0][l] >= T(0);
-    r.data[3][l] = ins ? y * sg : sg;
-    r.data[4][l] = ins ? sg : sg - T(1);
-}
-#endif
-return r;
-""".replace("LANE_COUNT", str(LANES))
 
-# exp(-x) for x in [0, 80], all lanes at once. float32: Cephes' expf (range reduction by
-# ln 2 in two parts, a degree-7 polynomial, 2^n through the exponent bits; within 2 ulp,
-# tests/test_kernels.py); float64 (the gradient checks) calls exp per lane.
-_EXP_NEG_F32 = """
-{
-    typedef int VI __attribute__((ext_vector_type(LANE_COUNT)));
-    const V z = -x;
-    const V n = __builtin_elementwise_floor(z * T(1.44269504088896341) + T(0.5));
-    const V u = (z - n * T(0.693359375)) + n * T(2.12194440e-4);
-    V p = (V)T(1.9875691500e-4);
-    p = p * u + T(1.3981999507e-3);
-    p = p * u + T(8.3334519073e-3);
-    p = p * u + T(4.1665795894e-2);
-    p = p * u + T(1.6666665459e-1);
-    p = p * u + T(5.0000001201e-1);
-    p = p * u * u + u + T(1);
-    y = p * __builtin_bit_cast(V, (__builtin_convertvector(n, VI) + 127) << 23);
-}
-""".replace("LANE_COUNT", str(LANES))
-_EXP_NEG_F64 = """
-for (int l = 0; l < LANE_COUNT; ++l) y[l] = wp::exp(-x[l]);
-""".replace("LANE_COUNT", str(LANES))
+# The per-lane-group work of the custom scatter as a native snippet (``seg_lanes``,
+# kernels/native/seg_lanes.h): the edge distances and each pair's factor 1 - D. Warp's CPU code
+# leaves the vectorisation of its vector types to LLVM's SLP vectoriser, which vectorised one
+# formulation of the distances and scalarised a cheaper one (measured); clang's vector
+# extensions make the SIMD explicit. CUDA (one thread per face, no lanes to fill) gets the same
+# arithmetic as a plain loop, as does a build with NMR6D_SCALAR_SEG defined (the tests check
+# the two against each other). exp(-x) for x in [0, 80]: float32 takes Cephes' expf on all
+# lanes (within 2 ulp, tests/test_kernels.py), float64 (the gradient checks) exp per lane.
+# With NMR6D_NO_NATIVE=1 (``common.USE_NATIVE``) ``seg_lanes`` is a pure-Warp function instead.
+_SEG_LANES = native_source("seg_lanes.h").replace("LANE_COUNT", str(LANES))
+_EXP_NEG_F32 = native_source("exp_neg_f32.h").replace("LANE_COUNT", str(LANES))
+_EXP_NEG_F64 = native_source("exp_neg_f64.h").replace("LANE_COUNT", str(LANES))
 
 
 def seg_lanes_snippet(scalar) -> str:
@@ -259,7 +163,7 @@ def _make(scalar):
         )  # fmt: skip
 
     @wp.func_native(seg_lanes_snippet(scalar))
-    def seg_lanes(
+    def seg_lanes_native(
         x0: scalar, py: scalar, p0: vec2, p1: vec2, p2: vec2, fr: mat35, inv_sigma: scalar
     ) -> mat5L:
         """The triangle (p0, p1, p2; fr: its ``edge_frames``) against the pixel centres
@@ -275,6 +179,56 @@ def _make(scalar):
         for any eps >= 1e-30, which ``RasterSettings`` requires, a capped pair saturates its
         pixel if inside and is beyond the cut-off if outside)."""
         ...
+
+    @wp.func
+    def seg_lanes_warp(
+        x0: scalar, py: scalar, p0: vec2, p1: vec2, p2: vec2, fr: mat35, inv_sigma: scalar
+    ) -> mat5L:
+        """``seg_lanes_native`` in pure Warp, the same arithmetic as its plain loop: the
+        fallback that NMR6D_NO_NATIVE=1 selects (no native code, no reliance on Warp's internal
+        type layout)."""
+        r = mat5L()
+        zero = scalar(0.0)
+        one = scalar(1.0)
+        lf = zero  # the lane as a float (a float counter: see pair_add_lanes on l)
+        for l in range(LANES):
+            hm = zero
+            dm = zero
+            km = zero
+            kf = zero
+            for kk in range(3):
+                a = p0
+                if kk == 1:
+                    a = p1
+                if kk == 2:
+                    a = p2
+                wx = x0 - a[0]
+                wy = py - a[1]
+                s = lf * fr[kk, 0] + (wx * fr[kk, 0] + wy * fr[kk, 1])
+                h = lf * fr[kk, 2] + (wx * fr[kk, 2] + wy * fr[kk, 3])
+                sc = wp.clamp(s, zero, fr[kk, 4])
+                d = h * h + (s - sc) * (s - sc)
+                if kk == 0 or d < dm:  # strict: the first nearest edge
+                    dm = d
+                    km = kf
+                if kk == 0 or h < hm:
+                    hm = h
+                kf += one
+            y = wp.exp(-wp.min(dm * inv_sigma, scalar(80.0)))
+            sg = one / (one + y)
+            r[0, l] = hm
+            r[1, l] = dm
+            r[2, l] = km
+            if hm >= zero:
+                r[3, l] = y * sg
+                r[4, l] = sg
+            else:
+                r[3, l] = sg
+                r[4, l] = sg - one
+            lf += one
+        return r
+
+    seg_lanes = seg_lanes_native if USE_NATIVE else seg_lanes_warp
 
     @wp.func
     def pair_add_lanes(
@@ -338,6 +292,54 @@ def _make(scalar):
                         if store != 0:
                             # (pix - pix0, not l: Warp 1.19 retypes the unrolled loop's
                             # constant l when it is converted to a float)
+                            q = nonneg(out)
+                            rec[q] = vec3(scalar(2.0) * hd[4, l] * inv_sigma,
+                                          x0 + scalar(pix - pix0), py)
+                            rec_pix[q] = pix * 4 + int(hd[2, l])
+                            out += 1
+                elif ins:
+                    cover[pix] = 1
+        return out
+
+    @wp.func
+    def pair_add_lanes_log(
+        logs: wp.array(dtype=scalar),
+        pix0: wp.int32,
+        n: wp.int32,
+        x0: scalar,
+        py: scalar,
+        p0: vec2,
+        p1: vec2,
+        p2: vec2,
+        fr: mat35,
+        inv_sigma: scalar,
+        r2: scalar,
+        sat: wp.array(dtype=wp.int32),
+        cover: wp.array(dtype=wp.int32),
+        rec: wp.array(dtype=vec3),
+        rec_pix: wp.array(dtype=wp.int32),
+        cur: wp.int32,
+        store: wp.int32,
+    ) -> wp.int32:
+        """``pair_add_lanes`` for a parallel launch (the "logsum" accumulation, the default on
+        CUDA): logs[pix] += log(1 - D_f) by an atomic add, so faces that overlap on a pixel
+        never lose an update, whatever the thread order. It skips only the pixels a bound
+        pass marked (``sat``, fixed before the launch), never on a running value another
+        thread is changing, so what it adds, and records, does not depend on the face order:
+        the saturated pixels' records meet dA = 0 (``alpha_log``). Same records as
+        ``pair_add_lanes``."""
+        hd = seg_lanes(x0, py, p0, p1, p2, fr, inv_sigma)
+        out = cur
+        for l in range(LANES):
+            if l < n:
+                pix = nonneg(pix0 + l)
+                ins = hd[0, l] >= scalar(0.0)
+                if sat[pix] == 0:
+                    if ins or hd[1, l] <= r2:
+                        if ins:
+                            cover[pix] = 1
+                        wp.atomic_add(logs, pix, wp.log(hd[3, l]))
+                        if store != 0:
                             q = nonneg(out)
                             rec[q] = vec3(scalar(2.0) * hd[4, l] * inv_sigma,
                                           x0 + scalar(pix - pix0), py)
@@ -547,85 +549,110 @@ def _make(scalar):
 
         return scatter
 
-    @wp.kernel(enable_backward=False)
-    def scatter_rec(
-        uv: wp.array(dtype=vec2),
-        depth: wp.array(dtype=scalar),
-        faces: wp.array(dtype=wp.vec3i),
-        face_view: wp.array(dtype=wp.int32),
-        view_w: wp.array(dtype=wp.int32),
-        view_h: wp.array(dtype=wp.int32),
-        view_off: wp.array(dtype=wp.int32),
-        satsum: wp.array(dtype=wp.int32),
-        sat_off: wp.array(dtype=wp.int32),
-        use_skip: wp.array(dtype=wp.int32),
-        inv_sigma: scalar,
-        r2: scalar,
-        eps_sat: scalar,
-        znear: scalar,
-        area_eps: scalar,
-        share: wp.int32,
-        nshares: wp.int32,
-        store: wp.int32,
-        trans: wp.array(dtype=scalar),
-        cover: wp.array(dtype=wp.int32),
-        rec: wp.array(dtype=vec3),
-        rec_pix: wp.array(dtype=wp.int32),
-        face_rec: wp.array(dtype=wp.vec2i),
-        rec_count: wp.array(dtype=wp.int32),
-    ):
-        """The default ("custom") forward: row spans in groups of ``LANES`` pixels (SIMD)
-        with the partial-product skip (``pair_add_lanes``): trans (this share's row, filled
-        with 1) gets the product of the kept pairs' 1 - D_f (the transmittance
-        exp(logsum)); eps_sat is eps, or 0 without the interior skip. With ``store`` each face
-        reserves as many record slots as its grown box has pixels (rec_count[0] counts them;
-        when they do not fit in ``rec`` nothing is stored and the caller grows ``rec`` and
-        runs again), writes the records of the pairs it added there and its (first slot,
-        count) to face_rec[f]. ``scatter_rec_grad`` is the adjoint: one pass over the
-        records, no recomputation; the tests hold it equal to Warp's generated adjoint."""
-        f = wp.tid() * nshares + share
-        if f >= faces.shape[0]:
-            return
-        idx = faces[f]
-        p0 = uv[idx[0]]
-        p1 = uv[idx[1]]
-        p2 = uv[idx[2]]
-        k = face_view[f]
-        r = wp.sqrt(r2)
-        box = face_box(idx, p0, p1, p2, depth, k, view_w, view_h, satsum, sat_off,
-                       use_skip, r, znear, area_eps)
-        if box[0] > box[1]:
-            face_rec[f] = wp.vec2i(0, 0)
-            return
-        st = store
-        base = int(0)
-        if st != 0:
-            need = (box[1] - box[0] + 1) * (box[3] - box[2] + 1)
-            base = wp.atomic_add(rec_count, 0, need)
-            if base + need > rec.shape[0]:
-                st = 0
-        cur = base
-        w = view_w[k]
-        off = view_off[k]
-        o = wp.sign(fn.cross2(p1 - p0, p2 - p0))  # winding, +-1 (active faces have area)
-        fr = edge_frames(p0, p1, p2, o)
-        sl = face_slopes(p0, p1, p2, box, r)
-        j = box[2]
-        py = scalar(j) + scalar(0.5)
-        span = row_span(p0, p1, p2, sl, py, r, box, w)
-        i = span[0]
-        while j <= box[3]:
-            if i < span[1]:
-                cur = pair_add_lanes(trans, off + j * w + i, span[1] - i,
-                                     scalar(i) + scalar(0.5), py, p0, p1, p2, fr, inv_sigma, r2,
-                                     eps_sat, cover, rec, rec_pix, cur, st)
-                i += LANES
-            if i >= span[1]:
-                j += 1
-                py = scalar(j) + scalar(0.5)
-                span = row_span(p0, p1, p2, sl, py, r, box, w)
-                i = span[0]
-        face_rec[f] = wp.vec2i(base, cur - base)
+    def make_scatter_rec(accumulate: str):
+        """The default ("custom") forward, for one way of accumulating a pixel's factors
+        (fixed at code generation, wp.static):
+
+        * "product": trans[pix] *= 1 - D_f, a plain read-modify-write with the partial-product
+          skip (``pair_add_lanes``): exact only when no two threads touch a pixel at once, as
+          in a CPU launch, which is serial (the CPU default: one multiply per pair, no log);
+        * "logsum": logs[pix] += log(1 - D_f) by an atomic add (``pair_add_lanes_log``),
+          correct in a parallel launch (the CUDA default; selectable on the CPU, where the tests
+          hold it equal to "product")."""
+
+        @wp.kernel(enable_backward=False)
+        def scatter_rec(
+            uv: wp.array(dtype=vec2),
+            depth: wp.array(dtype=scalar),
+            faces: wp.array(dtype=wp.vec3i),
+            face_view: wp.array(dtype=wp.int32),
+            view_w: wp.array(dtype=wp.int32),
+            view_h: wp.array(dtype=wp.int32),
+            view_off: wp.array(dtype=wp.int32),
+            sat: wp.array(dtype=wp.int32),
+            satsum: wp.array(dtype=wp.int32),
+            sat_off: wp.array(dtype=wp.int32),
+            use_skip: wp.array(dtype=wp.int32),
+            inv_sigma: scalar,
+            r2: scalar,
+            eps_sat: scalar,
+            znear: scalar,
+            area_eps: scalar,
+            share: wp.int32,
+            nshares: wp.int32,
+            store: wp.int32,
+            trans: wp.array(dtype=scalar),
+            cover: wp.array(dtype=wp.int32),
+            rec: wp.array(dtype=vec3),
+            rec_pix: wp.array(dtype=wp.int32),
+            face_rec: wp.array(dtype=wp.vec2i),
+            rec_count: wp.array(dtype=wp.int64),
+        ):
+            """Row spans in groups of ``LANES`` pixels (SIMD): trans (this share's row) gets
+            the product of the kept pairs' 1 - D_f (the transmittance exp(logsum), "product":
+            filled with 1 before) or their log-sum ("logsum": filled with 0); eps_sat is eps, or
+            0 without the interior skip. With ``store`` each face reserves as many record
+            slots as its grown box has pixels (an int64 count in rec_count[0], so no box area
+            can wrap it; when they do not fit in ``rec`` nothing is stored and the caller grows
+            ``rec``, within its memory bound, and runs again), writes the records of the pairs
+            it added there and its (first slot, count) to face_rec[f]. ``scatter_rec_grad`` is
+            the adjoint: one pass over the records, no recomputation; the tests hold it equal
+            to Warp's generated adjoint and to finite differences."""
+            f = wp.tid() * nshares + share
+            if f >= faces.shape[0]:
+                return
+            idx = faces[f]
+            p0 = uv[idx[0]]
+            p1 = uv[idx[1]]
+            p2 = uv[idx[2]]
+            k = face_view[f]
+            r = wp.sqrt(r2)
+            box = face_box(idx, p0, p1, p2, depth, k, view_w, view_h, satsum, sat_off,
+                           use_skip, r, znear, area_eps)
+            if box[0] > box[1]:
+                face_rec[f] = wp.vec2i(0, 0)
+                return
+            st = store
+            base = int(0)
+            if st != 0:
+                need = wp.int64(box[1] - box[0] + 1) * wp.int64(box[3] - box[2] + 1)
+                base64 = wp.atomic_add(rec_count, 0, need)
+                if base64 + need > wp.int64(rec.shape[0]):
+                    st = 0
+                else:
+                    base = wp.int32(base64)  # < rec.shape[0] < 2^31
+            cur = base
+            w = view_w[k]
+            off = view_off[k]
+            o = wp.sign(fn.cross2(p1 - p0, p2 - p0))  # winding, +-1 (active faces have area)
+            fr = edge_frames(p0, p1, p2, o)
+            sl = face_slopes(p0, p1, p2, box, r)
+            j = box[2]
+            py = scalar(j) + scalar(0.5)
+            span = row_span(p0, p1, p2, sl, py, r, box, w)
+            i = span[0]
+            while j <= box[3]:
+                if i < span[1]:
+                    x0 = scalar(i) + scalar(0.5)
+                    if wp.static(accumulate == "product"):
+                        cur = pair_add_lanes(trans, off + j * w + i, span[1] - i, x0, py, p0,
+                                             p1, p2, fr, inv_sigma, r2, eps_sat, cover, rec,
+                                             rec_pix, cur, st)
+                    else:
+                        cur = pair_add_lanes_log(trans, off + j * w + i, span[1] - i, x0, py,
+                                                 p0, p1, p2, fr, inv_sigma, r2, sat, cover,
+                                                 rec, rec_pix, cur, st)
+                    i += LANES
+                if i >= span[1]:
+                    j += 1
+                    py = scalar(j) + scalar(0.5)
+                    span = row_span(p0, p1, p2, sl, py, r, box, w)
+                    i = span[0]
+            face_rec[f] = wp.vec2i(base, cur - base)
+
+        return scatter_rec
+
+    scatter_rec = {a: make_scatter_rec(a) for a in ACCUMULATE}
 
     @wp.kernel(enable_backward=False)
     def scatter_rec_grad(
@@ -758,16 +785,45 @@ def _make(scalar):
         A[p] = a
 
     @wp.kernel(enable_backward=False)
-    def trans_start(sat: wp.array(dtype=wp.int32), parts: wp.array2d(dtype=scalar)):
-        """The default forward's starting transmittances after a bound pass (launch: shares x
-        pixels): 1, but 0 in share 0's row where the pass marked the pixel saturated, so
-        ``scatter_rec`` skips it and ``alpha_rec`` gives it A = 1 (without a bound pass the
-        rows are filled with 1)."""
+    def trans_start(sat: wp.array(dtype=wp.int32), one: scalar, marked: scalar,
+                    parts: wp.array2d(dtype=scalar)):
+        """The default forward's starting values after a bound pass (launch: shares x
+        pixels): ``one`` (the empty product 1, or the empty log-sum 0), but ``marked`` (0, or
+        -1e30) in share 0's row where the pass marked the pixel saturated, so ``alpha_rec`` /
+        ``alpha_log`` give it A = 1 (and "product"'s ``scatter_rec`` skips it; without a bound
+        pass the rows are filled with ``one``)."""
         s, p = wp.tid()
-        v = scalar(1.0)
+        v = one
         if s == 0 and sat[p] != 0:
-            v = scalar(0.0)
+            v = marked
         parts[s, p] = v
+
+    @wp.kernel(enable_backward=False)
+    def alpha_log(
+        parts: wp.array2d(dtype=scalar),
+        eps_sat: scalar,
+        trans: wp.array(dtype=scalar),
+        A: wp.array(dtype=scalar),
+        dA: wp.array(dtype=scalar),
+    ):
+        """``alpha_rec`` for the "logsum" accumulation: trans = exp(the shares' log-sums
+        summed; 0 below -80, no denormals), then as ``alpha_rec``: A = 1 - trans and
+        dA = -trans, or A = 1 and dA = 0 where trans < eps_sat (saturated)."""
+        p = wp.tid()
+        ls = parts[0, p]
+        for s in range(1, parts.shape[0]):
+            ls += parts[s, p]
+        tr = scalar(0.0)
+        if ls > scalar(-80.0):
+            tr = wp.exp(ls)
+        trans[p] = tr
+        a = scalar(1.0)
+        da = scalar(0.0)
+        if tr >= eps_sat:
+            a = scalar(1.0) - tr
+            da = -tr
+        A[p] = a
+        dA[p] = da
 
     @wp.kernel(enable_backward=False)
     def alpha_rec(
@@ -819,6 +875,11 @@ def _make(scalar):
         sat_cols=sat_cols,
         alpha=alpha,
         alpha_rec=alpha_rec,
+        alpha_log=alpha_log,
+        pair_add_lanes=pair_add_lanes,
+        pair_add_lanes_log=pair_add_lanes_log,
+        seg_lanes_native=seg_lanes_native,
+        seg_lanes_warp=seg_lanes_warp,
         trans_start=trans_start,
         combine=combine,
     )

@@ -38,6 +38,15 @@ def to_torch(a: wp.array) -> torch.Tensor:
 
 
 class _SoftSilhouette(torch.autograd.Function):
+    """One differentiable render. Per-call state lives in ``ctx``: ``t`` and ``omega`` saved
+    with ``ctx.save_for_backward`` (changing either in place after the forward makes the
+    backward raise through torch's version counter, where the kernels would have re-read the
+    changed values), and the rasteriser's :class:`~nmr6d.raster.ForwardCall` for this forward
+    (its number and settings). The rasteriser's tapes and buffers hold only its latest forward:
+    when another forward ran since (a second render before this backward), the backward first
+    replays this call's forward, with this call's inputs and settings, so each backward gets its
+    own forward's gradient in any order (tests/test_bridge.py)."""
+
     @staticmethod
     def forward(ctx, t, omega, rast: SoftRasterizer, R0, views: ViewSet, inst_view):
         want = _TORCH_DTYPE[rast.s.dtype]
@@ -51,24 +60,34 @@ class _SoftSilhouette(torch.autograd.Function):
         wt, wo = to_warp(t_c, vec3), to_warp(o_c, vec3)
         wt.requires_grad = True
         wo.requires_grad = True
-        A = rast.forward(R0, wo, wt, views, inst_view, fresh_output=True)
+        need_grad = bool(ctx.needs_input_grad[0] or ctx.needs_input_grad[1])
+        A = rast.forward(R0, wo, wt, views, inst_view, requires_grad=need_grad,
+                         fresh_output=True)
+        ctx.save_for_backward(t, omega)
         ctx.rast = rast
-        ctx.generation = rast._generation
-        ctx.keep = (t_c, o_c)  # the Warp views point into these
+        ctx.call = rast.call
+        ctx.keep = (t_c, o_c)  # the Warp views point into these (copies when not contiguous)
         ctx.wt, ctx.wo = wt, wo
         ctx.args = (R0, views, inst_view)
         return to_torch(A)
 
     @staticmethod
     def backward(ctx, grad_A):
+        ctx.saved_tensors  # noqa: B018 - raises if t or omega changed in place since
         rast: SoftRasterizer = ctx.rast
-        if rast._generation != ctx.generation:
-            # Another forward reused the rasteriser's tapes since: replay this call's forward.
+        if rast.call is not ctx.call:
+            # Another forward reused the rasteriser's tapes since: replay this call's forward
+            # (same inputs, checked unchanged above, and same settings, e.g. its sigma).
             R0, views, inst_view = ctx.args
-            rast.forward(R0, ctx.wo, ctx.wt, views, inst_view, fresh_output=True)
-            ctx.generation = rast._generation
+            latest = rast.s
+            rast.s = ctx.call.settings
+            try:
+                rast.forward(R0, ctx.wo, ctx.wt, views, inst_view, fresh_output=True)
+            finally:
+                rast.s = latest
+            ctx.call = rast.call
         g = grad_A.contiguous()
-        rast.backward(to_warp(g, rast.scalar))
+        rast.backward(to_warp(g, rast.scalar), call=ctx.call)
         # Clone: the buffers are refilled by the next backward (B x 3 numbers, not images).
         gt = to_torch(ctx.wt.grad).reshape(-1, 3).clone()
         go = to_torch(ctx.wo.grad).reshape(-1, 3).clone()

@@ -52,12 +52,30 @@ from .geometry import Intrinsics
 
 _DTYPES = {"float32": wp.float32, "float64": wp.float64}
 _NP = {"float32": np.float32, "float64": np.float64}
+_INT32_MAX = (1 << 31) - 1
+# |R R^T - I| above this is not a rotation (a pose file's rounding stays far below it)
+_ROT_TOL = 1e-3
+# per-pixel buffers larger than this (elements) shrink back when a call needs under a quarter
+_SHRINK_MIN = 1 << 20  # (smaller ones are a few MB: not worth reallocating)
 
 
-def _finite(name: str, a: np.ndarray) -> None:
+class RasterMemoryError(MemoryError, ValueError):
+    """A call needs more buffer memory than ``RasterSettings.max_buffer_mb`` allows."""
+
+
+def _finite(name: str, a: np.ndarray, dtype: str = "float64") -> None:
+    """ValueError naming ``name`` when ``a`` holds NaN or inf, or a value that overflows
+    ``dtype`` (float64 input to a float32 rasteriser: 1e39 would become inf there)."""
     if not np.all(np.isfinite(a)):
         bad = np.argwhere(~np.isfinite(a))[0]
         raise ValueError(f"{name} holds a non-finite value (NaN or inf) at index {tuple(bad)}")
+    big = float(np.finfo(_NP[dtype]).max)
+    if a.size and float(np.abs(a).max()) > big:
+        bad = np.argwhere(np.abs(a) > big)[0]
+        raise ValueError(
+            f"{name} holds {a[tuple(bad)]!r} at index {tuple(bad)}, beyond {dtype}'s range "
+            f"(|x| <= {big:.3g}): rescale it or use dtype='float64'"
+        )
 
 
 @dataclass(frozen=True)
@@ -78,7 +96,13 @@ class RasterSettings:
     spans one pixel at a time, Warp's generated adjoint, which replays every iteration) or
     "plain" (every pixel of each face's grown box, the plain formula, generated adjoint: the
     baseline the others are
-    measured against); dtype: "float32" or "float64"; device: Warp device ("cpu", "cuda").
+    measured against); accumulate (the "custom" kernel): how a pixel's factors are gathered,
+    "product" (a plain read-modify-write of the transmittance, exact in a serial launch: the
+    CPU's fast path), "logsum" (an atomic add of log(1 - D), correct in a parallel launch:
+    CUDA's) or "auto" (product on the CPU, logsum elsewhere); dtype: "float32" or "float64";
+    device: Warp device ("cpu", "cuda"); max_buffer_mb: the most memory (MiB) one
+    rasteriser's per-call buffers (pixel buffers and the pair records) may take: a call that
+    needs more raises :class:`RasterMemoryError` naming this setting before it allocates.
     """
 
     sigma: float = 0.5
@@ -91,10 +115,24 @@ class RasterSettings:
     kernel: str = "custom"
     dtype: str = "float32"
     device: str = "cpu"
+    accumulate: str = "auto"
+    max_buffer_mb: float = 4096.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.sigma) and self.sigma > 0):
             raise ValueError(f"sigma must be positive and finite (px^2), got {self.sigma!r}")
+        if self.dtype not in _DTYPES:
+            raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        # the kernels take sigma, 1 / sigma and r2 in their dtype: none may round to 0 or inf
+        npd = _NP[self.dtype]
+        with np.errstate(over="ignore", divide="ignore", under="ignore"):
+            sig = npd(self.sigma)
+            inv, r2 = npd(1.0) / sig, npd(self.sigma * math.log(1e30))  # eps >= 1e-30
+        if not (sig > 0 and np.isfinite(inv) and np.isfinite(r2)):
+            raise ValueError(
+                f"sigma = {self.sigma!r} px^2 is out of {self.dtype}'s range: 1 / sigma or the "
+                "cut-off radius would be 0 or inf"
+            )
         # (below 1e-30 float32 has no room: the default forward caps x = d^2 / sigma at 80)
         if not (1e-30 <= self.eps < 0.5):
             raise ValueError(f"eps (cut-off) must lie in [1e-30, 0.5), got {self.eps!r}")
@@ -110,8 +148,23 @@ class RasterSettings:
             raise ValueError(
                 f"kernel must be 'custom', 'generated' or 'plain', got {self.kernel!r}"
             )
-        if self.dtype not in _DTYPES:
-            raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        if self.accumulate not in ("auto", *ksoft.ACCUMULATE):
+            raise ValueError(
+                f"accumulate must be 'auto', 'product' or 'logsum', got {self.accumulate!r}"
+            )
+        if self.accumulate == "product" and not str(self.device).startswith("cpu"):
+            raise ValueError(
+                f"accumulate='product' is exact only in a serial (CPU) launch, got device "
+                f"{self.device!r}: use 'logsum' or 'auto'"
+            )
+        if not (math.isfinite(self.max_buffer_mb) and self.max_buffer_mb > 0):
+            raise ValueError(f"max_buffer_mb must be positive (MiB), got {self.max_buffer_mb!r}")
+
+    def accumulation(self) -> str:
+        """The accumulation the custom kernel uses on this device ("auto" resolved)."""
+        if self.accumulate != "auto":
+            return self.accumulate
+        return "product" if str(self.device).startswith("cpu") else "logsum"
 
     @property
     def r2(self) -> float:
@@ -200,9 +253,20 @@ class ViewSet:
     def __post_init__(self) -> None:
         if len(self.intrinsics) == 0:
             raise ValueError("views: need at least one view")
+        total = total_sat = 0
         for k, K in enumerate(self.intrinsics):
             if not isinstance(K, Intrinsics):
                 raise ValueError(f"views[{k}] must be an Intrinsics, got {type(K).__name__}")
+            w, h = int(K.width), int(K.height)
+            if not (0 < w <= _INT32_MAX and 0 < h <= _INT32_MAX):
+                raise ValueError(f"views[{k}]: width and height must lie in 1..2^31-1, got "
+                                 f"{w} x {h}")
+            total += w * h
+            total_sat += (w + 1) * (h + 1)
+        # the kernels index pixels (and the summed-area tables) with int32
+        if total_sat > _INT32_MAX:
+            raise ValueError(f"views: {total} pixels in all ({total_sat} summed-area entries) "
+                             "overflow the kernels' int32 pixel index (at most 2^31 - 1)")
         self.w = np.array([K.width for K in self.intrinsics], np.int32)
         self.h = np.array([K.height for K in self.intrinsics], np.int32)
         sizes = self.w.astype(np.int64) * self.h
@@ -244,24 +308,53 @@ class ViewSet:
         return np.concatenate(out)
 
 
-def _check_poses(B: int, R0, omega, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _check_poses(B: int, R0, omega, t, dtype: str = "float64",
+                 rname: str = "R0") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     R0 = np.asarray(R0, dtype=np.float64).reshape(-1, 3, 3)
     omega = np.zeros((B, 3)) if omega is None else np.asarray(omega, np.float64).reshape(-1, 3)
     t = np.asarray(t, dtype=np.float64).reshape(-1, 3)
-    for name, a in (("R0", R0), ("omega", omega), ("t", t)):
+    for name, a in ((rname, R0), ("omega", omega), ("t", t)):
         if len(a) != B:
             raise ValueError(f"{name}: need one per instance ({B}), got {len(a)}")
-        _finite(name, a)
+        _finite(name, a, dtype)
+    _check_rotations(rname, R0)
     return R0, omega, t
+
+
+def _check_rotations(name: str, R: np.ndarray) -> None:
+    """ValueError naming ``name`` unless every R[b] is a rotation: orthonormal to
+    ``_ROT_TOL`` with determinant +1 (a scaled or reflected matrix would render another
+    shape with no error)."""
+    err = np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(R)
+    bad = np.flatnonzero((err > _ROT_TOL) | (det <= 0))
+    if len(bad):
+        b = int(bad[0])
+        raise ValueError(f"{name}[{b}] is not a rotation: |R R^T - I| = {err[b]:.3g} "
+                         f"(tolerance {_ROT_TOL:g}), det = {det[b]:.6g}")
 
 
 def _check_inst_view(B: int, inst_view, views: ViewSet) -> np.ndarray:
     iv = np.zeros(B, np.int32) if inst_view is None else np.asarray(inst_view).reshape(-1)
+    if iv.dtype.kind not in "iu":  # a float index would be truncated silently
+        raise ValueError(f"inst_view must hold integer view indices, got dtype {iv.dtype} "
+                         f"({iv.tolist()})")
     if len(iv) != B or (B and (iv.min() < 0 or iv.max() >= len(views))):
         raise ValueError(
             f"inst_view must hold {B} view indices in 0..{len(views) - 1}, got {iv.tolist()}"
         )
     return iv.astype(np.int32)
+
+
+@dataclass(frozen=True)
+class ForwardCall:
+    """One :meth:`SoftRasterizer.forward` (``rast.call`` after it): its number and settings.
+    The rasteriser's tapes and buffers hold this call's state until the next forward; a
+    backward given it checks that they still do."""
+
+    generation: int
+    settings: RasterSettings
+    requires_grad: bool
 
 
 class _Pool:
@@ -408,7 +501,7 @@ class SoftRasterizer:
     ``forward`` accepts numpy arrays, or Warp arrays of the right dtype for ``omega`` and ``t``
     (used as they are, zero-copy: the torch bridge passes DLPack views of torch tensors).
     ``backward`` belongs to the latest ``forward`` (it may run more than once: every gradient
-    buffer is reset first).
+    buffer is reset first); pass it that forward's ``rast.call`` to have a stale one raise.
     """
 
     def __init__(self, mesh: MeshBatch, settings: RasterSettings | None = None):
@@ -423,6 +516,10 @@ class SoftRasterizer:
         self.device = wp.get_device(self.s.device)
         d = self.device
         self.nb = int(self.s.threads)
+        self.accumulate = self.s.accumulation() if d.is_cpu else "logsum"
+        if self.s.accumulate == "product" and not d.is_cpu:
+            raise ValueError(f"accumulate='product' needs a CPU device, got {d}")
+        _finite("meshes vertices", mesh.vertices, self.s.dtype)
         kernels.load(d)  # before any thread launches (see kernels.load)
         dev = mesh.device_arrays(d, self.np_dtype, self.kp.vec3)
         self.verts, self.faces, self.vert_inst = dev.verts, dev.faces, dev.vert_inst
@@ -452,15 +549,18 @@ class SoftRasterizer:
         self._proj_chunk = 256 if d.is_cpu else 1
         # the custom forward's pair records (grown on demand) and each face's slots in them
         self.face_rec = wp.zeros(len(mesh.faces), dtype=wp.vec2i, device=d)
-        # one counter per share, each on a cache line of its own (16 int32 = 64 bytes apart):
-        # every face adds to its share's counter, and counters sharing a line would bounce it
-        # between the cores
-        self.rec_count = wp.zeros(self.nb * 16, dtype=wp.int32, device=d)
-        self.rec_count_k = [self.rec_count[16 * k : 16 * k + 1] for k in range(self.nb)]
+        # one int64 counter per share (a sum of box areas may pass 2^31), each on a cache line
+        # of its own (8 int64 = 64 bytes apart): every face adds to its share's counter, and
+        # counters sharing a line would bounce it between the cores
+        self.rec_count = wp.zeros(self.nb * 8, dtype=wp.int64, device=d)
+        self.rec_count_k = [self.rec_count[8 * k : 8 * k + 1] for k in range(self.nb)]
         # each face reserves its grown box's pixels (at least about (2 r + 1)^2, 28 at the
         # default sigma); 128 a face covers a car's faces in a 256 px window. The buffers are
         # allocated uninitialised, so the operating system commits only the pages written.
-        self._grow_records(128 * (len(mesh.faces) // self.nb + 1))
+        self._rec_base_cap = 128 * (len(mesh.faces) // self.nb + 1)
+        self._rec_cap = 0
+        self._rec_shrink = 0  # a smaller record capacity to take at the next forward
+        self._grow_records(self._rec_base_cap)
         self._sat_dirty = False  # sat / use_skip hold marks to clear
         self._layout = None  # the last uploaded view layout (_upload_views)
         self._inst_view_np = None
@@ -532,7 +632,15 @@ class SoftRasterizer:
         if n >= 1 << 29:  # a pair record packs pixel * 4 + edge into an int32
             raise ValueError(f"views: at most 2^29 pixels per call, got {n}")
         d, sc, nb = self.device, self.scalar, self.nb
-        if n > self._pix_cap:
+        # grow to the need with a quarter of slack, or shrink back when the need fell below a
+        # quarter of what is held (a large call does not pin its buffers for good)
+        grow = n > self._pix_cap or (self._pix_cap > _SHRINK_MIN and 4 * n < self._pix_cap)
+        if grow or ns > self._sat_cap or (self._sat_cap > _SHRINK_MIN and 4 * ns < self._sat_cap):
+            cap = n + n // 4 if grow else self._pix_cap
+            scap = ns + ns // 4
+            self._check_memory(self._pixel_bytes(cap, scap) + self._record_bytes(self._rec_cap),
+                               f"{n} pixels")
+        if grow:
             cap = n + n // 4
             # one buffer per thread's share of the faces (rows), and their total: log-sums
             # for the generated variants, transmittances (their exp) for the custom path
@@ -549,7 +657,7 @@ class SoftRasterizer:
             self._insum_parts_base = wp.zeros((nb, cap), dtype=sc, device=d)
             self.parts_k = [self._parts_base[k] for k in range(nb)]
             self._pix_cap = cap
-        if ns > self._sat_cap:
+        if ns > self._sat_cap or (self._sat_cap > _SHRINK_MIN and 4 * ns < self._sat_cap):
             self._satsum_base = wp.zeros(ns + ns // 4, dtype=wp.int32, device=d)
             self._sat_cap = ns + ns // 4
         # the rows of the per-share buffers stay whole (the kernels index below n)
@@ -568,6 +676,28 @@ class SoftRasterizer:
         self.satsum = self._satsum_base[:ns]
         self.sat.zero_()
         self._pix_n, self._sat_n = n, ns
+
+    def _pixel_bytes(self, cap: int, sat_cap: int) -> int:
+        """Bytes of the per-pixel buffers for ``cap`` pixels and ``sat_cap`` summed-area
+        entries (see _ensure_pixels; a fresh output A per call counted too)."""
+        b = np.dtype(self.np_dtype).itemsize
+        per_pixel = b * (2 * self.nb + 8) + 4 * 2  # parts, insum parts, A, sums; sat, cover
+        return cap * per_pixel + 4 * sat_cap
+
+    def _record_bytes(self, cap: int) -> int:
+        """Bytes of the pair records for ``cap`` records per thread share (_grow_records)."""
+        return self.nb * cap * (3 * np.dtype(self.np_dtype).itemsize + 4)
+
+    def _check_memory(self, nbytes: int, what: str) -> None:
+        """RasterMemoryError (before anything is allocated) when ``nbytes`` of buffers would
+        exceed ``RasterSettings.max_buffer_mb``."""
+        limit = self.s.max_buffer_mb * 2**20
+        if nbytes > limit:
+            raise RasterMemoryError(
+                f"this call ({what}) needs {nbytes / 2**20:.0f} MiB of rasteriser buffers, "
+                f"more than RasterSettings.max_buffer_mb = {self.s.max_buffer_mb:g} MiB allows "
+                "(raise it, or render fewer or smaller views or faces per call)"
+            )
 
     def _upload_views(self, views: ViewSet, inst_view: np.ndarray) -> None:
         """The views' intrinsics and layout on the device. A refiner's windows move every step
@@ -644,12 +774,12 @@ class SoftRasterizer:
         if omega is None:
             omega = np.zeros((B, 3))
         if not isinstance(omega, wp.array) and not isinstance(t, wp.array):
-            R0, omega, t = _check_poses(B, R0, omega, t)
+            R0, omega, t = _check_poses(B, R0, omega, t, self.s.dtype)
         else:
             R0 = _check_poses(B, R0, np.zeros((B, 3)), np.zeros((B, 3)))[0]
             for name, a in (("omega", omega), ("t", t)):
                 if not isinstance(a, wp.array):
-                    _finite(name, np.asarray(a, np.float64))
+                    _finite(name, np.asarray(a, np.float64), self.s.dtype)
                 elif not np.all(np.isfinite(a.numpy())):
                     raise ValueError(f"{name} holds a non-finite value (NaN or inf)")
         iv = _check_inst_view(B, inst_view, views)
@@ -666,8 +796,9 @@ class SoftRasterizer:
         self.R0 = self._buffer("R0", R0, kp.mat33)
         self.omega = self._pose_array(omega, kp.vec3, "omega", requires_grad)
         self.t = self._pose_array(t, kp.vec3, "t", requires_grad)
-        self._generation += 1  # lets the torch bridge tell whether its forward is current
+        self._generation += 1  # lets a backward tell whether its forward is current
         self._has_grad = bool(requires_grad)
+        self.call = ForwardCall(self._generation, self.s, self._has_grad)
 
         with wp.ScopedDevice(d):
             L = self._launch
@@ -756,7 +887,8 @@ class SoftRasterizer:
                 # the shares' sum, A and dA/dlogsum in one pass; its adjoint (A.grad * dA per
                 # pixel) is taken by the scatter's adjoint as it reads each record, so
                 # tape_alpha stays empty on this path
-                L("alpha", ks.alpha_rec, views.n_pixels,
+                L("alpha", ks.alpha_log if self.accumulate == "logsum" else ks.alpha_rec,
+                  views.n_pixels,
                   [self.trans_parts, sc(self.eps_sat)], [self.trans, self.A, self.dA])
             else:
                 if self.nb > 1:
@@ -785,17 +917,22 @@ class SoftRasterizer:
         records do not fit, the buffers grow to what was needed and the scatter runs again
         (the first call, or larger views)."""
         d, ks, nb = self.device, self.ks, self.nb
+        logs = self.accumulate == "logsum"
+        if self._rec_shrink:  # the last call needed under a quarter of the records held
+            self._grow_records(self._rec_shrink)
         while True:
-            if self._sat_dirty:  # a bound pass marked pixels: they start at 0
-                wp.launch(ks.trans_start, dim=(nb, self.views.n_pixels), inputs=[self.sat],
+            one = 0.0 if logs else 1.0  # the empty log-sum, or the empty product
+            if self._sat_dirty:  # a bound pass marked pixels: they start saturated
+                wp.launch(ks.trans_start, dim=(nb, self.views.n_pixels),
+                          inputs=[self.sat, self.scalar(one), self.scalar(-1e30 if logs else 0)],
                           outputs=[self.trans_parts], device=d, record_tape=False)
             else:
-                self.trans_parts.fill_(1.0)
+                self.trans_parts.fill_(one)
             self.cover.zero_()
             self.rec_count.zero_()
             rec_k = self.rec_k
             cmds = [self._launch.prepare(
-                ("scatter", k), ks.scatter_rec, n_share,
+                ("scatter", k), ks.scatter_rec[self.accumulate], n_share,
                 self.scatter_inputs(k, r2, self.use_skip, custom=True) + [int(store)],
                 [self.parts_k[k], self.cover, rec_k[k][0], rec_k[k][1], self.face_rec,
                  self.rec_count_k[k]]) for k in range(nb)]
@@ -810,7 +947,15 @@ class SoftRasterizer:
             need = int(self.rec_count.numpy().max())
             if need <= self.rec.shape[1]:
                 break
-            self._grow_records(need + need // 4)
+            cap = need + need // 4
+            # checked before allocating: a view of long thin faces may reserve billions
+            self._check_memory(self._pixel_bytes(self._pix_cap, self._sat_cap)
+                               + self._record_bytes(cap), f"{need} pair records a share")
+            self._grow_records(cap)
+        cap = self.rec.shape[1]
+        self._rec_shrink = (max(need + need // 4, self._rec_base_cap)
+                            if cap > max(_SHRINK_MIN, self._rec_base_cap) and 4 * need < cap
+                            else 0)
         A = self.A  # (a fresh output array per call for the torch bridge)
         for k in range(nb):
             # prepared here, on the calling thread: the band thread that runs the tape only
@@ -825,6 +970,10 @@ class SoftRasterizer:
         """Per-thread pair-record buffers (``kernels.soft.scatter_rec``) with room for ``cap``
         records each (16 bytes a record in float32)."""
         d = self.device
+        if cap > _INT32_MAX:  # the kernels index records with int32
+            raise RasterMemoryError(f"{cap} pair records a share overflow the kernels' int32 "
+                                    "record index: render fewer or smaller views per call")
+        self._rec_cap, self._rec_shrink = cap, 0
         self.rec = wp.empty((self.nb, cap), dtype=self.kp.vec3, device=d)
         self.rec_pix = wp.empty((self.nb, cap), dtype=wp.int32, device=d)
         self.rec_k = [(self.rec[k], self.rec_pix[k]) for k in range(self.nb)]
@@ -834,18 +983,17 @@ class SoftRasterizer:
         """The soft scatter kernel's inputs for one thread's share of the faces, from the
         current forward's buffers (kernel_r2: cut-off radius^2 px^2; skip: the 1-element
         use-skip flag; inv_sigma: 1 / sigma by default). ``custom``: for ``scatter_rec``
-        (the saturation level as a transmittance; no marks array, no g table), else for the
+        (the saturation level as a transmittance; no g table), else for the
         generated scatter (as a log-sum)."""
         sc, s = self.scalar, self.s
         uv = self.uv_k[0 if self._shared_uv else share]
         front = [uv, self.depth, self.faces, self.face_view, self.view_w, self.view_h,
-                 self.view_off]
+                 self.view_off, self.sat]
         rest = [self.satsum, self.sat_off, skip,
                 sc(1.0 / s.sigma) if inv_sigma is None else sc(inv_sigma), kernel_r2,
                 sc(self.eps_sat if custom else self.log_eps), sc(s.znear), sc(s.area_eps),
                 share, self.nb]
-        # (the custom scatter reads the saturated marks from its starting transmittances)
-        return front + rest if custom else front + [self.sat] + rest + [self.gtab]
+        return front + rest if custom else front + rest + [self.gtab]
 
     def _mark_saturated(self, logsum_bound: wp.array) -> None:
         """sat |= (logsum_bound < ln eps), then the summed-area table of unsaturated pixels."""
@@ -874,12 +1022,20 @@ class SoftRasterizer:
             record_tape=False,
         )
 
-    def backward(self, grad_A=None) -> tuple[wp.array, wp.array]:
+    def backward(self, grad_A=None, call: ForwardCall | None = None) -> tuple[wp.array, wp.array]:
         """Back-propagate dL/dA (flat (n_pixels,), numpy or Warp; None: use ``self.A.grad``
         as already filled) through the tapes. Returns (t.grad, omega.grad), (B,) vec3 arrays:
-        dL/dt per metre and dL/domega per radian."""
+        dL/dt per metre and dL/domega per radian. The tapes and buffers are the latest
+        forward's: given ``call`` (what that forward set as ``self.call``) a backward whose
+        forward a later one replaced is a RuntimeError, not the later forward's gradient."""
         if not hasattr(self, "tape_alpha"):
             raise RuntimeError("backward() needs a forward() first")
+        if call is not None and call.generation != self._generation:
+            raise RuntimeError(
+                f"backward(call=...): this rasteriser ran forward #{self._generation} after "
+                f"that call's forward #{call.generation}, so its tapes and buffers hold the "
+                "later one: run that forward again first (the torch bridge does)"
+            )
         if grad_A is not None:
             warp_in = isinstance(grad_A, wp.array)
             g = grad_A if warp_in else np.asarray(grad_A, dtype=self.np_dtype)
@@ -922,6 +1078,9 @@ class SoftRasterizer:
         """Soft IoU per view between the last forward's A and ``mask`` (flat (n_pixels,),
         values in [0, 1]); ``weight`` (flat, default ones) leaves pixels out with 0. Returns
         (nv,): a buffer the next call overwrites (copy it to keep it)."""
+        if not hasattr(self, "A"):
+            raise RuntimeError("iou_forward() needs a forward() first (it compares that "
+                               "forward's silhouette with the mask)")
         n = self.views.n_pixels
         M = self._flat(mask, "mask", n, self._mask)
         W = self._flat(np.ones(n) if weight is None else weight, "weight", n, self._weight)
@@ -953,7 +1112,11 @@ class SoftRasterizer:
     def iou_backward(self, grad_iou) -> tuple[wp.array, wp.array]:
         """dL/dIoU per view (nv,) -> back through the IoU and the silhouette; returns
         (t.grad, omega.grad) as :meth:`backward`."""
+        if getattr(self, "tape_iou", None) is None:
+            raise RuntimeError("iou_backward() needs an iou_forward() first")
         g = np.asarray(grad_iou, dtype=self.np_dtype).reshape(-1)
+        if g.shape != self.iou.shape:
+            raise ValueError(f"grad_iou: need one per view ({self.iou.shape[0]}), got {g.size}")
         self.A.grad.zero_()
         self.inter.grad.zero_()
         self.union.grad.zero_()
@@ -964,16 +1127,19 @@ class SoftRasterizer:
 
     def _flat(self, a, name: str, n: int, buf: wp.array) -> wp.array:
         """``a`` as a flat (n,) array of the rasteriser's dtype: a Warp array as it is, numpy
-        copied into ``buf`` (validated first)."""
+        copied into ``buf``, validated first (:func:`mask_values`: a mask in [0, 1], bool or
+        0/255 integers converted; a weight >= 0; a Warp array on the CPU is read in place)."""
         if isinstance(a, wp.array):
             if a.shape != (n,) or a.dtype != self.scalar:
                 raise ValueError(f"{name}: need a flat ({n},) {self.s.dtype} array, got {a.shape}")
+            if a.device.is_cpu:  # (a view: no copy)
+                mask_values(name, a.numpy(), weight=name == "weight")
             return a
-        a = np.asarray(a, dtype=self.np_dtype).reshape(-1)
-        if a.shape != (n,):
+        a = np.asarray(a)
+        if a.size != n:
             raise ValueError(f"{name}: need {n} pixels, got {a.size}")
-        _finite(name, a)
-        self._fill(buf, a)
+        a = mask_values(name, a.reshape(-1), weight=name == "weight")
+        self._fill(buf, a.astype(self.np_dtype, copy=False))
         return buf
 
     def _fill(self, buf: wp.array, a: np.ndarray) -> None:
@@ -996,6 +1162,33 @@ class SoftRasterizer:
         iou = self.iou_forward(mask, weight).numpy().copy()
         gt, go = self.iou_backward(-np.ones(len(views)))
         return iou, gt.numpy().astype(np.float64), go.numpy().astype(np.float64)
+
+
+def mask_values(name: str, a: np.ndarray, weight: bool = False) -> np.ndarray:
+    """A target mask's values (or, with ``weight``, a per-pixel weight's) checked and made
+    float: a mask may be bool, integers 0/1 or 0/255 (an 8-bit image: divided by 255), or floats
+    in [0, 1] (soft); a weight floats or integers >= 0. Anything else is a ValueError naming
+    ``name`` (a 0/255 mask taken as is would weigh the target 255 times)."""
+    a = np.asarray(a)
+    if a.dtype == np.bool_:
+        return a.astype(np.float64)
+    if a.dtype.kind not in "iuf":
+        raise ValueError(f"{name}: need numbers or bools, got dtype {a.dtype}")
+    if a.dtype.kind == "f":
+        _finite(name, a)
+    if a.size == 0:
+        return a.astype(np.float64)
+    lo, hi = a.min(), a.max()
+    if weight:
+        if lo < 0:
+            raise ValueError(f"{name}: weights must be >= 0, got a minimum of {lo!r}")
+        return a
+    if lo >= 0 and hi <= 1:
+        return a
+    if a.dtype.kind in "iu" and np.all((a == 0) | (a == 255)):
+        return a / 255.0
+    kind = "integers 0/1 or 0/255" if a.dtype.kind in "iu" else "floats in [0, 1]"
+    raise ValueError(f"{name}: a mask must hold {kind} (or bools), got values {lo!r}..{hi!r}")
 
 
 def soft_silhouette(
@@ -1043,7 +1236,8 @@ def hard_rasterize(
     if not (math.isfinite(znear) and znear > 0):
         raise ValueError(f"znear must be positive (metres), got {znear!r}")
     B = mesh.n_instances
-    R, _, t = _check_poses(B, R, None, t)
+    _finite("meshes vertices", mesh.vertices, dtype)
+    R, _, t = _check_poses(B, R, None, t, dtype, rname="R")
     iv = _check_inst_view(B, inst_view, views)
     sc, npd = _DTYPES[dtype], _NP[dtype]
     kp, kh = kproject.kernels(sc), khard.kernels(sc)
