@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import os
 import threading
+import warnings
 from pathlib import Path
 
 import warp as wp
@@ -34,21 +35,50 @@ def cache_dir() -> Path:
 _initialised = False
 
 
+def _warp_initialised() -> bool:
+    """Whether ``wp.init()`` already ran (Warp keeps its runtime in a private module)."""
+    ctx = getattr(getattr(wp, "_src", None), "context", None) or getattr(wp, "context", None)
+    return getattr(ctx, "runtime", None) is not None
+
+
+def _apply_cache_dir(path: Path) -> bool:
+    """Point an initialised Warp's kernel cache at ``path`` (as ``wp.init()`` would have:
+    Warp's own initialiser, which adds its version folder). False where this Warp has no
+    such function."""
+    build = getattr(getattr(wp, "_src", None), "build", None) or getattr(wp, "build", None)
+    fn = getattr(build, "init_kernel_cache", None)
+    if fn is None:
+        return False
+    fn(str(path))
+    return True
+
+
 def init(quiet: bool = True) -> None:
     """Initialise Warp once, with the kernel cache in :func:`cache_dir`.
 
-    The cache folder must be set before ``wp.init()`` (setting it afterwards misplaces it), so
-    this is the one place nmr6d initialises Warp. Safe to call many times.
-    """
+    The cache folder is set before ``wp.init()``, so this is the one place nmr6d initialises
+    Warp. When something else initialised Warp first (``import warp; wp.init()``), the
+    folder is applied afterwards through Warp's cache initialiser (modules loaded from then on
+    go there), or, where this Warp lacks one, a warning says the setting was not applied.
+    Safe to call many times."""
     global _initialised
     if _initialised:
         return
     path = cache_dir()
     path.mkdir(parents=True, exist_ok=True)
-    wp.config.kernel_cache_dir = str(path)
     if quiet:
         wp.config.log_level = wp.LOG_WARNING  # no banner or per-module compile lines
-    wp.init()
+    if _warp_initialised():
+        if not _apply_cache_dir(path):
+            warnings.warn(
+                f"Warp was initialised before kernels.init(): its kernel cache stays in "
+                f"{wp.config.kernel_cache_dir}, not {path} (call kernels.init() first)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+    else:
+        wp.config.kernel_cache_dir = str(path)
+        wp.init()
     _initialised = True
 
 

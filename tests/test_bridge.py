@@ -79,3 +79,63 @@ def test_dtype_mismatch_is_an_error():
     t = torch.zeros(1, 3, dtype=torch.float64)
     with pytest.raises(ValueError, match="float32"):
         soft_silhouette(rast, t, R0[:1], ViewSet([VIEWS.intrinsics[0]]))
+
+
+def _mask(seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return (torch.rand(VIEWS.n_pixels, generator=g) > 0.5).double()
+
+
+def _ref_grad(t: np.ndarray, mask: torch.Tensor, sigma: float = 0.5) -> np.ndarray:
+    ref = SoftRasterizer(MeshBatch.pack(_cars()), RasterSettings(dtype="float64", sigma=sigma))
+    return ref.loss_and_grad(R0, None, t, VIEWS, mask.numpy(), inst_view=[0, 1])[1]
+
+
+def test_in_place_change_after_forward_raises():
+    """The backward reads t's memory (a DLPack view): changing t in place after the forward
+    would give a gradient at the new t with no error; saved for backward, it raises."""
+    rast = SoftRasterizer(MeshBatch.pack(_cars()), RasterSettings(dtype="float64"))
+    t = torch.tensor([[0.1, 0.2, 9.0], [-0.1, 0.3, 11.0]], dtype=torch.float64,
+                     requires_grad=True)
+    loss = -soft_iou(soft_silhouette(rast, t, R0, VIEWS, inst_view=[0, 1]), _mask(0),
+                     VIEWS).sum()
+    with torch.no_grad():
+        t += 0.05
+    with pytest.raises(RuntimeError, match="modified by an inplace operation"):
+        loss.backward()
+
+
+def test_each_backward_gets_its_own_forward():
+    """Two renders through one rasteriser before either backward (the second with another
+    sigma): the backwards, in reverse order, each give their own forward's gradient (the
+    bridge replays a forward whose tapes a later one reused, with that call's settings)."""
+    rast = SoftRasterizer(MeshBatch.pack(_cars()), RasterSettings(dtype="float64"))
+    t1 = torch.tensor([[0.1, 0.2, 9.0], [-0.1, 0.3, 11.0]], dtype=torch.float64,
+                      requires_grad=True)
+    t2 = torch.tensor([[0.2, 0.1, 9.5], [-0.2, 0.3, 10.0]], dtype=torch.float64,
+                      requires_grad=True)
+    l1 = -soft_iou(soft_silhouette(rast, t1, R0, VIEWS, inst_view=[0, 1]), _mask(1), VIEWS).sum()
+    rast.set_sigma(0.8)
+    l2 = -soft_iou(soft_silhouette(rast, t2, R0, VIEWS, inst_view=[0, 1]), _mask(2), VIEWS).sum()
+    l1.backward()  # replays forward 1 (sigma 0.5)
+    l2.backward()  # replays forward 2 (sigma 0.8)
+    assert rast.s.sigma == 0.8
+    g1 = _ref_grad(t1.detach().numpy(), _mask(1), 0.5)
+    g2 = _ref_grad(t2.detach().numpy(), _mask(2), 0.8)
+    assert np.abs(g1).max() > 1e-3 and np.abs(g1 - g2).max() > 1e-3
+    np.testing.assert_allclose(t1.grad.numpy(), g1, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(t2.grad.numpy(), g2, rtol=1e-9, atol=1e-12)
+
+
+def test_stale_backward_on_the_rasteriser_raises():
+    """Without the bridge, a backward handed an earlier forward's call is an error, not the
+    later forward's gradient."""
+    rast = SoftRasterizer(MeshBatch.pack(_cars(1)), RasterSettings())
+    views = ViewSet([VIEWS.intrinsics[0]])
+    rast.forward(R0[:1], None, [[0.1, 0.2, 9.0]], views)
+    first = rast.call
+    rast.forward(R0[:1], None, [[0.1, 0.2, 9.5]], views)
+    g = np.ones(views.n_pixels)
+    with pytest.raises(RuntimeError, match="run that forward again"):
+        rast.backward(g, call=first)
+    rast.backward(g, call=rast.call)

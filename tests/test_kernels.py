@@ -473,14 +473,16 @@ def _seg_lanes_scalar(x0: float, py: float, p0: wp.vec2, p1: wp.vec2, p2: wp.vec
 @wp.kernel
 def _eval_seg_lanes(tri: wp.array(dtype=wp.vec2), pix: wp.array(dtype=wp.vec2),
                     inv_sigma: float,
-                    simd: wp.array(dtype=_S32.mat5L), plain: wp.array(dtype=_S32.mat5L)):
+                    simd: wp.array(dtype=_S32.mat5L), plain: wp.array(dtype=_S32.mat5L),
+                    pure: wp.array(dtype=_S32.mat5L)):
     i = wp.tid()
     p0 = tri[3 * i]
     p1 = tri[3 * i + 1]
     p2 = tri[3 * i + 2]
     fr = _S32.edge_frames(p0, p1, p2, wp.sign(_F32.cross2(p1 - p0, p2 - p0)))
-    simd[i] = _S32.seg_lanes(pix[i][0], pix[i][1], p0, p1, p2, fr, inv_sigma)
+    simd[i] = _S32.seg_lanes_native(pix[i][0], pix[i][1], p0, p1, p2, fr, inv_sigma)
     plain[i] = _seg_lanes_scalar(pix[i][0], pix[i][1], p0, p1, p2, fr, inv_sigma)
+    pure[i] = _S32.seg_lanes_warp(pix[i][0], pix[i][1], p0, p1, p2, fr, inv_sigma)
 
 
 def _cross2(u, v):
@@ -499,7 +501,8 @@ def test_seg_lanes_simd_and_plain_match_numpy():
     a plain loop on CUDA, checked here on the CPU) against numpy: the signed distance to the
     nearest edge line (>= 0 exactly inside), the squared distance to the boundary, the first
     nearest edge, the factor 1 - D and v = -sigma d log(1 - D) / d d2, for both windings,
-    sub-pixel and long faces, pixels inside and out (the SIMD path's exp is a polynomial)."""
+    sub-pixel and long faces, pixels inside and out (the SIMD path's exp is a polynomial); and
+    the pure-Warp fallback that NMR6D_NO_NATIVE=1 selects."""
     kernels.init()
     rng = np.random.default_rng(7)
     n = 400
@@ -510,10 +513,11 @@ def test_seg_lanes_simd_and_plain_match_numpy():
     sigma = 0.5
     simd = wp.zeros(n, dtype=_S32.mat5L)
     plain = wp.zeros(n, dtype=_S32.mat5L)
+    pure = wp.zeros(n, dtype=_S32.mat5L)
     wp.launch(_eval_seg_lanes, dim=n, inputs=[wp.array(tri.reshape(-1, 2), dtype=wp.vec2),
                                                wp.array(pix, dtype=wp.vec2), 1.0 / sigma],
-              outputs=[simd, plain])
-    simd, plain = simd.numpy(), plain.numpy()
+              outputs=[simd, plain, pure])
+    simd, plain, pure = simd.numpy(), plain.numpy(), pure.numpy()
     assert simd.shape == (n, 5, kernels.soft.LANES)
     t64 = tri.astype(np.float64)
     n_in = 0
@@ -527,7 +531,7 @@ def test_seg_lanes_simd_and_plain_match_numpy():
         d2 = np.stack([_seg_d2(p, e0, e1) for e0, e1 in ((a, b), (b, c), (c, a))])
         inside = (h >= 0).all(0)
         n_in += inside.sum()
-        for got in (simd[i], plain[i]):
+        for got in (simd[i], plain[i], pure[i]):
             np.testing.assert_allclose(got[0], h.min(0), atol=2e-4 * (1 + np.abs(h).max()))
             np.testing.assert_allclose(got[1], d2.min(0), rtol=2e-4, atol=2e-4)
             srt = np.sort(d2, 0)
@@ -545,6 +549,8 @@ def test_seg_lanes_simd_and_plain_match_numpy():
             np.testing.assert_allclose(got[4], np.where(ins, sg, sg - 1.0), rtol=1e-6,
                                        atol=1e-7)
         np.testing.assert_allclose(simd[i][:3], plain[i][:3], rtol=1e-5, atol=1e-5)
+        # the pure-Warp fallback (NMR6D_NO_NATIVE=1) is the plain loop's arithmetic
+        np.testing.assert_allclose(pure[i], plain[i], rtol=1e-5, atol=1e-6)
     assert n_in > 50  # the inside branch was exercised
 
 
@@ -847,3 +853,49 @@ def test_projection_adjoint_matches_generated(chunk):
         want, got = a[name].grad.numpy(), b[name].grad.numpy()
         assert np.abs(want).max() > 1.0
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
+
+
+_CACHE_LATE = """
+import os, sys, warnings
+import warp as wp
+wp.config.log_level = wp.LOG_WARNING
+wp.init()  # someone else initialises Warp first, with its default cache
+import kernels
+with warnings.catch_warnings():
+    warnings.simplefilter("error")
+    kernels.init()
+from tiny_cache_kernel import k
+wp.launch(k, dim=3, inputs=[wp.zeros(3)])
+wp.synchronize()
+print("CACHE", wp.config.kernel_cache_dir)
+"""
+
+_TINY = """
+import warp as wp
+
+@wp.kernel
+def k(a: wp.array(dtype=float)):
+    a[wp.tid()] = 1.0
+"""
+
+
+def test_cache_folder_applies_when_warp_was_initialised_first(tmp_path):
+    """kernels.init() after someone else's wp.init() still puts the kernel cache in
+    $NMR6D_WARP_CACHE (no warning: it is applied), so later modules compile there."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    (tmp_path / "tiny_cache_kernel.py").write_text(_TINY)
+    cache = tmp_path / "cache"
+    root = str(Path(kernels.__file__).resolve().parents[1])
+    env = dict(os.environ, NMR6D_WARP_CACHE=str(cache),
+               PYTHONPATH=os.pathsep.join([str(tmp_path), root]))
+    env.pop("WARP_CACHE_PATH", None)
+    run = subprocess.run([sys.executable, "-c", _CACHE_LATE], capture_output=True, text=True,
+                         env=env, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    line = [x for x in run.stdout.splitlines() if x.startswith("CACHE ")][0]
+    assert Path(line[6:]).resolve().is_relative_to(cache.resolve())
+    assert any(p.name.startswith("wp_tiny_cache_kernel") for p in cache.rglob("wp_*"))
