@@ -6,15 +6,19 @@ of the window) with the soft rasteriser on both devices and compares, per case:
 
 * the soft silhouette A (float32; max |difference|), the hard coverage by-product, and the
   gradient of the soft IoU loss w.r.t. t and omega (norm-relative difference) at 128^2 and
-  256^2 (on a GPU the factors are multiplied in another order: equal to float32 rounding, and
-  the partial-product skip may stop at other faces, within the cut-off);
-* float64: the custom kernel's gradient against Warp's generated adjoint on the device;
+  256^2. The CPU multiplies each pixel's factors in a serial launch ("product"); the device
+  adds their logs by atomic adds in whatever order its threads run ("logsum", the formulation
+  that is correct in parallel), so the two agree to float32 rounding of the sums;
+* the same in float64 (the device's logsum path against the CPU's product path: rounding
+  only, 1e-12 in A and 1e-10 in the gradient), and, on the device, the custom kernel's
+  gradient against Warp's generated adjoint;
+* on the CPU, its own logsum path against its product path (what the tests hold equal);
 * the hard z-buffer (depth, instance ids) of two overlapping cars;
 * timing of forward and forward + backward at 256^2 on both devices (medians).
 
 It prints a table and saves ``experiments/results/check_<device>.{md,json}``; the exit status
 is 1 when a comparison exceeds its tolerance. ``--device cpu`` runs the same checks CPU against
-CPU (a smoke test of the script itself).
+CPU (a smoke test of the script itself, with the "device" side in the logsum formulation).
 """
 
 from __future__ import annotations
@@ -48,20 +52,24 @@ from nmr6d.raster import (  # noqa: E402
 RESULTS = Path(__file__).resolve().parent / "results"
 # coverage / ids: a pixel centre exactly on an edge may fall either way under the device's
 # own rounding (fused multiply-adds), so a few pixels may differ
-TOL = {"A": 2e-5, "cover": 3, "grad": 1e-4, "grad64": 1e-9, "depth": 1e-5, "inst": 0.999}
+TOL = {"A": 2e-5, "cover": 3, "grad": 1e-4, "A64": 1e-12, "grad64dev": 1e-10, "grad64": 1e-9,
+       "depth": 1e-5, "inst": 0.999}
 
 
 def _rel(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-30))
 
 
-def soft_case(v, f, res: int, device: str, dtype: str = "float32", kernel: str = "custom"):
-    """(A, cover, dL/d(t, omega)) of the soft IoU loss against a shifted silhouette."""
+def soft_case(v, f, res: int, device: str, dtype: str = "float32", kernel: str = "custom",
+              accumulate: str = "auto"):
+    """(A, cover, dL/d(t, omega)) of the soft IoU loss against a shifted silhouette
+    (accumulate "auto": product on the CPU, logsum on a GPU)."""
     K = br.framed_view(v, f, res)
     views = ViewSet([K])
     mesh = MeshBatch.pack([(v, f)])
     mask = br.target_mask(mesh, views)
-    rast = SoftRasterizer(mesh, RasterSettings(dtype=dtype, kernel=kernel, device=device))
+    rast = SoftRasterizer(mesh, RasterSettings(dtype=dtype, kernel=kernel, device=device,
+                                               accumulate=accumulate))
     iou, gt, go = rast.loss_and_grad([br.POSE_R], [[0.01, -0.02, 0.015]], [br.POSE_T], views,
                                      mask.ravel())
     A = rast.A.numpy().astype(np.float64)
@@ -96,7 +104,9 @@ def run(device: str) -> tuple[list[dict], bool]:
 
     for res in (128, 256):
         A0, c0, g0, r0, views = soft_case(v, f, res, "cpu")
-        A1, c1, g1, r1, _ = soft_case(v, f, res, device)
+        # (the device side names logsum: what a GPU gets by default, and what --device cpu
+        # then checks on the CPU)
+        A1, c1, g1, r1, _ = soft_case(v, f, res, device, accumulate="logsum")
         d = float(np.abs(A1 - A0).max())
         add(f"soft A {res}^2 max |diff|", d, TOL["A"], d <= TOL["A"])
         n = int((c1 != c0).sum())
@@ -108,10 +118,19 @@ def run(device: str) -> tuple[list[dict], bool]:
                 tf, tb = timing(rast, views)
                 rows.append({"check": f"time 256^2 {dev}", "value": f"fwd {tf:.2f} ms, "
                              f"fwd+bwd {tb:.2f} ms", "tolerance": "-", "pass": True})
-    g_c = soft_case(v, f, 128, device, "float64", "custom")[2]
+    A_cpu, _, g_cpu = soft_case(v, f, 128, "cpu", "float64")[:3]
+    A_c, _, g_c = soft_case(v, f, 128, device, "float64", "custom", "logsum")[:3]
+    d = float(np.abs(A_c - A_cpu).max())
+    add(f"float64 A 128^2 {device} vs cpu max |diff|", d, TOL["A64"], d <= TOL["A64"])
+    e = _rel(g_c, g_cpu)
+    add(f"float64 grad 128^2 {device} vs cpu", e, TOL["grad64dev"], e <= TOL["grad64dev"])
     g_g = soft_case(v, f, 128, device, "float64", "generated")[2]
     e = _rel(g_c, g_g)
     add("float64 custom vs generated adjoint", e, TOL["grad64"], e <= TOL["grad64"])
+    A_l, _, g_l = soft_case(v, f, 128, "cpu", "float64", accumulate="logsum")[:3]
+    d, e = float(np.abs(A_l - A_cpu).max()), _rel(g_l, g_cpu)
+    add("float64 cpu logsum vs product: A", d, TOL["A64"], d <= TOL["A64"])
+    add("float64 cpu logsum vs product: grad", e, TOL["grad64dev"], e <= TOL["grad64dev"])
 
     K = br.framed_view(v, f, 256)
     mesh = MeshBatch.pack([(v, f), (v, f)])
@@ -134,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cuda")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
-    wp.init()
+    kernels.init()  # (not wp.init(): kernels.init sets the kernel cache folder first)
     if args.device != "cpu" and not wp.is_cuda_available():
         print(f"no {args.device} device here: nothing checked")
         return 0

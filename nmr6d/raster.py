@@ -12,16 +12,16 @@ Shapes and conventions
   into. The soft silhouette of a view is a flat float buffer (sum of h * w over views); use
   :meth:`ViewSet.split` to get (h, w) images.
 
-Gradients come from Warp's autodiff tape: the projection, the soft scatter (one tape per
-thread's share of the faces) and the final ``A = 1 - exp(logsum)`` (the default path: 1 minus
-the transmittance) are recorded on tapes whose ``backward`` runs in reverse order. Nothing here
-hand-derives a gradient: the rotations' adjoint is Warp's generated one; the projection's is a
-Warp kernel that sums a run of vertices before it adds to the pose's gradient (``project_grad``,
-kernels/project.py; the generated one adds per vertex); the default scatter and alpha are
-forward-only Warp kernels whose adjoints are one Warp kernel (``scatter_rec_grad``, over the
-per-pair records the forward stored, with alpha's per-pixel factor dA/dlogsum; kernels/soft.py).
-These are recorded with ``tape.record_func`` and held equal to Warp's generated adjoints (for
-the scatter: the "generated" variant) and to finite differences by the tests.
+Gradients: ``wp.Tape`` objects order the backward (projection, then one tape per thread's
+share of the faces, then the per-pixel pass; ``backward`` runs them in reverse), but on the
+default path most of what they replay is hand-written: the scatter and alpha are forward-only
+kernels whose adjoint is one hand-written Warp kernel (``scatter_rec_grad``, kernels/soft.py:
+an envelope-theorem derivative over the per-pair records the forward stored, with alpha's
+dA/dlogsum folded in), and the projection's adjoint is hand-written too (``project_grad``,
+kernels/project.py); only the rotations' adjoint (and, in the "generated" and "plain"
+variants, every kernel's) is Warp's generated one. The hand-written adjoints are recorded with
+``tape.record_func`` and the tests hold them equal to Warp's generated adjoints (float64 to
+1e-9) and to finite differences of the numpy reference (docs/rasteriser.md).
 
 Buffers: per-pixel buffers grow (with slack) and are viewed at each call's size; the pose,
 intrinsics, mask and weight arrays are refilled in place. So the arrays a call returns (``A``,

@@ -14,6 +14,7 @@ def test_check_device_on_cpu(tmp_path) -> None:
     rows, ok = check_device.run("cpu")
     assert ok and all(r["pass"] for r in rows)
     names = {r["check"] for r in rows}
-    assert "float64 custom vs generated adjoint" in names and len(rows) >= 11
+    assert "float64 custom vs generated adjoint" in names and len(rows) >= 15
+    assert "float64 cpu logsum vs product: grad" in names
     assert check_device.main(["--device", "cpu", "--out", str(tmp_path)]) == 0
-    assert (tmp_path / "check_cpu.md").read_text().count("PASS") >= 11
+    assert (tmp_path / "check_cpu.md").read_text().count("PASS") >= 15
