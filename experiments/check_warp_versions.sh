@@ -21,7 +21,7 @@ for v in "${versions[@]}"; do
     fi
     for native in 0 1; do
         if PYTHONPATH="$dir:$PWD" NMR6D_WARP_CACHE="$tmp/cache-$v" NMR6D_NO_NATIVE=$native \
-            python -m pytest -q -p no:cacheprovider tests/test_kernels.py \
+            python -m pytest -p no:cacheprovider tests/test_kernels.py \
             tests/test_cuda_compile.py tests/test_raster_safety.py > "$tmp/log-$v-$native" 2>&1; then
             echo "warp-lang $v (NMR6D_NO_NATIVE=$native): pass ($(tail -1 "$tmp/log-$v-$native"))"
         else

@@ -41,6 +41,13 @@ forward have no record, and records of pixels that saturated later meet a zero a
 tests hold it equal to Warp's generated adjoint of the "generated" scatter (float64 to 1e-9) and
 to finite differences.
 
+Devices: ``scatter_rec["product"]`` multiplies a pixel's transmittance with a plain
+read-modify-write, exact only in a serial (CPU) launch; ``scatter_rec["logsum"]`` adds
+log(1 - D_f) with an atomic add and skips only pixels marked before the launch, so it is
+correct in a parallel (CUDA) launch and independent of the face order (``alpha_log`` takes the
+exponential). Both store the same records for ``scatter_rec_grad``; the tests run both on the
+CPU and hold them equal.
+
 Threads: a launch takes one share of the faces (f = share, share + nshares, ...) and writes
 its own log-sum or transmittance buffer (and record buffer), so concurrent launches (Warp
 releases the GIL during a launch) never write the same memory; ``alpha_rec`` multiplies the
