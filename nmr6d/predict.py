@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from nmr6d.checkpoint import load_detector
 from nmr6d.data import KaggleDataset, frame_scale, load_kaggle
 from nmr6d.detections import (
     DETECTIONS_NAME,
@@ -41,7 +42,6 @@ from nmr6d.detections import (
 from nmr6d.detector import DualHeadsDetector, net_intrinsics, paste_mask, prepare_image
 from nmr6d.geometry import Intrinsics
 from nmr6d.runner import add_parallel_arguments, map_images, report_failures
-from nmr6d.train import load_detector
 
 # --------------------------------------------------------------------------------------------
 # Zero-copy hand-over to Warp
@@ -194,8 +194,8 @@ def predict_task(context: Mapping[str, Any], image_id: str) -> dict:
 def split_ids(ds: KaggleDataset, ckpt: str | os.PathLike, split: str) -> list[str]:
     """The images of ``ds`` in the training run's ``split`` ("val": held out, "train": trained
     on), recomputed from the checkpoint's val_fraction and seed (``KaggleDataset.split``)."""
+    from nmr6d.checkpoint import load_checkpoint
     from nmr6d.errors import UsageError
-    from nmr6d.train import load_checkpoint
 
     if split not in ("train", "val"):
         raise UsageError(f"--split must be 'train' or 'val', got {split!r}")
