@@ -55,4 +55,29 @@ def gt_image_detections(ds: KaggleDataset, image_id: str, rng: np.random.Generat
     return ImageDetections(W, H, K, recs, frame)
 
 
-__all__ = ["gt_image_detections"]
+def match_ground_truth(ds: KaggleDataset, image_id: str, im: ImageDetections,
+                       min_iou: float = 0.5) -> list[int | None]:
+    """For each detection of ``im``, the index (into ``ds.labels[image_id]``) of the labelled
+    car whose visible mask (instance mask) its mask overlaps best, when that mask IoU is at
+    least ``min_iou`` (else None). A fixed pairing of detections and cars, independent of the
+    poses, for measuring pose errors before and after refinement."""
+    inst = ds.instance_mask(image_id)
+    if inst is None:
+        raise FileNotFoundError(2, "no instance mask (train_instances/<id>.png)",
+                                str(ds.instance_path(image_id)))
+    n = len(ds.labels[image_id])
+    area = np.bincount(inst.ravel(), minlength=n + 1)[1:n + 1]
+    out: list[int | None] = []
+    for d in im.detections:
+        u, v = d.mask_origin
+        h, w = d.mask_window.shape
+        win = inst[v:v + h, u:u + w][:d.mask_window.shape[0], :d.mask_window.shape[1]]
+        m = d.mask_window[:win.shape[0], :win.shape[1]]
+        inter = np.bincount(win[m].ravel(), minlength=n + 1)[1:n + 1]
+        iou = inter / np.maximum(area + int(d.mask_window.sum()) - inter, 1)
+        k = int(np.argmax(iou)) if n else -1
+        out.append(k if n and iou[k] >= min_iou else None)
+    return out
+
+
+__all__ = ["gt_image_detections", "match_ground_truth"]

@@ -181,34 +181,46 @@ def _count_images(data: str, part: str) -> int:
     return len(load_kaggle(data, part=part).image_ids)
 
 
-def score_run(data: str, part: str, stages: Sequence[StageRun]) -> dict[str, Any] | None:
-    """A3DP-Rel and A3DP-Abs of every stage's output against the folder's labels (None when it
-    has none, e.g. a test part). Ground-truth areas (for AP small / medium / large) come from
-    the folder's per-image meta when it has them."""
-    from nmr6d.data import gt_areas_from_instances, load_kaggle
-    from nmr6d.formats import PoseTable
-    from nmr6d.metrics import evaluate_abs, evaluate_rel
-    from nmr6d.similarity import folder_similarity
+class Scorer:
+    """A3DP-Rel and A3DP-Abs of detections against a data folder's labels: the folder's own
+    similarity matrix (its ``car_models_json``) and ground-truth areas (full-resolution px, from
+    its per-image meta or, where it has none, its instance masks), loaded once."""
 
-    if part != "train":
-        return None
-    ds = load_kaggle(data, part=part)
-    if not any(ds.labels.values()):
-        return None
-    sim = folder_similarity(data)
-    gt_all = PoseTable({i: ds.cars(i) for i in ds.image_ids})
-    gt_areas_from_instances(data, gt_all)  # where the folder has no meta
-    out: dict[str, Any] = {}
-    for s in stages:
-        res = read_detections_doc(s.folder / DETECTIONS_NAME)[0]
-        gt = {i: gt_all[i] for i in res}
+    def __init__(self, data: str | os.PathLike, part: str = "train"):
+        from nmr6d.data import gt_areas_from_instances, load_kaggle
+        from nmr6d.formats import PoseTable
+        from nmr6d.similarity import folder_similarity
+
+        self.ds = load_kaggle(data, part=part)
+        self.labelled = part == "train" and any(self.ds.labels.values())
+        self.sim = folder_similarity(data) if self.labelled else None
+        self.gt = PoseTable({i: self.ds.cars(i) for i in self.ds.image_ids})
+        gt_areas_from_instances(data, self.gt)
+
+    def score(self, res: Mapping[str, ImageDetections]) -> dict[str, Any]:
+        """``{"rel": A3DP-Rel dict, "abs": A3DP-Abs dict, "iou": mesh-mask IoU summary}`` of
+        ``res`` (its images only) (``nmr6d.metrics`` ``to_dict`` layouts)."""
+        from nmr6d.metrics import evaluate_abs, evaluate_rel
+
+        gt = {i: self.gt[i] for i in res}
         pred = {i: [d.car_pose() for d in r.detections] for i, r in res.items()}
         has_area = all(c.area is not None for t in (gt, pred) for cars in t.values()
                        for c in cars)
-        rel = evaluate_rel(gt, pred)
-        ab = evaluate_abs(gt, pred, sim, require_area=has_area)
-        out[s.name] = {"rel": rel.to_dict(), "abs": ab.to_dict(), "seconds": s.seconds,
-                       "iou": _iou_summary(res)}
+        return {"rel": evaluate_rel(gt, pred).to_dict(),
+                "abs": evaluate_abs(gt, pred, self.sim, require_area=has_area).to_dict(),
+                "iou": _iou_summary(res)}
+
+
+def score_run(data: str, part: str, stages: Sequence[StageRun]) -> dict[str, Any] | None:
+    """:class:`Scorer` of every stage's output (None when the folder has no labels, e.g. a
+    test part)."""
+    scorer = Scorer(data, part)
+    if not scorer.labelled:
+        return None
+    out: dict[str, Any] = {}
+    for s in stages:
+        out[s.name] = {**scorer.score(read_detections_doc(s.folder / DETECTIONS_NAME)[0]),
+                       "seconds": s.seconds}
     return out
 
 
@@ -297,5 +309,5 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     return p
 
 
-__all__ = ["STAGE_KINDS", "StageRun", "metrics_table", "register", "run", "score_run",
+__all__ = ["STAGE_KINDS", "Scorer", "StageRun", "metrics_table", "register", "run", "score_run",
            "timing_table"]

@@ -312,3 +312,17 @@ def test_pipeline_demo_writes_overlays_and_table(tiny_ckpt, tmp_path, capsys):
 
     img = cv2.imread(str(pngs[0]))
     assert img.shape[:2] == (678, 846)
+
+
+def test_shipped_detector_loads_and_is_small():
+    import torch
+
+    from nmr6d.checkpoint import load_checkpoint, load_detector
+    from nmr6d.demo import DEMO_CHECKPOINT
+
+    assert DEMO_CHECKPOINT.stat().st_size <= 8 * 1024 * 1024
+    ck = load_checkpoint(DEMO_CHECKPOINT)
+    assert ck["exported"]["half"] and all(
+        v.dtype == torch.float16 for v in ck["model"].values() if v.is_floating_point())
+    model = load_detector(DEMO_CHECKPOINT)
+    assert next(model.parameters()).dtype == torch.float32  # fp16 weights load into fp32
