@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -248,6 +248,38 @@ def load_corpus(folder: str | os.PathLike[str]) -> dict[int, CarModel]:
             raise ValueError(f"{p}: model {m.name!r} (id {m.model_id}) appears twice in {folder}")
         models[m.model_id] = m
     return dict(sorted(models.items()))
+
+
+class LazyCorpus(Mapping[int, CarModel]):
+    """A Kaggle car-model folder whose meshes load on first use, {model id: model} like
+    :func:`load_corpus` (an image's refiner needs a few of the 79; loading all takes seconds).
+    FileNotFoundError when ``folder`` is not a directory; a file that fails to load raises
+    ValueError naming it when first used."""
+
+    def __init__(self, folder: str | os.PathLike[str]):
+        self.folder = Path(folder)
+        if not self.folder.is_dir():
+            raise FileNotFoundError(f"car model folder {str(self.folder)!r} does not exist")
+        self._files: dict[int, Path] = {}
+        for p in sorted(self.folder.iterdir()):
+            if p.suffix.lower() == ".json" and p.is_file() and p.stem.lower() in _BY_LOWER:
+                self._files[model_id_by_name(p.stem)] = p
+        self._loaded: dict[int, CarModel] = {}
+
+    def __getitem__(self, model_id: int) -> CarModel:
+        m = self._loaded.get(model_id)
+        if m is None:
+            m = self._loaded[model_id] = load_kaggle_model(self._files[model_id])
+        return m
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self._files)
+
+    def __len__(self) -> int:
+        return len(self._files)
+
+    def __contains__(self, model_id: object) -> bool:
+        return model_id in self._files
 
 
 def write_kaggle_json(model: CarModel, path: str | os.PathLike[str]) -> None:

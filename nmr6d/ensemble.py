@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import hashlib
 import math
 import os
 import sys
@@ -52,7 +51,7 @@ from nmr6d.detections import (
     write_stage_outputs,
 )
 from nmr6d.errors import UsageError
-from nmr6d.runner import add_parallel_arguments, map_images, report_failures
+from nmr6d.runner import add_parallel_arguments, file_digest, map_images, report_failures
 
 BOX_IOU = 0.55  # the paper's NMS threshold; a cluster takes box IoU >= this (inclusive)
 REASON_GWME = "gwme"  # refine.reason of a merged detection
@@ -184,10 +183,10 @@ def _merge(head: tuple[int, int, DetectionRecord, float],
 
 
 @functools.lru_cache(maxsize=2)
-def _cached_corpus(folder: str) -> dict:
-    from nmr6d.corpus import load_corpus
+def _cached_corpus(folder: str) -> Mapping[int, Any]:
+    from nmr6d.corpus import LazyCorpus
 
-    return load_corpus(folder)
+    return LazyCorpus(folder)  # meshes load on first use
 
 
 def mesh_mask_ious(r: ImageDetections, corpus: Mapping[int, Any]) -> list[float]:
@@ -242,14 +241,6 @@ def fill_ious(r: ImageDetections, corpus: Mapping[int, Any] | None) -> tuple[Ima
 def _detections_file(path: str | os.PathLike) -> Path:
     p = Path(path)
     return p / DETECTIONS_NAME if p.is_dir() else p
-
-
-def _digest(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()[:16]
 
 
 @functools.lru_cache(maxsize=8)
@@ -315,7 +306,7 @@ def ensemble(detection_files: Sequence[str | os.PathLike], data: str | os.PathLi
     for f in files:
         if f.resolve() == target:
             raise UsageError(f"--out {out} would overwrite the input {f}")
-    digests = [_digest(f) if f.is_file() else "" for f in files]
+    digests = [file_digest(f) if f.is_file() else "" for f in files]
     docs = [_cached_doc(os.fspath(f), h) for f, h in zip(files, digests, strict=True)]
 
     ids: list[str] = list(dict.fromkeys(i for doc in docs for i in doc))

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from nmr6d.checkpoint import load_detector
+from nmr6d.checkpoint import CHECKPOINT_NAME, load_detector
 from nmr6d.data import KaggleDataset, frame_scale, load_kaggle
 from nmr6d.detections import (
     DETECTIONS_NAME,
@@ -41,7 +41,7 @@ from nmr6d.detections import (
 )
 from nmr6d.detector import DualHeadsDetector, net_intrinsics, paste_mask, prepare_image
 from nmr6d.geometry import Intrinsics
-from nmr6d.runner import add_parallel_arguments, map_images, report_failures
+from nmr6d.runner import add_parallel_arguments, file_digest, map_images, report_failures
 
 # --------------------------------------------------------------------------------------------
 # Zero-copy hand-over to Warp
@@ -169,7 +169,8 @@ def predict_dataset(model: DualHeadsDetector, ds: KaggleDataset,
 
 
 @functools.lru_cache(maxsize=4)
-def _cached_detector(ckpt: str) -> DualHeadsDetector:
+def _cached_detector(ckpt: str, digest: str = "") -> DualHeadsDetector:
+    # keyed by the checkpoint's content digest too: a retrained file is loaded again
     model = load_detector(ckpt)
     model.eval()
     return model
@@ -183,7 +184,7 @@ def _cached_dataset(data: str, part: str) -> KaggleDataset:
 def predict_task(context: Mapping[str, Any], image_id: str) -> dict:
     """One image of ``predict`` (a :mod:`nmr6d.runner` task): context keys ``data``, ``part``,
     ``ckpt``, ``score_threshold`` -> ``{"image": <detections.json image entry>}``."""
-    model = _cached_detector(context["ckpt"])
+    model = _cached_detector(context["ckpt"], context["ckpt_digest"])
     ds = _cached_dataset(context["data"], context["part"])
     img = ds.load_image(image_id)
     r = predict_image(model, img, ds.intrinsics((img.shape[1], img.shape[0])),
@@ -219,7 +220,9 @@ def predict(data: str | os.PathLike, ckpt: str | os.PathLike, out: str | os.Path
     and crop are the checkpoint's (what training used). ``split`` ("val" / "train", train part
     only): the training run's held-out / trained-on images (:func:`split_ids`). An image that
     fails (e.g. an unreadable file) is reported and left out."""
-    model = _cached_detector(os.fspath(ckpt))  # errors about the checkpoint surface here
+    ck_file = Path(ckpt) / CHECKPOINT_NAME if Path(ckpt).is_dir() else Path(ckpt)
+    digest = file_digest(ck_file) if ck_file.is_file() else ""
+    model = _cached_detector(os.fspath(ckpt), digest)  # the checkpoint's errors surface here
     ds = _cached_dataset(os.fspath(data), part)
     if split is not None:
         if part != "train":
@@ -230,7 +233,7 @@ def predict(data: str | os.PathLike, ckpt: str | os.PathLike, out: str | os.Path
     thr = model.cfg.score_threshold if score_threshold is None else float(score_threshold)
     ids = list(ds.image_ids if image_ids is None else image_ids)
     context = {"data": os.fspath(data), "part": part, "ckpt": os.fspath(ckpt),
-               "score_threshold": thr}
+               "ckpt_digest": digest, "score_threshold": thr}
     raw = map_images(predict_task, context, ids, stage_dir=out, workers=workers, ray=ray,
                      desc="predict", progress=progress)
     res, failed, secs = {}, {}, []

@@ -44,7 +44,7 @@ from nmr6d.detections import (
     write_stage_outputs,
 )
 from nmr6d.errors import UsageError
-from nmr6d.runner import add_parallel_arguments, map_images, report_failures
+from nmr6d.runner import add_parallel_arguments, file_digest, map_images, report_failures
 
 GSI_MODES = ("paper", "code", "off")  # "code": the released code's rule (nmr6d.gsi "release")
 
@@ -260,18 +260,20 @@ def refine_detections(im: ImageDetections, models: Mapping[int, Any],
 
 
 @functools.lru_cache(maxsize=4)
-def load_models(data: str) -> dict[int, Any]:
-    """The car meshes of a data folder (``car_models_json/``), id -> CarModel (cached)."""
-    from nmr6d.corpus import load_corpus
+def load_models(data: str) -> Mapping[int, Any]:
+    """The car meshes of a data folder (``car_models_json/``), id -> CarModel, each loaded on
+    first use (:class:`nmr6d.corpus.LazyCorpus`) and kept (per process)."""
+    from nmr6d.corpus import LazyCorpus
 
     folder = Path(data) / "car_models_json"
     if not folder.is_dir():
         raise FileNotFoundError(2, "no car_models_json folder (the car meshes)", str(folder))
-    return load_corpus(folder)
+    return LazyCorpus(folder)
 
 
 @functools.lru_cache(maxsize=4)
-def _cached_detections(path: str) -> dict[str, ImageDetections]:
+def _cached_detections(path: str, digest: str) -> dict[str, ImageDetections]:
+    # keyed by the content digest too: a rewritten file is read again in a reused worker
     return read_detections_doc(path)[0]
 
 
@@ -281,7 +283,7 @@ def refine_task(context: Mapping[str, Any], image_id: str) -> dict:
     c = dict(context["config"])
     c["refine"] = {k: (tuple(v) if isinstance(v, list) else v) for k, v in c["refine"].items()}
     cfg = StageConfig(**c)
-    im = _cached_detections(context["detections"])[image_id]
+    im = _cached_detections(context["detections"], context["digest"])[image_id]
     res, timing = refine_detections(im, load_models(context["data"]), cfg)
     return {"image": image_to_json(res), "seconds_gsi": timing["gsi"],
             "seconds_nmr": timing["nmr"]}
@@ -306,10 +308,13 @@ def refine(data: str | os.PathLike, detections: str | os.PathLike, out: str | os
     load_models(os.fspath(data))  # a missing mesh folder is a usage error, raised here
     src = Path(detections)
     src = src / "detections.json" if src.is_dir() else src
-    inputs = _cached_detections(os.fspath(src))
+    if not src.is_file():
+        raise FileNotFoundError(2, "detections file not found", str(src))
+    digest = file_digest(src)
+    inputs = _cached_detections(os.fspath(src.resolve()), digest)
     ids = list(inputs) if image_ids is None else list(image_ids)
     context = {"data": os.fspath(data), "detections": os.fspath(src.resolve()),
-               "config": cfg.to_json()}
+               "digest": digest, "config": cfg.to_json()}
     raw = map_images(refine_task, context, ids, stage_dir=out, workers=workers, ray=ray,
                      desc="refine", progress=progress, postfix=_gain)
     res, failed = {}, {}

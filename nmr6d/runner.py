@@ -17,6 +17,7 @@ loads what it needs (cached per process). :func:`map_images` runs it over the im
 
 from __future__ import annotations
 
+import atexit
 import hashlib
 import json
 import multiprocessing
@@ -24,6 +25,7 @@ import os
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +44,16 @@ def context_key(context: Mapping[str, Any]) -> str:
     """A short hash of a task's context (what a finished image was computed with)."""
     blob = json.dumps(context, sort_keys=True, default=str).encode("utf-8")
     return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def file_digest(path: str | os.PathLike) -> str:
+    """A short content hash of a file: what a task's context names besides the path, so that
+    per-process caches and the resume key change when the file does."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:16]
 
 
 def _safe_file_name(image_id: str) -> str:
@@ -109,13 +121,44 @@ def _serial(task: Task, context: Mapping[str, Any], ids: Sequence[str]
         yield iid, run_task(task, context, iid)
 
 
+_POOLS: dict[int, ProcessPoolExecutor] = {}
+
+
+def _pool(workers: int) -> ProcessPoolExecutor:
+    """One pool of ``workers`` spawned processes for the whole session (no fork of an
+    initialised Warp / torch): stages that follow each other reuse the processes, their
+    imports and their caches (models, meshes, compiled kernels)."""
+    pool = _POOLS.get(workers)
+    if pool is None:
+        pool = ProcessPoolExecutor(max_workers=workers,
+                                   mp_context=multiprocessing.get_context("spawn"))
+        _POOLS[workers] = pool
+    return pool
+
+
+def shutdown_pools() -> None:
+    """Stop the worker processes (also at exit)."""
+    for pool in _POOLS.values():
+        pool.shutdown(wait=True, cancel_futures=True)
+    _POOLS.clear()
+
+
+atexit.register(shutdown_pools)
+
+
 def _processes(task: Task, context: Mapping[str, Any], ids: Sequence[str], workers: int
                ) -> Iterator[tuple[str, dict]]:
-    ctx = multiprocessing.get_context("spawn")  # no fork of an initialised Warp / torch
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        futures = [pool.submit(run_task, task, context, iid) for iid in ids]
+    pool = _pool(workers)
+    futures = [pool.submit(run_task, task, context, iid) for iid in ids]
+    try:
         for iid, f in zip(ids, futures, strict=True):
             yield iid, f.result()
+    except BrokenProcessPool:
+        _POOLS.pop(workers, None)  # a crashed worker: the next call starts a fresh pool
+        raise
+    finally:
+        for f in futures:
+            f.cancel()
 
 
 def ray_init(address: str | None) -> Any:
@@ -161,7 +204,7 @@ def map_images(task: Task, context: Mapping[str, Any], image_ids: Sequence[str],
     if ray is not None:
         stream = _ray(task, context, todo, ray)
     elif workers > 1 and len(todo) > 1:
-        stream = _processes(task, context, todo, min(workers, len(todo)))
+        stream = _processes(task, context, todo, workers)
     else:
         stream = _serial(task, context, todo)
     bar = tqdm(total=len(ids), initial=len(ids) - len(todo), desc=desc, unit="img",
@@ -198,5 +241,5 @@ def add_parallel_arguments(p: Any) -> None:
                         "needs pip install -e '.[ray]'")
 
 
-__all__ = ["IMAGES_DIR", "Task", "add_parallel_arguments", "context_key", "map_images",
-           "ray_init", "report_failures", "run_task"]
+__all__ = ["IMAGES_DIR", "Task", "add_parallel_arguments", "context_key", "file_digest",
+           "map_images", "ray_init", "report_failures", "run_task", "shutdown_pools"]
