@@ -366,10 +366,18 @@ def write_stage_outputs(out: str | os.PathLike, results: Mapping[str, ImageDetec
     return write_detections(o / DETECTIONS_NAME, results, meta)
 
 
+def outputs_line(results: Mapping[str, ImageDetections], out: str | os.PathLike) -> str:
+    """What a stage command prints when it is done: counts and where its outputs are."""
+    n = sum(len(r.detections) for r in results.values())
+    o = Path(out)
+    return (f"{len(results)} images, {n} detections -> {o / DETECTIONS_NAME}, "
+            f"{o / SUBMISSION_NAME}, {o / APOLLO_NAME}/")
+
+
 __all__ = [
     "APOLLO_NAME", "DETECTIONS_NAME", "DETECTIONS_VERSION", "MASK_THRESHOLD", "STATUSES",
     "SUBMISSION_NAME", "TOP_MODELS", "DetectionRecord", "Frame", "ImageDetections",
-    "RefineInfo", "image_from_json", "image_to_json", "quat_to_label_euler",
+    "RefineInfo", "image_from_json", "image_to_json", "outputs_line", "quat_to_label_euler",
     "read_detections", "read_detections_doc", "rle_decode", "rle_encode", "to_submission",
     "write_detections", "write_stage_outputs",
 ]

@@ -42,11 +42,11 @@ import numpy as np
 from nmr6d.detections import (
     DETECTIONS_NAME,
     S_ENSEMBLED,
-    SUBMISSION_NAME,
     DetectionRecord,
     ImageDetections,
     image_from_json,
     image_to_json,
+    outputs_line,
     read_detections_doc,
     write_stage_outputs,
 )
@@ -349,9 +349,7 @@ def ensemble(detection_files: Sequence[str | os.PathLike], data: str | os.PathLi
 def _run(args: argparse.Namespace) -> int:
     res = ensemble(args.detections, args.data, args.out, votes=args.votes, mean=args.mean,
                    workers=args.workers, ray=args.ray, progress=not args.no_progress)
-    n = sum(len(r.detections) for r in res.values())
-    print(f"{len(res)} images, {n} detections -> {Path(args.out) / SUBMISSION_NAME}, "
-          f"{Path(args.out) / DETECTIONS_NAME}")
+    print(outputs_line(res, args.out))
     return 0
 
 

@@ -28,14 +28,13 @@ from tqdm import tqdm
 from nmr6d.checkpoint import CHECKPOINT_NAME, load_detector
 from nmr6d.data import KaggleDataset, frame_scale, load_kaggle
 from nmr6d.detections import (
-    DETECTIONS_NAME,
     MASK_THRESHOLD,
-    SUBMISSION_NAME,
     DetectionRecord,
     Frame,
     ImageDetections,
     image_from_json,
     image_to_json,
+    outputs_line,
     quat_to_label_euler,
     write_stage_outputs,
 )
@@ -256,9 +255,7 @@ def _run(args: argparse.Namespace) -> int:
     res = predict(args.data, args.ckpt, args.out, part=args.part, split=args.split,
                   score_threshold=args.score_threshold, progress=not args.no_progress,
                   workers=args.workers, ray=args.ray)
-    n = sum(len(r.detections) for r in res.values())
-    print(f"{len(res)} images, {n} detections -> {Path(args.out) / SUBMISSION_NAME}, "
-          f"{Path(args.out) / DETECTIONS_NAME}")
+    print(outputs_line(res, args.out))
     return 0
 
 

@@ -39,6 +39,7 @@ from nmr6d.detections import (
     RefineInfo,
     image_from_json,
     image_to_json,
+    outputs_line,
     quat_to_label_euler,
     read_detections_doc,
     write_stage_outputs,
@@ -387,10 +388,8 @@ def _run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     res = refine(args.data, args.detections, args.out, cfg, workers=args.workers,
                  ray=args.ray, progress=not args.no_progress)
-    n = sum(len(r.detections) for r in res.values())
     moved = sum(d.refine.status == S_REFINED for r in res.values() for d in r.detections)
-    print(f"{len(res)} images, {n} detections, {moved} refined -> "
-          f"{Path(args.out) / 'detections.json'}")
+    print(f"{outputs_line(res, args.out)} ({moved} refined)")
     return 0
 
 
