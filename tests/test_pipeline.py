@@ -299,6 +299,20 @@ def test_run_end_to_end_resumes_and_reruns_from_a_stage(data, tiny_ckpt, tmp_pat
         len(r.detections) for r in ref.values())
     assert main(args + ["--from", "nope"]) == 2
     assert "--from" in capsys.readouterr().err
+    # a missing checkpoint: one line naming it
+    assert main(["run", "--data", str(data), "--ckpt", str(tmp_path / "none.pt"), "--out",
+                 str(tmp_path / "x"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "none.pt" in err[0]
+    # --workers 2 gives the same detections as --workers 1, stage by stage
+    assert main(args[:6] + ["--out", str(tmp_path / "w2"), "--workers", "2"] + args[8:]) == 0
+    for stage in ("predict_0", "refine_0", "ensemble"):
+        a, b = read_detections(out / stage), read_detections(tmp_path / "w2" / stage)
+        assert list(a) == list(b)
+        for iid in a:
+            for x, y in zip(a[iid].detections, b[iid].detections, strict=True):
+                np.testing.assert_array_equal(x.pose, y.pose)
+                np.testing.assert_array_equal(x.mask_window, y.mask_window)
 
 
 def test_pipeline_demo_writes_overlays_and_table(tiny_ckpt, tmp_path, capsys):
