@@ -48,7 +48,13 @@ from nmr6d.overlay import write_overlays
 from nmr6d.pipeline import Scorer
 from nmr6d.predict import predict
 from nmr6d.refine import ours_settings
-from nmr6d.refine_stage import StageConfig, load_models, refine
+from nmr6d.refine_stage import (
+    DEFAULT_PRESET,
+    PRESET_MESH,
+    StageConfig,
+    load_models,
+    refine,
+)
 
 RESULTS = Path(__file__).resolve().parent / "results"
 VAL_SEED, HELD_OUT_SEED = 18017, 18018
@@ -91,9 +97,11 @@ def summary(scorer: Scorer, ds, res: dict[str, ImageDetections], seconds: float 
 
 
 def run_refine(data: Path, src: Path, out: Path, settings: dict[str, Any], gsi: str, nmr: bool,
-               workers: int, top_k: int = 1) -> tuple[dict[str, ImageDetections], float]:
+               workers: int, top_k: int = 1, mesh_choice: str = "refined"
+               ) -> tuple[dict[str, ImageDetections], float]:
     tic = time.perf_counter()
-    res = refine(data, src, out, StageConfig(gsi=gsi, nmr=nmr, refine=settings, top_k=top_k),
+    res = refine(data, src, out, StageConfig(gsi=gsi, nmr=nmr, refine=settings, top_k=top_k,
+                                             mesh_choice=mesh_choice),
                  workers=workers, progress=False)
     doc = json.loads((out / "detections.json").read_text())
     per = doc.get("seconds_per_image", {})
@@ -192,11 +200,15 @@ def held_out(args: argparse.Namespace, work: Path, ckpts: dict[str, Path],
     rows["DHBM"] = summary(hsc, hds, read_detections(pdir))
     g, s = run_refine(hdata, pdir, work / "held" / "gsi_dhbm", {}, "paper", False, W)
     rows["+ GSI"] = summary(hsc, hds, g, s)
-    r, s = run_refine(hdata, work / "held" / "gsi_dhbm", work / "held" / "nmr_r_dhbm", rot,
+    mesh = PRESET_MESH[DEFAULT_PRESET]  # chosen on the validation set (section 2)
+    r, s = run_refine(hdata, work / "held" / "gsi_dhbm", work / "held" / "nmr_paper_dhbm", {},
                       "off", True, W)
+    rows["+ GSI + NMR (paper's SGD settings)"] = summary(hsc, hds, r, s)
+    r, s = run_refine(hdata, work / "held" / "gsi_dhbm", work / "held" / "nmr_r_dhbm", rot,
+                      "off", True, W, **mesh)
     rows["+ GSI + NMR (w. R)"] = summary(hsc, hds, r, s)
     r, s = run_refine(hdata, work / "held" / "gsi_dhbm", work / "held" / "nmr_dhbm", fixed,
-                      "off", True, W)
+                      "off", True, W, **mesh)
     rows["+ GSI + NMR"] = summary(hsc, hds, r, s)
     nmr_rows = {"DHBM": work / "held" / "nmr_dhbm"}
     for name in ("DHBM seed 1", "DHBM seed 2"):
@@ -205,7 +217,7 @@ def held_out(args: argparse.Namespace, work: Path, ckpts: dict[str, Path],
             run_refine(hdata, work / "held" / f"predict_{t}", work / "held" / f"gsi_{t}", {},
                        "paper", False, W)
             run_refine(hdata, work / "held" / f"gsi_{t}", work / "held" / f"nmr_{t}", fixed,
-                       "off", True, W)
+                       "off", True, W, **mesh)
             nmr_rows[name] = work / "held" / f"nmr_{t}"
     if len(nmr_rows) >= 2:
         for label, mean in (("+ GSI + NMR + GWME", False), ("mean ensemble", True)):
@@ -233,7 +245,7 @@ def held_out(args: argparse.Namespace, work: Path, ckpts: dict[str, Path],
                    read_detections(pdir), read_detections(work / "held" / "nmr_dhbm"),
                    load_models(str(hdata)), {i: hds.cars(i) for i in ids})
     return {"images": args.images, "seed": HELD_OUT_SEED, "detectors": list(have),
-            "settings": {"NMR": fixed, "NMR (w. R)": rot}, "rows": rows,
+            "settings": {"NMR": fixed, "NMR (w. R)": rot, "mesh": mesh}, "rows": rows,
             "score_thresholds": {"rows_of": final, "by_threshold": thr},
             "seconds_predict": secs}
 
@@ -361,7 +373,12 @@ def main(argv: list[str] | None = None) -> int:
         for k in (1, 3, 5):
             r, s = run_refine(vdata, work / "val" / "gsi", work / "val" / f"mesh_top{k}", base,
                               "off", True, W, top_k=k)
-            sec2[f"top-{k}"] = summary(vsc, vds, r, s)
+            sec2[f"top-{k}" if k == 1 else f"top-{k}, every candidate refined"] = summary(
+                vsc, vds, r, s)
+        for k in (3, 5):
+            r, s = run_refine(vdata, work / "val" / "gsi", work / "val" / f"mesh_screen{k}",
+                              base, "off", True, W, top_k=k, mesh_choice="screened")
+            sec2[f"top-{k}, screened at the start pose"] = summary(vsc, vds, r, s)
         orc = oracle_models(vds, read_detections(work / "val" / "gsi"))
         write_stage_outputs(work / "val" / "gsi_oracle", orc, {"stage": "oracle"})
         r, s = run_refine(vdata, work / "val" / "gsi_oracle", work / "val" / "mesh_oracle", base,

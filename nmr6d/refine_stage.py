@@ -47,7 +47,10 @@ from nmr6d.detections import (
 from nmr6d.errors import UsageError
 from nmr6d.runner import add_parallel_arguments, file_digest, map_images, report_failures
 
-GSI_MODES = ("paper", "code", "off")  # "code": the released code's rule (nmr6d.gsi "release")
+GSI_MODES = ("paper", "code", "off")
+# With top_k > 1: refine every candidate mesh and keep the best refined IoU ("refined", k times
+# the work), or refine only the candidate of the best IoU at the given pose ("screened").
+MESH_CHOICES = ("refined", "screened")  # "code": the released code's rule (nmr6d.gsi "release")
 
 # Reasons a detection is not refined.
 K_EMPTY_MASK = "empty_mask"
@@ -63,19 +66,23 @@ class StageConfig:
     """What ``nmr6d refine`` does: gsi "paper" | "code" | "off"; nmr: run the refiner (off:
     GSI alone); refine: the refiner's settings as :class:`nmr6d.refine.RefineConfig` keywords
     (its defaults: the paper's); min_score: detections below it are kept as they are; top_k:
-    sub-class meshes tried per car (1: the predicted one)."""
+    sub-class meshes tried per car (1: the predicted one); mesh_choice: how (``MESH_CHOICES``)."""
 
     gsi: str = "paper"
     nmr: bool = True
     refine: Mapping[str, Any] = field(default_factory=dict)
     min_score: float = 0.0
     top_k: int = 1
+    mesh_choice: str = "refined"
 
     def __post_init__(self) -> None:
         if self.gsi not in GSI_MODES:
             raise UsageError(f"--gsi must be one of {', '.join(GSI_MODES)}, got {self.gsi!r}")
         if self.top_k < 1:
             raise UsageError(f"--top-k must be >= 1, got {self.top_k}")
+        if self.mesh_choice not in MESH_CHOICES:
+            raise UsageError(f"--mesh-choice must be one of {', '.join(MESH_CHOICES)}, got "
+                             f"{self.mesh_choice!r}")
         if not math.isfinite(self.min_score):
             raise UsageError(f"--min-score must be finite, got {self.min_score!r}")
         self.refine_config()  # validate the refiner's settings now, not in every image
@@ -96,23 +103,40 @@ class StageConfig:
 
 
 # The refiner settings by name. "paper": the paper's (SGD, lr 0.05, 20 iterations, stop at IoU
-# 0.95, keep best, rotation fixed). DEFAULT: what measured best on detector output so far
-# (docs/pipeline.md, "Which settings"): the paper's SGD refining the rotation too (NMR w. R).
+# 0.95, keep best, rotation fixed). "default": what won on detector output on the validation set
+# (experiments/ablation.py, docs/pipeline.md "Which settings"): rprop with sigma annealing,
+# occlusion weights, the translation prior and the depth search.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
-    "default": {"rotation": True},
+    "default": {"optimizer": "rprop", "sigma_final": 0.05, "sigma_steps": 10,
+                "occlusion": True, "prior_weight": 0.04, "depth_search": 0.12},
 }
 DEFAULT_PRESET = "default"
 
 
+# The mesh each preset refines: "paper" the predicted sub-class; "default" the best of the 3
+# most probable sub-classes by hard IoU at the start pose (screened: chosen on the validation
+# set, where it gave most of refining all three's gain at the cost of one).
+PRESET_MESH: dict[str, dict[str, Any]] = {
+    "paper": {"top_k": 1, "mesh_choice": "refined"},
+    "default": {"top_k": 3, "mesh_choice": "screened"},
+}
+
+
+def preset_config(name: str) -> StageConfig:
+    """The stage settings of a preset (``PRESETS`` / ``PRESET_MESH``), GSI with the paper's
+    rule."""
+    return StageConfig(gsi="paper", refine=PRESETS[name], **PRESET_MESH[name])
+
+
 def paper_config() -> StageConfig:
     """The paper's GSI and NMR settings."""
-    return StageConfig(gsi="paper", refine=PRESETS["paper"])
+    return preset_config("paper")
 
 
 def default_config() -> StageConfig:
     """Our default (``DEFAULT_PRESET``)."""
-    return StageConfig(gsi="paper", refine=PRESETS[DEFAULT_PRESET])
+    return preset_config(DEFAULT_PRESET)
 
 
 # --------------------------------------------------------------------------------------------
@@ -173,7 +197,8 @@ def _refine_cars(cars: list[Any], K: Any, cfg: StageConfig, rc: Any,
     R0 = np.stack([c.R for c in cars])
     tic = time.perf_counter()
     if cfg.gsi != "off":
-        g = geometric_state_init(cars, K, _gsi_config(cfg.gsi, rc.occlusion))
+        # the paper's GSI: the plain mesh-mask IoU (the refiner's occlusion weights are ours)
+        g = geometric_state_init(cars, K, _gsi_config(cfg.gsi, False))
         t_start = np.stack([r.t for r in g])
         iou_start = np.array([r.iou_new if r.replaced else r.iou_old for r in g])
         reasons = [f"gsi_{r.reason}" for r in g]
@@ -199,6 +224,25 @@ def _refine_cars(cars: list[Any], K: Any, cfg: StageConfig, rc: Any,
                                 bool(np.any(t_start[i] != t0[i])), reasons[i]))
     timing["nmr"] += time.perf_counter() - tic
     return out
+
+
+def _screen(cars: list[list[Any]], K: Any, rc: Any, timing: dict[str, float]) -> list[Any]:
+    """Per car, the candidate mesh of the highest hard mesh-mask IoU at its given pose (one
+    hard render per candidate: the cheap alternative to refining every candidate)."""
+    from nmr6d.refine import native_ious
+
+    tic = time.perf_counter()
+    best = [c[0] for c in cars]
+    score = np.full(len(cars), -1.0)
+    for k in range(max(len(c) for c in cars)):
+        batch = [c[min(k, len(c) - 1)] for c in cars]
+        iou = native_ious(batch, K, np.stack([c.R for c in batch]),
+                          np.stack([c.t for c in batch]), occlusion=rc.occlusion)
+        for i in range(len(cars)):
+            if iou[i] > score[i]:
+                best[i], score[i] = batch[i], float(iou[i])
+    timing["gsi"] += time.perf_counter() - tic
+    return best
 
 
 def refine_detections(im: ImageDetections, models: Mapping[int, Any],
@@ -230,6 +274,8 @@ def refine_detections(im: ImageDetections, models: Mapping[int, Any],
             info = RefineInfo(d.refine.iou_before, d.refine.iou_after, 0,
                               S_UNCHANGED if why[j] == K_LOW_SCORE else S_SKIPPED, why[j])
             out[j] = dataclasses.replace(d, refine=info)
+    if cars and cfg.mesh_choice == "screened" and max(len(c) for c in cars) > 1:
+        cars = [[c] for c in _screen(cars, im.intrinsics, rc, timing)]
     if cars:
         best: list[tuple[_Outcome, Any] | None] = [None] * len(cars)
         for k in range(max(len(c) for c in cars)):
@@ -344,20 +390,23 @@ def config_from_args(args: argparse.Namespace) -> StageConfig:
     """The :class:`StageConfig` of parsed ``refine`` (or ``run``) arguments."""
     preset = "paper" if args.paper else DEFAULT_PRESET
     kw = dict(PRESETS[preset])
-    if args.optimizer is not None:
-        kw["optimizer"] = args.optimizer
-        if args.optimizer != "sgd":
-            from nmr6d.refine import ours_settings
+    if args.optimizer is not None:  # an optimiser with its own settings replaces the preset's
+        from nmr6d.refine import ours_settings
 
-            kw.update(ours_settings(args.optimizer))
+        kw = {"optimizer": args.optimizer, **ours_settings(args.optimizer)}
     if args.rotation is not None:
         kw["rotation"] = args.rotation
     if args.iterations is not None:
         kw["iterations"] = args.iterations
     if args.occlusion:
         kw["occlusion"] = True
+    mesh = dict(PRESET_MESH[preset])
+    if args.top_k is not None:
+        mesh["top_k"] = args.top_k
+    if args.mesh_choice is not None:
+        mesh["mesh_choice"] = args.mesh_choice
     return StageConfig(gsi=args.gsi or "paper", nmr=kw.get("iterations", 1) != 0, refine=kw,
-                       min_score=args.min_score, top_k=args.top_k)
+                       min_score=args.min_score, **mesh)
 
 
 def add_refine_arguments(p: argparse.ArgumentParser) -> None:
@@ -365,17 +414,22 @@ def add_refine_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gsi", choices=GSI_MODES, default=None,
                    help="GSI rule: the paper's (default), the released code's, or off")
     p.add_argument("--optimizer", choices=("sgd", "rprop", "adam"), default=None,
-                   help="NMR optimiser (default sgd, the paper's; rprop / adam anneal sigma)")
+                   help="NMR optimiser with its own settings instead of the preset's (default: "
+                        "the default preset, rprop with annealing, occlusion weights, prior and "
+                        "depth search; --paper: sgd)")
     p.add_argument("--rotation", action=argparse.BooleanOptionalAction, default=None,
-                   help=f"also refine the rotation (NMR w. R; default: on in the "
-                        f"{DEFAULT_PRESET!r} preset, off with --paper)")
+                   help="also refine the rotation (NMR w. R; default off)")
     p.add_argument("--iterations", type=int, default=None,
                    help="NMR iterations (default 20; 0: GSI only)")
     p.add_argument("--occlusion", action="store_true",
                    help="leave out target pixels that nearer cars' masks cover")
-    p.add_argument("--top-k", type=int, default=1,
-                   help="refine each car with its k most probable sub-class meshes and keep "
-                        "the best-matching one (default 1)")
+    p.add_argument("--top-k", type=int, default=None,
+                   help="sub-class meshes tried per car: its k most probable (default 3; "
+                        "--paper: 1)")
+    p.add_argument("--mesh-choice", choices=MESH_CHOICES, default=None,
+                   help="with --top-k > 1: 'screened' refines the candidate of the best hard "
+                        "IoU at the start pose (default), 'refined' refines every candidate "
+                        "and keeps the best refined IoU (k times the work)")
     p.add_argument("--min-score", type=float, default=0.0,
                    help="keep detections below this score unrefined (default 0; the released "
                         "code refined only > 0.8)")
@@ -411,7 +465,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 __all__ = [
-    "DEFAULT_PRESET", "GSI_MODES", "PRESETS", "StageConfig", "add_refine_arguments",
+    "DEFAULT_PRESET", "GSI_MODES", "MESH_CHOICES", "PRESETS", "PRESET_MESH", "StageConfig",
+    "add_refine_arguments", "preset_config",
     "check_detection", "config_from_args", "default_config", "load_models", "paper_config",
     "refine", "refine_detections", "refine_task", "register",
 ]

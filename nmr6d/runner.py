@@ -13,6 +13,9 @@ loads what it needs (cached per process). :func:`map_images` runs it over the im
   together with a key of the context; a rerun with the same context skips it.
 * robustly: an exception in one image becomes that image's ``{"error": message}`` result
   (reported, never fatal); nothing already finished is lost.
+
+Worker processes are spawned, so a script that calls a stage with ``workers > 1`` needs the
+usual ``if __name__ == "__main__":`` guard (the workers import the main module).
 """
 
 from __future__ import annotations
