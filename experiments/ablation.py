@@ -51,6 +51,7 @@ from nmr6d.refine import ours_settings
 from nmr6d.refine_stage import (
     DEFAULT_PRESET,
     PRESET_MESH,
+    PRESETS,
     StageConfig,
     load_models,
     refine,
@@ -183,7 +184,7 @@ def held_out(args: argparse.Namespace, work: Path, ckpts: dict[str, Path],
     hdata = synth.generate_dataset(work / "held" / "data", args.images, HELD_OUT_SEED, 0.25,
                                    progress=False)
     hds, hsc = load_kaggle(hdata), Scorer(hdata)
-    chosen = report["sections"].get("1", {}).get("chosen", {}).get("settings", {})
+    chosen = PRESETS[DEFAULT_PRESET]  # section 1's choice, as the package's default holds it
     rot = dict(chosen, rotation=True)
     fixed = dict(chosen, rotation=False)
     rows: dict[str, Any] = {}
