@@ -68,6 +68,8 @@ SETTINGS: dict[str, dict[str, Any]] = {
     "+ prior": {"optimizer": "rprop", **OURS, "occlusion": True, "prior_weight": 0.04},
     "+ depth search": {"optimizer": "rprop", **OURS, "occlusion": True, "prior_weight": 0.04,
                        "depth_search": 0.12},
+    "+ depth search, w. R": {"optimizer": "rprop", **OURS, "occlusion": True,
+                             "prior_weight": 0.04, "depth_search": 0.12, "rotation": True},
 }
 PAPER_TABLE4 = {"DHBM w/o BWL": 0.108, "DHBM": 0.112, "+ GSI": 0.122,
                 "+ GSI + NMR (w. R)": 0.127, "+ GSI + NMR": 0.130, "+ GSI + NMR + GWME": 0.142}
@@ -357,7 +359,7 @@ def main(argv: list[str] | None = None) -> int:
         sec1: dict[str, Any] = {"detector masks": {"start (DHBM + GSI)": summary(vsc, vds, vgsi)},
                                 "ground-truth masks": {"start": summary(vsc, vds, gt_res)}}
         for name, st in SETTINGS.items():
-            tag = name.replace(" ", "_").replace("+", "p").replace(".", "")
+            tag = name.replace(" ", "_").replace("+", "p").replace(".", "").replace(",", "")
             r, s = run_refine(vdata, work / "val" / "gsi", work / "val" / f"nmr_{tag}", st, "off",
                               True, W)
             sec1["detector masks"][name] = summary(vsc, vds, r, s)

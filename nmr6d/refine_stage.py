@@ -105,11 +105,12 @@ class StageConfig:
 # The refiner settings by name. "paper": the paper's (SGD, lr 0.05, 20 iterations, stop at IoU
 # 0.95, keep best, rotation fixed). "default": what won on detector output on the validation set
 # (experiments/ablation.py, docs/pipeline.md "Which settings"): rprop with sigma annealing,
-# occlusion weights, the translation prior and the depth search.
+# occlusion weights, the translation prior and the depth search, refining the rotation too.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "default": {"optimizer": "rprop", "sigma_final": 0.05, "sigma_steps": 10,
-                "occlusion": True, "prior_weight": 0.04, "depth_search": 0.12},
+                "occlusion": True, "prior_weight": 0.04, "depth_search": 0.12,
+                "rotation": True},
 }
 DEFAULT_PRESET = "default"
 
@@ -418,7 +419,7 @@ def add_refine_arguments(p: argparse.ArgumentParser) -> None:
                         "the default preset, rprop with annealing, occlusion weights, prior and "
                         "depth search; --paper: sgd)")
     p.add_argument("--rotation", action=argparse.BooleanOptionalAction, default=None,
-                   help="also refine the rotation (NMR w. R; default off)")
+                   help="also refine the rotation (NMR w. R; default on, --paper: off)")
     p.add_argument("--iterations", type=int, default=None,
                    help="NMR iterations (default 20; 0: GSI only)")
     p.add_argument("--occlusion", action="store_true",
