@@ -16,6 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from nmr6d.errors import DefaultsHelpFormatter
+
 ASSETS = Path(__file__).resolve().parent / "assets"
 DEMO_CHECKPOINT = ASSETS / "detector_demo.pt"
 DEMO_SEED = 424242  # the demo's held-out set: used for nothing else
@@ -79,7 +81,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("demo", help="the whole pipeline on built-in data (--one-car: one car)",
                        description=__doc__.split("\n\n")[1],
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=DefaultsHelpFormatter)
     p.add_argument("--one-car", action="store_true",
                    help="refine one car's translation instead (SGD vs rprop)")
     p.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder")

@@ -27,7 +27,7 @@ import numpy as np
 
 from nmr6d import fsutil
 from nmr6d.detections import DETECTIONS_NAME, ImageDetections, read_detections_doc
-from nmr6d.errors import UsageError
+from nmr6d.errors import DefaultsHelpFormatter, UsageError
 from nmr6d.runner import IMAGES_DIR, add_parallel_arguments, context_key
 
 STAGE_KINDS = ("predict", "gsi", "refine", "ensemble")
@@ -289,7 +289,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "run", help="the whole pipeline: predict, GSI, NMR, GWME, outputs and metrics",
         description=__doc__.split("\n\n")[1],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=DefaultsHelpFormatter)
     p.add_argument("--data", required=True, help="Kaggle-format data folder")
     p.add_argument("--ckpt", required=True, nargs="+",
                    help="detector checkpoint(s); several are merged by GWME")

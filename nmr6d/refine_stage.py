@@ -44,7 +44,7 @@ from nmr6d.detections import (
     read_detections_doc,
     write_stage_outputs,
 )
-from nmr6d.errors import UsageError
+from nmr6d.errors import DefaultsHelpFormatter, UsageError
 from nmr6d.runner import add_parallel_arguments, file_digest, map_images, report_failures
 
 GSI_MODES = ("paper", "code", "off")
@@ -453,7 +453,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "refine", help="GSI + NMR: refine the detections' translations against their masks",
         description=__doc__.split("\n\n")[1],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=DefaultsHelpFormatter)
     p.add_argument("--data", required=True, help="data folder (its car_models_json meshes)")
     p.add_argument("--detections", required=True,
                    help="detections.json (or a stage's output folder) to refine")
