@@ -125,6 +125,7 @@ from nmr6d.fsutil import atomic_write_bytes, atomic_write_image  # noqa: E402
 from nmr6d.geometry import Intrinsics, pose_to_Rt, rotation_angle_deg, so3_exp  # noqa: E402
 from nmr6d.gsi import GSIConfig, geometric_state_init  # noqa: E402
 from nmr6d.metrics import evaluate_abs, evaluate_rel, mesh_area  # noqa: E402
+from nmr6d.overlay import outline  # noqa: E402
 from nmr6d.raster import MeshBatch, ViewSet, hard_rasterize  # noqa: E402
 from nmr6d.refine import (  # noqa: E402
     RECOMMENDED_PRIOR_WEIGHT,
@@ -773,12 +774,6 @@ def plot_curves(summary: dict, pipes: dict[str, Pipeline], conditions: tuple[str
     return img
 
 
-def _outline(m: np.ndarray, thick: int = 2) -> np.ndarray:
-    m8 = m.astype(np.uint8)
-    k = np.ones((2 * thick + 1, 2 * thick + 1), np.uint8)
-    return (cv2.dilate(m8, k) > 0) & ~(cv2.erode(m8, np.ones((3, 3), np.uint8)) > 0)
-
-
 OVERLAY_SHOW = [("perturbed", (60, 60, 255)), ("gsi", (255, 80, 255)),
                 ("sgd", (0, 220, 255)), ("rprop", (60, 230, 60)), ("rprop_occ", (255, 200, 0))]
 
@@ -835,9 +830,9 @@ def plot_overlays(ds: KaggleDataset, K: Intrinsics, corpus: dict, records: list[
             gm = up(given)
             bgr[gm] = (0.5 * bgr[gm] + 0.5 * np.array([200, 160, 120])).astype(np.uint8)
             if cond != "gt":
-                bgr[_outline(up(gtm), 1)] = (255, 255, 255)
+                bgr[outline(up(gtm), 1)] = (255, 255, 255)
             for n, col in show:
-                bgr[_outline(up(sil[n]))] = col
+                bgr[outline(up(sil[n]), 2)] = col
             tile = np.full((tile_h, tile_w, 3), 255, np.uint8)
             tile[:H_, :W_] = bgr
             o = rec.out[cond]

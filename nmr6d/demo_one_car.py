@@ -23,6 +23,7 @@ import numpy as np
 from .corpus import builtin_corpus
 from .fsutil import atomic_write_image
 from .geometry import Intrinsics, euler_to_matrix
+from .overlay import outline
 from .raster import MeshBatch, ViewSet, hard_rasterize
 from .refine import OPTIMIZERS, CarInput, RefineConfig, ours_settings, refine_car
 
@@ -58,11 +59,6 @@ def render_mask(vertices: np.ndarray, faces: np.ndarray, R: np.ndarray, t: np.nd
     return out.instance[0] >= 0
 
 
-def _outline(mask: np.ndarray) -> np.ndarray:
-    m = mask.astype(np.uint8)
-    return (cv2.dilate(m, np.ones((3, 3), np.uint8)) - m).astype(bool)
-
-
 OUTLINE_BGR = [(40, 40, 255), (40, 220, 240), (60, 220, 60)]  # red, yellow, green
 
 
@@ -74,7 +70,7 @@ def write_overlay(path: Path, target: np.ndarray, outlines: list[np.ndarray],
     img[target] = (150, 150, 150)
     union = target.copy()
     for m, colour in zip(outlines, OUTLINE_BGR, strict=False):
-        img[_outline(m)] = colour
+        img[outline(m, 0)] = colour
         union |= m
     ys, xs = np.nonzero(union)
     if len(ys):

@@ -74,7 +74,9 @@ def _silhouettes(im: ImageDetections, models: Mapping[int, object]) -> list[np.n
     return out
 
 
-def _outline(mask: np.ndarray, width: int) -> np.ndarray:
+def outline(mask: np.ndarray, width: int = 1) -> np.ndarray:
+    """The boundary of a bool mask, bool: its pixels next to the outside, grown outwards by
+    ``width`` px (0: the inner one-pixel boundary)."""
     m = mask.astype(np.uint8)
     k = np.ones((2 * width + 1, 2 * width + 1), np.uint8)
     return (cv2.dilate(m, k) > 0) & ~(cv2.erode(m, np.ones((3, 3), np.uint8)) > 0)
@@ -94,10 +96,10 @@ def draw_overlay(image_rgb: np.ndarray, before: ImageDetections, after: ImageDet
             if gt is not None else [None] * len(after.detections))
     for m in _silhouettes(before, models):
         if m is not None:
-            img[_outline(m, 0)] = BEFORE_BGR
+            img[outline(m, 0)] = BEFORE_BGR
     for m, c in zip(_silhouettes(after, models), crit, strict=True):
         if m is not None:
-            img[_outline(m, 1)] = NO_GT_BGR if c is None else criterion_colour(c)
+            img[outline(m, 1)] = NO_GT_BGR if c is None else criterion_colour(c)
     return img
 
 
@@ -121,5 +123,5 @@ def legend() -> str:
             "orange -> green = criterion c0 -> c9 met; blue fill: the detector's mask")
 
 
-__all__ = ["criterion_colour", "draw_overlay", "legend", "strictest_criteria",
+__all__ = ["criterion_colour", "draw_overlay", "legend", "outline", "strictest_criteria",
            "write_overlays"]
