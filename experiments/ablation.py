@@ -94,7 +94,10 @@ def summary(scorer: Scorer, ds, res: dict[str, ImageDetections], seconds: float 
             ) -> dict[str, Any]:
     s = scorer.score(res)
     e = errors(ds, res)
+    dets = [d for im in res.values() for d in im.detections]
+    moved = sum(d.refine.status in ("refined", "ensembled") for d in dets)
     return {"rel": s["rel"]["mAP"], "abs": s["abs"], "iou": s["iou"],
+            "moved": moved / max(1, len(dets)),
             "median_rel_t_error": float(np.median(e)) if e.size else None,
             "errors": e.tolist(), "seconds": seconds}
 
@@ -213,15 +216,17 @@ def held_out(args: argparse.Namespace, work: Path, ckpts: dict[str, Path],
     r, s = run_refine(hdata, work / "held" / "gsi_dhbm", work / "held" / "nmr_dhbm", fixed,
                       "off", True, W, **mesh)
     rows["+ GSI + NMR"] = summary(hsc, hds, r, s)
-    nmr_rows = {"DHBM": work / "held" / "nmr_dhbm"}
+    # GWME merges the default NMR's outputs (the default refines the rotation too: section 1)
+    dflt, dtag = (rot, "nmr_r") if chosen.get("rotation") else (fixed, "nmr")
+    nmr_rows = {"DHBM": work / "held" / f"{dtag}_dhbm"}
     for name in ("DHBM seed 1", "DHBM seed 2"):
         if name in have:
             t = _tag(name)
             run_refine(hdata, work / "held" / f"predict_{t}", work / "held" / f"gsi_{t}", {},
                        "paper", False, W)
-            run_refine(hdata, work / "held" / f"gsi_{t}", work / "held" / f"nmr_{t}", fixed,
+            run_refine(hdata, work / "held" / f"gsi_{t}", work / "held" / f"{dtag}_{t}", dflt,
                        "off", True, W, **mesh)
-            nmr_rows[name] = work / "held" / f"nmr_{t}"
+            nmr_rows[name] = work / "held" / f"{dtag}_{t}"
     if len(nmr_rows) >= 2:
         for label, mean in (("+ GSI + NMR + GWME", False), ("mean ensemble", True)):
             tic = time.perf_counter()
@@ -229,8 +234,8 @@ def held_out(args: argparse.Namespace, work: Path, ckpts: dict[str, Path],
                            mean=mean, workers=W, progress=False)
             rows[label] = summary(hsc, hds, res, (time.perf_counter() - tic) / args.images)
     # the paper's confidence-threshold observation, on the final row's detections
-    final = "+ GSI + NMR + GWME" if "+ GSI + NMR + GWME" in rows else "+ GSI + NMR"
-    src = work / "held" / ("ens_0" if final.endswith("GWME") else "nmr_dhbm")
+    final = "+ GSI + NMR + GWME" if "+ GSI + NMR + GWME" in rows else "+ GSI + NMR (w. R)"
+    src = work / "held" / ("ens_0" if final.endswith("GWME") else f"{dtag}_dhbm")
     thr = {}
     for t in (0.1, 0.3, 0.5, 0.9):
         res = {i: im.replace_detections([d for d in im.detections if d.score >= t])
@@ -245,12 +250,43 @@ def held_out(args: argparse.Namespace, work: Path, ckpts: dict[str, Path],
     cv2.imwrite(str(figs / "ablation_errors.png"), fig)
     ids = hds.image_ids[:4]
     write_overlays(figs / "ablation_overlays", {i: hds.load_image(i) for i in ids},
-                   read_detections(pdir), read_detections(work / "held" / "nmr_dhbm"),
+                   read_detections(pdir), read_detections(work / "held" / f"{dtag}_dhbm"),
                    load_models(str(hdata)), {i: hds.cars(i) for i in ids})
     return {"images": args.images, "seed": HELD_OUT_SEED, "detectors": list(have),
             "settings": {"NMR": fixed, "NMR (w. R)": rot, "mesh": mesh}, "rows": rows,
             "score_thresholds": {"rows_of": final, "by_threshold": thr},
             "seconds_predict": secs}
+
+
+STEPS = [("DHBM", "DHBM w/o BWL"), ("+ GSI", "DHBM"), ("+ GSI + NMR (w. R)", "+ GSI"),
+         ("+ GSI + NMR", "+ GSI"), ("+ GSI + NMR + GWME", "+ GSI + NMR (w. R)"),
+         ("mean ensemble", "+ GSI + NMR (w. R)")]
+PAPER_BASE = {"+ GSI + NMR + GWME": "+ GSI + NMR", "mean ensemble": "+ GSI + NMR"}
+
+
+def agreement_lines(rows: dict[str, Any]) -> list[str]:
+    """One line per step: our A3DP-Rel change, the paper's, whether the sign agrees, and what
+    the refiner measurably did (mean mesh-mask IoU, median relative translation error)."""
+    out = []
+    for row, base in STEPS:
+        if row not in rows or base not in rows:
+            continue
+        ours = rows[row]["rel"] - rows[base]["rel"]
+        pb = PAPER_BASE.get(row, base)
+        paper = (PAPER_TABLE4[row] - PAPER_TABLE4[pb]
+                 if row in PAPER_TABLE4 and pb in PAPER_TABLE4 else None)
+        agree = "-" if paper is None else ("agrees" if (ours > 0) == (paper > 0) else
+                                           "**disagrees**")
+        e0, e1 = rows[base].get("median_rel_t_error"), rows[row].get("median_rel_t_error")
+        i0, i1 = rows[base]["iou"].get("mean_after"), rows[row]["iou"].get("mean_after")
+        why = (f"{100 * rows[row].get('moved', 0):.0f} % of the detections moved, median rel. "
+               f"t error {_fmt(e0)} -> {_fmt(e1)}")
+        if i1 is not None:
+            why += f", mean mesh-mask IoU {_fmt(i0)} -> {_fmt(i1)}"
+        ptxt = "-" if paper is None else f"{paper:+.3f}"
+        out.append(f"- `{row}` vs `{base}`: {ours:+.4f} (paper {ptxt} vs `{pb}`): {agree}; "
+                   f"{why}.")
+    return out
 
 
 def _tag(name: str) -> str:
@@ -299,6 +335,11 @@ def write_markdown(report: dict[str, Any], path: Path) -> None:
               f"Detectors: {', '.join(s3['detectors'])}. Paper column: its Table 4 A3DP-Rel "
               "(private LB; Table 3's A3DP-Abs mAP in the notes).", "", head, sep]
         L += [_row_line(n, r, PAPER_TABLE4) for n, r in s3["rows"].items()] + [""]
+        L += ["The refiner's default (section 1's choice) refines the rotation too, so our full "
+              "system is `+ GSI + NMR (w. R)` and GWME merges that; `+ GSI + NMR` keeps the "
+              "rotation fixed, as the paper's row of that name.", ""]
+        L += ["Does each step agree with the paper (the change in A3DP-Rel from the row it "
+              "builds on)?", ""] + agreement_lines(s3["rows"]) + [""]
         st = s3["score_thresholds"]
         L += [f"Score threshold on `{st['rows_of']}`:", "",
               "| score >= | detections | A3DP-Rel | A3DP-Abs |", "|---|---|---|---|"]
@@ -307,7 +348,7 @@ def write_markdown(report: dict[str, Any], path: Path) -> None:
         L += ["Seconds per image of prediction: " + ", ".join(
             f"{k} {v:.3f}" for k, v in s3["seconds_predict"].items()), "",
               "Figures: `ablation_errors.png` (error CDF per row), `ablation_overlays/` "
-              "(Fig. 5 style, DHBM before and + GSI + NMR after).", ""]
+              "(Fig. 5 style, DHBM before and after + GSI + the default NMR).", ""]
     path.write_text("\n".join(L) + "\n")
 
 
