@@ -115,12 +115,12 @@ PRESETS: dict[str, dict[str, Any]] = {
 DEFAULT_PRESET = "default"
 
 
-# The mesh each preset refines: "paper" the predicted sub-class; "default" the best of the 3
-# most probable sub-classes by hard IoU at the start pose (screened: chosen on the validation
-# set, where it gave most of refining all three's gain at the cost of one).
+# The mesh each preset refines: the predicted sub-class. On the validation set, with the
+# default settings, refining the best of the top 3 gained 1.4 % A3DP-Rel at 3.4x the time and
+# screening them at the start pose nothing (ablation section 2): --top-k is the option.
 PRESET_MESH: dict[str, dict[str, Any]] = {
     "paper": {"top_k": 1, "mesh_choice": "refined"},
-    "default": {"top_k": 3, "mesh_choice": "screened"},
+    "default": {"top_k": 1, "mesh_choice": "refined"},
 }
 
 
@@ -425,12 +425,11 @@ def add_refine_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--occlusion", action="store_true",
                    help="leave out target pixels that nearer cars' masks cover")
     p.add_argument("--top-k", type=int, default=None,
-                   help="sub-class meshes tried per car: its k most probable (default 3; "
-                        "--paper: 1)")
+                   help="sub-class meshes tried per car: its k most probable (default 1)")
     p.add_argument("--mesh-choice", choices=MESH_CHOICES, default=None,
-                   help="with --top-k > 1: 'screened' refines the candidate of the best hard "
-                        "IoU at the start pose (default), 'refined' refines every candidate "
-                        "and keeps the best refined IoU (k times the work)")
+                   help="with --top-k > 1: 'refined' (default) refines every candidate and "
+                        "keeps the best refined IoU (k times the work), 'screened' refines the "
+                        "candidate of the best hard IoU at the start pose")
     p.add_argument("--min-score", type=float, default=0.0,
                    help="keep detections below this score unrefined (default 0; the released "
                         "code refined only > 0.8)")
