@@ -335,6 +335,9 @@ def write_markdown(report: dict[str, Any], path: Path) -> None:
               f"Detectors: {', '.join(s3['detectors'])}. Paper column: its Table 4 A3DP-Rel "
               "(private LB; Table 3's A3DP-Abs mAP in the notes).", "", head, sep]
         L += [_row_line(n, r, PAPER_TABLE4) for n, r in s3["rows"].items()] + [""]
+        L += ["Paper, Table 3 (A3DP-Abs mAP, ApolloScape test set): " + ", ".join(
+            f"{k} {v:.3f}" for k, v in PAPER_TABLE3.items()) + "; ours are on synthetic data "
+            "with a small CPU-trained detector, so compare the ordering, not the values.", ""]
         L += ["The refiner's default (section 1's choice) refines the rotation too, so our full "
               "system is `+ GSI + NMR (w. R)` and GWME merges that; `+ GSI + NMR` keeps the "
               "rotation fixed, as the paper's row of that name.", ""]
