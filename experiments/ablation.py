@@ -31,7 +31,6 @@ import dataclasses
 import json
 import math
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -102,16 +101,20 @@ def summary(scorer: Scorer, ds, res: dict[str, ImageDetections], seconds: float 
             "errors": e.tolist(), "seconds": seconds}
 
 
+def stage_seconds(out: Path) -> float:
+    """A stage's seconds per image of per-image work, as its output records them (kept when a
+    rerun resumes the stage, so cached stages report the time they took)."""
+    per = json.loads((out / "detections.json").read_text()).get("seconds_per_image", 0.0)
+    return float(per.get("total", 0.0) if isinstance(per, dict) else per)
+
+
 def run_refine(data: Path, src: Path, out: Path, settings: dict[str, Any], gsi: str, nmr: bool,
                workers: int, top_k: int = 1, mesh_choice: str = "refined"
                ) -> tuple[dict[str, ImageDetections], float]:
-    tic = time.perf_counter()
     res = refine(data, src, out, StageConfig(gsi=gsi, nmr=nmr, refine=settings, top_k=top_k,
                                              mesh_choice=mesh_choice),
                  workers=workers, progress=False)
-    doc = json.loads((out / "detections.json").read_text())
-    per = doc.get("seconds_per_image", {})
-    return res, float(per.get("total", (time.perf_counter() - tic) / max(1, len(res))))
+    return res, stage_seconds(out)
 
 
 def oracle_models(ds, res: dict[str, ImageDetections]) -> dict[str, ImageDetections]:
@@ -196,9 +199,9 @@ def held_out(args: argparse.Namespace, work: Path, ckpts: dict[str, Path],
     have = {n: p for n, p in ckpts.items() if (p / "last.pt" if p.is_dir() else p).is_file()}
     secs: dict[str, float] = {}
     for name, ck in have.items():
-        tic = time.perf_counter()
-        predict(hdata, ck, work / "held" / f"predict_{_tag(name)}", workers=W, progress=False)
-        secs[f"predict {name}"] = (time.perf_counter() - tic) / args.images
+        out = work / "held" / f"predict_{_tag(name)}"
+        predict(hdata, ck, out, workers=W, progress=False)
+        secs[f"predict {name}"] = stage_seconds(out)
     pdir = work / "held" / "predict_dhbm"
     if "DHBM w/o BWL" in have:
         rows["DHBM w/o BWL"] = summary(hsc, hds, read_detections(
@@ -229,10 +232,10 @@ def held_out(args: argparse.Namespace, work: Path, ckpts: dict[str, Path],
             nmr_rows[name] = work / "held" / f"{dtag}_{t}"
     if len(nmr_rows) >= 2:
         for label, mean in (("+ GSI + NMR + GWME", False), ("mean ensemble", True)):
-            tic = time.perf_counter()
-            res = ensemble(list(nmr_rows.values()), hdata, work / "held" / f"ens_{int(mean)}",
-                           mean=mean, workers=W, progress=False)
-            rows[label] = summary(hsc, hds, res, (time.perf_counter() - tic) / args.images)
+            out = work / "held" / f"ens_{int(mean)}"
+            res = ensemble(list(nmr_rows.values()), hdata, out, mean=mean, workers=W,
+                           progress=False)
+            rows[label] = summary(hsc, hds, res, stage_seconds(out))
     # the paper's confidence-threshold observation, on the final row's detections
     final = "+ GSI + NMR + GWME" if "+ GSI + NMR + GWME" in rows else "+ GSI + NMR (w. R)"
     src = work / "held" / ("ens_0" if final.endswith("GWME") else f"{dtag}_dhbm")
