@@ -307,6 +307,13 @@ def _row_line(name: str, r: dict[str, Any], paper: dict[str, float]) -> str:
 def write_markdown(report: dict[str, Any], path: Path) -> None:
     """The results as ``ablation.md``."""
     L = ["# Ablation on detector output", "", f"Command: `{report['commands']}`", "",
+         "The detectors (checkpoints kept outside the repository, under `--ckpts`): DHBM is "
+         "the shipped `nmr6d/assets/detector_demo.pt` (`python "
+         "experiments/make_demo_detector.py`); the others are trained the same way, "
+         "`python experiments/train_detector.py --data /tmp/nmr6d_det/synth1500 --images 1500 "
+         "--data-seed 7 --epochs 4 --lr 1.5e-3 --threads 2 --out /tmp/nmr6d_det/ckpt_X` with "
+         "`--seed 0 --fixed-weights` (DHBM w/o BWL, `ckpt_fixed`), `--seed 1` (`ckpt_s1`) and "
+         "`--seed 2` (`ckpt_s2`); about 20 minutes each on 2 cores.", "",
          "Quarter-scale synthetic data; every choice made on the validation set (seed "
          f"{VAL_SEED}), the held-out set (seed {HELD_OUT_SEED}) only reported. A3DP-Abs with "
          "the data folder's own similarity matrix, ground-truth areas from its meta; median "
