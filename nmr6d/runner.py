@@ -176,7 +176,12 @@ def ray_init(address: str | None) -> Any:
             ray.init(num_cpus=LOCAL_RAY_CPUS or os.cpu_count(), include_dashboard=False,
                      log_to_driver=False)
         else:
-            ray.init(address=address, log_to_driver=False)
+            try:
+                ray.init(address=address, log_to_driver=False)
+            except (ConnectionError, RuntimeError, ValueError) as e:
+                raise UsageError(f"--ray {address}: cannot connect to a Ray cluster there "
+                                 f"({type(e).__name__}: {str(e).splitlines()[0][:160]})"
+                                 ) from None
     return ray
 
 
