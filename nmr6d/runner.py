@@ -151,17 +151,35 @@ atexit.register(shutdown_pools)
 
 def _processes(task: Task, context: Mapping[str, Any], ids: Sequence[str], workers: int
                ) -> Iterator[tuple[str, dict]]:
-    pool = _pool(workers)
-    futures = [pool.submit(run_task, task, context, iid) for iid in ids]
-    try:
-        for iid, f in zip(ids, futures, strict=True):
-            yield iid, f.result()
-    except BrokenProcessPool:
-        _POOLS.pop(workers, None)  # a crashed worker: the next call starts a fresh pool
-        raise
-    finally:
-        for f in futures:
-            f.cancel()
+    todo = list(ids)
+    while todo:
+        pool = _pool(workers)
+        futures = [pool.submit(run_task, task, context, iid) for iid in todo]
+        try:
+            for k, (iid, f) in enumerate(zip(todo, futures, strict=True)):
+                try:
+                    res = f.result()
+                except BrokenProcessPool:
+                    # a worker died (e.g. a crash in native code): this image is reported, the
+                    # ones after it go to a fresh pool
+                    _POOLS.pop(workers, None)
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    yield iid, {"error": "the worker process died while on this image"}
+                    todo = todo[k + 1:]
+                    break
+                yield iid, res
+            else:
+                todo = []
+        finally:
+            for f in futures:
+                f.cancel()
+
+
+def _crash_task(context: Mapping[str, Any], image_id: str) -> dict:
+    """A task whose worker dies on the image named ``context["crash_on"]`` (for tests)."""
+    if image_id == context.get("crash_on"):
+        os._exit(3)
+    return {"v": image_id}
 
 
 def ray_init(address: str | None) -> Any:

@@ -340,3 +340,15 @@ def test_shipped_detector_loads_and_is_small():
         v.dtype == torch.float16 for v in ck["model"].values() if v.is_floating_point())
     model = load_detector(DEMO_CHECKPOINT)
     assert next(model.parameters()).dtype == torch.float32  # fp16 weights load into fp32
+
+
+def test_a_dying_worker_costs_one_image_not_the_run(tmp_path):
+    from nmr6d.runner import _crash_task
+
+    ids = ["a", "b", "c", "d"]
+    res = map_images(_crash_task, {"crash_on": "b"}, ids, stage_dir=tmp_path / "s", workers=2,
+                     progress=False)
+    assert "died" in res["b"]["error"]
+    # an image in flight beside the crash may be reported too; the rest finish
+    assert res["d"]["v"] == "d"
+    assert sum("error" in r for r in res.values()) <= 2
