@@ -38,9 +38,15 @@ import cv2
 import numpy as np
 
 from nmr6d import synth
+from nmr6d.checkpoint import checkpoint_file
 from nmr6d.data import load_kaggle
 from nmr6d.demo import DEMO_CHECKPOINT
-from nmr6d.detections import ImageDetections, read_detections, write_stage_outputs
+from nmr6d.detections import (
+    ImageDetections,
+    read_detections,
+    read_detections_meta,
+    write_stage_outputs,
+)
 from nmr6d.ensemble import ensemble
 from nmr6d.gt_detections import gt_image_detections, match_ground_truth
 from nmr6d.overlay import write_overlays
@@ -104,7 +110,7 @@ def summary(scorer: Scorer, ds, res: dict[str, ImageDetections], seconds: float 
 def stage_seconds(out: Path) -> float:
     """A stage's seconds per image of per-image work, as its output records them (kept when a
     rerun resumes the stage, so cached stages report the time they took)."""
-    per = json.loads((out / "detections.json").read_text()).get("seconds_per_image", 0.0)
+    per = read_detections_meta(out).get("seconds_per_image", 0.0)
     return float(per.get("total", 0.0) if isinstance(per, dict) else per)
 
 
@@ -196,7 +202,7 @@ def held_out(args: argparse.Namespace, work: Path, ckpts: dict[str, Path],
     rot = dict(chosen, rotation=True)
     fixed = dict(chosen, rotation=False)
     rows: dict[str, Any] = {}
-    have = {n: p for n, p in ckpts.items() if (p / "last.pt" if p.is_dir() else p).is_file()}
+    have = {n: p for n, p in ckpts.items() if checkpoint_file(p).is_file()}
     secs: dict[str, float] = {}
     for name, ck in have.items():
         out = work / "held" / f"predict_{_tag(name)}"

@@ -33,6 +33,12 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
     fsutil.atomic_write_bytes(path, buf.getvalue())
 
 
+def checkpoint_file(path: str | os.PathLike) -> Path:
+    """The checkpoint file that ``path`` names: the file itself, or a folder's ``last.pt``."""
+    p = Path(path)
+    return p / CHECKPOINT_NAME if p.is_dir() else p
+
+
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     """Read a detector checkpoint (``torch.load(weights_only=True)``).
 
@@ -40,9 +46,7 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
         FileNotFoundError: naming the file when it does not exist (a folder means its last.pt).
         CheckpointError: naming the file when it cannot be read or is not a detector checkpoint.
     """
-    p = Path(path)
-    if p.is_dir():
-        p = p / CHECKPOINT_NAME
+    p = checkpoint_file(path)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: checkpoint not found")
     try:
@@ -90,5 +94,6 @@ def export_checkpoint(src: str | os.PathLike, dst: str | os.PathLike,
 
 __all__ = [
     "CHECKPOINT_FORMAT", "CHECKPOINT_NAME", "CHECKPOINT_VERSION", "CheckpointError",
-    "atomic_torch_save", "export_checkpoint", "load_checkpoint", "load_detector",
+    "atomic_torch_save", "checkpoint_file", "export_checkpoint", "load_checkpoint",
+    "load_detector",
 ]

@@ -147,6 +147,12 @@ class DetectionRecord:
                                np.asarray(t, np.float64).reshape(3)])
         return replace(self, pose=pose, **changes)
 
+    def kept(self, status: str, reason: str) -> DetectionRecord:
+        """This detection as a stage that did not move it leaves it: pose and IoUs as they
+        were, no iterations, the stage's ``status`` and ``reason``."""
+        return replace(self, refine=RefineInfo(self.refine.iou_before, self.refine.iou_after, 0,
+                                               status, reason))
+
     def candidate_models(self, k: int) -> list[int]:
         """The ``k`` best sub-classes, best first (the predicted model first; ``top_models``
         when known, else the predicted model alone)."""
@@ -305,6 +311,31 @@ def write_detections(path: str | os.PathLike, results: Mapping[str, ImageDetecti
     return fsutil.atomic_write_text(path, json.dumps(doc, separators=(",", ":")) + "\n")
 
 
+def _load_doc(path: str | os.PathLike) -> tuple[Path, dict[str, Any]]:
+    """A detections file's JSON (``path`` or ``path/detections.json``), format and version
+    checked, masks not decoded."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / DETECTIONS_NAME
+    if not p.is_file():
+        raise FileNotFoundError(2, "detections file not found", str(p))
+    doc = formats.load_json(p)
+    if not isinstance(doc, dict) or doc.get("format") != DETECTIONS_FORMAT:
+        raise ValueError(f"{p}: not an nmr6d detections file (field format)")
+    if doc.get("version") not in READABLE_VERSIONS:
+        raise ValueError(f"{p}: detections version {doc.get('version')!r} is not supported "
+                         f"(readable: {', '.join(map(str, READABLE_VERSIONS))})")
+    return p, doc
+
+
+def read_detections_meta(path: str | os.PathLike) -> dict[str, Any]:
+    """A detections file's top-level fields other than ``images`` (what made it: stage,
+    settings, seconds per image), without decoding its detections."""
+    doc = _load_doc(path)[1]
+    doc.pop("images", None)
+    return doc
+
+
 def read_detections_doc(path: str | os.PathLike) -> tuple[dict[str, ImageDetections],
                                                           dict[str, Any]]:
     """Load a detections file (or a folder holding ``detections.json``) -> (ImageId ->
@@ -313,24 +344,7 @@ def read_detections_doc(path: str | os.PathLike) -> tuple[dict[str, ImageDetecti
     Raises FileNotFoundError naming the file when missing, ValueError naming the file (and the
     image, detection and field) when it is not a valid detections file.
     """
-    p = Path(path)
-    if p.is_dir():
-        p = p / DETECTIONS_NAME
-    if not p.is_file():
-        raise FileNotFoundError(2, "detections file not found", str(p))
-    try:
-        doc = json.loads(p.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{p} line {e.lineno}: invalid JSON ({e.msg})") from None
-    except UnicodeDecodeError as e:
-        raise ValueError(f"{p}: not UTF-8 text (byte {e.start})") from None
-    except RecursionError:
-        raise ValueError(f"{p}: JSON nested too deeply") from None
-    if not isinstance(doc, dict) or doc.get("format") != DETECTIONS_FORMAT:
-        raise ValueError(f"{p}: not an nmr6d detections file (field format)")
-    if doc.get("version") not in READABLE_VERSIONS:
-        raise ValueError(f"{p}: detections version {doc.get('version')!r} is not supported "
-                         f"(readable: {', '.join(map(str, READABLE_VERSIONS))})")
+    p, doc = _load_doc(path)
     images = doc.pop("images", {})
     if not isinstance(images, dict):
         raise ValueError(f"{p}, field images: expected an object")
@@ -378,6 +392,7 @@ __all__ = [
     "APOLLO_NAME", "DETECTIONS_NAME", "DETECTIONS_VERSION", "MASK_THRESHOLD", "STATUSES",
     "SUBMISSION_NAME", "TOP_MODELS", "DetectionRecord", "Frame", "ImageDetections",
     "RefineInfo", "image_from_json", "image_to_json", "outputs_line", "quat_to_label_euler",
-    "read_detections", "read_detections_doc", "rle_decode", "rle_encode", "to_submission",
+    "read_detections", "read_detections_doc", "read_detections_meta", "rle_decode",
+    "rle_encode", "to_submission",
     "write_detections", "write_stage_outputs",
 ]

@@ -26,7 +26,12 @@ from typing import Any
 import numpy as np
 
 from nmr6d import fsutil
-from nmr6d.detections import DETECTIONS_NAME, ImageDetections, read_detections_doc
+from nmr6d.detections import (
+    DETECTIONS_NAME,
+    ImageDetections,
+    read_detections_doc,
+    read_detections_meta,
+)
 from nmr6d.errors import DefaultsHelpFormatter, UsageError
 from nmr6d.runner import IMAGES_DIR, add_parallel_arguments, context_key
 
@@ -47,14 +52,17 @@ class StageRun:
     skipped: bool = False
 
 
-def _done(folder: Path, key: str) -> bool:
+def _stage_record(folder: Path) -> dict[str, Any] | None:
+    """A finished stage's ``stage.json`` (name, kind, key, seconds), or None when the stage has
+    not finished (no record, or no detections file beside it)."""
     p = folder / STAGE_FILE
     if not (p.is_file() and (folder / DETECTIONS_NAME).is_file()):
-        return False
+        return None
     try:
-        return json.loads(p.read_text(encoding="utf-8")).get("key") == key
+        rec = json.loads(p.read_text(encoding="utf-8"))
     except (OSError, ValueError):
-        return False
+        return None
+    return rec if isinstance(rec, dict) else None
 
 
 def _run_stage(name: str, kind: str, out: Path, key_parts: Mapping[str, Any],
@@ -64,14 +72,13 @@ def _run_stage(name: str, kind: str, out: Path, key_parts: Mapping[str, Any],
     if rerun and folder.exists():
         shutil.rmtree(folder / IMAGES_DIR, ignore_errors=True)
         (folder / STAGE_FILE).unlink(missing_ok=True)
-    if _done(folder, key):
-        meta = json.loads((folder / STAGE_FILE).read_text(encoding="utf-8"))
-        return StageRun(name, kind, folder, meta.get("seconds", {}), skipped=True)
+    rec = _stage_record(folder)
+    if rec is not None and rec.get("key") == key:
+        return StageRun(name, kind, folder, rec.get("seconds", {}), skipped=True)
     tic = time.perf_counter()
     fn(folder)
     wall = (time.perf_counter() - tic) / max(1, n_images)
-    _, doc = read_detections_doc(folder / DETECTIONS_NAME)
-    per = doc.get("seconds_per_image", {})
+    per = read_detections_meta(folder).get("seconds_per_image", {})
     seconds = dict(per) if isinstance(per, dict) else {"work": float(per)}
     seconds["wall"] = wall
     fsutil.atomic_write_text(folder / STAGE_FILE, json.dumps(
@@ -96,8 +103,9 @@ def _downstream(name: str, kind: str, from_stage: str | None) -> bool:
 
 def _file_id(path: str) -> dict[str, Any]:
     """A checkpoint's identity for a stage key: its path, size and modification time."""
-    p = Path(path)
-    f = p / "last.pt" if p.is_dir() else p
+    from nmr6d.checkpoint import checkpoint_file
+
+    f = checkpoint_file(path)
     st = f.stat() if f.is_file() else None
     return {"path": os.path.abspath(path), "size": st.st_size if st else None,
             "mtime": st.st_mtime_ns if st else None}
@@ -105,10 +113,8 @@ def _file_id(path: str) -> dict[str, Any]:
 
 def _stage_key(folder: Path) -> str:
     """The key of a finished stage (what a later stage's key includes)."""
-    try:
-        return json.loads((folder / STAGE_FILE).read_text(encoding="utf-8"))["key"]
-    except (OSError, ValueError, KeyError):
-        return ""
+    rec = _stage_record(folder)
+    return str(rec.get("key", "")) if rec else ""
 
 
 def run(data: str | os.PathLike, ckpts: Sequence[str | os.PathLike], out: str | os.PathLike,

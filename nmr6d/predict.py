@@ -18,14 +18,13 @@ import functools
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from nmr6d.checkpoint import CHECKPOINT_NAME, load_detector
+from nmr6d.checkpoint import checkpoint_file, load_detector
 from nmr6d.data import KaggleDataset, frame_scale, load_kaggle
 from nmr6d.detections import (
     MASK_THRESHOLD,
@@ -219,7 +218,7 @@ def predict(data: str | os.PathLike, ckpt: str | os.PathLike, out: str | os.Path
     and crop are the checkpoint's (what training used). ``split`` ("val" / "train", train part
     only): the training run's held-out / trained-on images (:func:`split_ids`). An image that
     fails (e.g. an unreadable file) is reported and left out."""
-    ck_file = Path(ckpt) / CHECKPOINT_NAME if Path(ckpt).is_dir() else Path(ckpt)
+    ck_file = checkpoint_file(ckpt)
     digest = file_digest(ck_file) if ck_file.is_file() else ""
     model = _cached_detector(os.fspath(ckpt), digest)  # the checkpoint's errors surface here
     ds = _cached_dataset(os.fspath(data), part)

@@ -272,9 +272,7 @@ def refine_detections(im: ImageDetections, models: Mapping[int, Any],
     out = list(dets)
     for j, d in enumerate(dets):
         if why[j]:
-            info = RefineInfo(d.refine.iou_before, d.refine.iou_after, 0,
-                              S_UNCHANGED if why[j] == K_LOW_SCORE else S_SKIPPED, why[j])
-            out[j] = dataclasses.replace(d, refine=info)
+            out[j] = d.kept(S_UNCHANGED if why[j] == K_LOW_SCORE else S_SKIPPED, why[j])
     if cars and cfg.mesh_choice == "screened" and max(len(c) for c in cars) > 1:
         cars = [[c] for c in _screen(cars, im.intrinsics, rc, timing)]
     if cars:
@@ -371,9 +369,8 @@ def refine(data: str | os.PathLike, detections: str | os.PathLike, out: str | os
         if "error" in r:  # kept as it came, with the reason on every car
             failed[iid] = r["error"]
             im = inputs[iid]
-            res[iid] = im.replace_detections([dataclasses.replace(
-                d, refine=RefineInfo(d.refine.iou_before, d.refine.iou_after, 0, S_SKIPPED,
-                                     f"error: {r['error']}")) for d in im.detections])
+            res[iid] = im.replace_detections([d.kept(S_SKIPPED, f"error: {r['error']}")
+                                              for d in im.detections])
             continue
         res[iid] = image_from_json(r["image"], f"refine {iid}")
         secs["gsi"].append(r["seconds_gsi"])

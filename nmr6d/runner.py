@@ -25,6 +25,7 @@ import hashlib
 import json
 import multiprocessing
 import os
+import sys
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -81,8 +82,6 @@ def run_task(task: Task, context: Mapping[str, Any], image_id: str) -> dict:
 def _one_thread() -> None:
     # Same arithmetic whether an image runs alone or beside others (torch's reductions split
     # by thread count), and no oversubscription of the cores by worker processes.
-    import sys
-
     if "torch" in sys.modules:
         import torch
 
@@ -247,8 +246,6 @@ def map_images(task: Task, context: Mapping[str, Any], image_ids: Sequence[str],
 
 def report_failures(stage: str, failed: Mapping[str, str], shown: int = 3) -> None:
     """Say on stderr how many images a stage could not process, with the first few reasons."""
-    import sys
-
     if not failed:
         return
     first = "; ".join(f"{i}: {m}" for i, m in list(failed.items())[:shown])
