@@ -53,7 +53,7 @@ from nmr6d.overlay import write_overlays
 from nmr6d.pipeline import Scorer
 from nmr6d.predict import predict
 from nmr6d.refine import ours_settings
-from nmr6d.refine_stage import (
+from nmr6d.refine.stage import (
     DEFAULT_PRESET,
     PRESET_MESH,
     PRESETS,

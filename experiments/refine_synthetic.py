@@ -123,7 +123,6 @@ from nmr6d.data import KaggleDataset, load_kaggle  # noqa: E402
 from nmr6d.formats import CarPose  # noqa: E402
 from nmr6d.fsutil import atomic_write_bytes, atomic_write_image  # noqa: E402
 from nmr6d.geometry import Intrinsics, pose_to_Rt, rotation_angle_deg, so3_exp  # noqa: E402
-from nmr6d.gsi import GSIConfig, geometric_state_init  # noqa: E402
 from nmr6d.metrics import evaluate_abs, evaluate_rel, mesh_area  # noqa: E402
 from nmr6d.overlay import outline  # noqa: E402
 from nmr6d.raster import MeshBatch, ViewSet, hard_rasterize  # noqa: E402
@@ -140,6 +139,7 @@ from nmr6d.refine import (  # noqa: E402
     refine_car,
     refine_image,
 )
+from nmr6d.refine.gsi import GSIConfig, geometric_state_init  # noqa: E402
 from nmr6d.similarity import similarity_matrix  # noqa: E402
 from nmr6d.synth import canonical_euler, generate_dataset  # noqa: E402
 

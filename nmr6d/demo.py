@@ -46,7 +46,7 @@ def run_pipeline_demo(out: Path = Path("demo_out"), images: int = 20, seed: int 
     from nmr6d.detections import read_detections
     from nmr6d.overlay import write_overlays
     from nmr6d.pipeline import run
-    from nmr6d.refine_stage import load_models
+    from nmr6d.refine.stage import load_models
 
     tic = time.perf_counter()
     out = Path(out)

@@ -1,4 +1,4 @@
-"""Tests of nmr6d.gsi: Geometric State Initialisation and its two acceptance rules."""
+"""Tests of nmr6d.refine.gsi: Geometric State Initialisation and its two acceptance rules."""
 
 from __future__ import annotations
 
@@ -7,7 +7,9 @@ import pytest
 
 from nmr6d.corpus import builtin_corpus
 from nmr6d.geometry import Intrinsics, euler_to_matrix
-from nmr6d.gsi import (
+from nmr6d.raster import MeshBatch, ViewSet, hard_rasterize
+from nmr6d.refine import CarInput, mask_box
+from nmr6d.refine.gsi import (
     G_BEHIND,
     G_FAR,
     G_GAIN,
@@ -21,8 +23,6 @@ from nmr6d.gsi import (
     geometric_state_init,
     gsi_accept,
 )
-from nmr6d.raster import MeshBatch, ViewSet, hard_rasterize
-from nmr6d.refine import CarInput, mask_box
 
 K = Intrinsics.kaggle(0.25)
 R_TRUE = euler_to_matrix([0.15, 0.4, np.pi])

@@ -27,7 +27,7 @@ from nmr6d.detections import (
 from nmr6d.formats import read_apollo_dir, read_submission_csv
 from nmr6d.gt_detections import gt_image_detections
 from nmr6d.refine import CarInput, as_mask
-from nmr6d.refine_stage import StageConfig, refine, refine_detections
+from nmr6d.refine.stage import StageConfig, refine, refine_detections
 from nmr6d.runner import map_images
 
 IDS = [2, 20]
@@ -149,7 +149,7 @@ def test_runner_isolates_errors_resumes_and_matches_processes(tmp_path):
 
 
 def test_refine_detections_improves_iou_and_keeps_bad_ones(data, gt_dets):
-    from nmr6d.refine_stage import load_models
+    from nmr6d.refine.stage import load_models
 
     res = read_detections(gt_dets)
     iid = max(res, key=lambda i: len(res[i].detections))

@@ -12,7 +12,7 @@ import pytest
 
 from nmr6d.corpus import builtin_corpus
 from nmr6d.geometry import Intrinsics, euler_to_matrix, so3_exp
-from nmr6d.raster import MeshBatch, ViewSet, hard_rasterize
+from nmr6d.raster import MeshBatch, RasterSettings, ViewSet, hard_rasterize
 from nmr6d.refine import (
     R_BEHIND,
     R_INVALID,
@@ -24,7 +24,6 @@ from nmr6d.refine import (
     UNCHANGED,
     CarInput,
     RefineConfig,
-    _targets,
     make_window,
     mask_box,
     native_ious,
@@ -33,6 +32,7 @@ from nmr6d.refine import (
     refine_image,
     resample_to_window,
 )
+from nmr6d.refine.windows import targets
 
 K = Intrinsics.kaggle(0.25)
 R_TRUE = euler_to_matrix([0.15, 0.4, np.pi])
@@ -88,12 +88,13 @@ def test_adam_converges_from_offset_start(car, mask) -> None:
 
 
 def test_sigma_schedule() -> None:
-    c = RefineConfig(iterations=5, sigma=0.5, sigma_final=0.05)
+    c = RefineConfig(iterations=5, raster=RasterSettings(sigma=0.5), sigma_final=0.05)
     got = [c.sigma_at(k) for k in range(5)]
     assert got[0] == pytest.approx(0.5) and got[-1] == pytest.approx(0.05)
     np.testing.assert_allclose(np.diff(np.log(got)), np.log(0.1) / 4)  # geometric
-    assert RefineConfig(sigma=0.3).sigma_at(7) == 0.3  # constant by default
-    c10 = RefineConfig(iterations=20, sigma=0.5, sigma_final=0.05, sigma_steps=10)
+    assert RefineConfig(raster=RasterSettings(sigma=0.3)).sigma_at(7) == 0.3  # constant by default
+    c10 = RefineConfig(iterations=20, raster=RasterSettings(sigma=0.5), sigma_final=0.05,
+                       sigma_steps=10)
     got = [c10.sigma_at(k) for k in range(20)]
     assert got[0] == pytest.approx(0.5) and got[9] == pytest.approx(0.05)
     assert got[10:] == [pytest.approx(0.05)] * 10  # held after the annealing steps
@@ -304,7 +305,7 @@ def test_occlusion_weights_leave_out_nearer_cars(car) -> None:
     z = np.array([12.0, 18.0])
     wins = [make_window([mask_box(m)], K, None) for m in masks]
     mboxes = [mask_box(m) for m in masks]
-    _, weights = _targets(cars, wins, z, True, mboxes)
+    _, weights = targets(cars, wins, z, True, mboxes)
     assert np.all(weights[0] == 1)  # nothing is nearer than the front car
     front_in_rear = resample_to_window(masks[0], wins[1])
     np.testing.assert_array_equal(weights[1], 1 - front_in_rear)

@@ -1,4 +1,4 @@
-"""The refiner's change of variables: ``_Stepper.grad_q`` (dL/dq from dL/dt, q = (u_c / S,
+"""The refiner's change of variables: ``ImageCoords.grad_q`` (dL/dq from dL/dt, q = (u_c / S,
 v_c / S, ln z)) against central finite differences of L(from_q(q)), in float64."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from nmr6d.geometry import Intrinsics
-from nmr6d.refine import RefineConfig, _Stepper
+from nmr6d.refine.optim import ImageCoords
 
 
 def test_grad_q_matches_finite_differences():
@@ -15,7 +15,7 @@ def test_grad_q_matches_finite_differences():
     B = 3
     t = np.stack([rng.uniform(-3, 3, B), rng.uniform(-1, 2, B), rng.uniform(6, 30, B)], 1)
     sizes = np.array([40.0, 120.0, 75.0])
-    st = _Stepper(RefineConfig(), K, sizes, B, t)
+    st = ImageCoords(K, sizes)
     # a smooth loss of t with a known gradient: L = a . t + 0.5 |M t|^2 per car
     a = rng.normal(size=(B, 3))
     M = rng.normal(size=(B, 3, 3))

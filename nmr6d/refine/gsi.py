@@ -8,7 +8,7 @@ car's origin on the ray through the centre (u_c, v_c) of its detected 2-D box,
 (pixels in the image frame, corner origin, as :class:`~nmr6d.geometry.Intrinsics`; metres in
 the camera frame, OpenCV axes). Whether the new state replaces the old one is decided by the
 hard mesh-mask IoU S^mm (each car's mesh rendered alone at native resolution against its mask,
-:func:`nmr6d.refine.native_ious`), by one of two rules:
+:func:`nmr6d.refine.windows.native_ious`), by one of two rules:
 
 * ``"paper"`` (default): replace when the IoU improves (strictly).
 * ``"release"`` (the released code): always when z0 > ``z_always`` (28 m), never when
@@ -26,9 +26,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import Intrinsics
-from .raster import MeshBatch
-from .refine import CarInput, mask_box, native_ious
+from nmr6d.geometry import Intrinsics
+from nmr6d.raster import MeshBatch
+
+from .types import CarInput
+from .windows import mask_box, native_ious
 
 GSI_RULES = ("paper", "release")
 
@@ -47,7 +49,7 @@ G_BEHIND = "behind_camera"  # z0 <= znear
 class GSIConfig:
     """rule: "paper" | "release"; z_always / z_never: metres, release rule's depth regimes;
     min_gain: release rule's IoU gain needed in between; occlusion: leave out of each car's IoU
-    the pixels that nearer cars' given masks cover (as in :mod:`nmr6d.refine`); znear: metres."""
+    the pixels that nearer cars' given masks cover (as the refiner does); znear: metres."""
 
     rule: str = "paper"
     z_always: float = 28.0

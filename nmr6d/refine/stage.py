@@ -4,8 +4,8 @@
 Reads a stage's ``detections.json`` (:mod:`nmr6d.detections`), and for every image: checks
 each detection (a bad one -- empty mask, mask outside the frame, unknown model id, non-finite
 pose, score under ``min_score`` -- is kept unrefined with its reason), runs GSI on all of the
-image's cars together (:func:`nmr6d.gsi.geometric_state_init`), then NMR on all of them
-together (:func:`nmr6d.refine.refine_image`: one batched render per step, occlusion aware when
+image's cars together (:func:`nmr6d.refine.gsi.geometric_state_init`), then NMR on all of them
+together (:func:`nmr6d.refine.core.refine_image`: one batched render per step, occlusion aware when
 set, keep best, stop at IoU 0.95), and records per detection the hard mesh-mask IoU before and
 after, the iterations and a status / reason. With ``top_k > 1`` each car is refined with each
 of its k most probable sub-class meshes and keeps the one whose refined silhouette matches the
@@ -50,7 +50,7 @@ from nmr6d.runner import add_parallel_arguments, file_digest, map_images, report
 GSI_MODES = ("paper", "code", "off")
 # With top_k > 1: refine every candidate mesh and keep the best refined IoU ("refined", k times
 # the work), or refine only the candidate of the best IoU at the given pose ("screened").
-MESH_CHOICES = ("refined", "screened")  # "code": the released code's rule (nmr6d.gsi "release")
+MESH_CHOICES = ("refined", "screened")  # "code": the released code's rule (refine.gsi "release")
 
 # Reasons a detection is not refined.
 K_EMPTY_MASK = "empty_mask"
@@ -88,7 +88,7 @@ class StageConfig:
         self.refine_config()  # validate the refiner's settings now, not in every image
 
     def refine_config(self) -> Any:
-        from nmr6d.refine import RefineConfig
+        from nmr6d.refine.types import RefineConfig
 
         try:
             return RefineConfig(**dict(self.refine))
@@ -165,14 +165,14 @@ def check_detection(d: DetectionRecord, im: ImageDetections, models: Mapping[int
 
 def _car(d: DetectionRecord, model: Any) -> Any:
     from nmr6d.geometry import quat_to_matrix
-    from nmr6d.refine import CarInput
+    from nmr6d.refine.types import CarInput
 
     return CarInput(model.pose_vertices(), model.faces, quat_to_matrix(d.quat), d.t,
                     d.mask_window, d.box, int(model.model_id), d.mask_origin)
 
 
 def _gsi_config(mode: str, occlusion: bool) -> Any:
-    from nmr6d.gsi import GSIConfig
+    from nmr6d.refine.gsi import GSIConfig
 
     return GSIConfig(rule="release" if mode == "code" else "paper", occlusion=occlusion)
 
@@ -191,8 +191,9 @@ class _Outcome:
 def _refine_cars(cars: list[Any], K: Any, cfg: StageConfig, rc: Any,
                  timing: dict[str, float]) -> list[_Outcome]:
     """GSI then NMR for the cars of one image (one mesh each)."""
-    from nmr6d.gsi import geometric_state_init
-    from nmr6d.refine import native_ious, refine_image
+    from nmr6d.refine.core import refine_image
+    from nmr6d.refine.gsi import geometric_state_init
+    from nmr6d.refine.windows import native_ious
 
     t0 = np.stack([c.t for c in cars])
     R0 = np.stack([c.R for c in cars])
@@ -230,7 +231,7 @@ def _refine_cars(cars: list[Any], K: Any, cfg: StageConfig, rc: Any,
 def _screen(cars: list[list[Any]], K: Any, rc: Any, timing: dict[str, float]) -> list[Any]:
     """Per car, the candidate mesh of the highest hard mesh-mask IoU at its given pose (one
     hard render per candidate: the cheap alternative to refining every candidate)."""
-    from nmr6d.refine import native_ious
+    from nmr6d.refine.windows import native_ious
 
     tic = time.perf_counter()
     best = [c[0] for c in cars]
@@ -389,7 +390,7 @@ def config_from_args(args: argparse.Namespace) -> StageConfig:
     preset = "paper" if args.paper else DEFAULT_PRESET
     kw = dict(PRESETS[preset])
     if args.optimizer is not None:  # an optimiser with its own settings replaces the preset's
-        from nmr6d.refine import ours_settings
+        from nmr6d.refine.types import ours_settings
 
         kw = {"optimizer": args.optimizer, **ours_settings(args.optimizer)}
     if args.rotation is not None:

@@ -1,0 +1,46 @@
+"""GSI and the Neural 6-DoF Mesh Refiner (NMR), one module a job:
+
+* :mod:`.types`: CarInput, RefineConfig, RefineResult and the status codes;
+* :mod:`.windows`: ROI windows, targets and the native hard mesh-mask IoU;
+* :mod:`.optim`: the optimisers (the paper's SGD; rprop and Adam in image-aligned coordinates)
+  and the translation prior;
+* :mod:`.gsi`: Geometric State Initialisation (the box-centre ray);
+* :mod:`.core`: :func:`refine_image`, the refiner itself;
+* :mod:`.stage`: the ``nmr6d refine`` stage on a ``detections.json``.
+
+The names below are importable from here (loaded on first use, so that ``nmr6d refine --help``
+does not import Warp).
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "types": ("CarInput", "RefineConfig", "RefineResult", "as_mask", "ours_settings",
+              "OPTIMIZERS", "REFINED", "UNCHANGED", "SKIPPED", "R_STOP_IOU", "R_MAX_ITER",
+              "R_INVALID", "R_NO_GAIN", "R_SMALL_MASK", "R_BEHIND",
+              "RECOMMENDED_SIGMA_FINAL", "RECOMMENDED_SIGMA_STEPS", "RECOMMENDED_PRIOR_WEIGHT"),
+    "windows": ("Window", "make_window", "mask_box", "native_ious", "projected_box",
+                "resample_to_window"),
+    "optim": ("ImageCoords", "TranslationPrior", "make_optimizer"),
+    "gsi": ("GSIConfig", "GSIResult", "geometric_state_init", "box_centre_translation",
+            "gsi_accept"),
+    "core": ("refine_image", "refine_car"),
+}
+_WHERE = {name: mod for mod, names in _EXPORTS.items() for name in names}
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str) -> Any:
+    mod = _WHERE.get(name)
+    if mod is None:
+        raise AttributeError(f"module 'nmr6d.refine' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{mod}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

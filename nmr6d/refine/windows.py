@@ -1,0 +1,221 @@
+"""ROI windows and targets: where each car is rendered, what it is compared with, and the
+hard mesh-mask IoU at the masks' native resolution (the refiner's keep-best and final check,
+GSI's and the depth search's criterion).
+
+A window is whole image pixels (px, corner origin) around the union of a car's mask box, its
+given box and its projected mesh, grown by a margin, clipped to the image and rendered at
+``s = min(1, max_px / long side)`` window pixels per image pixel (never upsampled). Targets are
+area-resampled (``cv2.INTER_AREA``: each window pixel holds the fraction of its footprint the
+mask covers). Poses: ``v_cam = R @ v + t``, t metres, OpenCV camera frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from nmr6d.geometry import Intrinsics
+from nmr6d.raster import MeshBatch, ViewSet, hard_rasterize
+
+from .types import CarInput
+
+
+@dataclass(frozen=True)
+class Window:
+    """An ROI window: image pixels [u0, u1) x [v0, v1) (whole pixels, corner origin) rendered at
+    out_w x out_h window pixels; K its intrinsics (``K_image.roi``)."""
+
+    u0: int
+    v0: int
+    u1: int
+    v1: int
+    out_w: int
+    out_h: int
+    K: Intrinsics
+
+    @property
+    def native(self) -> bool:
+        """True when the window is a plain crop (one window pixel per image pixel)."""
+        return self.out_w == self.u1 - self.u0 and self.out_h == self.v1 - self.v0
+
+
+def mask_box(mask: np.ndarray,
+             origin: tuple[int, int] = (0, 0)) -> tuple[int, int, int, int] | None:
+    """Bounding box (u0, v0, u1, v1) image px (whole pixels, u1/v1 exclusive) of mask > 0.5;
+    None when empty."""
+    m = np.asarray(mask) > 0.5
+    rows, cols = np.flatnonzero(m.any(1)), np.flatnonzero(m.any(0))
+    if rows.size == 0:
+        return None
+    return (int(cols[0]) + origin[0], int(rows[0]) + origin[1],
+            int(cols[-1]) + 1 + origin[0], int(rows[-1]) + 1 + origin[1])
+
+
+def projected_box(vertices: np.ndarray, R: np.ndarray, t: np.ndarray, K: Intrinsics,
+                  znear: float = 0.1) -> tuple[float, float, float, float] | None:
+    """Image box (u0, v0, u1, v1) px of the vertices R @ v + t in front of znear (metres);
+    None when none is."""
+    # called per car and step: plain dot products, no copies (fx, fy > 0, so the box is
+    # fx * min(x / z) + cx etc.)
+    pc = np.dot(np.asarray(vertices, np.float64), np.ascontiguousarray(np.asarray(R).T))
+    pc += np.asarray(t, np.float64)
+    if not pc[:, 2].min() > znear:
+        pc = pc[pc[:, 2] > znear]
+        if len(pc) == 0:
+            return None
+    iz = 1.0 / pc[:, 2]
+    u, v = pc[:, 0] * iz, pc[:, 1] * iz
+    box = (K.fx * u.min() + K.cx, K.fy * v.min() + K.cy, K.fx * u.max() + K.cx,
+           K.fy * v.max() + K.cy)
+    if not all(math.isfinite(b) for b in box):
+        return None
+    return tuple(float(b) for b in box)
+
+
+def make_window(boxes: list[tuple[float, float, float, float] | None], K: Intrinsics,
+                max_px: int | None, margin: float = 0.1, margin_px: float = 4.0) -> Window:
+    """Window around the union of ``boxes`` (image px; None entries ignored), grown by
+    ``max(margin_px, margin * long side)``, rounded out to whole pixels, clipped to the image,
+    at ``s = min(1, max_px / long side)`` (``max_px=None``: s = 1). With no box at all (or an
+    empty clip) a 1 x 1 window at the image's top-left pixel is returned."""
+    bs = [b for b in boxes if b is not None]
+    if bs:
+        a = np.array(bs, dtype=np.float64)
+        a0, b0 = a[:, 0].min(), a[:, 1].min()
+        a1, b1 = a[:, 2].max(), a[:, 3].max()
+        m = max(margin_px, margin * max(a1 - a0, b1 - b0))
+        # Clip in float first: projected boxes of a car near the camera can be huge.
+        u0 = int(math.floor(min(max(a0 - m, 0.0), K.width)))
+        v0 = int(math.floor(min(max(b0 - m, 0.0), K.height)))
+        u1 = int(math.ceil(min(max(a1 + m, 0.0), K.width)))
+        v1 = int(math.ceil(min(max(b1 + m, 0.0), K.height)))
+    else:
+        u0 = v0 = u1 = v1 = 0
+    if u1 <= u0 or v1 <= v0:
+        u0, v0 = min(u0, K.width - 1), min(v0, K.height - 1)
+        u1, v1 = u0 + 1, v0 + 1
+    bw, bh = u1 - u0, v1 - v0
+    s = 1.0 if max_px is None else min(1.0, max_px / max(bw, bh))
+    out_w, out_h = max(1, int(round(bw * s))), max(1, int(round(bh * s)))
+    return Window(u0, v0, u1, v1, out_w, out_h, K.roi((u0, v0, u1, v1), out_w, out_h))
+
+
+def resample_to_window(mask: np.ndarray, win: Window,
+                       origin: tuple[int, int] = (0, 0)) -> np.ndarray:
+    """The mask (values in [0, 1]; pixel (j, i) is image pixel (i + origin[0], j + origin[1]))
+    in the window, (out_h, out_w) float32: the exact crop of image pixels [u0, u1) x [v0, v1)
+    (zero where the array does not reach), area-resampled (``cv2.INTER_AREA``: the fraction of
+    each window pixel's footprint that the mask covers) when the window is not native."""
+    crop = np.zeros((win.v1 - win.v0, win.u1 - win.u0), np.float32)
+    h, w = mask.shape
+    i0, j0 = win.u0 - origin[0], win.v0 - origin[1]
+    ia, ja = max(i0, 0), max(j0, 0)
+    ib, jb = min(i0 + crop.shape[1], w), min(j0 + crop.shape[0], h)
+    if ib > ia and jb > ja:
+        crop[ja - j0:jb - j0, ia - i0:ib - i0] = mask[ja:jb, ia:ib]
+    if win.native:
+        return crop
+    out = cv2.resize(crop, (win.out_w, win.out_h), interpolation=cv2.INTER_AREA)
+    return np.clip(out, 0.0, 1.0, out=out)  # INTER_AREA may round to 1 + 1e-7
+
+
+def boxes_overlap(w: Window, b: tuple[float, float, float, float] | None) -> bool:
+    """Whether box ``b`` (image px; None: no box) overlaps window ``w``."""
+    return b is not None and b[0] < w.u1 and b[2] > w.u0 and b[1] < w.v1 and b[3] > w.v0
+
+
+def targets(cars: list[CarInput], wins: list[Window], z: np.ndarray, occlusion: bool,
+             mboxes: list) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Per car: the target mask (its given mask resampled into its window) and the weight
+    (with ``occlusion``: 1 - the coverage of the given masks of the cars nearer by ``z``)."""
+    masks, weights = [], []
+    for i, (car, win) in enumerate(zip(cars, wins, strict=True)):
+        masks.append(resample_to_window(car.mask, win, car.mask_origin))
+        wgt = np.ones((win.out_h, win.out_w), np.float32)
+        if occlusion:
+            cover = np.zeros_like(wgt)
+            for j, other in enumerate(cars):
+                if j != i and z[j] < z[i] and boxes_overlap(win, mboxes[j]):
+                    cover += resample_to_window(other.mask, win, other.mask_origin)
+            wgt = 1.0 - np.minimum(cover, 1.0)
+        weights.append(wgt)
+    return masks, weights
+
+
+def hard_ious(h: np.ndarray, m: np.ndarray, w: np.ndarray, off: np.ndarray) -> np.ndarray:
+    """Weighted IoU per view of a hard silhouette h (0/1) and the target m with weights w, all
+    flat (n_pixels,) in views starting at ``off`` (each view non-empty)."""
+    h, m, w = (np.asarray(a, np.float64) for a in (h, m, w))
+    inter = np.add.reduceat(w * h * m, off)
+    union = np.add.reduceat(w * (h + m - h * m), off)
+    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+
+
+def native_ious(cars: list[CarInput], K: Intrinsics, R: np.ndarray, t: np.ndarray,
+                mesh: MeshBatch | None = None, occlusion: bool = False,
+                z_order: np.ndarray | None = None, znear: float = 0.1, threads: int = 1,
+                device: str = "cpu",
+                mboxes: list | None = None) -> np.ndarray:
+    """Hard mesh-mask IoU of every car at pose (R (B, 3, 3), t (B, 3) m) at the masks' native
+    resolution, in windows holding each mask and projection (equal to the full-frame IoU).
+    ``t`` may also be (S, B, 3) (and ``R`` (S, B, 3, 3) or shared), S candidate poses per car:
+    the result is then (S, B), with one window and one target per car for all S (as the depth
+    search and the final check need).
+    Each car is rendered alone (other cars do not occlude it); with ``occlusion`` the pixels
+    covered by the given masks of cars nearer by ``z_order`` (default the (first) t_z) are left
+    out. ``mboxes``: the cars' union mask boxes when the caller has them (default: computed).
+    """
+    B = len(cars)
+    t = np.asarray(t, np.float64)
+    T = t.reshape(-1, B, 3)
+    RS = np.broadcast_to(np.asarray(R, np.float64).reshape(-1, B, 3, 3), (len(T), B, 3, 3))
+    mesh = mesh or MeshBatch.pack([(c.vertices, c.faces) for c in cars])
+    mboxes = mboxes if mboxes is not None else [union_mask_box(c) for c in cars]
+    wins = []
+    for i, c in enumerate(cars):
+        boxes = [mboxes[i]] + [projected_box(c.vertices, Rs[i], ts[i], K, znear)
+                               for Rs, ts in zip(RS, T, strict=True)]
+        wins.append(make_window(boxes, K, None, 0.0, 2.0))
+    z = T[0, :, 2] if z_order is None else np.asarray(z_order)
+    masks, weights = targets(cars, wins, z, occlusion, mboxes)
+    views = ViewSet([w.K for w in wins])
+    M, W, own = views.pack(masks, "masks"), views.pack(weights, "weights"), views.pix_view()
+    out = []
+    for Rs, ts in zip(RS, T, strict=True):
+        hr = hard_rasterize(mesh, Rs, ts, views, np.arange(B), znear=znear, threads=threads,
+                            device=device)
+        # car i renders alone into view i: its hard mask is where view i shows instance i
+        out.append(hard_ious(views.pack(hr.instance) == own, M, W, views.off))
+    return np.stack(out) if t.ndim == 3 else out[0]
+
+
+def compact(car: CarInput) -> CarInput:
+    """The car with its mask cut to the float32 box of its non-zero pixels (same values, origin
+    moved): each step resamples the masks, and a full-frame mask per car is large."""
+    m = np.asarray(car.mask)
+    rows, cols = np.flatnonzero((m > 0).any(1)), np.flatnonzero((m > 0).any(0))
+    if rows.size == 0:
+        crop, origin = np.zeros((1, 1), np.float32), car.mask_origin
+    else:
+        crop = m[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1].astype(np.float32)
+        origin = (car.mask_origin[0] + int(cols[0]), car.mask_origin[1] + int(rows[0]))
+    return CarInput(car.vertices, car.faces, car.R, car.t, crop, car.box, car.model_id, origin)
+
+
+def long_side(b: tuple[float, float, float, float] | None) -> float:
+    """A box's long side in px (at least 1; 1 for no box)."""
+    return max(b[2] - b[0], b[3] - b[1], 1.0) if b is not None else 1.0
+
+
+def union_mask_box(car: CarInput) -> tuple[float, float, float, float] | None:
+    """The union of the car's mask box and its given box (image px; None when neither)."""
+    mb = mask_box(car.mask, car.mask_origin)
+    if car.box is None:
+        return mb
+    if mb is None:
+        return car.box
+    return (min(mb[0], car.box[0]), min(mb[1], car.box[1]), max(mb[2], car.box[2]),
+            max(mb[3], car.box[3]))
