@@ -318,6 +318,32 @@ def test_occlusion_weights_leave_out_nearer_cars(car) -> None:
     assert r[1].iou_start == pytest.approx(1.0)
 
 
+def test_candidate_groups_equal_separate_calls() -> None:
+    """Candidate meshes of one car refined side by side (``groups``) give exactly what
+    refining each candidate in its own call gives, occlusion weights included: the other
+    car counts once, and a car's own candidates never occlude it."""
+    corpus = builtin_corpus()
+    a0, a1, b = ((corpus[m].pose_vertices(), corpus[m].faces) for m in (20, 21, 22))
+    t_front, t_rear = np.array([0.6, 1.6, 12.0]), np.array([1.4, 1.6, 17.0])
+    masks = render_masks([a0, b], [R_TRUE, R_TRUE], [t_front, t_rear])
+    off = np.array([0.15, 0.0, 0.8])
+    front = [CarInput(*m, R_TRUE, t_front + off, masks[0]) for m in (a0, a1)]
+    rear = [CarInput(*m, R_TRUE, t_rear - off, masks[1]) for m in (b, a1)]
+    cfg = RefineConfig(optimizer="rprop", occlusion=True, iterations=6, prior_weight=0.04,
+                       depth_search=0.06, depth_search_steps=5)
+    together = refine_image([front[0], front[1], rear[0], rear[1]], K, cfg,
+                            groups=np.array([0, 0, 1, 1]))
+    for k in (0, 1):
+        alone = refine_image([front[k], rear[k]], K, cfg)
+        for got, want in zip((together[k], together[2 + k]), alone, strict=True):
+            np.testing.assert_array_equal(got.t, want.t)
+            assert got.iou_start == want.iou_start and got.iou_best == want.iou_best
+            assert got.history == want.history and got.reason == want.reason
+    # the rear car's weights leave out the front car's mask once (as with one front entry)
+    assert together[2].iou_start == refine_image([front[0], rear[0]], K, cfg)[1].iou_start
+    assert together[2].iou_start != refine_image(rear[:1], K, cfg)[0].iou_start
+
+
 # ------------------------------------------------------------------------------------------
 # variants, determinism, batching
 # ------------------------------------------------------------------------------------------

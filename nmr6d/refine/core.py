@@ -71,9 +71,11 @@ class _Image:
     mesh: MeshBatch
     mboxes: list
     sizes: np.ndarray
+    groups: np.ndarray | None
 
     @staticmethod
-    def of(cars: list[CarInput], K: Intrinsics, cfg: RefineConfig) -> _Image:
+    def of(cars: list[CarInput], K: Intrinsics, cfg: RefineConfig,
+           groups: np.ndarray | None) -> _Image:
         cars = [compact(c) for c in cars]
         mboxes = [union_mask_box(c) for c in cars]
         # the car's size on the image: its projected box at the start pose (a partly hidden
@@ -82,14 +84,16 @@ class _Image:
             projected_box(c.vertices, c.R, c.t, K, cfg.raster.znear)))
             for i, c in enumerate(cars)])
         return _Image(cars, K, cfg, np.stack([c.R for c in cars]), np.stack([c.t for c in cars]),
-                      MeshBatch.pack([(c.vertices, c.faces) for c in cars]), mboxes, sizes)
+                      MeshBatch.pack([(c.vertices, c.faces) for c in cars]), mboxes, sizes,
+                      groups)
 
     def native_ious(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
         """Native hard IoUs at poses R, t (as :func:`.windows.native_ious`), occlusion weights
         by the start depths."""
         r = self.cfg.raster
         return native_ious(self.cars, self.K, R, t, self.mesh, self.cfg.occlusion,
-                           self.t0[:, 2], r.znear, r.threads, r.device, self.mboxes)
+                           self.t0[:, 2], r.znear, r.threads, r.device, self.mboxes,
+                           self.groups)
 
 
 @dataclass
@@ -131,16 +135,18 @@ class _Track:
                 self.active[i], self.reason[i] = False, R_MAX_ITER
 
 
-def refine_image(cars: list[CarInput], K: Intrinsics,
-                 config: RefineConfig | None = None) -> list[RefineResult]:
+def refine_image(cars: list[CarInput], K: Intrinsics, config: RefineConfig | None = None,
+                 groups: np.ndarray | None = None) -> list[RefineResult]:
     """Refine all cars of one image together (one batched soft render per step). K: the
-    image's intrinsics (the masks' frame). Returns one :class:`RefineResult` per car, in
-    order."""
+    image's intrinsics (the masks' frame). ``groups`` (B,): entries with the same value are
+    candidate meshes of one car (one mask), refined side by side and independently: for the
+    occlusion weights each other car counts once (default: every entry is its own car).
+    Returns one :class:`RefineResult` per entry, in order."""
     cfg = config or RefineConfig()
     B = len(cars)
     if B == 0:
         return []
-    im = _Image.of(cars, K, cfg)
+    im = _Image.of(cars, K, cfg, groups)
     status, reason = [""] * B, [""] * B
     active = np.ones(B, bool)
     for i, c in enumerate(im.cars):
@@ -177,7 +183,8 @@ def _steps(im: _Image, t: np.ndarray, track: _Track, optimizer: SGD | Rprop | Ad
                             K, cfg.roi_max_px, cfg.roi_margin, cfg.roi_margin_px)
                 if active[i] else dummy for i in range(B)]
         views = ViewSet([w.K for w in wins])
-        masks, weights = targets(cars, wins, im.t0[:, 2], cfg.occlusion, im.mboxes)
+        masks, weights = targets(cars, wins, im.t0[:, 2], cfg.occlusion, im.mboxes,
+                                 im.groups)
         for i in range(B):
             if not active[i]:
                 masks[i][:] = 0.0

@@ -189,8 +189,9 @@ class _Outcome:
 
 
 def _refine_cars(cars: list[Any], K: Any, cfg: StageConfig, rc: Any,
-                 timing: dict[str, float]) -> list[_Outcome]:
-    """GSI then NMR for the cars of one image (one mesh each)."""
+                 timing: dict[str, float], groups: np.ndarray) -> list[_Outcome]:
+    """GSI then NMR for the cars of one image, all candidate meshes side by side (``groups``:
+    the car of each entry, as :func:`nmr6d.refine.core.refine_image` takes it)."""
     from nmr6d.refine.core import refine_image
     from nmr6d.refine.gsi import geometric_state_init
     from nmr6d.refine.windows import native_ious
@@ -207,14 +208,14 @@ def _refine_cars(cars: list[Any], K: Any, cfg: StageConfig, rc: Any,
     else:  # NMR measures its start itself; GSI alone off: nothing moves, measure it here
         t_start = t0
         iou_start = (np.full(len(cars), np.nan) if cfg.nmr else
-                     native_ious(cars, K, R0, t0, occlusion=rc.occlusion))
+                     native_ious(cars, K, R0, t0, occlusion=rc.occlusion, groups=groups))
         reasons = ["" for _ in cars]
     timing["gsi"] += time.perf_counter() - tic
     tic = time.perf_counter()
     out = []
     if cfg.nmr:
         starts = [dataclasses.replace(c, t=t_start[i]) for i, c in enumerate(cars)]
-        res = refine_image(starts, K, rc)
+        res = refine_image(starts, K, rc, groups)
         for i, r in enumerate(res):
             start = r.iou_start if np.isnan(iou_start[i]) else float(iou_start[i])
             out.append(_Outcome(r.t, r.R, start, float(r.iou_best), r.iterations,
@@ -277,13 +278,15 @@ def refine_detections(im: ImageDetections, models: Mapping[int, Any],
     if cars and cfg.mesh_choice == "screened" and max(len(c) for c in cars) > 1:
         cars = [[c] for c in _screen(cars, im.intrinsics, rc, timing)]
     if cars:
+        # every candidate mesh of every car in one batch (one render per step for all); each
+        # car keeps its candidate of the best refined IoU (the first on a tie)
+        flat = [c for cands in cars for c in cands]
+        groups = np.repeat(np.arange(len(cars)), [len(c) for c in cars])
         best: list[tuple[_Outcome, Any] | None] = [None] * len(cars)
-        for k in range(max(len(c) for c in cars)):
-            # the k-th candidate mesh of every car (cars with fewer candidates: their last)
-            batch = [c[min(k, len(c) - 1)] for c in cars]
-            for i, o in enumerate(_refine_cars(batch, im.intrinsics, cfg, rc, timing)):
-                if best[i] is None or o.iou_after > best[i][0].iou_after:
-                    best[i] = (o, batch[i])
+        for i, o, car in zip(groups, _refine_cars(flat, im.intrinsics, cfg, rc, timing, groups),
+                             flat, strict=True):
+            if best[i] is None or o.iou_after > best[i][0].iou_after:
+                best[i] = (o, car)
         for i, j in enumerate(idx):
             o, car = best[i]
             d = dets[j]

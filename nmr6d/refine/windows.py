@@ -127,10 +127,25 @@ def boxes_overlap(w: Window, b: tuple[float, float, float, float] | None) -> boo
     return b is not None and b[0] < w.u1 and b[2] > w.u0 and b[1] < w.v1 and b[3] > w.v0
 
 
+def group_leaders(groups: np.ndarray | None, B: int) -> tuple[np.ndarray, np.ndarray]:
+    """(group (B,), leader (B,) bool) of B cars: ``groups[i]`` says which physical car entry i
+    is (entries of one group are candidate meshes of one detection, with one mask); the
+    leader is a group's first entry. None: every entry is a car of its own."""
+    g = np.arange(B) if groups is None else np.asarray(groups).reshape(-1)
+    if len(g) != B:
+        raise ValueError(f"groups: need one per car ({B}), got {len(g)}")
+    lead = np.zeros(B, bool)
+    lead[np.unique(g, return_index=True)[1]] = True
+    return g, lead
+
+
 def targets(cars: list[CarInput], wins: list[Window], z: np.ndarray, occlusion: bool,
-             mboxes: list) -> tuple[list[np.ndarray], list[np.ndarray]]:
+            mboxes: list, groups: np.ndarray | None = None
+            ) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Per car: the target mask (its given mask resampled into its window) and the weight
-    (with ``occlusion``: 1 - the coverage of the given masks of the cars nearer by ``z``)."""
+    (with ``occlusion``: 1 - the coverage of the given masks of the cars nearer by ``z``, each
+    other car counted once however many candidate entries it has: ``groups``)."""
+    g, lead = group_leaders(groups, len(cars))
     masks, weights = [], []
     for i, (car, win) in enumerate(zip(cars, wins, strict=True)):
         masks.append(resample_to_window(car.mask, win, car.mask_origin))
@@ -138,7 +153,8 @@ def targets(cars: list[CarInput], wins: list[Window], z: np.ndarray, occlusion: 
         if occlusion:
             cover = np.zeros_like(wgt)
             for j, other in enumerate(cars):
-                if j != i and z[j] < z[i] and boxes_overlap(win, mboxes[j]):
+                if (g[j] != g[i] and lead[j] and z[j] < z[i]
+                        and boxes_overlap(win, mboxes[j])):
                     cover += resample_to_window(other.mask, win, other.mask_origin)
             wgt = 1.0 - np.minimum(cover, 1.0)
         weights.append(wgt)
@@ -157,8 +173,8 @@ def hard_ious(h: np.ndarray, m: np.ndarray, w: np.ndarray, off: np.ndarray) -> n
 def native_ious(cars: list[CarInput], K: Intrinsics, R: np.ndarray, t: np.ndarray,
                 mesh: MeshBatch | None = None, occlusion: bool = False,
                 z_order: np.ndarray | None = None, znear: float = 0.1, threads: int = 1,
-                device: str = "cpu",
-                mboxes: list | None = None) -> np.ndarray:
+                device: str = "cpu", mboxes: list | None = None,
+                groups: np.ndarray | None = None) -> np.ndarray:
     """Hard mesh-mask IoU of every car at pose (R (B, 3, 3), t (B, 3) m) at the masks' native
     resolution, in windows holding each mask and projection (equal to the full-frame IoU).
     ``t`` may also be (S, B, 3) (and ``R`` (S, B, 3, 3) or shared), S candidate poses per car:
@@ -166,7 +182,8 @@ def native_ious(cars: list[CarInput], K: Intrinsics, R: np.ndarray, t: np.ndarra
     search and the final check need).
     Each car is rendered alone (other cars do not occlude it); with ``occlusion`` the pixels
     covered by the given masks of cars nearer by ``z_order`` (default the (first) t_z) are left
-    out. ``mboxes``: the cars' union mask boxes when the caller has them (default: computed).
+    out. ``mboxes``: the cars' union mask boxes when the caller has them (default: computed);
+    ``groups``: which entries are candidates of one car (:func:`group_leaders`).
     """
     B = len(cars)
     t = np.asarray(t, np.float64)
@@ -180,7 +197,7 @@ def native_ious(cars: list[CarInput], K: Intrinsics, R: np.ndarray, t: np.ndarra
                                for Rs, ts in zip(RS, T, strict=True)]
         wins.append(make_window(boxes, K, None, 0.0, 2.0))
     z = T[0, :, 2] if z_order is None else np.asarray(z_order)
-    masks, weights = targets(cars, wins, z, occlusion, mboxes)
+    masks, weights = targets(cars, wins, z, occlusion, mboxes, groups)
     views = ViewSet([w.K for w in wins])
     M, W, own = views.pack(masks, "masks"), views.pack(weights, "weights"), views.pix_view()
     out = []
