@@ -120,7 +120,8 @@ class DetectionRecord:
     (w, x, y, z) of R; pose (6,) a b c (radians, the labels' branch) x y z (metres);
     mask_window bool (h, w) at ``mask_origin`` (u, v) px; area: the mask's pixels at full
     resolution (None: unknown); refine: what the last refining stage did; source: for an
-    ensembled detection, the index of the input model that supplied it.
+    ensembled detection, the index of the input model that supplied it; mask_probs: the mask
+    head's (M, M) probabilities over the box (None: not recorded), see :meth:`soft_window`.
     """
 
     box: tuple[float, float, float, float]
@@ -135,6 +136,7 @@ class DetectionRecord:
     area: float | None = None
     refine: RefineInfo = field(default_factory=RefineInfo)
     source: int | None = None
+    mask_probs: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def t(self) -> np.ndarray:
@@ -168,6 +170,16 @@ class DetectionRecord:
         out[v:v + hh, u:u + ww] = self.mask_window[:hh, :ww]
         return out
 
+    def soft_window(self) -> np.ndarray:
+        """The mask head's probabilities at the pixels of ``mask_window`` (float32 (h, w), same
+        origin): ``mask_probs`` sampled bilinearly at each pixel centre (cell (i, j) of the
+        M x M grid spans 1 / M of the box; border values beyond its outer cell centres), as
+        the detector pastes its masks before the threshold. ValueError when there are none."""
+        if self.mask_probs is None:
+            raise ValueError("this detection has no mask probabilities (mask_probs): its "
+                             "detections.json was written without them")
+        return paste_probs(self.mask_probs, self.box, self.mask_origin, self.mask_window.shape)
+
     def car_pose(self) -> CarPose:
         """As a :class:`CarPose` (model id, a b c x y z, score, full-resolution area)."""
         return CarPose(int(self.model_id), np.asarray(self.pose, dtype=np.float64),
@@ -185,7 +197,30 @@ class DetectionRecord:
              "refine": self.refine.to_json()}
         if self.source is not None:
             d["source"] = int(self.source)
+        if self.mask_probs is not None:
+            q = np.clip(np.rint(np.asarray(self.mask_probs, np.float64) * 255), 0, 255)
+            d["mask_probs"] = {"size": int(q.shape[0]), "u8": q.astype(int).ravel().tolist()}
         return d
+
+
+def paste_probs(probs: np.ndarray, box: Sequence[float], origin: tuple[int, int],
+                shape: tuple[int, int]) -> np.ndarray:
+    """(M, M) probabilities over ``box`` (u0, v0, u1, v1) px sampled bilinearly at the pixel
+    centres of the (h, w) window at ``origin`` (u, v) px -> float32 (h, w) (the sampling of
+    ``torch.nn.functional.grid_sample``, align_corners=False, border padding)."""
+    p = np.asarray(probs, np.float64)
+    M = p.shape[0]
+    h, w = shape
+    u0, v0, u1, v1 = (float(x) for x in box)
+    bw, bh = max(u1 - u0, 1e-6), max(v1 - v0, 1e-6)
+    # a pixel centre's position in grid cells (cell k's centre at k), clamped to the border
+    x = np.clip((np.arange(w) + origin[0] + 0.5 - u0) / bw * M - 0.5, 0, M - 1)
+    y = np.clip((np.arange(h) + origin[1] + 0.5 - v0) / bh * M - 0.5, 0, M - 1)
+    x0, y0 = np.minimum(x.astype(int), M - 2), np.minimum(y.astype(int), M - 2)
+    fx, fy = (x - x0)[None, :], (y - y0)[:, None]
+    a, b = p[np.ix_(y0, x0)], p[np.ix_(y0, x0 + 1)]
+    c, d = p[np.ix_(y0 + 1, x0)], p[np.ix_(y0 + 1, x0 + 1)]
+    return ((a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -271,6 +306,7 @@ def _record_from_json(d: Any, where: str) -> DetectionRecord:
                           int(ri.get("iterations", 0)), str(ri.get("status", S_DETECTED)),
                           str(ri.get("reason", "")))
         source = d.get("source")
+        probs = _mask_probs(d.get("mask_probs"))
     except (TypeError, ValueError) as e:
         raise ValueError(f"{where}: malformed field ({e})") from None
     if info.status not in STATUSES:
@@ -278,7 +314,19 @@ def _record_from_json(d: Any, where: str) -> DetectionRecord:
                          f"{', '.join(STATUSES)}")
     return DetectionRecord(tuple(float(x) for x in box), score, model_id,
                            float(d.get("class_prob", 1.0)), quat, pose, win, origin, top,
-                           area, info, None if source is None else int(source))
+                           area, info, None if source is None else int(source), probs)
+
+
+def _mask_probs(m: Any) -> np.ndarray | None:
+    """The optional ``mask_probs`` field: {"size": M, "u8": M * M values 0..255} -> (M, M)."""
+    if m is None:
+        return None
+    M = int(m["size"])
+    q = np.asarray(m["u8"], dtype=np.float64)
+    if M < 2 or q.shape != (M * M,) or q.min() < 0 or q.max() > 255:
+        raise ValueError(f"mask_probs: need size >= 2 and size^2 values in 0..255, got size "
+                         f"{M} and {q.size} values")
+    return (q / 255.0).reshape(M, M).astype(np.float32)
 
 
 def image_from_json(im: Any, where: str) -> ImageDetections:
@@ -392,7 +440,8 @@ __all__ = [
     "APOLLO_NAME", "DETECTIONS_NAME", "DETECTIONS_VERSION", "MASK_THRESHOLD", "STATUSES",
     "SUBMISSION_NAME", "TOP_MODELS", "DetectionRecord", "Frame", "ImageDetections",
     "RefineInfo", "image_from_json", "image_to_json", "outputs_line", "quat_to_label_euler",
-    "read_detections", "read_detections_doc", "read_detections_meta", "rle_decode",
+    "paste_probs", "read_detections", "read_detections_doc", "read_detections_meta",
+    "rle_decode",
     "rle_encode", "to_submission",
     "write_detections", "write_stage_outputs",
 ]

@@ -875,9 +875,12 @@ class DetectorLoss(nn.Module):
 
     def __init__(self, cfg: DetectorConfig, bayesian: bool = True,
                  init_weights: Sequence[float] = PAPER_INIT_WEIGHTS, size_weight: float = 1.0,
-                 offset_weight: float = 1.0, mask_weight: float = 1.0) -> None:
+                 offset_weight: float = 1.0, mask_weight: float = 1.0,
+                 shape_targets: torch.Tensor | None = None) -> None:
         super().__init__()
         self.cfg = cfg
+        # (num_classes, num_classes) soft sub-class labels, row = true class (None: one-hot)
+        self.register_buffer("shape_targets", shape_targets, persistent=False)
         self.inst = UncertaintyWeights(init_weights, learn=bayesian)
         self.size_weight, self.offset_weight, self.mask_weight = (size_weight, offset_weight,
                                                                   mask_weight)
@@ -916,7 +919,11 @@ class DetectorLoss(nn.Module):
             m_t = roi_align(masks, mrois, cfg.mask_size, 1.0, cfg.sampling_ratio)[:, 0] >= 0.5
             l_mask = F.binary_cross_entropy_with_logits(out.mask_logits, m_t.float())
             labels = torch.cat([t.model_ids for t in targets]).long()
-            l_shape = F.cross_entropy(out.cls_logits, labels)
+            if self.shape_targets is None:
+                l_shape = F.cross_entropy(out.cls_logits, labels)
+            else:  # cross entropy against the soft labels of the true classes
+                l_shape = -(self.shape_targets[labels]
+                            * F.log_softmax(out.cls_logits, -1)).sum(-1).mean()
             q_t = encode_rotation(torch.cat([t.quats for t in targets]).float(), out.box_world,
                                   cfg)
             q = F.normalize(out.quat, dim=-1)

@@ -147,7 +147,8 @@ def predict_image(model: DualHeadsDetector, image: np.ndarray, K: Intrinsics,
                                     int(det.model_ids[i]), float(det.class_probs[i]), q,
                                     np.concatenate([quat_to_label_euler(q), t]),
                                     win, origin, top,
-                                    float(win.sum()) * frame.area_factor()))
+                                    float(win.sum()) * frame.area_factor(),
+                                    mask_probs=det.masks[i].float().numpy()))
     return ImageDetections(W, H, K.with_size(W, H), recs, frame)
 
 

@@ -25,9 +25,10 @@ loads it. A cached file without a key (e.g. an official ``sim_mat.npy``) is trus
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import warnings
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -110,6 +111,27 @@ def compute_similarity(models: Mapping[int, CarModel], threads: int = 1) -> np.n
     idx = np.asarray(ids, dtype=np.int64)
     full[np.ix_(idx, idx)] = np.clip(sim, 0.0, 1.0)
     return full
+
+
+def soft_labels(sim: np.ndarray, ids: Sequence[int], tau: float) -> np.ndarray:
+    """Sub-class training targets from the similarity matrix: row i (a model id in ``ids``) is
+    ``softmax_j((sim[i, j] - 1) / tau)`` over the ids in ``ids`` (zero elsewhere), so a label
+    keeps most of its mass and gives the rest to the models whose shapes are most like it.
+    sim (79, 79) indexed by model id; tau > 0 (smaller: nearer one-hot). Returns (79, 79)
+    float64 whose rows for ``ids`` sum to 1 (other rows one-hot)."""
+    if not (math.isfinite(tau) and tau > 0):
+        raise ValueError(f"tau must be positive, got {tau!r}")
+    n = sim.shape[0]
+    out = np.eye(n)
+    idx = np.asarray(sorted({int(i) for i in ids}), dtype=np.int64)
+    sub = np.asarray(sim, np.float64)[np.ix_(idx, idx)]
+    if not np.all(np.isfinite(sub)):
+        raise ValueError("similarity matrix: NaN between models that the labels use")
+    logits = (sub - 1.0) / tau
+    e = np.exp(logits - logits.max(1, keepdims=True))
+    out[idx] = 0.0
+    out[np.ix_(idx, idx)] = e / e.sum(1, keepdims=True)
+    return out
 
 
 def _key(models: Mapping[int, CarModel]) -> str:

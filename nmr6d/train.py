@@ -108,7 +108,9 @@ class TrainConfig:
     parameters to ``out/rank<r>_params.pt`` (a testing aid for the DDP check);
     input_scale / crop_top: override the preset's ``DetectorConfig.input_scale`` /
     ``crop_top_frac`` (None: keep); stop_after: stop (and save) after this many steps in
-    total without changing the schedule (a run in parts; not a resume key).
+    total without changing the schedule (a run in parts; not a resume key); soft_labels: when
+    set, the sub-class loss takes soft labels from the data folder's similarity matrix at this
+    temperature (:func:`nmr6d.similarity.soft_labels`; None: one-hot labels).
     """
 
     data: str
@@ -137,11 +139,12 @@ class TrainConfig:
     input_scale: float | None = None
     crop_top: float | None = None
     stop_after: int | None = None
+    soft_labels: float | None = None
 
     #: fields that must match when resuming (the schedule included)
     RESUME_KEYS = ("seed", "batch_size", "world_size", "epochs", "lr", "max_steps",
                    "weight_decay", "warmup", "bayesian", "val_fraction", "min_pixels",
-                   "grad_clip")
+                   "grad_clip", "soft_labels")
 
     def detector_config(self) -> DetectorConfig:
         """The preset with this run's input scale / crop."""
@@ -340,6 +343,18 @@ def _train_ids(ds: KaggleDataset, cfg: TrainConfig) -> list[str]:
     return list(ds.image_ids)
 
 
+def _shape_targets(cfg: TrainConfig, ds: Any, ids: list[str]) -> torch.Tensor | None:
+    """The soft sub-class labels of ``cfg.soft_labels`` over the models the training images
+    label (None without soft labels)."""
+    if cfg.soft_labels is None:
+        return None
+    from nmr6d.similarity import folder_similarity, soft_labels
+
+    used = {int(c.model_id) for i in ids for c in ds.labels[i]}
+    return torch.from_numpy(soft_labels(folder_similarity(cfg.data), sorted(used),
+                                        float(cfg.soft_labels))).float()
+
+
 def _check_resume(ck: dict[str, Any], cfg: TrainConfig, dcfg: DetectorConfig, path: Path) -> None:
     old = ck.get("train_config", {})
     diff = [f"{k} {old[k]!r} -> {getattr(cfg, k)!r}" for k in TrainConfig.RESUME_KEYS
@@ -386,7 +401,8 @@ def _train_loop(rank: int, cfg: TrainConfig, device: torch.device) -> dict[str, 
 
     torch.manual_seed(cfg.seed)
     model = DualHeadsDetector(dcfg)
-    loss = DetectorLoss(dcfg, bayesian=cfg.bayesian, init_weights=PAPER_INIT_WEIGHTS)
+    loss = DetectorLoss(dcfg, bayesian=cfg.bayesian, init_weights=PAPER_INIT_WEIGHTS,
+                        shape_targets=_shape_targets(cfg, ds, ids))
     module = TrainModule(model, loss).to(device)
     if cfg.channels_last:
         module = module.to(memory_format=torch.channels_last)
@@ -648,6 +664,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="torch device")
     p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--soft-labels", type=float, default=None, metavar="TAU",
+                   help="sub-class soft labels from the data's similarity matrix at "
+                        "temperature TAU (e.g. 0.02; default: one-hot labels)")
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
@@ -657,7 +676,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                        save_every=args.save_every, world_size=args.world_size,
                        threads=args.threads, model=args.model, device=args.device,
                        restart=args.restart, progress=not args.no_progress,
-                       input_scale=args.input_scale, crop_top=args.crop_top)
+                       input_scale=args.input_scale, crop_top=args.crop_top,
+                       soft_labels=args.soft_labels)
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -360,6 +360,44 @@ def test_loss_falls_when_overfitting():
     assert all(p.grad is not None for p in mod.parameters())
 
 
+def test_soft_sub_class_labels():
+    """Soft labels from the similarity matrix: each used row a distribution over the used
+    models, most mass on the true one, the rest by similarity; one-hot soft labels give the
+    plain cross entropy, and soft ones another loss."""
+    from nmr6d.similarity import soft_labels
+
+    rng = np.random.default_rng(1)
+    sim = rng.uniform(0.6, 0.95, (79, 79))
+    sim = (sim + sim.T) / 2
+    np.fill_diagonal(sim, 1.0)
+    used = [3, 7, 11, 40]
+    Q = soft_labels(sim, used, 0.02)
+    np.testing.assert_allclose(Q[used].sum(1), 1.0)
+    assert np.all(Q[used][:, [i for i in range(79) if i not in used]] == 0)
+    assert all(Q[i].argmax() == i for i in used)
+    j = max((k for k in used if k != 3), key=lambda k: sim[3, k])  # most similar to 3
+    assert Q[3, j] == max(Q[3, k] for k in used if k != 3) and Q[3, j] > 0
+    np.testing.assert_array_equal(Q[5], np.eye(79)[5])  # an unused row stays one-hot
+    with pytest.raises(ValueError):
+        soft_labels(sim, used, 0.0)
+    rng = np.random.default_rng(0)
+    K = Intrinsics(100.0, 100.0, 64.0, 32.0, 128, 64)
+    images, targets = _targets(*_scene(rng), K)
+    Qs = soft_labels(sim, used + targets.model_ids.tolist(), 0.2)
+    parts = {}
+    for name, Qm in (("hard", None), ("onehot", torch.eye(79)),
+                     ("soft", torch.from_numpy(Qs).float())):
+        torch.manual_seed(0)
+        net = DualHeadsDetector(TINY)
+        with torch.no_grad():  # confident logits (an untrained head's are nearly uniform)
+            net.roi_heads.cls.bias.copy_(torch.linspace(-4.0, 4.0, 79))
+        mod = TrainModule(net, DetectorLoss(TINY, shape_targets=Qm))
+        parts[name] = mod(images[None], [targets], torch.Generator().manual_seed(0),
+                          jitter=False).parts
+    assert parts["onehot"]["shape"] == pytest.approx(parts["hard"]["shape"], rel=1e-6)
+    assert abs(parts["soft"]["shape"] - parts["hard"]["shape"]) > 0.05
+
+
 def test_paste_mask_and_rle():
     m = torch.zeros((28, 28))
     m[:, 14:] = 1.0

@@ -6,6 +6,7 @@ import json
 import shutil
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -352,3 +353,65 @@ def test_a_dying_worker_costs_one_image_not_the_run(tmp_path):
     # an image in flight beside the crash may be reported too; the rest finish
     assert res["d"]["v"] == "d"
     assert sum("error" in r for r in res.values()) <= 2
+
+
+# ---------------------------------------------------------------------------- soft masks
+
+
+def test_paste_probs_equals_the_detectors_paste() -> None:
+    """The mask probabilities pasted in numpy (detections) equal the detector's torch paste
+    before its threshold, for boxes at fractional positions and partly outside the image."""
+    import torch
+
+    from nmr6d.detections import paste_probs
+    from nmr6d.detector import paste_mask
+
+    rng = np.random.default_rng(3)
+    for box in [(10.3, 5.7, 60.2, 31.9), (-4.5, 20.25, 17.75, 44.0), (70.1, 2.0, 99.6, 9.4)]:
+        probs = rng.uniform(0, 1, (28, 28)).astype(np.float32)
+        win, origin = paste_mask(torch.from_numpy(probs), box, 90, 50, threshold=None)
+        got = paste_probs(probs, box, origin, tuple(win.shape))
+        np.testing.assert_allclose(got, win.numpy(), atol=2e-6)
+        assert win.shape[0] > 0 and win.shape[1] > 0
+
+
+def test_soft_mask_target(data, gt_dets, tmp_path):
+    """mask_probs survive the file (to 1/255); --mask-target soft refines against them; a
+    detection without them is kept with its reason, not refined against the binary mask."""
+    import dataclasses
+
+    from nmr6d.detections import paste_probs
+    from nmr6d.refine.stage import K_NO_PROBS, load_models
+
+    res = read_detections(gt_dets)
+    iid = max(res, key=lambda i: len(res[i].detections))
+    im = res[iid]
+    dets = []
+    for d in im.detections:
+        # probabilities over the box whose paste is the detection's own mask, softened
+        h, w = d.mask_window.shape
+        u, v = d.mask_origin
+        box = (u, v, u + w, v + h)
+        probs = 0.9 * cv2.resize(d.mask_window.astype(np.float32), (28, 28),
+                                 interpolation=cv2.INTER_AREA) + 0.05
+        dets.append(dataclasses.replace(d, box=box, mask_probs=probs))
+        assert paste_probs(probs, box, d.mask_origin, (h, w)).shape == (h, w)
+    dets.append(dataclasses.replace(dets[0], mask_probs=None))
+    write_stage_outputs(tmp_path / "soft", {iid: im.replace_detections(dets)}, {"stage": "t"})
+    back = read_detections(tmp_path / "soft")[iid].detections
+    for a, b in zip(dets[:-1], back[:-1], strict=True):
+        assert np.abs(a.mask_probs - b.mask_probs).max() <= 0.5 / 255 + 1e-7
+        np.testing.assert_allclose(b.soft_window(), a.soft_window(), atol=1 / 255)
+    assert back[-1].mask_probs is None
+    models = load_models(str(data))
+    kw = {"optimizer": "rprop", "iterations": 6}
+    soft, _ = refine_detections(im.replace_detections(back), models,
+                                StageConfig(refine=kw, mask_target="soft"))
+    hard, _ = refine_detections(im.replace_detections(back), models, StageConfig(refine=kw))
+    assert soft.detections[-1].refine.reason == K_NO_PROBS
+    assert soft.detections[-1].refine.status == S_SKIPPED
+    moved = [d for d in soft.detections[:-1] if d.refine.status == S_REFINED]
+    assert moved
+    # a different target gives different poses (the probabilities are not the binary mask)
+    assert any(not np.array_equal(a.pose, b.pose)
+               for a, b in zip(soft.detections[:-1], hard.detections[:-1], strict=True))

@@ -59,6 +59,10 @@ K_UNKNOWN_MODEL = "unknown_model"
 K_BAD_POSE = "invalid_pose"
 K_LOW_SCORE = "below_min_score"
 K_BAD_MASK = "invalid_mask"
+K_NO_PROBS = "no_mask_probs"  # --mask-target soft, but the detection has no probabilities
+
+# The refiner's target: the binarised mask, or the mask head's probabilities ("soft").
+MASK_TARGETS = ("binary", "soft")
 
 
 @dataclass(frozen=True)
@@ -66,7 +70,9 @@ class StageConfig:
     """What ``nmr6d refine`` does: gsi "paper" | "code" | "off"; nmr: run the refiner (off:
     GSI alone); refine: the refiner's settings as :class:`nmr6d.refine.RefineConfig` keywords
     (its defaults: the paper's); min_score: detections below it are kept as they are; top_k:
-    sub-class meshes tried per car (1: the predicted one); mesh_choice: how (``MESH_CHOICES``)."""
+    sub-class meshes tried per car (1: the predicted one); mesh_choice: how (``MESH_CHOICES``);
+    mask_target: what NMR fits, the binarised mask or the mask head's probabilities
+    (``MASK_TARGETS``; GSI and the checks use the binarised mask)."""
 
     gsi: str = "paper"
     nmr: bool = True
@@ -74,6 +80,7 @@ class StageConfig:
     min_score: float = 0.0
     top_k: int = 1
     mesh_choice: str = "refined"
+    mask_target: str = "binary"
 
     def __post_init__(self) -> None:
         if self.gsi not in GSI_MODES:
@@ -83,6 +90,9 @@ class StageConfig:
         if self.mesh_choice not in MESH_CHOICES:
             raise UsageError(f"--mesh-choice must be one of {', '.join(MESH_CHOICES)}, got "
                              f"{self.mesh_choice!r}")
+        if self.mask_target not in MASK_TARGETS:
+            raise UsageError(f"--mask-target must be one of {', '.join(MASK_TARGETS)}, got "
+                             f"{self.mask_target!r}")
         if not math.isfinite(self.min_score):
             raise UsageError(f"--min-score must be finite, got {self.min_score!r}")
         self.refine_config()  # validate the refiner's settings now, not in every image
@@ -164,6 +174,7 @@ def check_detection(d: DetectionRecord, im: ImageDetections, models: Mapping[int
 
 
 def _car(d: DetectionRecord, model: Any) -> Any:
+    """The refiner's input for detection ``d`` with ``model``'s mesh and its binarised mask."""
     from nmr6d.geometry import quat_to_matrix
     from nmr6d.refine.types import CarInput
 
@@ -189,9 +200,11 @@ class _Outcome:
 
 
 def _refine_cars(cars: list[Any], K: Any, cfg: StageConfig, rc: Any,
-                 timing: dict[str, float], groups: np.ndarray) -> list[_Outcome]:
+                 timing: dict[str, float], groups: np.ndarray,
+                 soft: list[np.ndarray] | None = None) -> list[_Outcome]:
     """GSI then NMR for the cars of one image, all candidate meshes side by side (``groups``:
-    the car of each entry, as :func:`nmr6d.refine.core.refine_image` takes it)."""
+    the car of each entry, as :func:`nmr6d.refine.core.refine_image` takes it); ``soft``: per
+    entry the mask probabilities NMR fits instead of the binarised mask."""
     from nmr6d.refine.core import refine_image
     from nmr6d.refine.gsi import geometric_state_init
     from nmr6d.refine.windows import native_ious
@@ -214,7 +227,8 @@ def _refine_cars(cars: list[Any], K: Any, cfg: StageConfig, rc: Any,
     tic = time.perf_counter()
     out = []
     if cfg.nmr:
-        starts = [dataclasses.replace(c, t=t_start[i]) for i, c in enumerate(cars)]
+        starts = [dataclasses.replace(c, t=t_start[i]) if soft is None else
+                  dataclasses.replace(c, t=t_start[i], mask=soft[i]) for i, c in enumerate(cars)]
         res = refine_image(starts, K, rc, groups)
         for i, r in enumerate(res):
             start = r.iou_start if np.isnan(iou_start[i]) else float(iou_start[i])
@@ -260,7 +274,9 @@ def refine_detections(im: ImageDetections, models: Mapping[int, Any],
     rc = cfg.refine_config()
     timing = {"gsi": 0.0, "nmr": 0.0}
     dets = list(im.detections)
-    why = [check_detection(d, im, models, cfg.min_score) for d in dets]
+    soft = cfg.nmr and cfg.mask_target == "soft"
+    why = [check_detection(d, im, models, cfg.min_score)
+           or (K_NO_PROBS if soft and d.mask_probs is None else "") for d in dets]
     cars, idx = [], []
     for j, d in enumerate(dets):
         if why[j]:
@@ -282,9 +298,13 @@ def refine_detections(im: ImageDetections, models: Mapping[int, Any],
         # car keeps its candidate of the best refined IoU (the first on a tie)
         flat = [c for cands in cars for c in cands]
         groups = np.repeat(np.arange(len(cars)), [len(c) for c in cars])
+        probs = None
+        if soft:
+            windows = [dets[j].soft_window() for j in idx]
+            probs = [windows[i] for i in groups]
         best: list[tuple[_Outcome, Any] | None] = [None] * len(cars)
-        for i, o, car in zip(groups, _refine_cars(flat, im.intrinsics, cfg, rc, timing, groups),
-                             flat, strict=True):
+        outcomes = _refine_cars(flat, im.intrinsics, cfg, rc, timing, groups, probs)
+        for i, o, car in zip(groups, outcomes, flat, strict=True):
             if best[i] is None or o.iou_after > best[i][0].iou_after:
                 best[i] = (o, car)
         for i, j in enumerate(idx):
@@ -408,7 +428,7 @@ def config_from_args(args: argparse.Namespace) -> StageConfig:
     if args.mesh_choice is not None:
         mesh["mesh_choice"] = args.mesh_choice
     return StageConfig(gsi=args.gsi or "paper", nmr=kw.get("iterations", 1) != 0, refine=kw,
-                       min_score=args.min_score, **mesh)
+                       min_score=args.min_score, mask_target=args.mask_target, **mesh)
 
 
 def add_refine_arguments(p: argparse.ArgumentParser) -> None:
@@ -431,6 +451,9 @@ def add_refine_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --top-k > 1: 'refined' (default) refines every candidate and "
                         "keeps the best refined IoU (k times the work), 'screened' refines the "
                         "candidate of the best hard IoU at the start pose")
+    p.add_argument("--mask-target", choices=MASK_TARGETS, default="binary",
+                   help="what NMR fits: the binarised mask, or the mask head's probabilities "
+                        "(needs a detections.json whose detections have mask_probs)")
     p.add_argument("--min-score", type=float, default=0.0,
                    help="keep detections below this score unrefined (default 0; the released "
                         "code refined only > 0.8)")
@@ -466,7 +489,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 __all__ = [
-    "DEFAULT_PRESET", "GSI_MODES", "MESH_CHOICES", "PRESETS", "PRESET_MESH", "StageConfig",
+    "DEFAULT_PRESET", "GSI_MODES", "MASK_TARGETS", "MESH_CHOICES", "PRESETS", "PRESET_MESH",
+    "StageConfig",
     "add_refine_arguments", "preset_config",
     "check_detection", "config_from_args", "default_config", "load_models", "paper_config",
     "refine", "refine_detections", "refine_task", "register",
