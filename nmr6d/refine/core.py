@@ -42,7 +42,7 @@ from .types import (
 from .windows import (
     compact,
     hard_ious,
-    long_side,
+    image_sizes,
     make_window,
     native_ious,
     projected_box,
@@ -78,11 +78,7 @@ class _Image:
            groups: np.ndarray | None) -> _Image:
         cars = [compact(c) for c in cars]
         mboxes = [union_mask_box(c) for c in cars]
-        # the car's size on the image: its projected box at the start pose (a partly hidden
-        # car's mask box understates it), or the mask box when that is larger
-        sizes = np.array([max(long_side(mboxes[i]), long_side(
-            projected_box(c.vertices, c.R, c.t, K, cfg.raster.znear)))
-            for i, c in enumerate(cars)])
+        sizes = image_sizes(cars, K, mboxes, cfg.raster.znear)
         return _Image(cars, K, cfg, np.stack([c.R for c in cars]), np.stack([c.t for c in cars]),
                       MeshBatch.pack([(c.vertices, c.faces) for c in cars]), mboxes, sizes,
                       groups)

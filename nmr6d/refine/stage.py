@@ -173,7 +173,7 @@ def check_detection(d: DetectionRecord, im: ImageDetections, models: Mapping[int
     return ""
 
 
-def _car(d: DetectionRecord, model: Any) -> Any:
+def car_input(d: DetectionRecord, model: Any) -> Any:
     """The refiner's input for detection ``d`` with ``model``'s mesh and its binarised mask."""
     from nmr6d.geometry import quat_to_matrix
     from nmr6d.refine.types import CarInput
@@ -282,7 +282,7 @@ def refine_detections(im: ImageDetections, models: Mapping[int, Any],
         if why[j]:
             continue
         try:
-            cars.append([_car(d, models[m]) for m in d.candidate_models(cfg.top_k)
+            cars.append([car_input(d, models[m]) for m in d.candidate_models(cfg.top_k)
                          if m in models])
             idx.append(j)
         except ValueError as e:  # e.g. a mask with values outside {0, 1}
@@ -491,7 +491,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
 __all__ = [
     "DEFAULT_PRESET", "GSI_MODES", "MASK_TARGETS", "MESH_CHOICES", "PRESETS", "PRESET_MESH",
     "StageConfig",
-    "add_refine_arguments", "preset_config",
+    "add_refine_arguments", "car_input", "preset_config",
     "check_detection", "config_from_args", "default_config", "load_models", "paper_config",
     "refine", "refine_detections", "refine_task", "register",
 ]

@@ -227,6 +227,16 @@ def long_side(b: tuple[float, float, float, float] | None) -> float:
     return max(b[2] - b[0], b[3] - b[1], 1.0) if b is not None else 1.0
 
 
+def image_sizes(cars: list[CarInput], K: Intrinsics, mboxes: list,
+                znear: float = 0.1) -> np.ndarray:
+    """(B,) each car's size on the image, px: the long side of its mesh's box projected at its
+    pose (a partly hidden car's mask box understates it), or of its mask box ``mboxes[i]``
+    when that is larger."""
+    return np.array([max(long_side(mboxes[i]),
+                         long_side(projected_box(c.vertices, c.R, c.t, K, znear)))
+                     for i, c in enumerate(cars)])
+
+
 def union_mask_box(car: CarInput) -> tuple[float, float, float, float] | None:
     """The union of the car's mask box and its given box (image px; None when neither)."""
     mb = mask_box(car.mask, car.mask_origin)
