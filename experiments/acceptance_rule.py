@@ -103,7 +103,9 @@ def main(argv: list[str] | None = None) -> int:
              f"Command: `python experiments/acceptance_rule.py --work {args.work}`", "",
              __doc__.split("\n\n")[2].replace("\n", " ").strip(), "",
              f"Start (DHBM + GSI): A3DP-Rel {base[0]:.4f}, A3DP-Abs {base[1]:.4f}. Each cell: "
-             "A3DP-Rel / A3DP-Abs (the share of refined poses kept).", "",
+             "A3DP-Rel / A3DP-Abs (the share of refined poses kept). A setting is named by its "
+             "folder (the ablation's row: `rprop_p_annealing` is `rprop + annealing`, "
+             "`p_occlusion` `+ occlusion`, ..., `p_depth_search_w_R` the default).", "",
              "| setting | " + " | ".join(f"w = {w:g}" for w in WEIGHTS) + " |",
              "|---|" + "---|" * len(WEIGHTS)]
     for name, row in table.items():
