@@ -18,57 +18,17 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import shutil
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 from nmr6d import synth
 from nmr6d.demo import DEMO_CHECKPOINT
-from nmr6d.ensemble import ensemble
-from nmr6d.pipeline import run
+from nmr6d.study.pipeline_bench import cpu_model, help_seconds, one_pass
 
 RESULTS = Path(__file__).resolve().parent / "results"
 TARGET_S, STRETCH_S, SPEEDUP, HELP_S = 0.5, 0.33, 1.8, 1.0
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def help_seconds(args: list[str], n: int = 5) -> list[float]:
-    out = []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "nmr6d.cli", *args], check=True,
-                       capture_output=True)
-        out.append(time.perf_counter() - t0)
-    return out
-
-
-def one_pass(data: Path, out: Path, workers: int, n: int) -> dict[str, dict[str, float]]:
-    shutil.rmtree(out, ignore_errors=True)
-    t0 = time.perf_counter()
-    stages, _ = run(data, [DEMO_CHECKPOINT], out, workers=workers, progress=False)
-    total = time.perf_counter() - t0
-    rows = {s.kind: dict(s.seconds) for s in stages}
-    tic = time.perf_counter()
-    ensemble([out / "refine_0", out / "refine_0"], data, out / "ensemble", workers=workers,
-             progress=False)
-    rows["ensemble"] = {"wall": (time.perf_counter() - tic) / n}
-    rows["pipeline"] = {"wall": sum(r["wall"] for k, r in rows.items() if k != "ensemble"),
-                        "run_incl_metrics": total / n}
-    return rows
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -86,11 +46,12 @@ def main(argv: list[str] | None = None) -> int:
     helps = {"nmr6d --help": help_seconds(["--help"]),
              "nmr6d eval --help": help_seconds(["eval", "--help"])}
     # a warm-up pass compiles / loads the kernels once, so every timed pass finds them cached
-    one_pass(data, work / "warm", 1, args.images)
+    one_pass(data, DEMO_CHECKPOINT, work / "warm", 1, args.images)
     passes: dict[int, list[dict]] = {1: [], 2: []}
     for p in range(args.passes):
         for w in (1, 2):
-            passes[w].append(one_pass(data, work / f"w{w}_p{p}", w, args.images))
+            passes[w].append(one_pass(data, DEMO_CHECKPOINT, work / f"w{w}_p{p}", w,
+                                     args.images))
     load1 = os.getloadavg()
 
     def best(w: int, kind: str, key: str) -> float:

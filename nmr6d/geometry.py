@@ -294,14 +294,27 @@ def transform(vertices: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     )
 
 
-def project(points_cam: np.ndarray, K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
-    """Camera-frame points (N, 3) m -> (uv (N, 2) px, corner-origin; depth z (N,) m)."""
+def project(points_cam: np.ndarray, K: Intrinsics,
+            znear: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The pinhole projection: camera-frame points (N, 3) m -> (uv (N, 2) px, depth z (N,) m).
+
+    ``u = fx * X / Z + cx``, ``v = fy * Y / Z + cy`` (corner-origin pixels), evaluated in float64
+    in exactly that order, so every caller gets the same bits. ``z`` is a copy of ``Z``.
+
+    ``znear`` is the depth floor in metres. ``None``: every point is projected, and points at
+    ``Z <= 0`` give inf, NaN or mirrored coordinates (without warnings). A number: points with
+    ``Z <= znear`` get ``uv = NaN``, so that for finite points ``np.isfinite(uv[:, 0])`` marks
+    exactly those in front of the floor (``Z > znear``).
+    """
     p = np.asarray(points_cam, dtype=np.float64)
-    z = p[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
+    z = p[:, 2].copy()
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         u = K.fx * p[:, 0] / z + K.cx
         v = K.fy * p[:, 1] / z + K.cy
-    return np.stack([u, v], 1), z
+    uv = np.stack([u, v], 1)
+    if znear is not None:
+        uv[~(z > float(znear))] = np.nan
+    return uv, z
 
 
 def pose_to_Rt(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

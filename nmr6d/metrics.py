@@ -59,7 +59,7 @@ from typing import Any
 import numpy as np
 
 from nmr6d.formats import N_CAR_MODELS, CarPose
-from nmr6d.geometry import Intrinsics, euler_to_quat
+from nmr6d.geometry import Intrinsics, euler_to_quat, project
 
 # ----------------------------------------------------------------------------- constants
 
@@ -811,10 +811,8 @@ def mesh_area(vertices_pose_frame: np.ndarray, faces: np.ndarray, R: np.ndarray,
     if f.size == 0:
         return 0
     used = np.unique(f)
-    z = cam[:, 2]
     uv = np.zeros((len(v), 2))
-    uv[used, 0] = K.fx * cam[used, 0] / z[used] + K.cx
-    uv[used, 1] = K.fy * cam[used, 1] / z[used] + K.cy
+    uv[used] = project(cam[used], K)[0]
     # integer pixel columns/rows touched: pixel i spans [i, i + 1) in corner-origin coordinates
     u0 = max(0, int(math.floor(uv[used, 0].min())))
     v0 = max(0, int(math.floor(uv[used, 1].min())))

@@ -55,7 +55,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from nmr6d.geometry import Intrinsics, so3_exp
+from nmr6d.geometry import Intrinsics, project, so3_exp
 
 __all__ = [
     "DEFAULT_AREA_EPS",
@@ -207,15 +207,7 @@ def project_ref(verts: np.ndarray, R0: np.ndarray, omega: np.ndarray, t: np.ndar
     w = _finite_array("omega", omega, (3,))
     t = _finite_array("t", t, (3,))
     _check_K(K)
-    return _project(v @ (so3_exp(w) @ R0).T + t, K)
-
-
-def _project(P: np.ndarray, K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
-    """Camera-frame points (N, 3) m -> (uv (N, 2) px, z (N,) m); no warnings for z = 0."""
-    z = P[:, 2].copy()
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = np.stack([K.fx * P[:, 0] / z + K.cx, K.fy * P[:, 1] / z + K.cy], 1)
-    return uv, z
+    return project(v @ (so3_exp(w) @ R0).T + t, K)
 
 
 def so3_exp_derivative(omega: np.ndarray) -> np.ndarray:
@@ -489,7 +481,7 @@ class _Posed:
         _check_K(K)
         self.K = K
         self.P = self.v @ (so3_exp(self.omega) @ self.R0).T + self.t
-        self.uv, self.z = _project(self.P, K)
+        self.uv, self.z = project(self.P, K)
 
     def pose_grad(self, grad_uv: np.ndarray, znear: float) -> tuple[np.ndarray, np.ndarray]:
         """Chain grad_uv (N, 2) through projection and pose -> (grad_t (3,), grad_omega (3,))."""
@@ -678,7 +670,7 @@ def hard_raster_ref(
         f = _check_faces(faces, v.shape[0], f"instances[{n}] faces")
         R = _check_rotation(R, f"instances[{n}] R")
         t = _finite_array(f"instances[{n}] t", t, (3,))
-        uv, z = _project(v @ R.T + t, K)
+        uv, z = project(v @ R.T + t, K)
         act = np.nonzero(active_faces_ref(uv, z, f, znear, area_eps))[0]
         pc, fc = _chunks(n_pix, max(1, act.size))
         for p0 in range(0, n_pix, pc):

@@ -94,7 +94,7 @@ from nmr6d.corpus import KAGGLE_TRAIN_IDS, CarModel, builtin_corpus, load_corpus
 from nmr6d.data import CAMERA_FILE, write_camera_file
 from nmr6d.formats import CarPose
 from nmr6d.fsutil import atomic_write_bytes
-from nmr6d.geometry import Intrinsics, euler_to_matrix, matrix_to_euler, so3_exp
+from nmr6d.geometry import Intrinsics, euler_to_matrix, matrix_to_euler, project, so3_exp
 from nmr6d.raster import HardRaster, MeshBatch, ViewSet, hard_rasterize
 from nmr6d.similarity import corpus_hash
 
@@ -195,41 +195,65 @@ def render_instances(meshes: Sequence[tuple[np.ndarray, np.ndarray]], poses: np.
                           threads=threads)
 
 
-def render_alone(meshes: Sequence[tuple[np.ndarray, np.ndarray]], poses: np.ndarray,
-                 K: Intrinsics, threads: int = 1) -> list[tuple[np.ndarray, int, int, np.ndarray]]:
-    """Each car rendered alone (own view, cropped to its projected box inside the frame).
+#: Depth floor (metres) of :func:`render_alone`'s window: vertices nearer than this do not
+#: count towards the projected box (a car with some of them renders into the whole frame).
+ALONE_ZNEAR = 1e-3
 
-    Same arguments as :func:`render_instances`. Returns per car (mask (h, w) bool, u0, v0,
-    depth (h, w) metres): the silhouette in the image-frame window whose top-left pixel is
-    (u0, v0); an empty (0, 0) mask when the car projects outside the frame. One launch.
-    """
+
+def _rotations(poses: np.ndarray | tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Poses (n, 6) ``a b c x y z``, or a pair (R (n, 3, 3), t (n, 3) metres) -> (R, t)."""
+    if isinstance(poses, tuple):
+        R, t = poses
+        return (np.asarray(R, dtype=np.float64).reshape(-1, 3, 3),
+                np.asarray(t, dtype=np.float64).reshape(-1, 3))
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 6)
-    R = euler_to_matrix(poses[:, :3])
-    views, keep, boxes = [], [], []
-    for k, (v, _f) in enumerate(meshes):
-        p = np.asarray(v, dtype=np.float64) @ R[k].T + poses[k, 3:]
-        ok = p[:, 2] > 1e-3
-        if not ok.any():
-            boxes.append(None)
-            continue
-        u = K.fx * p[ok, 0] / p[ok, 2] + K.cx
-        w = K.fy * p[ok, 1] / p[ok, 2] + K.cy
-        u0, u1 = max(0, int(math.floor(u.min()))), min(K.width, int(math.ceil(u.max())) + 1)
-        v0, v1 = max(0, int(math.floor(w.min()))), min(K.height, int(math.ceil(w.max())) + 1)
-        if u1 <= u0 or v1 <= v0:
-            boxes.append(None)
-            continue
-        if not ok.all():  # partly behind the camera: use the whole frame
-            u0, v0, u1, v1 = 0, 0, K.width, K.height
-        boxes.append((u0, v0, u1, v1))
-        keep.append(k)
-        views.append(K.crop(u0, v0, u1 - u0, v1 - v0))
+    return euler_to_matrix(poses[:, :3]), poses[:, 3:]
+
+
+def _alone_box(vertices: np.ndarray, R: np.ndarray, t: np.ndarray,
+               K: Intrinsics) -> tuple[int, int, int, int] | None:
+    """Window (u0, v0, u1, v1) px inside the frame of one car's projected vertices; the whole
+    frame when some lie behind :data:`ALONE_ZNEAR`; None when it projects outside the frame."""
+    uv, _ = project(np.asarray(vertices, dtype=np.float64) @ R.T + t, K, znear=ALONE_ZNEAR)
+    ok = np.isfinite(uv[:, 0])
+    if not ok.any():
+        return None
+    u, w = uv[ok, 0], uv[ok, 1]
+    u0, u1 = max(0, int(math.floor(u.min()))), min(K.width, int(math.ceil(u.max())) + 1)
+    v0, v1 = max(0, int(math.floor(w.min()))), min(K.height, int(math.ceil(w.max())) + 1)
+    if u1 <= u0 or v1 <= v0:
+        return None
+    if not ok.all():  # partly behind the camera: use the whole frame
+        return 0, 0, K.width, K.height
+    return u0, v0, u1, v1
+
+
+def render_alone(meshes: Sequence[tuple[np.ndarray, np.ndarray]],
+                 poses: np.ndarray | tuple[np.ndarray, np.ndarray], K: Intrinsics,
+                 threads: int = 1, *,
+                 crop: bool = True) -> list[tuple[np.ndarray, int, int, np.ndarray]]:
+    """Each car rendered alone (hard z-buffer, its own view). One launch.
+
+    Same arguments as :func:`render_instances`; ``poses`` may also be a pair (R (n, 3, 3),
+    t (n, 3) metres). Returns per car (mask (h, w) bool, u0, v0, depth (h, w) metres): the
+    silhouette in the image-frame window whose top-left pixel is (u0, v0). ``crop=True``: the
+    window is the car's projected box inside the frame, an empty (0, 0) mask when the car
+    projects outside it; ``crop=False``: every car in the whole frame (u0 = v0 = 0).
+    """
+    R, t = _rotations(poses)
+    if crop:
+        boxes = [_alone_box(v, R[k], t[k], K) for k, (v, _f) in enumerate(meshes)]
+    else:
+        boxes = [(0, 0, K.width, K.height)] * len(meshes)
+    keep = [k for k, b in enumerate(boxes) if b is not None]
+    views = [K if not crop else K.crop(b[0], b[1], b[2] - b[0], b[3] - b[1])
+             for b in (boxes[k] for k in keep)]
     out: list[tuple[np.ndarray, int, int, np.ndarray]] = [
         (np.zeros((0, 0), bool), 0, 0, np.zeros((0, 0))) for _ in meshes]
     if not keep:
         return out
     mesh = MeshBatch.pack([meshes[k] for k in keep])
-    hr = hard_rasterize(mesh, R[keep], poses[keep, 3:], ViewSet(views), np.arange(len(keep)),
+    hr = hard_rasterize(mesh, R[keep], t[keep], ViewSet(views), np.arange(len(keep)),
                         threads=threads)
     for j, k in enumerate(keep):
         u0, v0 = boxes[k][0], boxes[k][1]
@@ -437,7 +461,7 @@ def _place_cars(rng: np.random.Generator, road: _Road, groups: Sequence[tuple[st
         z = w * math.cos(th)
         if not (Z_RANGE[0] <= z <= Z_RANGE[1]):
             continue
-        uc = K.fx * u / z + K.cx  # the centre must project near the frame horizontally
+        uc = project(np.array([[u, 0.0, z]]), K)[0][0, 0]  # must project near the frame
         if not (-0.05 * K.width <= uc <= 1.05 * K.width):
             continue
         foot = _footprint(u, w, psi, md.length + 2 * FOOTPRINT_MARGIN,
@@ -539,7 +563,7 @@ def _shadows(img: np.ndarray, cars: Sequence[_Car], road: _Road, K: Intrinsics) 
     for car in cars:
         foot = _footprint(car.u, car.w + 0.15, car.psi, car.md.length * 1.05, car.md.width * 1.1)
         p = road.to_cam(foot[:, 0], foot[:, 1])
-        uv = np.stack([K.fx * p[:, 0] / p[:, 2] + K.cx, K.fy * p[:, 1] / p[:, 2] + K.cy], 1)
+        uv, _ = project(p, K)
         cv2.fillConvexPoly(sh, np.round(uv * 4).astype(np.int32), 1.0, lineType=cv2.LINE_AA,
                            shift=2)
     k = max(3, int(round(K.width / 300)) | 1)

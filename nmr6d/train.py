@@ -517,7 +517,7 @@ def _train_loop(rank: int, cfg: TrainConfig, device: torch.device) -> dict[str, 
     return summary
 
 
-def _box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """IoU matrix of boxes a (n, 4) and b (m, 4), (u0, v0, u1, v1) px."""
     a, b = a.reshape(-1, 4)[:, None], b.reshape(-1, 4)[None]
     iw = np.clip(np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0]), 0, None)
@@ -526,6 +526,19 @@ def _box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     area_a = (a[..., 2] - a[..., 0]) * (a[..., 3] - a[..., 1])
     area_b = (b[..., 2] - b[..., 0]) * (b[..., 3] - b[..., 1])
     return inter / np.maximum(area_a + area_b - inter, 1e-9)
+
+
+def instance_boxes(inst: np.ndarray, n_cars: int) -> tuple[np.ndarray, np.ndarray]:
+    """Ground-truth boxes (n, 4) (u0, v0, u1, v1) px, float64, of the cars ``1..n_cars`` of an
+    instance image (the tight box of ``inst == k``; zeros for a car with no pixel) and their
+    visible pixel counts (n,)."""
+    boxes, px = [], []
+    for k in range(1, n_cars + 1):
+        ys, xs = np.nonzero(inst == k)
+        px.append(len(ys))
+        boxes.append([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1] if len(ys) else
+                     [0, 0, 0, 0])
+    return np.array(boxes, dtype=np.float64).reshape(-1, 4), np.array(px)
 
 
 def score_validation(model: DualHeadsDetector, ds: KaggleDataset, min_pixels: int = 200,
@@ -553,18 +566,13 @@ def score_validation(model: DualHeadsDetector, ds: KaggleDataset, min_pixels: in
         cars = ds.labels[iid]
         if inst is None:
             raise FileNotFoundError(f"{ds.instance_path(iid)}: instance mask not found")
-        boxes, px = [], []
-        for k in range(1, len(cars) + 1):
-            ys, xs = np.nonzero(inst == k)
-            px.append(len(ys))
-            boxes.append([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1] if len(ys) else
-                         [0, 0, 0, 0])
-        elig = np.array(px) > min_pixels
+        boxes, px = instance_boxes(inst, len(cars))
+        elig = px > min_pixels
         n_elig += int(elig.sum())
         n_det += len(r.detections)
         hit = np.zeros(len(cars), bool)
         if r.detections and cars:
-            iou = _box_iou(np.array([d.box for d in r.detections]), np.array(boxes, float))
+            iou = box_iou(np.array([d.box for d in r.detections]), boxes)
             for i, d in enumerate(r.detections):
                 cand = np.where(hit, -1.0, iou[i])
                 j = int(np.argmax(cand))

@@ -436,3 +436,25 @@ def test_cli_registers_synth(tmp_path, corpus, monkeypatch):
     assert args.func(args) == 0
     assert (tmp_path / "d" / "train.csv").read_text().startswith("ImageId,PredictionString\n")
     shutil.rmtree(tmp_path / "d")
+
+
+def test_render_alone_whole_frame_and_rotation_pairs(corpus):
+    # crop=False renders each car into the whole frame, as one hard_rasterize call of it alone;
+    # a pair (R, t) gives the same as the Euler poses it came from
+    m = corpus[20]
+    mesh = (m.pose_vertices(), m.faces)
+    poses = np.array([[0.17, 0.3, math.pi, 1.0, 2.9, 18.0],
+                      [0.17, -0.4, math.pi, -2.0, 3.0, 14.0]])
+    K = Intrinsics.kaggle(0.125)
+    R = euler_to_matrix(poses[:, :3])
+    whole = synth.render_alone([mesh, mesh], (R, poses[:, 3:]), K, crop=False)
+    cropped = synth.render_alone([mesh, mesh], poses, K)
+    for k in range(2):
+        alone = hard_rasterize(MeshBatch.pack([mesh]), [R[k]], [poses[k, 3:]], ViewSet([K]))
+        mk, u0, v0, dk = whole[k]
+        assert (u0, v0) == (0, 0) and mk.shape == (K.height, K.width)
+        assert np.array_equal(mk, alone.instance[0] >= 0) and mk.any()
+        cm, cu, cv, _ = cropped[k]  # its own window: the same silhouette up to edge rounding
+        sub = mk[cv:cv + cm.shape[0], cu:cu + cm.shape[1]]
+        assert np.count_nonzero(sub != cm) <= 0.01 * mk.sum()
+        assert sub.sum() == mk.sum()  # nothing of the car outside its window

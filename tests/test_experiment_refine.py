@@ -1,4 +1,4 @@
-"""Smoke tests of experiments/refine_synthetic.py (the refiner / GSI experiment).
+"""Smoke tests of experiments/refine_synthetic.py (the refiner / GSI experiment, nmr6d.study).
 
 One synthetic image (generated into tmp_path), a few refiner iterations, tiny benchmarks: the
 outputs must exist and every table must hold finite numbers. Plus the seeded start-pose and
@@ -16,6 +16,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from nmr6d.study import perturb
+from nmr6d.study import run as study_run
+from nmr6d.study.pipelines import pipelines
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -56,7 +60,7 @@ def test_experiment_writes_finite_tables(exp, data_dir, tmp_path):
     assert doc["data"]["n_cars"] >= 1 and doc["errors"] == []
     for cond in ("gt", "degraded"):
         rows = doc["summary"][cond]
-        assert set(rows) == set(exp.pipelines(3))
+        assert set(rows) == set(pipelines(3))
         for name, row in rows.items():
             for key in ("trans_abs_median_m", "trans_rel_median", "iou_given_mean",
                         "iou_gt_mean", "rot_median_deg"):
@@ -65,7 +69,7 @@ def test_experiment_writes_finite_tables(exp, data_dir, tmp_path):
             assert 0.0 <= row["iou_gt_mean"] <= 1.0
             if name != "perturbed":
                 assert _finite(row["time_per_car_ms"])
-            if exp.pipelines(3)[name].config is not None:
+            if pipelines(3)[name].config is not None:
                 curve = row["convergence"]["mean_iou_per_iteration"]
                 assert len(curve) == 4 and all(_finite(v) for v in curve)
     # keep-best: a refiner never returns a pose worse than its start on the given mask
@@ -76,7 +80,7 @@ def test_experiment_writes_finite_tables(exp, data_dir, tmp_path):
     md = (out / "refine_synthetic.md").read_text()
     rows = [ln for ln in md.splitlines() if ln.startswith("| ") and not ln.startswith("| pip")
             and not ln.startswith("| opt")]
-    assert len(rows) >= 2 * 2 * len(exp.pipelines(3))
+    assert len(rows) >= 2 * 2 * len(pipelines(3))
     for ln in rows:
         body = "|".join(ln.strip("|").split("|")[1:])
         nums = re.findall(r"-?\d+(?:\.\d+)?", body)
@@ -89,21 +93,21 @@ def test_experiment_writes_finite_tables(exp, data_dir, tmp_path):
     assert all(t.startswith(("PASS", "MISS", "N/A", "info")) for t in result["targets_text"])
 
 
-def test_start_poses_and_masks_are_seeded(exp):
+def test_start_poses_and_masks_are_seeded():
     from nmr6d.geometry import euler_to_matrix, rotation_angle_deg
 
     R, t = euler_to_matrix([0.17, 0.3, np.pi]), np.array([2.0, 6.0, 40.0])
-    a = exp.perturb_pose(R, t, exp.car_rng(0, 3, 1, 7), 0.07, 0.02, 3.0)
-    b = exp.perturb_pose(R, t, exp.car_rng(0, 3, 1, 7), 0.07, 0.02, 3.0)
+    a = perturb.perturb_pose(R, t, perturb.car_rng(0, 3, 1, 7), 0.07, 0.02, 3.0)
+    b = perturb.perturb_pose(R, t, perturb.car_rng(0, 3, 1, 7), 0.07, 0.02, 3.0)
     assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
     for k in range(50):
-        R0, t0 = exp.perturb_pose(R, t, exp.car_rng(0, k, 0, 7), 0.07, 0.02, 3.0)
+        R0, t0 = perturb.perturb_pose(R, t, perturb.car_rng(0, k, 0, 7), 0.07, 0.02, 3.0)
         assert 0.035 - 1e-12 <= abs(t0[2] / t[2] - 1) <= 0.105 + 1e-12
         assert 1.5 - 1e-6 <= float(rotation_angle_deg(R0, R)) <= 4.5 + 1e-6
     m = np.zeros((120, 200), bool)
     m[40:90, 30:170] = True
-    d1 = exp.degrade_mask(m, exp.car_rng(0, 0, 0, 9))
-    d2 = exp.degrade_mask(m, exp.car_rng(0, 0, 0, 9))
+    d1 = perturb.degrade_mask(m, perturb.car_rng(0, 0, 0, 9))
+    d2 = perturb.degrade_mask(m, perturb.car_rng(0, 0, 0, 9))
     assert np.array_equal(d1, d2) and d1.any()
     iou = (d1 & m).sum() / (d1 | m).sum()
     assert 0.6 < iou < 0.999  # degraded, but the same car
@@ -113,9 +117,9 @@ def test_failures_are_recorded_not_fatal(exp, data_dir, tmp_path, monkeypatch):
     def boom(*a, **k):
         raise RuntimeError("injected")
 
-    monkeypatch.setattr(exp, "refine_image", boom)
+    monkeypatch.setattr(study_run, "refine_image", boom)
     failed: list[int] = []
-    real = exp.refine_car
+    real = study_run.refine_car
 
     def flaky(car, K, cfg=None):
         if cfg is not None and cfg.iterations == 3 and not failed:  # not the warm-up call
@@ -123,7 +127,7 @@ def test_failures_are_recorded_not_fatal(exp, data_dir, tmp_path, monkeypatch):
             raise RuntimeError("injected car failure")
         return real(car, K, cfg)
 
-    monkeypatch.setattr(exp, "refine_car", flaky)
+    monkeypatch.setattr(study_run, "refine_car", flaky)
     result = exp.main(_args(tmp_path / "res", data_dir, "--pipelines", "rprop",
                             "--conditions", "gt", "--no-bench"))
     errs = result["errors"]

@@ -113,3 +113,19 @@ def test_pose_to_Rt_validates():
     R, t = g.pose_to_Rt([0.1, 0.2, 0.3, 1, 2, 3])
     np.testing.assert_allclose(R, g.euler_to_matrix([0.1, 0.2, 0.3]))
     np.testing.assert_allclose(t, [1, 2, 3])
+
+
+def test_project_depth_floor():
+    # the one projection: u = fx X / Z + cx; znear (metres) turns points at Z <= znear into NaN
+    K = g.Intrinsics(1000.0, 900.0, 320.0, 240.0, 640, 480)
+    P = np.array([[1.0, -0.5, 10.0], [0.2, 0.1, 1e-3], [0.3, 0.2, 0.05], [0.1, 0.1, -2.0]])
+    uv, z = g.project(P, K)
+    np.testing.assert_array_equal(uv[0], [1000.0 * 1.0 / 10.0 + 320.0,
+                                          900.0 * -0.5 / 10.0 + 240.0])
+    np.testing.assert_array_equal(z, P[:, 2])
+    assert not np.shares_memory(z, P)  # a copy
+    for znear, front in ((1e-3, [True, False, True, False]), (0.1, [True, False, False, False])):
+        uvf, zf = g.project(P, K, znear=znear)
+        assert np.array_equal(np.isfinite(uvf[:, 0]), front) and np.array_equal(zf, z)
+        np.testing.assert_array_equal(uvf[front], uv[front])
+        assert np.isnan(uvf[~np.array(front)]).all()
