@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from nmr6d.geometry import Intrinsics
+from nmr6d.geometry import Intrinsics, project
 
 from .types import RefineConfig
 
@@ -29,11 +29,9 @@ class ImageCoords:
 
     def to_q(self, t: np.ndarray) -> np.ndarray:
         """(B, 3) q of t (B, 3) m; a row behind the camera is taken at z = 1 (never stepped)."""
-        K = self.K
         z = np.where(t[:, 2] > 0, t[:, 2], 1.0)
-        u = K.fx * t[:, 0] / z + K.cx
-        v = K.fy * t[:, 1] / z + K.cy
-        return np.stack([u / self.S, v / self.S, np.log(z)], 1)
+        uv, _ = project(np.stack([t[:, 0], t[:, 1], z], 1), self.K)
+        return np.stack([uv[:, 0] / self.S, uv[:, 1] / self.S, np.log(z)], 1)
 
     def from_q(self, q: np.ndarray) -> np.ndarray:
         """(B, 3) t in metres of q (B, 3)."""

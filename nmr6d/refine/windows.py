@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from nmr6d.geometry import Intrinsics
+from nmr6d.geometry import Intrinsics, project
 from nmr6d.raster import MeshBatch, ViewSet, hard_rasterize
 
 from .types import CarInput
@@ -58,18 +58,14 @@ def projected_box(vertices: np.ndarray, R: np.ndarray, t: np.ndarray, K: Intrins
                   znear: float = 0.1) -> tuple[float, float, float, float] | None:
     """Image box (u0, v0, u1, v1) px of the vertices R @ v + t in front of znear (metres);
     None when none is."""
-    # called per car and step: plain dot products, no copies (fx, fy > 0, so the box is
-    # fx * min(x / z) + cx etc.)
     pc = np.dot(np.asarray(vertices, np.float64), np.ascontiguousarray(np.asarray(R).T))
     pc += np.asarray(t, np.float64)
     if not pc[:, 2].min() > znear:
         pc = pc[pc[:, 2] > znear]
         if len(pc) == 0:
             return None
-    iz = 1.0 / pc[:, 2]
-    u, v = pc[:, 0] * iz, pc[:, 1] * iz
-    box = (K.fx * u.min() + K.cx, K.fy * v.min() + K.cy, K.fx * u.max() + K.cx,
-           K.fy * v.max() + K.cy)
+    uv, _ = project(pc, K)
+    box = (uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max())
     if not all(math.isfinite(b) for b in box):
         return None
     return tuple(float(b) for b in box)
