@@ -415,3 +415,25 @@ def test_soft_mask_target(data, gt_dets, tmp_path):
     # a different target gives different poses (the probabilities are not the binary mask)
     assert any(not np.array_equal(a.pose, b.pose)
                for a, b in zip(soft.detections[:-1], hard.detections[:-1], strict=True))
+
+
+def test_stage_prior_calibration(data, gt_dets, tmp_path) -> None:
+    """--prior-calibration: a readable file changes the refinement; an unreadable one is a
+    usage error naming it."""
+    from nmr6d.errors import UsageError
+    from nmr6d.refine.prior import PriorCalibration
+    from nmr6d.refine.stage import load_models
+
+    cal = PriorCalibration((60.0,), ((0.01, 0.01, 0.01), (0.02, 0.02, 0.02)), (5, 5))
+    cal.save(tmp_path / "cal.json")
+    res = read_detections(gt_dets)
+    iid = max(res, key=lambda i: len(res[i].detections))
+    kw = {"optimizer": "rprop", "iterations": 6, "prior_weight": 0.5}
+    models = load_models(str(data))
+    a, _ = refine_detections(res[iid], models, StageConfig(refine=kw))
+    b, _ = refine_detections(res[iid], models, StageConfig(
+        refine=kw, prior_calibration=str(tmp_path / "cal.json")))
+    assert any(not np.array_equal(x.pose, y.pose)
+               for x, y in zip(a.detections, b.detections, strict=True))
+    with pytest.raises(UsageError, match="nope.json"):
+        StageConfig(prior_calibration=str(tmp_path / "nope.json"))

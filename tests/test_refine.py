@@ -391,3 +391,36 @@ def test_batched_equals_alone(car) -> None:
             np.testing.assert_allclose(rb.history, ra.history, atol=1e-6)
             assert rb.iterations == ra.iterations and rb.status == ra.status
             assert rb.iou_best == pytest.approx(ra.iou_best, abs=1e-9)
+
+
+def test_measured_prior(car, mask, tmp_path) -> None:
+    """A prior calibration: fitted per size bin (robust sigma of q residuals), saved and read
+    back, looked up by size; per-car sigmas equal to the config's give the same refinement,
+    and other sigmas another one."""
+    from nmr6d.refine.prior import PriorCalibration, fit_calibration, q_residuals
+
+    rng = np.random.default_rng(2)
+    sizes = rng.uniform(10, 300, 400)
+    scale = np.where(sizes < np.quantile(sizes, 0.25), 3.0, 1.0)[:, None] * np.array(
+        [0.05, 0.02, 0.07])
+    cal = fit_calibration(rng.normal(size=(400, 3)) * scale, sizes, bins=4)
+    assert len(cal.edges) == 3 and sum(cal.counts) == 400
+    small, large = cal.sigma_for(np.array([12.0, 290.0]))
+    assert small[2] > 2 * large[2]  # the small cars' depth error is larger
+    np.testing.assert_allclose(large, [0.05, 0.02, 0.07], rtol=0.3)
+    cal.save(tmp_path / "cal.json")
+    assert PriorCalibration.load(tmp_path / "cal.json") == cal
+    (tmp_path / "bad.json").write_text('{"format": "other"}')
+    with pytest.raises(ValueError, match="bad.json"):
+        PriorCalibration.load(tmp_path / "bad.json")
+    t = np.array([[1.0, 1.5, 20.0]])
+    np.testing.assert_allclose(q_residuals(K, np.array([80.0]), t, t), 0.0)
+    start = CarInput(*car, R_TRUE, T_TRUE + DELTA, mask)
+    cfg = RefineConfig(optimizer="rprop", prior_weight=0.04, iterations=6)
+    plain = refine_image([start], K, cfg)[0]
+    same = refine_image([start], K, cfg, prior_sigma=np.array([cfg.prior_sigma]))[0]
+    other = refine_image([start], K, cfg, prior_sigma=np.array([[0.01, 0.01, 0.01]]))[0]
+    np.testing.assert_array_equal(plain.t, same.t)
+    assert not np.array_equal(plain.t, other.t)
+    with pytest.raises(ValueError, match="prior_sigma"):
+        refine_image([start], K, cfg, prior_sigma=np.ones((2, 3)))

@@ -132,12 +132,15 @@ class _Track:
 
 
 def refine_image(cars: list[CarInput], K: Intrinsics, config: RefineConfig | None = None,
-                 groups: np.ndarray | None = None) -> list[RefineResult]:
+                 groups: np.ndarray | None = None,
+                 prior_sigma: np.ndarray | None = None) -> list[RefineResult]:
     """Refine all cars of one image together (one batched soft render per step). K: the
     image's intrinsics (the masks' frame). ``groups`` (B,): entries with the same value are
     candidate meshes of one car (one mask), refined side by side and independently: for the
     occlusion weights each other car counts once (default: every entry is its own car).
-    Returns one :class:`RefineResult` per entry, in order."""
+    ``prior_sigma`` (B, 3): each car's translation prior scale in the image-aligned
+    coordinates (e.g. :func:`nmr6d.refine.prior.measured_sigma`; default
+    ``config.prior_sigma`` for all). Returns one :class:`RefineResult` per entry, in order."""
     cfg = config or RefineConfig()
     B = len(cars)
     if B == 0:
@@ -151,7 +154,9 @@ def refine_image(cars: list[CarInput], K: Intrinsics, config: RefineConfig | Non
         elif int((c.mask > 0.5).sum()) < cfg.min_mask_pixels:
             status[i], reason[i], active[i] = SKIPPED, R_SMALL_MASK, False
     ran = active.copy()
-    optimizer, prior = make_optimizer(cfg, K, im.sizes, im.t0)
+    if prior_sigma is not None and np.shape(prior_sigma) != (B, 3):
+        raise ValueError(f"prior_sigma: need (B, 3) = ({B}, 3), got {np.shape(prior_sigma)}")
+    optimizer, prior = make_optimizer(cfg, K, im.sizes, im.t0, prior_sigma)
     search = cfg.depth_search > 0 and active.any()
     scale = _depth_search(im, active, prior) if search else np.ones(B)
     t = im.t0 * scale[:, None]  # (exactly t0 without the search)

@@ -50,10 +50,11 @@ class ImageCoords:
 
 class TranslationPrior:
     """``weight / 2 * sum(((q - q0) / sigma)^2)`` per car: q the image-aligned coordinates of
-    t, q0 those of the given translation t0 (B, 3) m, sigma (3,) in q's units."""
+    t, q0 those of the given translation t0 (B, 3) m, sigma (3,) or per car (B, 3) in q's
+    units."""
 
     def __init__(self, coords: ImageCoords, t0: np.ndarray, weight: float,
-                 sigma: tuple[float, float, float]):
+                 sigma: tuple[float, float, float] | np.ndarray):
         self.coords, self.weight = coords, weight
         self.q0 = coords.to_q(t0)
         self.isig2 = 1.0 / np.asarray(sigma, np.float64) ** 2
@@ -160,12 +161,15 @@ class Adam(_ImageAligned):
         return d
 
 
-def make_optimizer(cfg: RefineConfig, K: Intrinsics, sizes: np.ndarray,
-                   t0: np.ndarray) -> tuple[SGD | Rprop | Adam, TranslationPrior | None]:
+def make_optimizer(cfg: RefineConfig, K: Intrinsics, sizes: np.ndarray, t0: np.ndarray,
+                   prior_sigma: np.ndarray | None = None
+                   ) -> tuple[SGD | Rprop | Adam, TranslationPrior | None]:
     """The optimiser ``cfg.optimizer`` for B = len(t0) cars of sizes (B,) px on the image, and
-    the translation prior about t0 (B, 3) m (None when ``cfg.prior_weight`` is 0)."""
+    the translation prior about t0 (B, 3) m (None when ``cfg.prior_weight`` is 0) with
+    ``prior_sigma`` (B, 3) per car in q's units (default: ``cfg.prior_sigma`` for all)."""
     coords = ImageCoords(K, sizes)
-    prior = (TranslationPrior(coords, t0, cfg.prior_weight, cfg.prior_sigma)
+    sigma = cfg.prior_sigma if prior_sigma is None else np.asarray(prior_sigma, np.float64)
+    prior = (TranslationPrior(coords, t0, cfg.prior_weight, sigma)
              if cfg.prior_weight > 0 else None)
     if cfg.optimizer == "sgd":
         return SGD(cfg), prior

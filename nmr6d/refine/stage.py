@@ -72,7 +72,9 @@ class StageConfig:
     (its defaults: the paper's); min_score: detections below it are kept as they are; top_k:
     sub-class meshes tried per car (1: the predicted one); mesh_choice: how (``MESH_CHOICES``);
     mask_target: what NMR fits, the binarised mask or the mask head's probabilities
-    (``MASK_TARGETS``; GSI and the checks use the binarised mask)."""
+    (``MASK_TARGETS``; GSI and the checks use the binarised mask); prior_calibration: a
+    :class:`nmr6d.refine.prior.PriorCalibration` file whose per-size sigmas replace the
+    translation prior's ``prior_sigma`` (None: the config's for every car)."""
 
     gsi: str = "paper"
     nmr: bool = True
@@ -81,6 +83,7 @@ class StageConfig:
     top_k: int = 1
     mesh_choice: str = "refined"
     mask_target: str = "binary"
+    prior_calibration: str | None = None
 
     def __post_init__(self) -> None:
         if self.gsi not in GSI_MODES:
@@ -96,6 +99,11 @@ class StageConfig:
         if not math.isfinite(self.min_score):
             raise UsageError(f"--min-score must be finite, got {self.min_score!r}")
         self.refine_config()  # validate the refiner's settings now, not in every image
+        if self.prior_calibration is not None:
+            try:
+                _calibration(self.prior_calibration)
+            except ValueError as e:
+                raise UsageError(f"--prior-calibration: {e}") from None
 
     def refine_config(self) -> Any:
         from nmr6d.refine.types import RefineConfig
@@ -109,6 +117,8 @@ class StageConfig:
         d = dataclasses.asdict(self)
         d["refine"] = {k: (list(v) if isinstance(v, tuple) else v)
                        for k, v in dict(self.refine).items()}
+        if self.prior_calibration is not None:  # its content, so a changed file is not resumed
+            d["prior_calibration_digest"] = file_digest(self.prior_calibration)
         return d
 
 
@@ -182,6 +192,13 @@ def car_input(d: DetectionRecord, model: Any) -> Any:
                     d.mask_window, d.box, int(model.model_id), d.mask_origin)
 
 
+@functools.lru_cache(maxsize=4)
+def _calibration(path: str) -> Any:
+    from nmr6d.refine.prior import PriorCalibration
+
+    return PriorCalibration.load(path)
+
+
 def _gsi_config(mode: str, occlusion: bool) -> Any:
     from nmr6d.refine.gsi import GSIConfig
 
@@ -207,7 +224,7 @@ def _refine_cars(cars: list[Any], K: Any, cfg: StageConfig, rc: Any,
     entry the mask probabilities NMR fits instead of the binarised mask."""
     from nmr6d.refine.core import refine_image
     from nmr6d.refine.gsi import geometric_state_init
-    from nmr6d.refine.windows import native_ious
+    from nmr6d.refine.windows import image_sizes, native_ious, union_mask_box
 
     t0 = np.stack([c.t for c in cars])
     R0 = np.stack([c.R for c in cars])
@@ -229,7 +246,11 @@ def _refine_cars(cars: list[Any], K: Any, cfg: StageConfig, rc: Any,
     if cfg.nmr:
         starts = [dataclasses.replace(c, t=t_start[i]) if soft is None else
                   dataclasses.replace(c, t=t_start[i], mask=soft[i]) for i, c in enumerate(cars)]
-        res = refine_image(starts, K, rc, groups)
+        sigma = None
+        if cfg.prior_calibration is not None:
+            sizes = image_sizes(starts, K, [union_mask_box(c) for c in starts], rc.raster.znear)
+            sigma = _calibration(cfg.prior_calibration).sigma_for(sizes)
+        res = refine_image(starts, K, rc, groups, sigma)
         for i, r in enumerate(res):
             start = r.iou_start if np.isnan(iou_start[i]) else float(iou_start[i])
             out.append(_Outcome(r.t, r.R, start, float(r.iou_best), r.iterations,
@@ -352,6 +373,7 @@ def refine_task(context: Mapping[str, Any], image_id: str) -> dict:
     ``detections`` (a file), ``config`` (:meth:`StageConfig.to_json`)."""
     c = dict(context["config"])
     c["refine"] = {k: (tuple(v) if isinstance(v, list) else v) for k, v in c["refine"].items()}
+    c.pop("prior_calibration_digest", None)  # (a resume key only)
     cfg = StageConfig(**c)
     im = _cached_detections(context["detections"], context["digest"])[image_id]
     res, timing = refine_detections(im, load_models(context["data"]), cfg)
@@ -428,7 +450,8 @@ def config_from_args(args: argparse.Namespace) -> StageConfig:
     if args.mesh_choice is not None:
         mesh["mesh_choice"] = args.mesh_choice
     return StageConfig(gsi=args.gsi or "paper", nmr=kw.get("iterations", 1) != 0, refine=kw,
-                       min_score=args.min_score, mask_target=args.mask_target, **mesh)
+                       min_score=args.min_score, mask_target=args.mask_target,
+                       prior_calibration=args.prior_calibration, **mesh)
 
 
 def add_refine_arguments(p: argparse.ArgumentParser) -> None:
@@ -454,6 +477,9 @@ def add_refine_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mask-target", choices=MASK_TARGETS, default="binary",
                    help="what NMR fits: the binarised mask, or the mask head's probabilities "
                         "(needs a detections.json whose detections have mask_probs)")
+    p.add_argument("--prior-calibration", default=None, metavar="FILE",
+                   help="per-size translation prior sigmas measured on a validation split "
+                        "(experiments/calibrate_prior.py; default: the preset's prior_sigma)")
     p.add_argument("--min-score", type=float, default=0.0,
                    help="keep detections below this score unrefined (default 0; the released "
                         "code refined only > 0.8)")

@@ -1,0 +1,104 @@
+"""The translation prior's scale, measured: how far a detector's translations are off, per car
+size, in the refiner's image-aligned coordinates q = (u_c / S, v_c / S, ln z).
+
+A :class:`PriorCalibration` is fitted on a validation split (the detections after GSI against
+the labels, :func:`fit_calibration`), saved as JSON, and handed to the refiner
+(``nmr6d refine --prior-calibration FILE``): each car's prior sigma is then its size bin's
+measured one instead of ``RefineConfig.prior_sigma``. S is the car's size on the image in px
+(:func:`nmr6d.refine.windows.image_sizes`); t in metres, camera frame.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from nmr6d.fsutil import atomic_write_text
+from nmr6d.geometry import Intrinsics
+
+from .optim import ImageCoords
+
+# a robust standard deviation: 1.4826 median absolute deviations (exact for a Gaussian)
+_MAD_TO_SIGMA = 1.4826
+_MIN_SIGMA = 1e-3  # q units: a bin with (nearly) no spread still gives a finite prior
+
+
+@dataclass(frozen=True)
+class PriorCalibration:
+    """Per size bin the prior sigma (3,) in q's units and the cars it was measured on: bin k
+    holds the sizes up to ``edges[k]`` px (and above ``edges[k - 1]``), the last bin those
+    above ``edges[-1]``; so there is one sigma more than edges."""
+
+    edges: tuple[float, ...]
+    sigma: tuple[tuple[float, float, float], ...]
+    counts: tuple[int, ...]
+
+    def __post_init__(self) -> None:
+        if not (len(self.edges) + 1 == len(self.sigma) == len(self.counts)):
+            raise ValueError("PriorCalibration: need one sigma and count per bin, one edge "
+                             "fewer")
+        if any(b <= a for a, b in zip(self.edges, self.edges[1:], strict=False)):
+            raise ValueError(f"PriorCalibration: edges must increase, got {self.edges}")
+        if not all(len(s) == 3 and all(math.isfinite(x) and x > 0 for x in s)
+                   for s in self.sigma):
+            raise ValueError(f"PriorCalibration: sigmas must be 3 positive numbers each, got "
+                             f"{self.sigma}")
+
+    def sigma_for(self, sizes: np.ndarray) -> np.ndarray:
+        """(B, 3) the prior sigma of cars of sizes (B,) px."""
+        k = np.searchsorted(np.asarray(self.edges, np.float64), np.asarray(sizes), "left")
+        return np.asarray(self.sigma, np.float64)[k]
+
+    def to_json(self) -> dict:
+        return {"format": "nmr6d-prior-calibration", "edges_px": list(self.edges),
+                "sigma_q": [list(s) for s in self.sigma], "counts": list(self.counts)}
+
+    def save(self, path: str | os.PathLike) -> Path:
+        return atomic_write_text(path, json.dumps(self.to_json(), indent=1) + "\n")
+
+    @staticmethod
+    def load(path: str | os.PathLike) -> PriorCalibration:
+        """Read a saved calibration; ValueError naming the file and what is wrong."""
+        try:
+            d = json.loads(Path(path).read_text(encoding="utf-8"))
+            if d.get("format") != "nmr6d-prior-calibration":
+                raise ValueError("not a prior calibration (format field)")
+            return PriorCalibration(tuple(float(e) for e in d["edges_px"]),
+                                    tuple(tuple(float(x) for x in s) for s in d["sigma_q"]),
+                                    tuple(int(c) for c in d["counts"]))
+        except (OSError, KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"{path}: cannot read the prior calibration ({e})") from None
+
+
+def q_residuals(K: Intrinsics, sizes: np.ndarray, t_est: np.ndarray,
+                t_true: np.ndarray) -> np.ndarray:
+    """(N, 3) q(t_est) - q(t_true) of N cars of sizes (N,) px, t (N, 3) metres."""
+    coords = ImageCoords(K, sizes)
+    return coords.to_q(np.asarray(t_est, np.float64)) - coords.to_q(np.asarray(t_true,
+                                                                               np.float64))
+
+
+def fit_calibration(residuals: np.ndarray, sizes: np.ndarray, bins: int = 4) -> PriorCalibration:
+    """Size bins of about equal counts (quantiles of ``sizes`` px), each with the robust
+    sigma (1.4826 x the median absolute residual, per coordinate) of its cars' q residuals
+    (N, 3)."""
+    r = np.asarray(residuals, np.float64)
+    s = np.asarray(sizes, np.float64)
+    if r.ndim != 2 or r.shape[1] != 3 or len(r) != len(s) or len(r) < bins:
+        raise ValueError(f"fit_calibration: need (N, 3) residuals and N sizes, N >= {bins}; "
+                         f"got {r.shape} and {s.shape}")
+    edges = np.quantile(s, np.linspace(0, 1, bins + 1)[1:-1])
+    k = np.searchsorted(edges, s, "left")
+    sig, counts = [], []
+    for b in range(bins):
+        rb = r[k == b]
+        med = np.median(np.abs(rb), 0) if len(rb) else np.full(3, np.nan)
+        sig.append(tuple(float(max(_MIN_SIGMA, _MAD_TO_SIGMA * m)) if np.isfinite(m)
+                         else 0.1 for m in med))
+        counts.append(int(len(rb)))
+    return PriorCalibration(tuple(float(e) for e in edges), tuple(sig), tuple(counts))
