@@ -53,83 +53,26 @@ import numpy as np
 import torch
 import warp as wp
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from nmr6d import reference as ref  # noqa: E402
-from nmr6d.corpus import generate_model  # noqa: E402
-from nmr6d.fsutil import atomic_write_text  # noqa: E402
-from nmr6d.geometry import Intrinsics, euler_to_matrix, project, transform  # noqa: E402
-from nmr6d.raster import (  # noqa: E402
-    MeshBatch,
-    RasterSettings,
-    SoftRasterizer,
-    ViewSet,
-    hard_rasterize,
+from nmr6d import reference as ref
+from nmr6d.corpus import generate_model
+from nmr6d.fsutil import atomic_write_text
+from nmr6d.geometry import Intrinsics
+from nmr6d.render import MeshBatch, RasterSettings, ViewSet
+from nmr6d.render.bench import (
+    EPS,
+    POSE_R,
+    POSE_T,
+    SIGMA,
+    decimate,
+    framed_view,
+    median_ms,
+    pose_pair_counts,
+    subdivide,
+    target_mask,
 )
+from nmr6d.render.variants import kept_pairs, rasterizer
 
 RESULTS = Path(__file__).resolve().parent / "results"
-POSE_R = euler_to_matrix([0.16, 0.35, np.pi])  # a typical Kaggle car: tilt, heading, c ~ pi
-POSE_T = np.array([0.0, 1.6, 12.0])
-SIGMA, EPS = 0.5, 1e-4
-
-
-# --- meshes and framing ----------------------------------------------------------------------
-
-
-def subdivide(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Split every triangle 1-to-4 at its edge midpoints (same surface, 4x the faces)."""
-    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    key = np.sort(edges, 1)
-    uniq, inv = np.unique(key, axis=0, return_inverse=True)
-    mid = len(v) + inv.reshape(3, -1).T  # (F, 3): midpoints of edges 01, 12, 20
-    v2 = np.concatenate([v, 0.5 * (v[uniq[:, 0]] + v[uniq[:, 1]])])
-    a, b, c = f.T
-    m01, m12, m20 = mid.T
-    f2 = np.concatenate([np.stack([a, m01, m20], 1), np.stack([m01, b, m12], 1),
-                         np.stack([m20, m12, c], 1), np.stack([m01, m12, m20], 1)])
-    return v2, f2.astype(np.int32)
-
-
-def decimate(v: np.ndarray, f: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
-    """Vertex-clustering decimation to about ``target`` faces (bisection on the cell size)."""
-
-    def cluster(cell: float):
-        q = np.floor(v / cell).astype(np.int64)
-        _, lab, cnt = np.unique(q, axis=0, return_inverse=True, return_counts=True)
-        lab = lab.ravel()
-        vn = np.zeros((len(cnt), 3))
-        np.add.at(vn, lab, v)
-        vn /= cnt[:, None]
-        fn = lab[f]
-        fn = fn[(fn[:, 0] != fn[:, 1]) & (fn[:, 1] != fn[:, 2]) & (fn[:, 0] != fn[:, 2])]
-        fn = np.unique(np.sort(fn, 1), axis=0)
-        return vn, fn.astype(np.int32)
-
-    lo, hi = 1e-4, 1.0
-    for _ in range(30):
-        mid = math.sqrt(lo * hi)
-        n = len(cluster(mid)[1])
-        if n > target:
-            lo = mid
-        else:
-            hi = mid
-    return cluster(hi)
-
-
-def framed_view(v, f, res: int, coverage: float = 0.4) -> Intrinsics:
-    """A res x res window centred on the car, sized so the hard mask covers ``coverage``."""
-    K = Intrinsics.kaggle()
-    uv, _ = project(transform(v, POSE_R, POSE_T), K)
-    centre = (uv.min(0) + uv.max(0)) / 2
-    side = float((uv.max(0) - uv.min(0)).max())
-    mesh = MeshBatch.pack([(v, f)])
-    for _ in range(4):
-        box = (centre[0] - side / 2, centre[1] - side / 2, centre[0] + side / 2,
-               centre[1] + side / 2)
-        roi = K.roi(box, res, res)
-        cov = (hard_rasterize(mesh, [POSE_R], [POSE_T], ViewSet([roi])).instance[0] >= 0).mean()
-        side *= math.sqrt(cov / coverage)
-    return roi
 
 
 # --- baselines -------------------------------------------------------------------------------
@@ -188,91 +131,7 @@ def torch_dense(v, f, K: Intrinsics, t: torch.Tensor, chunk: int = 48) -> torch.
 # --- pair counts -----------------------------------------------------------------------------
 
 
-def pair_counts(uv: np.ndarray, z: np.ndarray, f: np.ndarray, K: Intrinsics) -> dict:
-    """Face-pixel pairs in the grown boxes, in the per-row spans, and kept (numpy mirror of the
-    kernels' loops, float64)."""
-    r2 = SIGMA * math.log((1 - EPS) / EPS)
-    r = math.sqrt(r2)
-    fa = ref.active_faces_ref(uv, z, f, 0.1, 1e-8)
-    tri = uv[f[fa]]
-    lo, hi = tri.min(1) - r, tri.max(1) + r
-    i0 = np.clip(np.ceil(lo[:, 0] - 0.5), 0, K.width - 1)
-    i1 = np.clip(np.floor(hi[:, 0] - 0.5), -1, K.width - 1)
-    j0 = np.clip(np.ceil(lo[:, 1] - 0.5), 0, K.height - 1)
-    j1 = np.clip(np.floor(hi[:, 1] - 0.5), -1, K.height - 1)
-    box = np.clip(i1 - i0 + 1, 0, None) * np.clip(j1 - j0 + 1, 0, None)
-    span_total = 0
-    for t_, a0, a1, b0, b1 in zip(tri, i0, i1, j0, j1, strict=True):
-        if a1 < a0 or b1 < b0:
-            continue
-        if a1 - a0 < 4.0 * r + 2.0:  # a narrow box keeps its width (kernels/soft.row_span)
-            span_total += int((a1 - a0 + 1) * (b1 - b0 + 1))
-            continue
-        py = np.arange(b0, b1 + 1) + 0.5
-        xs_lo = np.full(len(py), np.inf)
-        xs_hi = np.full(len(py), -np.inf)
-        for k in range(3):
-            a, b = t_[k], t_[(k + 1) % 3]
-            dy = b[1] - a[1]
-            if dy != 0:
-                ta, tb = (py - r - a[1]) / dy, (py + r - a[1]) / dy
-                s0 = np.maximum(0.0, np.minimum(ta, tb))
-                s1 = np.minimum(1.0, np.maximum(ta, tb))
-                ok = s0 <= s1
-                xa, xb = a[0] + s0 * (b[0] - a[0]), a[0] + s1 * (b[0] - a[0])
-                xs_lo = np.where(ok, np.minimum(xs_lo, np.minimum(xa, xb)), xs_lo)
-                xs_hi = np.where(ok, np.maximum(xs_hi, np.maximum(xa, xb)), xs_hi)
-            else:
-                ok = (a[1] >= py - r) & (a[1] <= py + r)
-                xs_lo = np.where(ok, np.minimum(xs_lo, min(a[0], b[0])), xs_lo)
-                xs_hi = np.where(ok, np.maximum(xs_hi, max(a[0], b[0])), xs_hi)
-        s_lo = np.maximum(np.ceil(xs_lo - r - 0.5), a0)
-        s_hi = np.minimum(np.floor(xs_hi + r - 0.5), a1)
-        span_total += int(np.clip(s_hi - s_lo + 1, 0, None).sum())
-    return {"box": int(box.sum()), "span": span_total}
-
-
-def pose_pair_counts(v: np.ndarray, f: np.ndarray, K: Intrinsics) -> dict:
-    """:func:`pair_counts` of the mesh at the bench pose in view K."""
-    uv, z = ref.project_ref(v, POSE_R, np.zeros(3), POSE_T, K)
-    return pair_counts(uv, z, f, K)
-
-
-def target_mask(mesh: MeshBatch, views: ViewSet) -> np.ndarray:
-    """The bench's target: the hard silhouette (views' layout, float64 0/1) of the mesh
-    shifted from the bench pose by (0.05, 0.03, 0.4) m, so the soft IoU loss has a gradient."""
-    shifted = POSE_T + [0.05, 0.03, 0.4]
-    return (hard_rasterize(mesh, [POSE_R], [shifted], views).instance[0] >= 0).astype(np.float64)
-
-
-def kept_pairs(rast: SoftRasterizer) -> tuple[int, int]:
-    """(kept, needed): the pairs that contribute (D_f >= eps), and those of them at pixels
-    that end unsaturated (log-sum >= ln eps, so A < 1 - eps and the gradient is not zero).
-    Every exact method must evaluate the needed pairs; a saturated pixel needs only enough
-    terms to show that it saturates. Counted by the kernel itself: with 1/sigma ~ 0 every kept
-    pair adds exactly -log 2 (the cut-off radius unchanged). Call after a forward (its
-    log-sum tells the saturated pixels); the log-sum is overwritten."""
-    assert rast.nb == 1, "count with a one-thread rasteriser"
-    unsat = rast.log_sum() >= math.log(rast.s.eps)
-    rast.logsum.zero_()
-    wp.launch(rast.ks.scatter["generated"], dim=len(rast.mesh.faces),
-              inputs=rast.scatter_inputs(0, rast.scalar(rast.s.r2), rast.no_skip, 1e-30),
-              outputs=[rast.logsum, rast.cover], record_tape=False)
-    per_pixel = -rast.logsum.numpy().astype(np.float64) / math.log(2)
-    return int(round(per_pixel.sum())), int(round(per_pixel[unsat].sum()))
-
-
 # --- timing ----------------------------------------------------------------------------------
-
-
-def median_ms(fn, reps: int) -> float:
-    fn()
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(ts))
 
 
 DEFAULT = "custom+skip"  # RasterSettings() defaults
@@ -307,17 +166,17 @@ def bench_case(name: str, v, f, K: Intrinsics, reps: int, baselines: bool) -> li
                          reps=reps))
 
     for vname, kw in WARP_VARIANTS.items():
-        rast = SoftRasterizer(mesh, RasterSettings(sigma=SIGMA, eps=EPS, **kw))
-        A = rast.forward([POSE_R], None, [POSE_T], views).numpy().astype(np.float64)
+        settings = RasterSettings(sigma=SIGMA, eps=EPS, **kw)
+        rast = rasterizer(mesh, settings)
+        A = rast.forward([POSE_R], None, [POSE_T], views).alpha.numpy().astype(np.float64)
         g = -ref.soft_iou_ref_grad(A.reshape(K.height, K.width), mask).ravel()
         if kept is None:
-            kept, needed = kept_pairs(rast)
+            kept, needed = kept_pairs(mesh, POSE_R, POSE_T, views, settings)
             coverage = float((A > 0.5).mean())
         fwd = median_ms(lambda r=rast: r.forward([POSE_R], None, [POSE_T], views), reps)
 
         def fb(r=rast, g=g):
-            r.forward([POSE_R], None, [POSE_T], views)
-            r.backward(g)
+            r.backward(r.forward([POSE_R], None, [POSE_T], views), g)
 
         both = median_ms(fb, reps)
         visited = _visited(vname, counts["box"], counts["span"])

@@ -1,7 +1,7 @@
 """Check the Warp kernels on another device (a GPU) against the CPU, in one short run.
 
 Run: ``python experiments/check_device.py`` (default ``--device cuda``; about a minute). With no
-such device it says so and exits 0. It renders the bench car (``bench_raster``'s framing, 40 %
+such device it says so and exits 0. It renders the bench car (``nmr6d.render.bench``'s framing, 40 %
 of the window) with the soft rasteriser on both devices and compares, per case:
 
 * the soft silhouette A (float32; max |difference|), the hard coverage by-product, and the
@@ -32,22 +32,13 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import bench_raster as br  # noqa: E402
-
-import kernels  # noqa: E402
-from nmr6d.corpus import generate_model  # noqa: E402
-from nmr6d.fsutil import atomic_write_text  # noqa: E402
-from nmr6d.geometry import euler_to_matrix  # noqa: E402
-from nmr6d.raster import (  # noqa: E402
-    MeshBatch,
-    RasterSettings,
-    SoftRasterizer,
-    ViewSet,
-    hard_rasterize,
-)
+import kernels
+from nmr6d.corpus import generate_model
+from nmr6d.fsutil import atomic_write_text
+from nmr6d.geometry import euler_to_matrix
+from nmr6d.render import MeshBatch, RasterSettings, SoftRasterizer, ViewSet, hard_rasterize
+from nmr6d.render import bench as br
+from nmr6d.render.variants import rasterizer
 
 RESULTS = Path(__file__).resolve().parent / "results"
 # coverage / ids: a pixel centre exactly on an edge may fall either way under the device's
@@ -68,12 +59,13 @@ def soft_case(v, f, res: int, device: str, dtype: str = "float32", kernel: str =
     views = ViewSet([K])
     mesh = MeshBatch.pack([(v, f)])
     mask = br.target_mask(mesh, views)
-    rast = SoftRasterizer(mesh, RasterSettings(dtype=dtype, kernel=kernel, device=device,
-                                               accumulate=accumulate))
-    iou, gt, go = rast.loss_and_grad([br.POSE_R], [[0.01, -0.02, 0.015]], [br.POSE_T], views,
-                                     mask.ravel())
-    A = rast.A.numpy().astype(np.float64)
-    return A, rast.cover.numpy().copy(), np.concatenate([gt[0], go[0]]), rast, views
+    rast = rasterizer(mesh, RasterSettings(dtype=dtype, kernel=kernel, device=device,
+                                           accumulate=accumulate))
+    out = rast.forward([br.POSE_R], [[0.01, -0.02, 0.015]], [br.POSE_T], views)
+    cover = out.cover.numpy().copy()
+    gt, go = rast.iou_backward(rast.iou_forward(out, mask.ravel()), -np.ones(len(views)))
+    grad = np.concatenate([gt.numpy()[0], go.numpy()[0]]).astype(np.float64)
+    return out.alpha.numpy().astype(np.float64), cover, grad, rast, views
 
 
 def timing(rast: SoftRasterizer, views: ViewSet, reps: int = 11) -> tuple[float, float]:
@@ -84,8 +76,7 @@ def timing(rast: SoftRasterizer, views: ViewSet, reps: int = 11) -> tuple[float,
         wp.synchronize_device(rast.device)
 
     def both():
-        fwd()
-        rast.backward(g)
+        rast.backward(rast.forward([br.POSE_R], None, [br.POSE_T], views), g)
         wp.synchronize_device(rast.device)
 
     return br.median_ms(fwd, reps), br.median_ms(both, reps)

@@ -1,15 +1,15 @@
 """Where the soft rasteriser's time goes: wall time per kernel launch, one thread.
 
 Run: ``python experiments/profile_raster.py`` (about half a minute). For the bench cars of
-``bench_raster.py`` (the 5,000-face car at 128^2 and 256^2, the 20k-face one at 256^2; 40 %
-coverage, sigma 0.5 px^2, cut-off 1e-4, forward + backward of the soft IoU loss against a
-shifted silhouette) it times every launch of the default path
+``bench_raster.py`` (:mod:`nmr6d.render.bench`: the 5,000-face car at 128^2 and 256^2, the
+20k-face one at 256^2; 40 % coverage, sigma 0.5 px^2, cut-off 1e-4, forward + backward of the
+soft IoU loss against a shifted silhouette) it times every launch of the default path
 (``SoftRasterizer.time_launches``) over ``--reps`` calls and prints, per launch site, the median
 milliseconds per call and its share of the call. "Python" is the median of the same calls
 with every launch skipped (``SoftRasterizer.skip_kernels``: argument checks, buffer fills,
 tapes, packing the launches); "the rest" is the median call minus both, the cost of running the
 launches back to back (launch overhead, caches the launches evict from each other). Per pair: the
-forward's cost per visited row-span pixel (``span`` pairs of ``bench_raster.pair_counts``) and
+forward's cost per visited row-span pixel (``span`` pairs of ``nmr6d.render.bench.pair_counts``) and
 the backward's per pair record. Saves ``experiments/results/profile_raster.{md,json}``.
 """
 
@@ -23,16 +23,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from nmr6d import reference as ref
+from nmr6d.corpus import generate_model
+from nmr6d.fsutil import atomic_write_text
+from nmr6d.render import MeshBatch, RasterSettings, SoftRasterizer, ViewSet
+from nmr6d.render import bench as br
+from nmr6d.render.variants import kept_pairs
 
-import bench_raster as br  # noqa: E402
-
-from nmr6d import reference as ref  # noqa: E402
-from nmr6d.corpus import generate_model  # noqa: E402
-from nmr6d.fsutil import atomic_write_text  # noqa: E402
-from nmr6d.raster import MeshBatch, RasterSettings, SoftRasterizer, ViewSet  # noqa: E402
-
+RESULTS = Path(__file__).resolve().parent / "results"
 # launch sites in call order, with what each one is
 SITES = {
     "rotations": "so3_exp(omega) R0 per instance",
@@ -49,14 +47,14 @@ def profile_case(name: str, v, f, res: int, reps: int) -> dict:
     K = br.framed_view(v, f, res)
     views = ViewSet([K])
     mesh = MeshBatch.pack([(v, f)])
-    rast = SoftRasterizer(mesh, RasterSettings(sigma=br.SIGMA, eps=br.EPS, threads=1))
-    A = rast.forward([br.POSE_R], None, [br.POSE_T], views).numpy().astype(np.float64)
+    settings = RasterSettings(sigma=br.SIGMA, eps=br.EPS, threads=1)
+    rast = SoftRasterizer(mesh, settings)
+    A = rast.forward([br.POSE_R], None, [br.POSE_T], views).alpha.numpy().astype(np.float64)
     mask = br.target_mask(mesh, views)
     g = -ref.soft_iou_ref_grad(A.reshape(K.height, K.width), mask).ravel()
 
     def call() -> None:
-        rast.forward([br.POSE_R], None, [br.POSE_T], views)
-        rast.backward(g)
+        rast.backward(rast.forward([br.POSE_R], None, [br.POSE_T], views), g)
 
     for _ in range(3):
         call()
@@ -64,9 +62,9 @@ def profile_case(name: str, v, f, res: int, reps: int) -> dict:
     total = br.median_ms(call, reps)
     times = rast.launch_times()
     rast.time_launches(False)
-    records = int(rast.face_rec.numpy()[:, 1].sum())
+    records = int(rast.records.face.numpy()[:, 1].sum())
     span = br.pose_pair_counts(v, f, K)["span"]
-    kept, needed = br.kept_pairs(rast)
+    kept, needed = kept_pairs(mesh, br.POSE_R, br.POSE_T, views, settings)
     # the same calls with every launch skipped: what is left is Python and buffer fills
     # (last: they leave the buffers stale)
     rast.skip_kernels()
@@ -115,7 +113,7 @@ def markdown(cases: list[dict], reps: int) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--reps", type=int, default=41)
-    ap.add_argument("--out", type=Path, default=br.RESULTS)
+    ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
     torch.set_flush_denormal(True)
     m = generate_model(20)

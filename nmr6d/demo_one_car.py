@@ -24,8 +24,8 @@ from .corpus import builtin_corpus
 from .fsutil import atomic_write_image
 from .geometry import Intrinsics, euler_to_matrix
 from .overlay import outline
-from .raster import MeshBatch, ViewSet, hard_rasterize
 from .refine import OPTIMIZERS, CarInput, RefineConfig, ours_settings, refine_car
+from .render import MeshBatch, ViewSet, hard_rasterize
 
 
 @dataclass

@@ -56,7 +56,7 @@ def strictest_criteria(pred: Sequence[CarPose], gt: Sequence[CarPose]) -> list[i
 def _silhouettes(im: ImageDetections, models: Mapping[int, object]) -> list[np.ndarray | None]:
     """Each detection's hard mesh silhouette alone in the image, bool (H, W) (None: no mesh)."""
     from nmr6d.geometry import quat_to_matrix
-    from nmr6d.raster import MeshBatch, ViewSet, hard_rasterize
+    from nmr6d.render import MeshBatch, ViewSet, hard_rasterize
 
     keep = [j for j, d in enumerate(im.detections) if d.model_id in models
             and np.all(np.isfinite(d.pose)) and d.pose[5] > 0.1]

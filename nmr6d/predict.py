@@ -8,7 +8,7 @@ detection with score >= the threshold, best first) and the ApolloScape ``results
 
 Zero-copy hand-over to Warp: :class:`DetectionBatch` holds a batch of detections as contiguous
 torch tensors and :func:`detections_to_warp` returns Warp arrays that are DLPack views of that
-memory (:func:`nmr6d.bridge.to_warp`); nothing is copied.
+memory (:func:`nmr6d.render.torch.to_warp`); nothing is copied.
 """
 
 from __future__ import annotations
@@ -98,7 +98,7 @@ class DetectionBatch:
 
 
 def detections_to_warp(batch: DetectionBatch) -> dict[str, Any]:
-    """Warp views (no copy, :func:`nmr6d.bridge.to_warp`) of a :class:`DetectionBatch`.
+    """Warp views (no copy, :func:`nmr6d.render.torch.to_warp`) of a :class:`DetectionBatch`.
 
     Keys and Warp types: image_index int32 (N,); boxes vec4 (N,) (u0, v0, u1, v1) px; scores
     float32 (N,); model_ids int32 (N,); quats vec4 (N,) in (w, x, y, z) order (NOT ``wp.quat``,
@@ -107,7 +107,7 @@ def detections_to_warp(batch: DetectionBatch) -> dict[str, Any]:
     """
     import warp as wp
 
-    from nmr6d.bridge import to_warp
+    from nmr6d.render.torch import to_warp
 
     return {"image_index": to_warp(batch.image_index, wp.int32),
             "boxes": to_warp(batch.boxes, wp.vec4), "scores": to_warp(batch.scores, wp.float32),

@@ -14,8 +14,8 @@ Render window: 256 x 256 pixels, fx = fy = 160 px, cx = cy = 128 px (corner-orig
 the window spans +-0.8 in normalised image coordinates, enough for any car up to ~5.5 m long and
 2.2 m wide at 5.5 m (the near end sits at ~2.9 m). A model whose silhouette touches the window
 border raises a warning (its IoUs are then cropped). The hard z-buffer rasteriser
-(:func:`nmr6d.raster.hard_rasterize`) renders every model into its own view of a
-:class:`~nmr6d.raster.ViewSet` in one launch per heading.
+(:func:`nmr6d.render.hard_rasterize`) renders every model into its own view of a
+:class:`~nmr6d.render.ViewSet` in one launch per heading.
 
 Caching: the matrix is stored as ``.npy`` with a ``.key`` text file beside it holding
 :func:`corpus_hash` of the models (and the render settings); a later call with the same models
@@ -36,7 +36,7 @@ import numpy as np
 from nmr6d.corpus import NUM_MODELS, CarModel, load_corpus
 from nmr6d.fsutil import atomic_save_npy, atomic_write_text
 from nmr6d.geometry import Intrinsics, euler_to_matrix
-from nmr6d.raster import MeshBatch, ViewSet, hard_rasterize
+from nmr6d.render import MeshBatch, ViewSet, hard_rasterize
 
 #: Headings b (radians) of the 10 views.
 SIM_HEADINGS = np.linspace(0.0, np.pi, 10)

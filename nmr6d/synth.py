@@ -95,7 +95,7 @@ from nmr6d.data import CAMERA_FILE, write_camera_file
 from nmr6d.formats import CarPose
 from nmr6d.fsutil import atomic_write_bytes
 from nmr6d.geometry import Intrinsics, euler_to_matrix, matrix_to_euler, project, so3_exp
-from nmr6d.raster import HardRaster, MeshBatch, ViewSet, hard_rasterize
+from nmr6d.render import HardRaster, MeshBatch, ViewSet, hard_rasterize
 from nmr6d.similarity import corpus_hash
 
 _SALT = 0x53594E54  # "SYNT"

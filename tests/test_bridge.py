@@ -7,10 +7,10 @@ import pytest
 import torch
 import warp as wp
 
-from nmr6d.bridge import soft_iou, soft_silhouette, split_views, to_torch, to_warp
 from nmr6d.corpus import generate_model
 from nmr6d.geometry import Intrinsics, euler_to_matrix
-from nmr6d.raster import MeshBatch, RasterSettings, SoftRasterizer, ViewSet
+from nmr6d.render import MeshBatch, RasterSettings, SoftRasterizer, ViewSet
+from nmr6d.render.torch import soft_iou, soft_silhouette, split_views, to_torch, to_warp
 
 
 def _cars(n: int = 2):
@@ -37,8 +37,9 @@ def test_forward_hands_tensors_over_without_copies():
     rast = SoftRasterizer(MeshBatch.pack(_cars()), RasterSettings())
     t = torch.tensor([[0.1, 0.2, 9.0], [-0.1, 0.3, 11.0]], requires_grad=True)
     A = soft_silhouette(rast, t, R0, VIEWS, inst_view=[0, 1])
-    assert rast.t.ptr == t.data_ptr()  # the kernels read the tensor's own memory
-    assert A.data_ptr() == rast.A.ptr  # and the result is a view of the Warp output
+    out = A.grad_fn.out  # (the autograd node is the Function's ctx)
+    assert out.call.t.ptr == t.data_ptr()  # the kernels read the tensor's own memory
+    assert A.data_ptr() == out.alpha.ptr  # and the result is a view of the Warp output
     imgs = split_views(A, VIEWS)
     assert imgs[0].shape == (20, 28) and imgs[1].shape == (18, 24)
     assert 0.1 < float(imgs[0].detach().mean()) < 0.9
@@ -54,8 +55,8 @@ def test_backward_matches_warp_gradient():
     iou = soft_iou(soft_silhouette(rast, t, R0, VIEWS, inst_view=[0, 1]), mask.double(), VIEWS)
     (-iou.sum()).backward()
     ref = SoftRasterizer(MeshBatch.pack(_cars()), RasterSettings(dtype="float64"))
-    iou_w, gt, _ = ref.loss_and_grad(R0, None, t.detach().numpy(), VIEWS,
-                                     mask.double().numpy(), inst_view=[0, 1])
+    iou_w, gt, _, _ = ref.loss_and_grad(R0, None, t.detach().numpy(), VIEWS,
+                                        mask.double().numpy(), inst_view=[0, 1])
     np.testing.assert_allclose(iou.detach().numpy(), iou_w, rtol=1e-12)
     np.testing.assert_allclose(t.grad.numpy(), gt, rtol=1e-9, atol=1e-12)
 
@@ -119,7 +120,7 @@ def test_each_backward_gets_its_own_forward():
     l2 = -soft_iou(soft_silhouette(rast, t2, R0, VIEWS, inst_view=[0, 1]), _mask(2), VIEWS).sum()
     l1.backward()  # replays forward 1 (sigma 0.5)
     l2.backward()  # replays forward 2 (sigma 0.8)
-    assert rast.s.sigma == 0.8
+    assert rast.settings.sigma == 0.8
     g1 = _ref_grad(t1.detach().numpy(), _mask(1), 0.5)
     g2 = _ref_grad(t2.detach().numpy(), _mask(2), 0.8)
     assert np.abs(g1).max() > 1e-3 and np.abs(g1 - g2).max() > 1e-3
@@ -132,10 +133,9 @@ def test_stale_backward_on_the_rasteriser_raises():
     later forward's gradient."""
     rast = SoftRasterizer(MeshBatch.pack(_cars(1)), RasterSettings())
     views = ViewSet([VIEWS.intrinsics[0]])
-    rast.forward(R0[:1], None, [[0.1, 0.2, 9.0]], views)
-    first = rast.call
-    rast.forward(R0[:1], None, [[0.1, 0.2, 9.5]], views)
+    first = rast.forward(R0[:1], None, [[0.1, 0.2, 9.0]], views)
+    second = rast.forward(R0[:1], None, [[0.1, 0.2, 9.5]], views)
     g = np.ones(views.n_pixels)
     with pytest.raises(RuntimeError, match="run that forward again"):
-        rast.backward(g, call=first)
-    rast.backward(g, call=rast.call)
+        rast.backward(first, g)
+    rast.backward(second, g)

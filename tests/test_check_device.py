@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import sys
+import importlib.util
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-
-import check_device  # noqa: E402
+_PATH = Path(__file__).resolve().parents[1] / "experiments" / "check_device.py"
+_SPEC = importlib.util.spec_from_file_location("check_device", _PATH)
+check_device = importlib.util.module_from_spec(_SPEC)
+_SPEC.loader.exec_module(check_device)
 
 
 def test_check_device_on_cpu(tmp_path) -> None:

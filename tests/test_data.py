@@ -17,7 +17,7 @@ from nmr6d import data, formats, similarity, synth
 from nmr6d.corpus import builtin_corpus, load_corpus
 from nmr6d.formats import CarPose
 from nmr6d.geometry import Intrinsics, euler_to_matrix
-from nmr6d.raster import MeshBatch, ViewSet, hard_rasterize
+from nmr6d.render import MeshBatch, ViewSet, hard_rasterize
 
 SEED = 3
 SCALE = 0.1

@@ -7,7 +7,7 @@ import pytest
 
 from nmr6d import geometry as g
 from nmr6d.corpus import generate_model
-from nmr6d.raster import MeshBatch, ViewSet, hard_rasterize
+from nmr6d.render import MeshBatch, ViewSet, hard_rasterize
 
 
 def test_euler_closed_forms():

@@ -7,7 +7,6 @@ import pytest
 
 from nmr6d.corpus import builtin_corpus
 from nmr6d.geometry import Intrinsics, euler_to_matrix
-from nmr6d.raster import MeshBatch, ViewSet, hard_rasterize
 from nmr6d.refine import CarInput, mask_box
 from nmr6d.refine.gsi import (
     G_BEHIND,
@@ -23,6 +22,7 @@ from nmr6d.refine.gsi import (
     geometric_state_init,
     gsi_accept,
 )
+from nmr6d.render import MeshBatch, ViewSet, hard_rasterize
 
 K = Intrinsics.kaggle(0.25)
 R_TRUE = euler_to_matrix([0.15, 0.4, np.pi])

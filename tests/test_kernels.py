@@ -16,15 +16,9 @@ from kernels import common
 from nmr6d import reference as ref
 from nmr6d.corpus import generate_model
 from nmr6d.geometry import Intrinsics, euler_to_matrix, so3_exp
-from nmr6d.raster import (
-    MeshBatch,
-    RasterSettings,
-    SoftRasterizer,
-    ViewSet,
-    hard_rasterize,
-    run_bands,
-    soft_silhouette,
-)
+from nmr6d.render import MeshBatch, RasterSettings, ViewSet, hard_rasterize, silhouette_image
+from nmr6d.render.launch import run_bands
+from nmr6d.render.variants import rasterizer
 
 
 def random_mesh(seed: int, n_verts: int = 40, n_faces: int = 30, spread: float = 0.6):
@@ -47,7 +41,7 @@ CAR_K = Intrinsics(230.0, 230.0, 24.0, 16.0, 48, 32)
 
 
 def warp_silhouette(v, f, R, t, K, omega=None, **kw) -> np.ndarray:
-    return soft_silhouette(v, f, R, t, K, RasterSettings(**kw), omega=omega)
+    return silhouette_image(v, f, R, t, K, RasterSettings(**kw), omega=omega)
 
 
 def ref_silhouette(v, f, R, t, K, omega=None, eps=1e-4, sigma=0.5) -> np.ndarray:
@@ -162,10 +156,11 @@ def test_threads_give_identical_results():
     v, f = car_mesh(50)
     rs = []
     for th in (1, 2, 3):
-        rast = SoftRasterizer(MeshBatch.pack([(v, f)]), RasterSettings(threads=th))
+        rast = rasterizer(MeshBatch.pack([(v, f)]), RasterSettings(threads=th))
         views = ViewSet([CAR_K])
-        A = rast.forward([CAR_R], None, [CAR_T], views).numpy().copy()
-        gt, go = rast.backward(np.linspace(-1, 1, views.n_pixels))
+        out = rast.forward([CAR_R], None, [CAR_T], views)
+        A = out.alpha.numpy().copy()
+        gt, go = rast.backward(out, np.linspace(-1, 1, views.n_pixels))
         rs.append((A, gt.numpy().copy(), go.numpy().copy()))
     for A, gt, go in rs[1:]:
         # the shares' sums are added in another order: equal to float32 rounding
@@ -186,12 +181,13 @@ def test_interior_skip_saturates_big_faces():
     for skip in (False, True, "bound"):
         settings = RasterSettings(interior_skip=bool(skip), eps=1e-4,
                                   skip_radius=0.75 if skip == "bound" else 0.0)
-        rast = SoftRasterizer(MeshBatch.pack([(v, f)]), settings)
+        rast = rasterizer(MeshBatch.pack([(v, f)]), settings)
         views = ViewSet([K])
-        A = rast.forward([np.eye(3)], None, [t], views).numpy().copy()
-        logsum = rast.log_sum()
-        gt, _ = rast.backward(np.ones(views.n_pixels))
-        skipped = (rast.sat.numpy() > 0) | (logsum < np.log(1e-4))
+        res = rast.forward([np.eye(3)], None, [t], views)
+        A = res.alpha.numpy().copy()
+        logsum = rast.log_sum(res)
+        gt, _ = rast.backward(res, np.ones(views.n_pixels))
+        skipped = (rast.px.sat.numpy() > 0) | (logsum < np.log(1e-4))
         out[skip] = (A, gt.numpy().copy(), skipped.sum() / (A > 0.5).sum(), logsum)
     for skip in (True, "bound"):
         assert out[skip][2] > 0.5  # most of the silhouette was skipped
@@ -206,9 +202,9 @@ def test_batched_views_equal_separate_launches():
     Rs = [CAR_R, euler_to_matrix([0.1, -0.7, np.pi]), np.eye(3)]
     ts = [CAR_T, np.array([-0.2, 0.2, 10.0]), np.array([0.0, 0.0, 5.0])]
     Ks = [CAR_K, Intrinsics(200.0, 210.0, 30.0, 18.0, 64, 40), SMALL_K]
-    rast = SoftRasterizer(MeshBatch.pack(meshes), RasterSettings())
+    rast = rasterizer(MeshBatch.pack(meshes), RasterSettings())
     views = ViewSet(Ks)
-    A = views.split(rast.forward(Rs, None, ts, views, inst_view=[0, 1, 2]).numpy())
+    A = views.split(rast.forward(Rs, None, ts, views, inst_view=[0, 1, 2]).alpha.numpy())
     for b in range(3):
         single = warp_silhouette(*meshes[b], Rs[b], ts[b], Ks[b])
         np.testing.assert_allclose(A[b], single, atol=1e-6)
@@ -243,9 +239,9 @@ def test_gradient_matches_finite_differences(kernel, case):
     omega = np.array([0.02, -0.03, 0.01])
     mask = (ref_silhouette(v, f, R, t + [0.05, 0.02, 0.3], K) > 0.5).astype(float)
     settings = RasterSettings(dtype="float64", eps=1e-12, kernel=kernel)
-    rast = SoftRasterizer(MeshBatch.pack([(v, f)]), settings)
+    rast = rasterizer(MeshBatch.pack([(v, f)]), settings)
     views = ViewSet([K])
-    iou, gt, go = rast.loss_and_grad([R], [omega], [t], views, mask.ravel())
+    iou, gt, go, _ = rast.loss_and_grad([R], [omega], [t], views, mask.ravel())
 
     def loss(tt, oo):
         A = ref.render_soft_ref(v, f, R, oo, tt, K, eps=1e-12)
@@ -266,12 +262,12 @@ def test_kernel_variants_agree():
     g = np.random.default_rng(0).normal(size=views.n_pixels)
     grads = {}
     for kernel in ("custom", "generated", "plain"):
-        rast = SoftRasterizer(
+        rast = rasterizer(
             MeshBatch.pack([(v, f)]), RasterSettings(dtype="float64", kernel=kernel)
         )
-        rast.forward([CAR_R], [[0.01, 0.02, 0.03]], [CAR_T], views)
-        rast.backward(g)
-        grads[kernel] = (rast.A.numpy().copy(), rast.uv.grad.numpy()[0].copy())
+        out = rast.forward([CAR_R], [[0.01, 0.02, 0.03]], [CAR_T], views)
+        rast.backward(out, g)
+        grads[kernel] = (out.alpha.numpy().copy(), out.uv.grad.numpy()[0].copy())
     assert np.abs(grads["generated"][1]).max() > 1.0
     for kernel in ("custom", "plain"):
         np.testing.assert_allclose(grads[kernel][0], grads["generated"][0], atol=1e-12)
@@ -287,18 +283,19 @@ def test_pair_records_grow_when_they_do_not_fit():
     g = np.random.default_rng(3).normal(size=views.n_pixels)
     out = []
     for cap in (None, 8):
-        rast = SoftRasterizer(MeshBatch.pack([(v, f)]), RasterSettings(threads=2))
+        rast = rasterizer(MeshBatch.pack([(v, f)]), RasterSettings(threads=2))
         if cap is not None:
-            rast._grow_records(cap)
-        A = rast.forward([CAR_R], [[0.01, 0.02, 0.03]], [CAR_T], views).numpy().copy()
-        gt, go = rast.backward(g)
-        out.append((A, np.concatenate([gt.numpy()[0], go.numpy()[0]]), rast.rec.shape[1]))
+            rast.records.grow(cap)
+        res = rast.forward([CAR_R], [[0.01, 0.02, 0.03]], [CAR_T], views)
+        A = res.alpha.numpy().copy()
+        gt, go = rast.backward(res, g)
+        out.append((A, np.concatenate([gt.numpy()[0], go.numpy()[0]]), rast.records.cap))
     assert out[1][2] > 8  # grown
     np.testing.assert_array_equal(out[1][0], out[0][0])
     np.testing.assert_allclose(out[1][1], out[0][1], rtol=1e-6, atol=1e-9)
-    rast.forward([CAR_R], None, [CAR_T], views, requires_grad=False)
+    res = rast.forward([CAR_R], None, [CAR_T], views, requires_grad=False)
     with pytest.raises(RuntimeError, match="requires_grad"):
-        rast.backward(g)
+        rast.backward(res, g)
     huge = ViewSet([Intrinsics(1e4, 1e4, 16384.0, 8192.0, 32768, 16384)])  # 2^29 pixels
     with pytest.raises(ValueError, match="2\\^29 pixels"):
         rast.forward([CAR_R], None, [CAR_T], huge)
@@ -309,18 +306,18 @@ def test_backward_takes_numpy_or_warp_grad_of_the_right_shape():
     same gradient either way; a wrong shape is an error naming grad_A, for both."""
     v, f = car_mesh(60)
     views = ViewSet([CAR_K])
-    rast = SoftRasterizer(MeshBatch.pack([(v, f)]), RasterSettings())
+    rast = rasterizer(MeshBatch.pack([(v, f)]), RasterSettings())
     g = np.random.default_rng(5).normal(size=views.n_pixels)
     out = []
     for grad in (g, wp.array(g.astype(np.float32))):
-        rast.forward([CAR_R], None, [CAR_T], views)
-        gt, go = rast.backward(grad)
+        res = rast.forward([CAR_R], None, [CAR_T], views)
+        gt, go = rast.backward(res, grad)
         out.append(np.concatenate([gt.numpy()[0], go.numpy()[0]]))
     np.testing.assert_array_equal(out[0], out[1])
     assert np.abs(out[0]).max() > 0
     for bad in (g[:-1], wp.array(g[:-1].astype(np.float32))):
         with pytest.raises(ValueError, match="grad_A must have shape"):
-            rast.backward(bad)
+            rast.backward(res, bad)
 
 
 def test_launch_times_cover_every_launch_of_a_call():
@@ -328,15 +325,15 @@ def test_launch_times_cover_every_launch_of_a_call():
     each thread share apart) until it is switched off; it changes no result."""
     v, f = car_mesh(60)
     views = ViewSet([CAR_K])
-    rast = SoftRasterizer(MeshBatch.pack([(v, f)]), RasterSettings(threads=2))
+    rast = rasterizer(MeshBatch.pack([(v, f)]), RasterSettings(threads=2))
     g = np.random.default_rng(6).normal(size=views.n_pixels)
     assert rast.launch_times() == {}
-    rast.forward([CAR_R], None, [CAR_T], views)
-    want = np.concatenate([a.numpy()[0] for a in rast.backward(g)])
+    out = rast.forward([CAR_R], None, [CAR_T], views)
+    want = np.concatenate([a.numpy()[0] for a in rast.backward(out, g)])
     rast.time_launches()
     for _ in range(2):
-        rast.forward([CAR_R], None, [CAR_T], views)
-        got = np.concatenate([a.numpy()[0] for a in rast.backward(g)])
+        out = rast.forward([CAR_R], None, [CAR_T], views)
+        got = np.concatenate([a.numpy()[0] for a in rast.backward(out, g)])
     np.testing.assert_array_equal(got, want)
     times = rast.launch_times()
     sites = {"rotations", "project", "scatter[0]", "scatter[1]", "alpha",
@@ -354,22 +351,25 @@ def test_skip_kernels_runs_no_launch_and_switches_back():
     off, the results are those of before."""
     v, f = car_mesh(60)
     views = ViewSet([CAR_K])
-    rast = SoftRasterizer(MeshBatch.pack([(v, f)]), RasterSettings(threads=2))
+    rast = rasterizer(MeshBatch.pack([(v, f)]), RasterSettings(threads=2))
     g = np.random.default_rng(6).normal(size=views.n_pixels)
-    A0 = rast.forward([CAR_R], None, [CAR_T], views).numpy().copy()
-    want = np.concatenate([a.numpy()[0] for a in rast.backward(g)])
+    out = rast.forward([CAR_R], None, [CAR_T], views)
+    A0 = out.alpha.numpy().copy()
+    want = np.concatenate([a.numpy()[0] for a in rast.backward(out, g)])
     assert np.abs(want).max() > 0
     rast.skip_kernels()
     rast.time_launches()
-    A = rast.forward([CAR_R], None, [CAR_T + 0.5], views)
-    np.testing.assert_array_equal(A.numpy(), A0)
-    grads = np.concatenate([a.numpy()[0] for a in rast.backward(g)])
+    out = rast.forward([CAR_R], None, [CAR_T + 0.5], views)
+    np.testing.assert_array_equal(out.alpha.numpy(), A0)
+    grads = np.concatenate([a.numpy()[0] for a in rast.backward(out, g)])
     assert not grads.any() and rast.launch_times() == {}
     rast.time_launches(False)
     rast.skip_kernels(False)
-    assert np.abs(rast.forward([CAR_R], None, [CAR_T + 0.5], views).numpy() - A0).max() > 0.5
-    np.testing.assert_array_equal(rast.forward([CAR_R], None, [CAR_T], views).numpy(), A0)
-    got = np.concatenate([a.numpy()[0] for a in rast.backward(g)])
+    A = rast.forward([CAR_R], None, [CAR_T + 0.5], views).alpha.numpy()
+    assert np.abs(A - A0).max() > 0.5
+    out = rast.forward([CAR_R], None, [CAR_T], views)
+    np.testing.assert_array_equal(out.alpha.numpy(), A0)
+    got = np.concatenate([a.numpy()[0] for a in rast.backward(out, g)])
     np.testing.assert_array_equal(got, want)
 
 
@@ -380,7 +380,7 @@ def test_reused_rasterizer_equals_fresh_ones():
     v, f = car_mesh(60)
     mesh = MeshBatch.pack([(v, f)])
     small = Intrinsics(230.0, 230.0, 20.0, 14.0, 40, 28)
-    rast = SoftRasterizer(mesh, RasterSettings())
+    rast = rasterizer(mesh, RasterSettings())
     calls = [(0.5, CAR_K, CAR_T), (0.1, CAR_K, CAR_T + [0.02, 0.0, 0.1]),
              (0.1, small, CAR_T), (0.3, CAR_K, CAR_T - [0.01, 0.01, 0.2])]
     for sigma, K, t in calls:
@@ -388,13 +388,13 @@ def test_reused_rasterizer_equals_fresh_ones():
         mask = (ref_silhouette(v, f, CAR_R, t + [0.03, 0.01, 0.2], K) > 0.5).astype(float)
         rast.set_sigma(sigma)
         got = rast.loss_and_grad([CAR_R], [[0.01, 0.0, 0.02]], [t], views, mask.ravel())
-        A = rast.A.numpy().copy()
-        fresh = SoftRasterizer(mesh, RasterSettings(sigma=sigma))
+        A = got.alpha
+        fresh = rasterizer(mesh, RasterSettings(sigma=sigma))
         want = fresh.loss_and_grad([CAR_R], [[0.01, 0.0, 0.02]], [t], views, mask.ravel())
-        np.testing.assert_array_equal(A, fresh.A.numpy())
+        np.testing.assert_array_equal(A, want.alpha)
         for a, b in zip(got, want, strict=True):
             np.testing.assert_array_equal(a, b)
-        assert np.abs(want[1]).max() > 0
+        assert np.abs(want.t).max() > 0
 
 
 def test_partial_sum_skip_is_exact_to_the_cutoff():
@@ -417,12 +417,13 @@ def test_partial_sum_skip_is_exact_to_the_cutoff():
     gA = np.random.default_rng(2).normal(size=views.n_pixels)
     out = {}
     for kernel, threads in (("generated", 1), ("custom", 1), ("custom", 2)):
-        rast = SoftRasterizer(MeshBatch.pack([(v, f)]), RasterSettings(kernel=kernel,
+        rast = rasterizer(MeshBatch.pack([(v, f)]), RasterSettings(kernel=kernel,
                                                                        threads=threads))
-        A = rast.forward([R], None, [t], views).numpy().copy()
-        logsum = rast.log_sum()
-        gt, go = rast.backward(gA)
-        out[kernel, threads] = (A, logsum, rast.cover.numpy().copy(),
+        res = rast.forward([R], None, [t], views)
+        A = res.alpha.numpy().copy()
+        logsum = rast.log_sum(res)
+        gt, go = rast.backward(res, gA)
+        out[kernel, threads] = (A, logsum, res.cover.numpy().copy(),
                                 np.concatenate([gt.numpy()[0], go.numpy()[0]]))
     A0, ls0, cov0, g0 = out["generated", 1]
     log_eps = np.log(1e-4)
@@ -562,9 +563,9 @@ def test_float32_custom_adjoint_matches_generated_and_float64():
     g = np.random.default_rng(1).normal(size=views.n_pixels)
     out = {}
     for dtype, kernel in (("float32", "custom"), ("float32", "generated"), ("float64", "custom")):
-        rast = SoftRasterizer(MeshBatch.pack([(v, f)]), RasterSettings(dtype=dtype, kernel=kernel))
-        rast.forward([CAR_R], [[0.01, 0.02, 0.03]], [CAR_T], views)
-        t, om = rast.backward(g)
+        rast = rasterizer(MeshBatch.pack([(v, f)]), RasterSettings(dtype=dtype, kernel=kernel))
+        res = rast.forward([CAR_R], [[0.01, 0.02, 0.03]], [CAR_T], views)
+        t, om = rast.backward(res, g)
         out[dtype, kernel] = np.concatenate([t.numpy()[0], om.numpy()[0]]).astype(np.float64)
     ref64 = out["float64", "custom"]
     assert np.linalg.norm(ref64) > 1.0
@@ -575,11 +576,11 @@ def test_float32_custom_adjoint_matches_generated_and_float64():
 def test_uv_gradient_matches_reference_vjp():
     v, f = random_mesh(7)
     t = np.array([0.0, 0.1, 4.5])
-    rast = SoftRasterizer(MeshBatch.pack([(v, f)]), RasterSettings(dtype="float64", eps=1e-12))
+    rast = rasterizer(MeshBatch.pack([(v, f)]), RasterSettings(dtype="float64", eps=1e-12))
     views = ViewSet([SMALL_K])
-    rast.forward([np.eye(3)], None, [t], views)
+    out = rast.forward([np.eye(3)], None, [t], views)
     g = np.random.default_rng(1).normal(size=views.n_pixels)
-    rast.backward(g)
+    rast.backward(out, g)
     uv, z = ref.project_ref(v, np.eye(3), np.zeros(3), t, SMALL_K)
     want = ref.soft_silhouette_ref_vjp(
         uv,
@@ -593,7 +594,7 @@ def test_uv_gradient_matches_reference_vjp():
         0.1,
         1e-8,
     )
-    np.testing.assert_allclose(rast.uv.grad.numpy()[0], want, rtol=1e-8, atol=1e-8)
+    np.testing.assert_allclose(out.uv.grad.numpy()[0], want, rtol=1e-8, atol=1e-8)
 
 
 def test_soft_iou_kernel_matches_reference():
@@ -601,22 +602,25 @@ def test_soft_iou_kernel_matches_reference():
     rng = np.random.default_rng(2)
     mask = rng.random((CAR_K.height, CAR_K.width))
     weight = (rng.random(mask.shape) > 0.2).astype(float)
-    rast = SoftRasterizer(MeshBatch.pack([(v, f)]), RasterSettings(dtype="float64"))
+    rast = rasterizer(MeshBatch.pack([(v, f)]), RasterSettings(dtype="float64"))
     views = ViewSet([CAR_K])
-    A = rast.forward([CAR_R], None, [CAR_T], views).numpy().reshape(mask.shape).copy()
-    iou = rast.iou_forward(mask.ravel(), weight.ravel()).numpy()[0]
+    out = rast.forward([CAR_R], None, [CAR_T], views)
+    A = out.alpha.numpy().reshape(mask.shape).copy()
+    io = rast.iou_forward(out, mask.ravel(), weight.ravel())
+    iou = io.iou.numpy()[0]
     assert iou == pytest.approx(ref.soft_iou_ref(A, mask, weight), abs=1e-12)
-    rast.iou_backward([1.0])
+    rast.iou_backward(io, [1.0])
     # the IoU adjoint reached A (then the silhouette): compare dIoU/dA with the reference
-    rast.forward([CAR_R], None, [CAR_T], views)
-    rast.iou_forward(mask.ravel(), weight.ravel())
-    rast.A.grad.zero_()
-    rast.inter.grad.zero_()
-    rast.union.grad.zero_()
-    rast.iou.grad.fill_(1.0)
-    rast.tape_iou.backward()
+    out = rast.forward([CAR_R], None, [CAR_T], views)
+    io = rast.iou_forward(out, mask.ravel(), weight.ravel())
+    out.alpha.grad.zero_()
+    io.inter.grad.zero_()
+    io.union.grad.zero_()
+    io.iou.grad.fill_(1.0)
+    io.call.tape.backward()
     np.testing.assert_allclose(
-        rast.A.grad.numpy().reshape(mask.shape), ref.soft_iou_ref_grad(A, mask, weight), atol=1e-12
+        out.alpha.grad.numpy().reshape(mask.shape), ref.soft_iou_ref_grad(A, mask, weight),
+        atol=1e-12
     )
 
 
@@ -624,10 +628,11 @@ def test_soft_iou_kernel_matches_reference():
 
 
 def _grad_checked(v, f, R, t, K, **kw):
-    rast = SoftRasterizer(MeshBatch.pack([(v, f)]), RasterSettings(dtype="float64", **kw))
+    rast = rasterizer(MeshBatch.pack([(v, f)]), RasterSettings(dtype="float64", **kw))
     views = ViewSet([K])
-    A = rast.forward([R], None, [t], views).numpy().reshape(K.height, K.width).copy()
-    gt, go = rast.backward(np.ones(views.n_pixels))
+    out = rast.forward([R], None, [t], views)
+    A = out.alpha.numpy().reshape(K.height, K.width).copy()
+    gt, go = rast.backward(out, np.ones(views.n_pixels))
     return A, gt.numpy()[0].copy(), go.numpy()[0].copy()
 
 
@@ -727,9 +732,8 @@ def test_soft_forward_coverage_equals_hard_mask(kernel, threads):
     views = ViewSet([K, K.roi((0.0, 0.0, 64.0, 36.0), 40, 24)])
     iv = [0, 0, 1]
     mesh = MeshBatch.pack(meshes)
-    rast = SoftRasterizer(mesh, RasterSettings(kernel=kernel, threads=threads))
-    rast.forward(Rs, None, ts, views, iv)
-    cover = views.split(rast.cover.numpy())
+    rast = rasterizer(mesh, RasterSettings(kernel=kernel, threads=threads))
+    cover = views.split(rast.forward(Rs, None, ts, views, iv).cover.numpy())
     hard = hard_rasterize(mesh, Rs, ts, views, iv).instance
     assert (hard[0] >= 0).sum() > 200 and (hard[1] >= 0).sum() > 50
     for k in range(2):
@@ -781,7 +785,7 @@ def test_bad_settings_and_poses():
     with pytest.raises(ValueError, match="fy"):
         Intrinsics(1.0, 0.0, 0.0, 0.0, 8, 8)
     v, f = random_mesh(0)
-    rast = SoftRasterizer(MeshBatch.pack([(v, f)]))
+    rast = rasterizer(MeshBatch.pack([(v, f)]))
     views = ViewSet([SMALL_K])
     with pytest.raises(ValueError, match="^t "):
         rast.forward([np.eye(3)], None, [[0.0, np.inf, 5.0]], views)

@@ -13,7 +13,7 @@ import warp as wp
 from nmr6d import reference as ref
 from nmr6d.corpus import generate_model
 from nmr6d.geometry import Intrinsics, euler_to_matrix
-from nmr6d.raster import (
+from nmr6d.render import (
     MeshBatch,
     RasterMemoryError,
     RasterSettings,
@@ -22,6 +22,7 @@ from nmr6d.raster import (
     hard_rasterize,
     mask_values,
 )
+from nmr6d.render.variants import rasterizer
 
 CAR_R = euler_to_matrix(np.array([0.15, 0.5, np.pi]))
 CAR_T = np.array([0.1, 0.3, 9.0])
@@ -36,11 +37,12 @@ def _car(model_id: int = 60):
 
 def _run(v, f, views, g, **kw):
     """(A, dA/dlogsum-side saturation mask, dL/d(t, omega)) for dL/dA = g."""
-    rast = SoftRasterizer(MeshBatch.pack([(v, f)]), RasterSettings(**kw))
-    A = rast.forward([CAR_R], OMEGA, [CAR_T], views).numpy().astype(np.float64).copy()
-    gt, go = rast.backward(g)
+    rast = rasterizer(MeshBatch.pack([(v, f)]), RasterSettings(**kw))
+    out = rast.forward([CAR_R], OMEGA, [CAR_T], views)
+    A = out.alpha.numpy().astype(np.float64).copy()
+    gt, go = rast.backward(out, g)
     grad = np.concatenate([gt.numpy()[0], go.numpy()[0]]).astype(np.float64)
-    return A, rast.dA.numpy()[: views.n_pixels].copy(), grad, rast
+    return A, rast.px.dA.numpy()[: views.n_pixels].copy(), grad, (rast, out)
 
 
 def _rel(a, b) -> float:
@@ -62,11 +64,11 @@ def test_logsum_accumulation_equals_product(threads, skip_radius):
         kw = dict(dtype=dtype, threads=threads, skip_radius=skip_radius)
         A0, dA0, g0, r0 = _run(v, f, views, g, accumulate="product", **kw)
         A1, dA1, g1, r1 = _run(v, f, views, g, accumulate="logsum", **kw)
-        assert r0.accumulate == "product" and r1.accumulate == "logsum"
+        assert r0[0].accumulate == "product" and r1[0].accumulate == "logsum"
         assert (A0 == 1.0).sum() > 20  # saturated pixels are part of the comparison
         assert np.abs(A1 - A0).max() <= tol_a
         np.testing.assert_array_equal(A1 == 1.0, A0 == 1.0)
-        np.testing.assert_array_equal(r1.cover.numpy(), r0.cover.numpy())
+        np.testing.assert_array_equal(r1[1].cover.numpy(), r0[1].cover.numpy())
         assert np.linalg.norm(g0) > 1.0 and _rel(g1, g0) <= tol_g
 
 
@@ -80,7 +82,7 @@ def test_logsum_gradient_matches_finite_differences():
     rast = SoftRasterizer(MeshBatch.pack([(v, f)]),
                           RasterSettings(dtype="float64", eps=1e-12, accumulate="logsum"))
     omega = np.array([0.02, -0.03, 0.01])
-    _, gt, go = rast.loss_and_grad([CAR_R], [omega], [CAR_T], views, mask.ravel())
+    _, gt, go, _ = rast.loss_and_grad([CAR_R], [omega], [CAR_T], views, mask.ravel())
 
     def loss(t, om):
         A = ref.render_soft_ref(v, f, CAR_R, om, t, CAR_K, eps=1e-12)
@@ -138,20 +140,20 @@ def test_saturated_pixels_are_one_with_no_gradient(accumulate):
     eps = 1e-4
     full = SoftRasterizer(MeshBatch.pack([(v, f)]),
                           RasterSettings(dtype="float64", interior_skip=False))
-    full.forward([CAR_R], OMEGA, [CAR_T], views)
-    ls = full.log_sum()
+    ls = full.log_sum(full.forward([CAR_R], OMEGA, [CAR_T], views))
     sat = ls < math.log(eps)
     near = np.abs(ls - math.log(eps)) < 1e-9  # rounding may fall either way there
     assert sat.sum() > 20 and (~sat & (ls < 0)).sum() > 20
-    A, dA, _, rast = _run(v, f, views, np.zeros(n), dtype="float64", accumulate=accumulate)
+    A, dA, _, (rast, out) = _run(v, f, views, np.zeros(n), dtype="float64",
+                                 accumulate=accumulate)
     assert (A[sat & ~near] == 1.0).all() and (dA[sat & ~near] == 0.0).all()
     keep = ~sat & ~near
     np.testing.assert_allclose(A[keep], 1.0 - np.exp(ls[keep]), rtol=0, atol=1e-13)
     np.testing.assert_allclose(dA[keep], -np.exp(ls[keep]), rtol=1e-12, atol=1e-300)
-    gt, go = rast.backward(np.where(sat, 1.0, 0.0))
+    gt, go = rast.backward(out, np.where(sat, 1.0, 0.0))
     assert not gt.numpy().any() and not go.numpy().any()
     # ... and the pixels just short of saturation do carry a gradient
-    gt, _ = rast.backward(np.where(~sat & (ls < math.log(eps) + 1.0), 1.0, 0.0))
+    gt, _ = rast.backward(out, np.where(~sat & (ls < math.log(eps) + 1.0), 1.0, 0.0))
     assert np.abs(gt.numpy()).max() > 0.0
 
 
@@ -166,19 +168,17 @@ def test_record_slots_count_in_int64():
     views = ViewSet([CAR_K])
     rast = SoftRasterizer(MeshBatch.pack([(v, f)]))
     rast.forward([CAR_R], None, [CAR_T], views)
-    ks = rast.ks
+    ks, recs = rast.ks, rast.records
     count = wp.array(np.array([2**31 - 5], np.int64), dtype=wp.int64)
-    rast.rec_pix.fill_(-1)
-    rast.face_rec.fill_(wp.vec2i(7, 7))
+    recs.pix.fill_(-1)
+    recs.face.fill_(wp.vec2i(7, 7))
     wp.launch(ks.scatter_rec["product"], dim=len(f),
-              inputs=rast.scatter_inputs(0, rast.scalar(rast.s.r2), rast.use_skip, custom=True)
-              + [1],
-              outputs=[rast.parts_k[0], rast.cover, rast.rec[0], rast.rec_pix[0], rast.face_rec,
-                       count])
+              inputs=rast.scatter_inputs(0, store=True),
+              outputs=rast.scatter_outputs(0)[:-1] + [count])
     total = int(count.numpy()[0])
     assert total > 2**31  # (an int32 count would be negative here)
-    assert (rast.rec_pix.numpy() == -1).all()
-    fr = rast.face_rec.numpy()
+    assert (recs.pix.numpy() == -1).all()
+    fr = recs.face.numpy()
     assert (fr[:, 1] == 0).all()
 
 
@@ -186,11 +186,11 @@ def test_memory_bound_raises_before_allocating():
     v, f = _car()
     big = ViewSet([Intrinsics(2000.0, 2000.0, 256.0, 256.0, 512, 512)])
     rast = SoftRasterizer(MeshBatch.pack([(v, f)]), RasterSettings(max_buffer_mb=8))
-    cap = rast.rec.shape[1]
+    cap = rast.records.cap
     # the records this car needs at 512^2 (tens of MB) exceed 8 MiB: an error naming the setting
     with pytest.raises(RasterMemoryError, match="max_buffer_mb = 8"):
         rast.forward([CAR_R], None, [CAR_T], big)
-    assert rast.rec.shape[1] == cap  # nothing was allocated
+    assert rast.records.cap == cap  # nothing was allocated
     # the pixel buffers alone: 2^28 pixels need GBs, refused before any allocation
     huge = ViewSet([Intrinsics(1e4, 1e4, 8192.0, 8192.0, 16384, 16384)])
     with pytest.raises(MemoryError, match="max_buffer_mb"):
@@ -207,14 +207,14 @@ def test_buffers_shrink_back():
     large = ViewSet([Intrinsics(230.0, 230.0, 600.0, 500.0, 1200, 1000)])  # 1.2 M pixels
     rast = SoftRasterizer(MeshBatch.pack([(v, f)]))
     rast.forward([CAR_R], None, [CAR_T], large)
-    big_pix = rast._pix_cap
-    rast._grow_records(3 << 20)  # as if a call had needed millions of records
-    A = rast.forward([CAR_R], None, [CAR_T], small).numpy().copy()
-    assert rast._pix_cap < big_pix // 4
+    big_pix = rast.px.cap
+    rast.records.grow(3 << 20)  # as if a call had needed millions of records
+    A = rast.forward([CAR_R], None, [CAR_T], small).alpha.numpy().copy()
+    assert rast.px.cap < big_pix // 4
     rast.forward([CAR_R], None, [CAR_T], small)
-    assert rast.rec.shape[1] == rast._rec_base_cap
+    assert rast.records.cap == rast.records.base_cap
     fresh = SoftRasterizer(MeshBatch.pack([(v, f)])).forward([CAR_R], None, [CAR_T], small)
-    np.testing.assert_array_equal(A, fresh.numpy())
+    np.testing.assert_array_equal(A, fresh.alpha.numpy())
 
 
 # --- validation before any launch ------------------------------------------------------------
@@ -261,9 +261,9 @@ def test_image_sizes_that_overflow_int32():
 def test_iou_before_forward_is_a_clear_error():
     rast = SoftRasterizer(MeshBatch.pack([_car()]))
     with pytest.raises(RuntimeError, match="forward"):
-        rast.iou_forward(np.zeros(CAR_K.width * CAR_K.height))
+        rast.iou_forward(None, np.zeros(CAR_K.width * CAR_K.height))
     with pytest.raises(RuntimeError, match="iou_forward"):
-        rast.iou_backward([-1.0])
+        rast.iou_backward(None, [-1.0])
 
 
 @pytest.mark.parametrize("R,what", [(2.0 * np.eye(3), "R R"), (np.diag([1.0, 1.0, -1.0]), "det"),
@@ -291,19 +291,19 @@ def test_mask_values():
     other values are a ValueError naming the argument; weights must be >= 0."""
     rast = SoftRasterizer(MeshBatch.pack([_car()]))
     views = ViewSet([CAR_K])
-    rast.forward([CAR_R], None, [CAR_T], views)
-    m = np.asarray(rast.A.numpy()) > 0.5
-    ious = [float(rast.iou_forward(x).numpy()[0]) for x in
+    out = rast.forward([CAR_R], None, [CAR_T], views)
+    m = np.asarray(out.alpha.numpy()) > 0.5
+    ious = [float(rast.iou_forward(out, x).iou.numpy()[0]) for x in
             (m.astype(np.float32), m, m.astype(np.uint8), m.astype(np.int64) * 255,
              wp.array(m.astype(np.float32)))]
     assert ious[0] > 0.5 and ious == [ious[0]] * 5
     for bad in (m * 2, m * 2.0, m * 254, m - 0.5):
         with pytest.raises(ValueError, match="^mask"):
-            rast.iou_forward(bad)
+            rast.iou_forward(out, bad)
     with pytest.raises(ValueError, match="^mask"):
-        rast.iou_forward(wp.array((m * 255).astype(np.float32)))
+        rast.iou_forward(out, wp.array((m * 255).astype(np.float32)))
     with pytest.raises(ValueError, match="^weight"):
-        rast.iou_forward(m, -np.ones(m.size))
+        rast.iou_forward(out, m, -np.ones(m.size))
     with pytest.raises(ValueError, match="^mask"):
         mask_values("mask", np.array(["a"]))
     np.testing.assert_array_equal(mask_values("mask", np.array([0, 255], np.uint8)), [0.0, 1.0])

@@ -12,7 +12,6 @@ import pytest
 
 from nmr6d.corpus import builtin_corpus
 from nmr6d.geometry import Intrinsics, euler_to_matrix, so3_exp
-from nmr6d.raster import MeshBatch, RasterSettings, ViewSet, hard_rasterize
 from nmr6d.refine import (
     R_BEHIND,
     R_INVALID,
@@ -33,6 +32,7 @@ from nmr6d.refine import (
     resample_to_window,
 )
 from nmr6d.refine.windows import targets
+from nmr6d.render import MeshBatch, RasterSettings, ViewSet, hard_rasterize
 
 K = Intrinsics.kaggle(0.25)
 R_TRUE = euler_to_matrix([0.15, 0.4, np.pi])

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from nmr6d.geometry import Intrinsics, so3_exp
-from nmr6d.raster import MeshBatch, SoftRasterizer, ViewSet
+from nmr6d.render import MeshBatch, SoftRasterizer, ViewSet
 
 from .optim import SGD, Adam, Rprop, TranslationPrior, make_optimizer
 from .types import (
@@ -193,15 +193,14 @@ def _steps(im: _Image, t: np.ndarray, track: _Track, optimizer: SGD | Rprop | Ad
         # soft silhouettes of all windows (one view per car); the same forward gives each
         # car's hard mask (its coverage), i.e. the hard IoU of the pose the gradient is taken at
         rast.set_sigma(cfg.sigma_at(it))
-        rast.forward(im.R0, omega, t, views, inst_view)
+        sil = rast.forward(im.R0, omega, t, views, inst_view)
         M, W = views.pack(masks, "masks"), views.pack(weights, "weights")
-        ious = hard_ious(rast.cover.numpy(), M, W, views.off)
+        ious = hard_ious(sil.cover.numpy(), M, W, views.off)
         track.see(it, t, omega, ious, ious if prior is None else ious - prior.penalty(t), cfg)
         if not active.any():
             break
         # soft IoU per window (Warp kernel), L = -IoU for the cars still refining
-        rast.iou_forward(M, W)
-        gt, go = rast.iou_backward(-active.astype(np.float64))
+        gt, go = rast.iou_backward(rast.iou_forward(sil, M, W), -active.astype(np.float64))
         gt = gt.numpy().astype(np.float64)
         go = go.numpy().astype(np.float64) if cfg.rotation else np.zeros((B, 3))
         t_new, omega_new = optimizer.step(t, omega, gt, go, active)

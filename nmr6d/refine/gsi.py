@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from nmr6d.geometry import Intrinsics
-from nmr6d.raster import MeshBatch
+from nmr6d.render import MeshBatch
 
 from .types import CarInput
 from .windows import mask_box, native_ious

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from nmr6d.raster import RasterSettings
+from nmr6d.render import RasterSettings
 
 OPTIMIZERS = ("sgd", "rprop", "adam")
 
@@ -129,7 +129,7 @@ class RefineConfig:
       the union box's long side, at least roi_margin_px (image px); min_mask_pixels: masks with
       fewer pixels (> 0.5) are skipped; occlusion: leave out target pixels that nearer cars'
       given masks cover.
-    * raster: the rasterisers' :class:`~nmr6d.raster.RasterSettings` (sigma in window px^2 at
+    * raster: the rasterisers' :class:`~nmr6d.render.RasterSettings` (sigma in window px^2 at
       the first step, eps, znear in metres, threads, dtype, device).
     * sigma_final: when set, sigma anneals geometrically from ``raster.sigma`` to it over the
       first ``sigma_steps`` steps (default: all), then stays.

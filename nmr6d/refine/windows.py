@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from nmr6d.geometry import Intrinsics, project
-from nmr6d.raster import MeshBatch, ViewSet, hard_rasterize
+from nmr6d.render import MeshBatch, ViewSet, hard_rasterize
 
 from .types import CarInput
 

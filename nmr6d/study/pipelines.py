@@ -14,9 +14,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from nmr6d.raster import RasterSettings
 from nmr6d.refine import RECOMMENDED_PRIOR_WEIGHT, RefineConfig, ours_settings
 from nmr6d.refine.gsi import GSIConfig
+from nmr6d.render import RasterSettings
 
 CONDITIONS = ("gt", "degraded")
 CONDITION_LABEL = {"gt": "ground-truth masks", "degraded": "degraded (detector-like) masks"}

@@ -17,9 +17,9 @@ import numpy as np
 
 from nmr6d.data import KaggleDataset
 from nmr6d.geometry import Intrinsics, pose_to_Rt
-from nmr6d.raster import MeshBatch
 from nmr6d.refine import CarInput, RefineConfig, RefineResult, native_ious, refine_car, refine_image
 from nmr6d.refine.gsi import GSIConfig, geometric_state_init
+from nmr6d.render import MeshBatch
 from nmr6d.study.config import StudyConfig
 from nmr6d.study.perturb import SALT_POSE, car_rng, given_mask, perturb_pose
 from nmr6d.study.pipelines import Pipeline

@@ -1,15 +1,15 @@
 """Torch bridge: differentiable soft silhouettes for torch code, zero-copy through DLPack.
 
-:func:`soft_silhouette` wraps :class:`~nmr6d.raster.SoftRasterizer` in a
-``torch.autograd.Function``. The forward hands ``t`` and ``omega`` to the Warp kernels as DLPack
-views (no copy: the kernels read the tensors' own memory) and returns the silhouette as a DLPack
-view of a Warp array made for this call. The backward hands ``grad_output`` over the same way,
-runs the Warp tapes' backward, and returns the Warp gradient buffers as tensors (again views).
-Warp arrays carry no torch autograd of their own: this Function is what connects the two.
+:func:`soft_silhouette` wraps :class:`~nmr6d.render.soft.SoftRasterizer` in a
+``torch.autograd.Function``. The forward hands ``t`` and ``omega`` to the Warp kernels as
+DLPack views (the kernels read the tensors' own memory) and returns the silhouette as a DLPack
+view of a Warp array made for this call; the backward hands ``grad_output`` over the same way
+and returns the Warp gradient buffers as tensors. Warp arrays carry no torch autograd of their
+own: this Function connects the two.
 
-Shapes: t (B, 3) metres and omega (B, 3) radians, camera frame (OpenCV), float32 or float64 on
-the CPU (the rasteriser's dtype and device must match); R0 (B, 3, 3) (held fixed). The output is
-flat (views.n_pixels,); ``views.split`` or :func:`split_views` gives (h, w) images.
+Shapes: t [B, 3] metres and omega [B, 3] radians, camera frame (OpenCV), float32 or float64 on
+the CPU (the rasteriser's dtype and device); R0 [B, 3, 3] (held fixed). The output is flat
+[n_pixels]; :func:`split_views` gives [h, w] images.
 """
 
 from __future__ import annotations
@@ -20,7 +20,8 @@ import warp as wp
 
 import kernels
 
-from .raster import SoftRasterizer, ViewSet
+from .batch import ViewSet
+from .soft import SoftRasterizer
 
 _TORCH_DTYPE = {"float32": torch.float32, "float64": torch.float64}
 
@@ -41,18 +42,19 @@ class _SoftSilhouette(torch.autograd.Function):
     """One differentiable render. Per-call state lives in ``ctx``: ``t`` and ``omega`` saved
     with ``ctx.save_for_backward`` (changing either in place after the forward makes the
     backward raise through torch's version counter, where the kernels would have re-read the
-    changed values), and the rasteriser's :class:`~nmr6d.raster.ForwardCall` for this forward
-    (its number and settings). The rasteriser's tapes and buffers hold only its latest forward:
-    when another forward ran since (a second render before this backward), the backward first
-    replays this call's forward, with this call's inputs and settings, so each backward gets its
-    own forward's gradient in any order (tests/test_bridge.py)."""
+    changed values), and the forward's :class:`~nmr6d.render.soft.SoftOutput` (``ctx.out``).
+    When another forward replaced that output's state (a second render before this
+    backward), the backward first reruns this call's forward with its own inputs and settings
+    (``SoftRasterizer.rerun``), so each backward gets its own forward's gradient in any order
+    (tests/test_bridge.py)."""
 
     @staticmethod
     def forward(ctx, t, omega, rast: SoftRasterizer, R0, views: ViewSet, inst_view):
-        want = _TORCH_DTYPE[rast.s.dtype]
+        s = rast.settings
+        want = _TORCH_DTYPE[s.dtype]
         if t.dtype != want or omega.dtype != want:
             raise ValueError(
-                f"t and omega must be {want} for a {rast.s.dtype} rasteriser, "
+                f"t and omega must be {want} for a {s.dtype} rasteriser, "
                 f"got {t.dtype} and {omega.dtype}"
             )
         vec3 = rast.kp.vec3
@@ -61,36 +63,27 @@ class _SoftSilhouette(torch.autograd.Function):
         wt.requires_grad = True
         wo.requires_grad = True
         need_grad = bool(ctx.needs_input_grad[0] or ctx.needs_input_grad[1])
-        A = rast.forward(R0, wo, wt, views, inst_view, requires_grad=need_grad,
-                         fresh_output=True)
+        out = rast.forward(R0, wo, wt, views, inst_view, requires_grad=need_grad,
+                           fresh_output=True)
         ctx.save_for_backward(t, omega)
         ctx.rast = rast
-        ctx.call = rast.call
+        ctx.out = out
         ctx.keep = (t_c, o_c)  # the Warp views point into these (copies when not contiguous)
-        ctx.wt, ctx.wo = wt, wo
-        ctx.args = (R0, views, inst_view)
-        return to_torch(A)
+        return to_torch(out.alpha)
 
     @staticmethod
     def backward(ctx, grad_A):
         ctx.saved_tensors  # noqa: B018 - raises if t or omega changed in place since
         rast: SoftRasterizer = ctx.rast
-        if rast.call is not ctx.call:
-            # Another forward reused the rasteriser's tapes since: replay this call's forward
-            # (same inputs, checked unchanged above, and same settings, e.g. its sigma).
-            R0, views, inst_view = ctx.args
-            latest = rast.s
-            rast.s = ctx.call.settings
-            try:
-                rast.forward(R0, ctx.wo, ctx.wt, views, inst_view, fresh_output=True)
-            finally:
-                rast.s = latest
-            ctx.call = rast.call
-        g = grad_A.contiguous()
-        rast.backward(to_warp(g, rast.scalar), call=ctx.call)
+        if not rast.is_current(ctx.out):
+            # another forward reused the rasteriser's tapes since (same inputs, checked
+            # unchanged above, and the same settings, e.g. its sigma)
+            ctx.out = rast.rerun(ctx.out)
+        out = ctx.out
+        rast.backward(out, to_warp(grad_A.contiguous(), rast.scalar))
         # Clone: the buffers are refilled by the next backward (B x 3 numbers, not images).
-        gt = to_torch(ctx.wt.grad).reshape(-1, 3).clone()
-        go = to_torch(ctx.wo.grad).reshape(-1, 3).clone()
+        gt = to_torch(out.call.t.grad).reshape(-1, 3).clone()
+        go = to_torch(out.call.omega.grad).reshape(-1, 3).clone()
         return gt, go, None, None, None, None
 
 
@@ -102,9 +95,9 @@ def soft_silhouette(
     omega: torch.Tensor | None = None,
     inst_view=None,
 ) -> torch.Tensor:
-    """Differentiable soft silhouettes, flat (views.n_pixels,) tensor in [0, 1].
+    """Differentiable soft silhouettes, flat [n_pixels] tensor in [0, 1].
 
-    t (B, 3) metres and omega (B, 3) radians (default zeros) are differentiable; R0 (B, 3, 3)
+    t [B, 3] metres and omega [B, 3] radians (default zeros) are differentiable; R0 [B, 3, 3]
     numpy or tensor, fixed. Pose convention: ``v_cam = so3_exp(omega) @ R0 @ v + t``.
     """
     if omega is None:
@@ -116,8 +109,8 @@ def soft_silhouette(
 def soft_iou(
     A: torch.Tensor, mask: torch.Tensor, views: ViewSet, weight: torch.Tensor | None = None
 ) -> torch.Tensor:
-    """Soft IoU per view (nv,) in torch, the formula of :mod:`kernels.iou`:
-    sum(w A M) / sum(w (A + M - A M)), 0 where the union is 0. A, mask, weight flat (n_pixels,)."""
+    """Soft IoU per view [n_views] in torch, the formula of :mod:`kernels.iou`:
+    sum(w A M) / sum(w (A + M - A M)), 0 where the union is 0. A, mask, weight [n_pixels]."""
     pv = torch.from_numpy(views.pix_view().astype(np.int64))
     w = torch.ones_like(A) if weight is None else weight
     inter = torch.zeros(len(views), dtype=A.dtype).index_add_(0, pv, w * A * mask)
@@ -128,7 +121,7 @@ def soft_iou(
 
 
 def split_views(flat: torch.Tensor, views: ViewSet) -> list[torch.Tensor]:
-    """Flat (n_pixels,) tensor -> list of (h, w) views (views of the same memory)."""
+    """Flat [n_pixels] tensor -> list of [h, w] views (views of the same memory)."""
     return [
         flat[o : o + h * w].view(int(h), int(w))
         for o, h, w in zip(views.off, views.h, views.w, strict=True)
