@@ -2,13 +2,19 @@
 
 Modules
 -------
-``project``  transform model vertices by (R0, omega, t) and project with per-view intrinsics.
-``soft``     SoftRas-style soft silhouette by per-face scatter, with the deep-interior skip.
-``hard``     z-buffer rasteriser: depth, face id and instance id for many instances at once.
-``iou``      soft IoU between soft silhouettes and target masks, per view.
+``common``    the family factory, the argument bundles (``ViewLayout``, ``SatMarks``), and
+              per-pixel triangle geometry.
+``project``   transform model vertices by (R0, omega, t) and project with per-view intrinsics.
+``soft``      the production soft silhouette: per-face scatter with pair records, its
+              hand-written adjoint, the per-pixel pass.
+``variants``  the baseline scatters with Warp's generated adjoints (benchmarks and tests).
+``sat``       saturated-pixel marks and summed-area tables (bound pass, variants).
+``hard``      z-buffer rasteriser: depth, face id and instance id for many instances at once.
+``iou``       soft IoU between soft silhouettes and target masks, per view.
 
 Every kernel family exists for float32 (speed) and float64 (gradient checks): use
-``project.kernels(wp.float32)`` etc. Kernels are built once at import time, never per call.
+``project.kernels(wp.float32)`` etc. (``common.family``). Kernels are built once at import
+time, never per call.
 Call :func:`init` before the first launch to put Warp's kernel cache in a known folder, and
 :func:`load` before launching from several threads.
 """
@@ -127,8 +133,8 @@ def load(device: wp.Device | str | None) -> None:
     with _load_lock:
         if dev.alias in _loaded:
             return
-        from . import hard, iou, project, soft
+        from . import hard, iou, project, sat, soft, variants
 
-        for module in (project, soft, hard, iou):
+        for module in (project, soft, variants, sat, hard, iou):
             wp.load_module(module, device=dev)
         _loaded.add(dev.alias)

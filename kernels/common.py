@@ -1,15 +1,72 @@
-"""Per-pixel triangle geometry shared by the soft and hard rasterisers (Warp functions).
+"""What the kernel modules share: the per-dtype family factory (:func:`family`), the argument
+bundles that recur (:class:`ViewLayout`, :class:`SatMarks`), the native-snippet switch, and
+per-pixel triangle geometry for the soft and hard rasterisers (Warp functions, :data:`funcs`).
 
 Image coordinates are pixels, corner-origin: pixel (i, j) has its centre at (i + 0.5, j + 0.5).
 Triangles are tested without regard to orientation (no back-face culling).
 """
 
 import os
+from collections.abc import Callable
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import warp as wp
+
+SCALARS = (wp.float32, wp.float64)
+
+
+def family(build: Callable[[type], dict]) -> Callable[..., SimpleNamespace]:
+    """A kernel family: ``build(scalar)`` (a dict of Warp types, functions and kernels for one
+    float dtype) run once per dtype in :data:`SCALARS`, at import, never per call. Returns
+    ``get(scalar=wp.float32)``, the family's namespace for that dtype (float32 for speed,
+    float64 for the gradient checks), with ``scalar`` set."""
+    built = {s: SimpleNamespace(scalar=s, **build(s)) for s in SCALARS}
+
+    def get(scalar=wp.float32) -> SimpleNamespace:
+        return built[scalar]
+
+    get.__doc__ = f"The ``{build.__name__.strip('_')}`` family for ``scalar`` (float32, float64)."
+    return get
+
+
+@wp.struct
+class ViewLayout:
+    """Where each view's pixels lie in the flat per-pixel buffers: view k is ``h[k]`` rows of
+    ``w[k]`` pixels from ``off[k]`` (row-major); its summed-area table is ``(h + 1) * (w + 1)``
+    ints from ``sat_off[k]``."""
+
+    w: wp.array(dtype=wp.int32)
+    h: wp.array(dtype=wp.int32)
+    off: wp.array(dtype=wp.int32)
+    sat_off: wp.array(dtype=wp.int32)
+
+
+@wp.struct
+class SatMarks:
+    """The saturated pixels a scatter may skip: ``sat`` [n_pixels] (1: saturated, marked
+    before the launch), ``satsum`` the summed-area tables of the unsaturated pixels
+    (:class:`ViewLayout`), ``use_skip`` [1] (nonzero: skip whole faces whose grown box holds
+    no unsaturated pixel; an array so a recorded launch can switch it later)."""
+
+    sat: wp.array(dtype=wp.int32)
+    satsum: wp.array(dtype=wp.int32)
+    use_skip: wp.array(dtype=wp.int32)
+
+
+def view_layout(w, h, off, sat_off) -> ViewLayout:
+    """A :class:`ViewLayout` of four int32 Warp arrays (one entry per view)."""
+    lay = ViewLayout()
+    lay.w, lay.h, lay.off, lay.sat_off = w, h, off, sat_off
+    return lay
+
+
+def sat_marks(sat, satsum, use_skip) -> SatMarks:
+    """A :class:`SatMarks` of three int32 Warp arrays."""
+    marks = SatMarks()
+    marks.sat, marks.satsum, marks.use_skip = sat, satsum, use_skip
+    return marks
 
 # The float32 family reads g(x) = log(1 + exp(-x)) (x >= 0) from a table: one cubic per
 # interval of width 1 / G_RES on [0, G_MAX), beyond which g < exp(-24) ~ 4e-11 is taken as 0.
@@ -66,7 +123,8 @@ else:
         return i
 
 
-def _make(scalar):
+def _distances(scalar) -> dict:
+    """Distances and inside/active tests of a triangle in the image plane."""
     vec2 = wp.types.vector(2, scalar)
     vec3 = wp.types.vector(3, scalar)
     vec4 = wp.types.vector(4, scalar)
@@ -141,6 +199,18 @@ def _make(scalar):
             scalar(1.0) + wp.exp(wp.max(-wp.abs(x), scalar(-80.0)))
         )
 
+    return dict(
+        vec2=vec2, vec3=vec3, vec4=vec4, cross2=cross2, seg_d2=seg_d2, tri_d2=tri_d2,
+        seg_d2_inv=seg_d2_inv, inv_edge_lengths=inv_edge_lengths, tri_inside=tri_inside,
+        face_active=face_active, softplus=softplus
+    )
+
+
+def _softplus_table(scalar) -> dict:
+    """g(x) = log(1 + exp(-x)) and its slope for the kernels with a generated adjoint: from
+    the table in float32 (:func:`g_table`), exactly in float64."""
+    vec4 = wp.types.vector(4, scalar)
+
     # g for the kernels with a generated adjoint (the default forward computes its factors
     # with exp in seg_lanes); g_neg_d is the slope that adjoint differentiates to (tests)
     if scalar == wp.float32:
@@ -182,6 +252,17 @@ def _make(scalar):
         def g_neg_d(x: scalar, tab: wp.array(dtype=vec4)) -> scalar:
             """g'(x) = -sigmoid(-x), exactly."""
             return -scalar(1.0) / (scalar(1.0) + wp.exp(wp.min(x, scalar(80.0))))
+
+    return dict(
+        g_neg=g_neg, g_neg_d=g_neg_d
+    )
+
+
+def _ranges(scalar) -> dict:
+    """Which pixels a face visits: clipped ranges, row spans and interleaved rows (integer
+    bounds, with empty adjoints)."""
+    vec2 = wp.types.vector(2, scalar)
+    vec3 = wp.types.vector(3, scalar)
 
     @wp.func
     def pixel_range(lo: scalar, hi: scalar, n: wp.int32) -> wp.vec2i:
@@ -268,26 +349,16 @@ def _make(scalar):
         """The first row >= j0 of band ``band``: rows j with j % nbands == band belong to it."""
         return j0 + ((band - j0) % nbands + nbands) % nbands
 
-    return SimpleNamespace(
-        vec2=vec2,
-        vec3=vec3,
-        vec4=vec4,
-        g_neg=g_neg,
-        g_neg_d=g_neg_d,
-        cross2=cross2,
-        seg_d2=seg_d2,
-        tri_d2=tri_d2,
-        seg_d2_inv=seg_d2_inv,
-        inv_edge_lengths=inv_edge_lengths,
-        tri_inside=tri_inside,
-        face_active=face_active,
-        softplus=softplus,
-        pixel_range=pixel_range,
-        strip_xrange=strip_xrange,
-        edge_slopes=edge_slopes,
-        first_row=first_row,
-        axis_range=axis_range,
+    return dict(
+        pixel_range=pixel_range, strip_xrange=strip_xrange, edge_slopes=edge_slopes,
+        first_row=first_row, axis_range=axis_range
     )
 
 
-FUNCS = {wp.float32: _make(wp.float32), wp.float64: _make(wp.float64)}
+def _geometry(scalar) -> dict:
+    """The per-pixel triangle geometry: :func:`_distances`, :func:`_softplus_table`,
+    :func:`_ranges`."""
+    return {**_distances(scalar), **_softplus_table(scalar), **_ranges(scalar)}
+
+
+funcs = family(_geometry)

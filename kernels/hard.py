@@ -8,19 +8,16 @@ id of the winning depth) keep this deterministic. As in ``soft``, a launch takes
 so concurrent launches write disjoint pixels. Not differentiable (it is for masks and IoU).
 """
 
-from types import SimpleNamespace
-
 import warp as wp
 
-from .common import FUNCS
+from .common import ViewLayout, family, funcs
 
 NO_FACE = 2147483647  # fid before resolution: larger than any face index
 
 
-def _make(scalar):
-    fn = FUNCS[scalar]
+def _zbuffer(scalar) -> dict:
+    fn = funcs(scalar)
     vec2 = fn.vec2
-
     vec3 = fn.vec3
 
     @wp.func
@@ -45,9 +42,7 @@ def _make(scalar):
         depth: wp.array(dtype=scalar),
         faces: wp.array(dtype=wp.vec3i),
         face_view: wp.array(dtype=wp.int32),
-        view_w: wp.array(dtype=wp.int32),
-        view_h: wp.array(dtype=wp.int32),
-        view_off: wp.array(dtype=wp.int32),
+        views: ViewLayout,
         znear: scalar,
         area_eps: scalar,
         band: wp.int32,
@@ -68,9 +63,9 @@ def _make(scalar):
         if not fn.face_active(z0, z1, z2, p0, p1, p2, znear, area_eps):
             return
         k = face_view[f]
-        w = view_w[k]
-        off = view_off[k]
-        jr = fn.axis_range(p0[1], p1[1], p2[1], scalar(0.0), view_h[k])
+        w = views.w[k]
+        off = views.off[k]
+        jr = fn.axis_range(p0[1], p1[1], p2[1], scalar(0.0), views.h[k])
         ir = fn.axis_range(p0[0], p1[0], p2[0], scalar(0.0), w)
         if jr[0] > jr[1] or ir[0] > ir[1]:
             return
@@ -115,12 +110,7 @@ def _make(scalar):
         else:
             inst[p] = face_inst[f]
 
-    return SimpleNamespace(scalar=scalar, zpass=zpass, finish=finish)
+    return dict(zpass=zpass, finish=finish)
 
 
-_KERNELS = {wp.float32: _make(wp.float32), wp.float64: _make(wp.float64)}
-
-
-def kernels(scalar=wp.float32) -> SimpleNamespace:
-    """The hard-rasteriser kernel family for ``scalar`` (wp.float32 or wp.float64)."""
-    return _KERNELS[scalar]
+kernels = family(_zbuffer)

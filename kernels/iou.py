@@ -6,30 +6,28 @@ view k, ``IoU_k = inter_k / union_k`` (0 when union_k = 0). ``M`` is the target 
 Differentiable in A.
 """
 
-from types import SimpleNamespace
-
 import warp as wp
 
+from .common import ViewLayout, family
 
-def _make(scalar):
+
+def _soft_iou(scalar) -> dict:
     @wp.kernel
     def sums(
         A: wp.array(dtype=scalar),
         M: wp.array(dtype=scalar),
         W: wp.array(dtype=scalar),
-        view_w: wp.array(dtype=wp.int32),
-        view_h: wp.array(dtype=wp.int32),
-        view_off: wp.array(dtype=wp.int32),
+        views: ViewLayout,
         inter: wp.array(dtype=scalar),
         union_: wp.array(dtype=scalar),
     ):
         """Add row j of view k into inter[k], union_[k] (launch: views x max height; pixels
-        flat, view k at view_off[k], row-major h x w). One add per row into the sums."""
+        flat, ``views``). One add per row into the sums."""
         k, j = wp.tid()
-        if j >= view_h[k]:
+        if j >= views.h[k]:
             return
-        w = view_w[k]
-        base = view_off[k] + j * w
+        w = views.w[k]
+        base = views.off[k] + j * w
         si = scalar(0.0)
         su = scalar(0.0)
         for i in range(w):
@@ -52,12 +50,7 @@ def _make(scalar):
             v = inter[k] / u
         iou[k] = v
 
-    return SimpleNamespace(scalar=scalar, sums=sums, ratio=ratio)
+    return dict(sums=sums, ratio=ratio)
 
 
-_KERNELS = {wp.float32: _make(wp.float32), wp.float64: _make(wp.float64)}
-
-
-def kernels(scalar=wp.float32) -> SimpleNamespace:
-    """The soft-IoU kernel family for ``scalar`` (wp.float32 or wp.float64)."""
-    return _KERNELS[scalar]
+kernels = family(_soft_iou)

@@ -13,16 +13,16 @@ vertex cost more than the projection); ``project`` then takes R. The launch is 2
 one row and its gradient (no two threads add into one ``.grad``).
 """
 
-from types import SimpleNamespace
-
 import warp as wp
+
+from .common import family
 
 # The depth floor of the perspective divide (metres): ``project`` divides by max(P_z, Z_FLOOR)
 # and ``project_grad`` differentiates exactly that, so both read it from here.
 Z_FLOOR = 1.0e-4
 
 
-def _make(scalar):
+def _projection(scalar) -> dict:
     vec2 = wp.types.vector(2, scalar)
     vec3 = wp.types.vector(3, scalar)
     vec4 = wp.types.vector(4, scalar)
@@ -133,8 +133,7 @@ def _make(scalar):
             a += uv_adj[c, v]
         uv_adj[0, v] = a
 
-    return SimpleNamespace(
-        scalar=scalar,
+    return dict(
         vec2=vec2,
         vec3=vec3,
         vec4=vec4,
@@ -147,9 +146,4 @@ def _make(scalar):
     )
 
 
-_KERNELS = {wp.float32: _make(wp.float32), wp.float64: _make(wp.float64)}
-
-
-def kernels(scalar=wp.float32) -> SimpleNamespace:
-    """The projection kernel family for ``scalar`` (wp.float32 or wp.float64)."""
-    return _KERNELS[scalar]
+kernels = family(_projection)

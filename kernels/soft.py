@@ -1,75 +1,29 @@
-"""Soft silhouette (SoftRas-style) by per-face scatter (Warp).
+"""The production soft silhouette's kernels (SoftRas-style, per-face scatter, Warp).
 
-For pixel centre p and an active face f (see ``common.face_active``):
-``d2 = squared distance from p to f's boundary``, ``x = +d2 / sigma`` inside, ``-d2 / sigma``
-outside (sigma in px^2), ``D_f = sigmoid(x)``, and
-``A(p) = 1 - prod_f (1 - D_f) = 1 - exp(logsum(p))``, ``logsum(p) = sum_f -softplus(x_f)``.
-The kernels with Warp's generated adjoint (the "generated" and "plain" variants) accumulate the
-sum with ``+=`` only (no running product: the tape's adjoint of a dynamic loop sees no
-loop-carried state) and take the exponential in a later kernel. With ``x = d2 / sigma`` the
-term is ``-(x + g(x))`` inside and ``-g(x)`` outside, ``g(x) = log(1 + exp(-x))``: their
-float32 reads g from a table of cubics (``common.g_table``; error < 1e-8, slope error < 3e-6),
-float64 computes it exactly (gradient checks). The default forward (``scatter_rec``), which
-has a hand-written adjoint and no tape replay, multiplies the transmittance
-``prod_f (1 - D_f)`` directly: each factor is ``exp(-x) sigmoid(x)`` inside and ``sigmoid(x)``
-outside, one exp and one division per pair, computed for 8 pixels at once (``seg_lanes``).
+For pixel centre p and an active face f (``common.face_active``): d2 = the squared distance
+from p to f's boundary, ``D_f = sigmoid(+-d2 / sigma)`` (+ inside), and
+``A(p) = 1 - prod_f (1 - D_f)``. ``scatter_rec`` visits each face's row spans in groups of
+``LANES`` pixels (``seg_lanes``: SIMD distances and factors), gathers a pixel's factors (a
+product, or a sum of logs with atomic adds for a parallel launch: ``ACCUMULATE``) and stores
+one record per pair; ``alpha_rec`` / ``alpha_log`` take A and dA/dlogsum; ``scatter_rec_grad``,
+the hand-written adjoint of both, is one pass over the records. Work is bounded by the cut-off
+(outside pairs with D_f < eps are dropped) and the deep-interior skip (a pixel whose partial
+product falls below eps is saturated: A = 1, no gradient). One launch per thread's share of
+the faces (f = share, share + nshares, ...) writes buffers of its own.
 
-Work is bounded two ways, both exact to within the cut-off ``eps``:
-* an outside pair whose ``D_f < eps`` (``d2 > r2 = sigma * ln((1 - eps) / eps)``) is dropped, so
-  a face visits only the pixels of its box grown by ``r = sqrt(r2)``;
-* the deep-interior skip: a pixel with ``logsum < ln(eps)`` has ``1 - A < eps`` and a gradient
-  of the same order, so ``A = 1`` there and its adjoint is 0. The default forward
-  (``scatter_rec``) skips a pixel once its partial product (this share's factors so far) is
-  below ``eps``: every factor is <= 1, so the final product is below it too, and ``alpha_rec``
-  sets ``A = 1`` wherever the transmittance is below ``eps``; the result does not depend on the
-  face order or the thread count (a pixel either saturates, or all its factors were taken).
-  The generated variants
-  instead mark the saturated pixels after the forward (``mark_saturated``) and their replayed
-  adjoints skip them, and whole faces whose grown box holds only saturated pixels, in O(1)
-  through a summed-area table of the unsaturated pixels (``sat_rows``, ``sat_cols``).
-  Optionally (front end: ``skip_radius``) a cheap forward-only bound pass (the generated
-  scatter with the radius cut to a smaller ``rb``) sums, per pixel, a subset of the terms
-  (inside pairs and outside pairs within ``rb``); every term is <= 0, so the partial sum bounds
-  ``logsum`` from above and the forward skips the pixels it saturates (the default forward
-  starts their transmittance at 0, ``trans_start``).
-
-The default backward reads what the forward stored: per added pair a 16-byte record (the
-derivative of its term with respect to d2, the pixel centre, the pixel and the nearest edge,
-``pair_add_lanes``), each face's records contiguous (``face_rec``: first slot and count). Its
-adjoint ``scatter_rec_grad`` is one pass over them: no pair is recomputed, pairs skipped by the
-forward have no record, and records of pixels that saturated later meet a zero adjoint. The
-tests hold it equal to Warp's generated adjoint of the "generated" scatter (float64 to 1e-9) and
-to finite differences.
-
-Devices: ``scatter_rec["product"]`` multiplies a pixel's transmittance with a plain
-read-modify-write, exact only in a serial (CPU) launch; ``scatter_rec["logsum"]`` adds
-log(1 - D_f) with an atomic add and skips only pixels marked before the launch, so it is
-correct in a parallel (CUDA) launch and independent of the face order (``alpha_log`` takes the
-exponential). Both store the same records for ``scatter_rec_grad``; the tests run both on the
-CPU and hold them equal.
-
-Threads: a launch takes one share of the faces (f = share, share + nshares, ...) and writes
-its own log-sum or transmittance buffer (and record buffer), so concurrent launches (Warp
-releases the GIL during a launch) never write the same memory; ``alpha_rec`` multiplies the
-shares' transmittances (``combine`` sums the generated variants' log-sums). Interleaving keeps
-the shares balanced.
-
-Pixel buffers are flat: view k occupies ``[view_off[k], view_off[k] + view_h[k] * view_w[k])``,
-row-major. Summed-area tables are flat too, ``(h + 1) * (w + 1)`` ints at ``sat_off[k]``.
+How the records, the skip and the accumulations work, and how the tests hold the adjoint to
+Warp's generated one: docs/rasteriser.md. Pixel buffers are flat (:class:`common.ViewLayout`).
 """
 
-from types import SimpleNamespace
-
-import numpy as np
 import warp as wp
 
-from .common import FUNCS, USE_NATIVE, g_table, native_source, nonneg
+from .common import USE_NATIVE, SatMarks, ViewLayout, family, funcs, native_source, nonneg
 
-# Pixels per lane group in the custom scatter: the row spans of a car's small faces are a few
-# pixels long; 8 measured faster than 4 or 16 (AVX-width float32 vectors).
+# Pixels per lane group in the production scatter: the row spans of a car's small faces are a
+# few pixels long; 8 measured faster than 4 or 16 (AVX-width float32 vectors).
 LANES = 8
 
-# How the default forward accumulates a pixel's factors (``make_scatter_rec``)
+# How the production forward accumulates a pixel's factors (``scatter_rec``)
 ACCUMULATE = ("product", "logsum")
 
 
@@ -92,60 +46,11 @@ def seg_lanes_snippet(scalar) -> str:
     return _SEG_LANES.replace("EXP_NEG_LANES",
                               _EXP_NEG_F32 if scalar == wp.float32 else _EXP_NEG_F64)
 
-
-def _make(scalar):
-    fn = FUNCS[scalar]
+def _lanes(scalar) -> dict:
+    """One lane group's work: the face's edge frames and ``seg_lanes`` (native SIMD, or the
+    pure-Warp fallback with NMR6D_NO_NATIVE=1)."""
+    fn = funcs(scalar)
     vec2 = fn.vec2
-    vec3 = fn.vec3
-    vec4 = fn.vec4
-
-    @wp.func
-    def pair_term(
-        p: vec2,
-        p0: vec2,
-        p1: vec2,
-        p2: vec2,
-        ie: vec3,
-        o: scalar,
-        inv_sigma: scalar,
-        r2: scalar,
-        gtab: wp.array(dtype=vec4),
-    ) -> vec2:
-        """(log(1 - D_f) at p, or exactly 0 for a dropped (outside, beyond r2) pair; 1 when p
-        is inside or on the triangle, else 0).
-
-        ie: the face's inverse squared edge lengths; o: its winding (+1 or -1), so that the
-        edge functions o * c_k are all >= 0 exactly inside. The squared distance to the
-        boundary is computed with the least work that gives it exactly: inside a triangle it
-        is the smallest squared distance to an edge *line* (c_k^2 / |e_k|^2); outside, the
-        nearest point lies on an edge whose line separates p from the triangle (o * c_k < 0),
-        so only those edges' segments are measured. With x = d2 / sigma >= 0 the term is
-        -softplus(x) = -(x + g(x)) inside and -softplus(-x) = -g(x) outside,
-        g(x) = log(1 + exp(-x)) (``common.g_neg``; gtab: its table, read by float32 only).
-        """
-        c0 = o * fn.cross2(p1 - p0, p - p0)
-        c1 = o * fn.cross2(p2 - p1, p - p1)
-        c2 = o * fn.cross2(p0 - p2, p - p2)
-        zero = scalar(0.0)
-        term = zero
-        inside = zero
-        if c0 >= zero and c1 >= zero and c2 >= zero:
-            x = wp.min(wp.min(c0 * c0 * ie[0], c1 * c1 * ie[1]), c2 * c2 * ie[2]) * inv_sigma
-            term = -(x + fn.g_neg(x, gtab))
-            inside = scalar(1.0)
-        else:
-            d2 = scalar(1.0e30)
-            if c0 < zero:
-                d2 = wp.min(d2, fn.seg_d2_inv(p, p0, p1, ie[0]))
-            if c1 < zero:
-                d2 = wp.min(d2, fn.seg_d2_inv(p, p1, p2, ie[1]))
-            if c2 < zero:
-                d2 = wp.min(d2, fn.seg_d2_inv(p, p2, p0, ie[2]))
-            if d2 <= r2:
-                term = -fn.g_neg(d2 * inv_sigma, gtab)
-        return vec2(term, inside)
-
-    mat32 = wp.types.matrix(shape=(3, 2), dtype=scalar)
     mat35 = wp.types.matrix(shape=(3, 5), dtype=scalar)
     mat5L = wp.types.matrix(shape=(5, LANES), dtype=scalar)
 
@@ -236,6 +141,141 @@ def _make(scalar):
         return r
 
     seg_lanes = seg_lanes_native if USE_NATIVE else seg_lanes_warp
+
+    return dict(mat35=mat35, mat5L=mat5L, edge_frames=edge_frames, seg_lanes=seg_lanes,
+                seg_lanes_native=seg_lanes_native, seg_lanes_warp=seg_lanes_warp)
+
+
+lanes = family(_lanes)
+
+
+def _face_pixels(scalar) -> dict:
+    """Which pixels a face visits: its grown, clipped box (empty for an inactive face, or one
+    whose box holds no unsaturated pixel) and its row spans; integer bounds, no adjoints."""
+    fn = funcs(scalar)
+    vec2 = fn.vec2
+    vec3 = fn.vec3
+
+    @wp.func
+    def face_box(
+        idx: wp.vec3i,
+        p0: vec2,
+        p1: vec2,
+        p2: vec2,
+        depth: wp.array(dtype=scalar),
+        k: wp.int32,
+        views: ViewLayout,
+        marks: SatMarks,
+        r: scalar,
+        znear: scalar,
+        area_eps: scalar,
+    ) -> wp.vec4i:
+        """The pixels a face visits in view k: (i0, i1, j0, j1), its box grown by r and
+        clipped; empty (i0 > i1) for an inactive face, one off the view, or (with use_skip)
+        one whose grown box holds no unsaturated pixel (``marks.use_skip``: summed-area
+        table, O(1))."""
+        none = wp.vec4i(1, 0, 1, 0)
+        if not fn.face_active(
+            depth[idx[0]], depth[idx[1]], depth[idx[2]], p0, p1, p2, znear, area_eps
+        ):
+            return none
+        w = views.w[k]
+        ir = fn.axis_range(p0[0], p1[0], p2[0], r, w)
+        jr = fn.axis_range(p0[1], p1[1], p2[1], r, views.h[k])
+        if ir[0] > ir[1] or jr[0] > jr[1]:
+            return none
+        if marks.use_skip[0] != 0:
+            satsum = marks.satsum
+            so = views.sat_off[k]
+            w1 = w + 1
+            n_open = (
+                satsum[so + (jr[1] + 1) * w1 + ir[1] + 1]
+                - satsum[so + jr[0] * w1 + ir[1] + 1]
+                - satsum[so + (jr[1] + 1) * w1 + ir[0]]
+                + satsum[so + jr[0] * w1 + ir[0]]
+            )
+            if n_open == 0:
+                return none
+        return wp.vec4i(ir[0], ir[1], jr[0], jr[1])
+
+    # integer pixel bounds: no adjoint
+    @wp.func_grad(face_box)
+    def face_box_grad(
+        idx: wp.vec3i,
+        p0: vec2,
+        p1: vec2,
+        p2: vec2,
+        depth: wp.array(dtype=scalar),
+        k: wp.int32,
+        views: ViewLayout,
+        marks: SatMarks,
+        r: scalar,
+        znear: scalar,
+        area_eps: scalar,
+        adj_ret: wp.vec4i,
+    ):
+        pass
+
+    @wp.func
+    def wide_box(box: wp.vec4i, r: scalar) -> bool:
+        """Whether a face's box is wide enough for per-row spans (see row_span)."""
+        return scalar(box[1] - box[0]) >= scalar(4.0) * r + scalar(2.0)
+
+    @wp.func
+    def face_slopes(p0: vec2, p1: vec2, p2: vec2, box: wp.vec4i, r: scalar) -> vec3:
+        """``edge_slopes`` for a wide box, else zeros (row_span does not read them)."""
+        sl = vec3()
+        if wide_box(box, r):
+            sl = fn.edge_slopes(p0, p1, p2)
+        return sl
+
+    @wp.func_grad(face_slopes)
+    def face_slopes_grad(p0: vec2, p1: vec2, p2: vec2, box: wp.vec4i, r: scalar, adj_ret: vec3):
+        pass
+
+    @wp.func
+    def row_span(
+        p0: vec2, p1: vec2, p2: vec2, sl: vec3, py: scalar, r: scalar, box: wp.vec4i, w: wp.int32
+    ) -> wp.vec2i:
+        """[lo, hi) of the pixels in row centre py within r of the triangle's part in the strip
+        |y - py| <= r (sl: ``edge_slopes``), within the face's box. A box narrower than
+        4 r + 2 px keeps its whole width: on such small faces the strip clip costs more than
+        the few pairs it saves (measured, experiments/bench_raster.py)."""
+        if not wide_box(box, r):
+            return wp.vec2i(box[0], box[1] + 1)
+        xs = fn.strip_xrange(p0, p1, p2, sl, py - r, py + r)
+        span = fn.pixel_range(xs[0] - r, xs[1] + r, w)
+        return wp.vec2i(wp.max(span[0], box[0]), wp.min(span[1], box[1]) + 1)
+
+    @wp.func_grad(row_span)
+    def row_span_grad(
+        p0: vec2,
+        p1: vec2,
+        p2: vec2,
+        sl: vec3,
+        py: scalar,
+        r: scalar,
+        box: wp.vec4i,
+        w: wp.int32,
+        adj_ret: wp.vec2i,
+    ):
+        pass
+
+    return dict(face_box=face_box, wide_box=wide_box, face_slopes=face_slopes,
+                row_span=row_span)
+
+
+face_pixels = family(_face_pixels)
+
+
+def _pairs(scalar) -> dict:
+    """One lane group of a face's row against the pixels' accumulators: a product with the
+    partial-product skip, or atomic log adds; both store the same pair records."""
+    fn = funcs(scalar)
+    vec2 = fn.vec2
+    vec3 = fn.vec3
+    ln = lanes(scalar)
+    mat35, seg_lanes = ln.mat35, ln.seg_lanes
 
     @wp.func
     def pair_add_lanes(
@@ -356,205 +396,18 @@ def _make(scalar):
                     cover[pix] = 1
         return out
 
-    @wp.func
-    def pair_term_plain(
-        p: vec2, p0: vec2, p1: vec2, p2: vec2, inv_sigma: scalar, r2: scalar
-    ) -> vec2:
-        """The formula written the plain way (3 segment distances and an inside test for every
-        pair, exact softplus): the internal baseline, not used by default. Same output as
-        :func:`pair_term`."""
-        d2 = fn.tri_d2(p, p0, p1, p2)
-        term = scalar(0.0)
-        inside = scalar(0.0)
-        if fn.tri_inside(p, p0, p1, p2):
-            term = -fn.softplus(d2 * inv_sigma)
-            inside = scalar(1.0)
-        elif d2 <= r2:
-            term = -fn.softplus(-d2 * inv_sigma)
-        return vec2(term, inside)
+    return dict(pair_add_lanes=pair_add_lanes, pair_add_lanes_log=pair_add_lanes_log)
 
-    @wp.func
-    def face_box(
-        idx: wp.vec3i,
-        p0: vec2,
-        p1: vec2,
-        p2: vec2,
-        depth: wp.array(dtype=scalar),
-        k: wp.int32,
-        view_w: wp.array(dtype=wp.int32),
-        view_h: wp.array(dtype=wp.int32),
-        satsum: wp.array(dtype=wp.int32),
-        sat_off: wp.array(dtype=wp.int32),
-        use_skip: wp.array(dtype=wp.int32),
-        r: scalar,
-        znear: scalar,
-        area_eps: scalar,
-    ) -> wp.vec4i:
-        """The pixels a face visits in view k: (i0, i1, j0, j1), its box grown by r and
-        clipped; empty (i0 > i1) for an inactive face, one off the view, or (with use_skip)
-        one whose grown box holds no unsaturated pixel (summed-area table, O(1))."""
-        none = wp.vec4i(1, 0, 1, 0)
-        if not fn.face_active(
-            depth[idx[0]], depth[idx[1]], depth[idx[2]], p0, p1, p2, znear, area_eps
-        ):
-            return none
-        w = view_w[k]
-        ir = fn.axis_range(p0[0], p1[0], p2[0], r, w)
-        jr = fn.axis_range(p0[1], p1[1], p2[1], r, view_h[k])
-        if ir[0] > ir[1] or jr[0] > jr[1]:
-            return none
-        if use_skip[0] != 0:
-            so = sat_off[k]
-            w1 = w + 1
-            n_open = (
-                satsum[so + (jr[1] + 1) * w1 + ir[1] + 1]
-                - satsum[so + jr[0] * w1 + ir[1] + 1]
-                - satsum[so + (jr[1] + 1) * w1 + ir[0]]
-                + satsum[so + jr[0] * w1 + ir[0]]
-            )
-            if n_open == 0:
-                return none
-        return wp.vec4i(ir[0], ir[1], jr[0], jr[1])
 
-    # integer pixel bounds: no adjoint
-    @wp.func_grad(face_box)
-    def face_box_grad(
-        idx: wp.vec3i,
-        p0: vec2,
-        p1: vec2,
-        p2: vec2,
-        depth: wp.array(dtype=scalar),
-        k: wp.int32,
-        view_w: wp.array(dtype=wp.int32),
-        view_h: wp.array(dtype=wp.int32),
-        satsum: wp.array(dtype=wp.int32),
-        sat_off: wp.array(dtype=wp.int32),
-        use_skip: wp.array(dtype=wp.int32),
-        r: scalar,
-        znear: scalar,
-        area_eps: scalar,
-        adj_ret: wp.vec4i,
-    ):
-        pass
-
-    @wp.func
-    def wide_box(box: wp.vec4i, r: scalar) -> bool:
-        """Whether a face's box is wide enough for per-row spans (see row_span)."""
-        return scalar(box[1] - box[0]) >= scalar(4.0) * r + scalar(2.0)
-
-    @wp.func
-    def face_slopes(p0: vec2, p1: vec2, p2: vec2, box: wp.vec4i, r: scalar) -> vec3:
-        """``edge_slopes`` for a wide box, else zeros (row_span does not read them)."""
-        sl = vec3()
-        if wide_box(box, r):
-            sl = fn.edge_slopes(p0, p1, p2)
-        return sl
-
-    @wp.func_grad(face_slopes)
-    def face_slopes_grad(p0: vec2, p1: vec2, p2: vec2, box: wp.vec4i, r: scalar, adj_ret: vec3):
-        pass
-
-    @wp.func
-    def row_span(
-        p0: vec2, p1: vec2, p2: vec2, sl: vec3, py: scalar, r: scalar, box: wp.vec4i, w: wp.int32
-    ) -> wp.vec2i:
-        """[lo, hi) of the pixels in row centre py within r of the triangle's part in the strip
-        |y - py| <= r (sl: ``edge_slopes``), within the face's box. A box narrower than
-        4 r + 2 px keeps its whole width: on such small faces the strip clip costs more than
-        the few pairs it saves (measured, experiments/bench_raster.py)."""
-        if not wide_box(box, r):
-            return wp.vec2i(box[0], box[1] + 1)
-        xs = fn.strip_xrange(p0, p1, p2, sl, py - r, py + r)
-        span = fn.pixel_range(xs[0] - r, xs[1] + r, w)
-        return wp.vec2i(wp.max(span[0], box[0]), wp.min(span[1], box[1]) + 1)
-
-    @wp.func_grad(row_span)
-    def row_span_grad(
-        p0: vec2,
-        p1: vec2,
-        p2: vec2,
-        sl: vec3,
-        py: scalar,
-        r: scalar,
-        box: wp.vec4i,
-        w: wp.int32,
-        adj_ret: wp.vec2i,
-    ):
-        pass
-
-    def make_scatter(variant: str):
-        """The per-face scatter kernel with Warp's generated adjoint (it replays each loop
-        iteration). ``variant`` is fixed at code generation (wp.static):
-
-        * "generated": row spans, one pixel at a time (exact distance shortcuts): the check
-          that the default "custom" path (``scatter_rec``) is held equal to;
-        * "plain": the whole grown box, the plain per-pair formula (the baseline).
-        """
-
-        @wp.kernel
-        def scatter(
-            uv: wp.array(dtype=vec2),
-            depth: wp.array(dtype=scalar),
-            faces: wp.array(dtype=wp.vec3i),
-            face_view: wp.array(dtype=wp.int32),
-            view_w: wp.array(dtype=wp.int32),
-            view_h: wp.array(dtype=wp.int32),
-            view_off: wp.array(dtype=wp.int32),
-            sat: wp.array(dtype=wp.int32),
-            satsum: wp.array(dtype=wp.int32),
-            sat_off: wp.array(dtype=wp.int32),
-            use_skip: wp.array(dtype=wp.int32),
-            inv_sigma: scalar,
-            r2: scalar,
-            log_eps: scalar,
-            znear: scalar,
-            area_eps: scalar,
-            share: wp.int32,
-            nshares: wp.int32,
-            gtab: wp.array(dtype=vec4),
-            logsum: wp.array(dtype=scalar),
-            cover: wp.array(dtype=wp.int32),
-        ):
-            # this launch's share of the faces: f = share, share + nshares, ...
-            f = wp.tid() * nshares + share
-            if f >= faces.shape[0]:
-                return
-            idx = faces[f]
-            p0 = uv[idx[0]]
-            p1 = uv[idx[1]]
-            p2 = uv[idx[2]]
-            k = face_view[f]
-            r = wp.sqrt(r2)
-            box = face_box(idx, p0, p1, p2, depth, k, view_w, view_h, satsum, sat_off,
-                           use_skip, r, znear, area_eps)
-            if box[0] > box[1]:
-                return
-            w = view_w[k]
-            off = view_off[k]
-            ie = fn.inv_edge_lengths(p0, p1, p2)
-            o = wp.sign(fn.cross2(p1 - p0, p2 - p0))  # winding, +-1 (active faces have area)
-            sl = face_slopes(p0, p1, p2, box, r)
-            for j in range(box[2], box[3] + 1):
-                row = off + j * w
-                py = scalar(j) + scalar(0.5)
-                span = wp.vec2i(box[0], box[1] + 1)
-                if wp.static(variant != "plain"):
-                    span = row_span(p0, p1, p2, sl, py, r, box, w)
-                for i in range(span[0], span[1]):
-                    pix = row + i
-                    if sat[pix] == 0:
-                        p = vec2(scalar(i) + scalar(0.5), py)
-                        pr = vec2()
-                        if wp.static(variant == "generated"):
-                            pr = pair_term(p, p0, p1, p2, ie, o, inv_sigma, r2, gtab)
-                        else:
-                            pr = pair_term_plain(p, p0, p1, p2, inv_sigma, r2)
-                        if pr[0] < scalar(0.0):
-                            logsum[pix] += pr[0]
-                        if pr[1] > scalar(0.0):
-                            cover[pix] = 1
-
-        return scatter
+def _scatter_rec(scalar) -> dict:
+    """The production forward, one kernel per accumulation."""
+    fn = funcs(scalar)
+    vec2 = fn.vec2
+    vec3 = fn.vec3
+    fp = face_pixels(scalar)
+    edge_frames = lanes(scalar).edge_frames
+    pa = _pairs(scalar)
+    pair_add_lanes, pair_add_lanes_log = pa["pair_add_lanes"], pa["pair_add_lanes_log"]
 
     def make_scatter_rec(accumulate: str):
         """The default ("custom") forward, for one way of accumulating a pixel's factors
@@ -573,13 +426,8 @@ def _make(scalar):
             depth: wp.array(dtype=scalar),
             faces: wp.array(dtype=wp.vec3i),
             face_view: wp.array(dtype=wp.int32),
-            view_w: wp.array(dtype=wp.int32),
-            view_h: wp.array(dtype=wp.int32),
-            view_off: wp.array(dtype=wp.int32),
-            sat: wp.array(dtype=wp.int32),
-            satsum: wp.array(dtype=wp.int32),
-            sat_off: wp.array(dtype=wp.int32),
-            use_skip: wp.array(dtype=wp.int32),
+            views: ViewLayout,
+            marks: SatMarks,
             inv_sigma: scalar,
             r2: scalar,
             eps_sat: scalar,
@@ -614,8 +462,7 @@ def _make(scalar):
             p2 = uv[idx[2]]
             k = face_view[f]
             r = wp.sqrt(r2)
-            box = face_box(idx, p0, p1, p2, depth, k, view_w, view_h, satsum, sat_off,
-                           use_skip, r, znear, area_eps)
+            box = fp.face_box(idx, p0, p1, p2, depth, k, views, marks, r, znear, area_eps)
             if box[0] > box[1]:
                 face_rec[f] = wp.vec2i(0, 0)
                 return
@@ -629,14 +476,14 @@ def _make(scalar):
                 else:
                     base = wp.int32(base64)  # < rec.shape[0] < 2^31
             cur = base
-            w = view_w[k]
-            off = view_off[k]
+            w = views.w[k]
+            off = views.off[k]
             o = wp.sign(fn.cross2(p1 - p0, p2 - p0))  # winding, +-1 (active faces have area)
             fr = edge_frames(p0, p1, p2, o)
-            sl = face_slopes(p0, p1, p2, box, r)
+            sl = fp.face_slopes(p0, p1, p2, box, r)
             j = box[2]
             py = scalar(j) + scalar(0.5)
-            span = row_span(p0, p1, p2, sl, py, r, box, w)
+            span = fp.row_span(p0, p1, p2, sl, py, r, box, w)
             i = span[0]
             while j <= box[3]:
                 if i < span[1]:
@@ -647,19 +494,27 @@ def _make(scalar):
                                              rec_pix, cur, st)
                     else:
                         cur = pair_add_lanes_log(trans, off + j * w + i, span[1] - i, x0, py,
-                                                 p0, p1, p2, fr, inv_sigma, r2, sat, cover,
+                                                 p0, p1, p2, fr, inv_sigma, r2, marks.sat, cover,
                                                  rec, rec_pix, cur, st)
                     i += LANES
                 if i >= span[1]:
                     j += 1
                     py = scalar(j) + scalar(0.5)
-                    span = row_span(p0, p1, p2, sl, py, r, box, w)
+                    span = fp.row_span(p0, p1, p2, sl, py, r, box, w)
                     i = span[0]
             face_rec[f] = wp.vec2i(base, cur - base)
 
         return scatter_rec
 
-    scatter_rec = {a: make_scatter_rec(a) for a in ACCUMULATE}
+    return {"scatter_rec": {a: make_scatter_rec(a) for a in ACCUMULATE}}
+
+
+def _scatter_rec_grad(scalar) -> dict:
+    """The hand-written adjoint of ``scatter_rec`` and of the per-pixel pass."""
+    fn = funcs(scalar)
+    vec2 = fn.vec2
+    vec3 = fn.vec3
+    mat32 = wp.types.matrix(shape=(3, 2), dtype=scalar)
 
     @wp.kernel(enable_backward=False)
     def scatter_rec_grad(
@@ -722,88 +577,11 @@ def _make(scalar):
         wp.atomic_add(uv_adj, idx[1], a1)
         wp.atomic_add(uv_adj, idx[2], a2)
 
-    scatter = {v: make_scatter(v) for v in ("generated", "plain")}
+    return dict(scatter_rec_grad=scatter_rec_grad)
 
-    @wp.kernel(enable_backward=False)
-    def mark_saturated(
-        bound: wp.array(dtype=scalar), log_eps: scalar, sat: wp.array(dtype=wp.int32)
-    ):
-        """sat |= (bound < ln eps): bound is an upper bound on logsum (or logsum itself)."""
-        p = wp.tid()
-        if bound[p] < log_eps:
-            sat[p] = 1
 
-    @wp.kernel(enable_backward=False)
-    def sat_rows(
-        sat: wp.array(dtype=wp.int32),
-        view_w: wp.array(dtype=wp.int32),
-        view_h: wp.array(dtype=wp.int32),
-        view_off: wp.array(dtype=wp.int32),
-        sat_off: wp.array(dtype=wp.int32),
-        satsum: wp.array(dtype=wp.int32),
-    ):
-        """Row prefix sums of unsaturated pixels (launch: views x max height)."""
-        k, j = wp.tid()
-        w = view_w[k]
-        if j >= view_h[k]:
-            return
-        base = sat_off[k] + (j + 1) * (w + 1)
-        run = int(0)
-        for i in range(w):
-            run += 1 - sat[view_off[k] + j * w + i]
-            satsum[base + i + 1] = run
-
-    @wp.kernel(enable_backward=False)
-    def sat_cols(
-        view_w: wp.array(dtype=wp.int32),
-        view_h: wp.array(dtype=wp.int32),
-        sat_off: wp.array(dtype=wp.int32),
-        satsum: wp.array(dtype=wp.int32),
-    ):
-        """Column prefix sums over the row sums (launch: views x max width)."""
-        k, i = wp.tid()
-        w = view_w[k]
-        if i >= w:
-            return
-        for j in range(1, view_h[k]):
-            a = sat_off[k] + (j + 1) * (w + 1) + i + 1
-            satsum[a] = satsum[a] + satsum[a - (w + 1)]
-
-    @wp.kernel
-    def combine(parts: wp.array2d(dtype=scalar), total: wp.array(dtype=scalar)):
-        """total[p] = sum over shares s of parts[s, p] (launch: shares x pixels; serial on the
-        CPU, atomic on a GPU)."""
-        s, p = wp.tid()
-        total[p] += parts[s, p]
-
-    @wp.kernel
-    def alpha(
-        logsum: wp.array(dtype=scalar),
-        sat: wp.array(dtype=wp.int32),
-        log_eps: scalar,
-        A: wp.array(dtype=scalar),
-    ):
-        """A = 1 - exp(logsum); saturated pixels (marked, or logsum < log_eps) are 1 (exact
-        to within the cut-off)."""
-        p = wp.tid()
-        a = scalar(1.0)
-        if sat[p] == 0 and logsum[p] >= log_eps:
-            a = scalar(1.0) - wp.exp(wp.max(logsum[p], scalar(-80.0)))  # no denormals
-        A[p] = a
-
-    @wp.kernel(enable_backward=False)
-    def trans_start(sat: wp.array(dtype=wp.int32), one: scalar, marked: scalar,
-                    parts: wp.array2d(dtype=scalar)):
-        """The default forward's starting values after a bound pass (launch: shares x
-        pixels): ``one`` (the empty product 1, or the empty log-sum 0), but ``marked`` (0, or
-        -1e30) in share 0's row where the pass marked the pixel saturated, so ``alpha_rec`` /
-        ``alpha_log`` give it A = 1 (and "product"'s ``scatter_rec`` skips it; without a bound
-        pass the rows are filled with ``one``)."""
-        s, p = wp.tid()
-        v = one
-        if s == 0 and sat[p] != 0:
-            v = marked
-        parts[s, p] = v
+def _alpha(scalar) -> dict:
+    """The production per-pixel pass: A = 1 - the shares' transmittance and dA/dlogsum."""
 
     @wp.kernel(enable_backward=False)
     def alpha_log(
@@ -859,42 +637,11 @@ def _make(scalar):
         A[p] = a
         dA[p] = da
 
-    def make_gtab(device=None) -> wp.array:
-        """The g table the scatter reads (``common.g_table``; float64 computes g exactly and
-        gets a one-row placeholder)."""
-        tab = g_table() if scalar == wp.float32 else np.zeros((1, 4))
-        return wp.array(tab, dtype=vec4, device=device)
-
-    return SimpleNamespace(
-        scalar=scalar,
-        vec2=vec2,
-        make_gtab=make_gtab,
-        pair_term=pair_term,
-        scatter=scatter,
-        edge_frames=edge_frames,
-        seg_lanes=seg_lanes,
-        mat35=mat35,
-        mat5L=mat5L,
-        scatter_rec=scatter_rec,
-        scatter_rec_grad=scatter_rec_grad,
-        mark_saturated=mark_saturated,
-        sat_rows=sat_rows,
-        sat_cols=sat_cols,
-        alpha=alpha,
-        alpha_rec=alpha_rec,
-        alpha_log=alpha_log,
-        pair_add_lanes=pair_add_lanes,
-        pair_add_lanes_log=pair_add_lanes_log,
-        seg_lanes_native=seg_lanes_native,
-        seg_lanes_warp=seg_lanes_warp,
-        trans_start=trans_start,
-        combine=combine,
-    )
+    return dict(alpha_log=alpha_log, alpha_rec=alpha_rec)
 
 
-_KERNELS = {wp.float32: _make(wp.float32), wp.float64: _make(wp.float64)}
+def _production(scalar) -> dict:
+    return {**_scatter_rec(scalar), **_scatter_rec_grad(scalar), **_alpha(scalar)}
 
 
-def kernels(scalar=wp.float32) -> SimpleNamespace:
-    """The soft-silhouette kernel family for ``scalar`` (wp.float32 or wp.float64)."""
-    return _KERNELS[scalar]
+kernels = family(_production)

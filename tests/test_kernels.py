@@ -438,7 +438,7 @@ def test_partial_sum_skip_is_exact_to_the_cutoff():
         assert _rel(gr, g0) < 1e-5
 
 
-_F32 = common.FUNCS[wp.float32]
+_F32 = common.funcs(wp.float32)
 
 
 @wp.kernel
@@ -463,7 +463,7 @@ def test_g_table_matches_exact():
     assert np.abs(d.numpy() + 1.0 / (1.0 + np.exp(x32))).max() < 3e-6
 
 
-_S32 = kernels.soft.kernels(wp.float32)
+_S32 = kernels.soft.lanes(wp.float32)
 
 
 @wp.func_native("#define NMR6D_SCALAR_SEG\n" + kernels.soft.seg_lanes_snippet(wp.float32))

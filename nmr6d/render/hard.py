@@ -13,6 +13,7 @@ import warp as wp
 import kernels
 from kernels import hard as khard
 from kernels import project as kproject
+from kernels.common import view_layout
 
 from .batch import MeshBatch, ViewSet, check_finite, check_inst_view, check_poses
 from .launch import run_bands
@@ -78,13 +79,9 @@ def hard_rasterize(
             outputs=[uv, depth],
             record_tape=False,
         )
-        geo = [
-            dev.faces,
-            wp.array(iv[mesh.face_inst], dtype=wp.int32),
-            wp.array(views.w, dtype=wp.int32),
-            wp.array(views.h, dtype=wp.int32),
-            wp.array(views.off, dtype=wp.int32),
-        ]
+        layout = view_layout(*(wp.array(a, dtype=wp.int32)
+                               for a in (views.w, views.h, views.off, views.sat_off)))
+        geo = [dev.faces, wp.array(iv[mesh.face_inst], dtype=wp.int32), layout]
         zbuf = wp.full(views.n_pixels, value=np.inf, dtype=sc)
         fid = wp.full(views.n_pixels, value=khard.NO_FACE, dtype=wp.int32)
         for resolve in (0, 1):

@@ -56,6 +56,7 @@ class Launches:
         self.timing: dict[str, list[float]] | None = None
         # profiling the Python side: launches are prepared as usual but not run
         self.skip = False
+        self._null: dict[type, object] = {}  # empty struct adjoints (_adjoints)
 
     def __call__(self, key, kernel, dim, inputs: list, outputs: list, adj_inputs=None,
                  adj_outputs=None) -> None:
@@ -64,7 +65,22 @@ class Launches:
     def adjoint(self, key, kernel, dim, inputs: list, outputs: list) -> None:
         """Launch Warp's generated adjoint of a launch, with each array argument's gradient
         as its adjoint argument (as ``wp.Tape.backward`` does for a recorded launch)."""
-        self(key, kernel, dim, inputs, outputs, _adjoints(inputs), _adjoints(outputs))
+        self(key, kernel, dim, inputs, outputs, self._adjoints(inputs), self._adjoints(outputs))
+
+    def _adjoints(self, args: list) -> list:
+        """The adjoint arguments ``wp.Tape.backward`` passes for ``args``: each array's
+        gradient (None without one), an empty struct of its kind for a ``wp.struct`` (the
+        bundles hold int arrays, which have no gradient; one per kind, so that the recorded
+        adjoint launch is reused), None for the rest."""
+        out = []
+        for a in args:
+            if isinstance(a, wp.array):
+                out.append(a.grad)
+            elif wp.types.is_struct(a):
+                out.append(self._null.setdefault(type(a), type(a)()))
+            else:
+                out.append(None)
+        return out
 
     def prepare(self, key, kernel, dim, inputs: list, outputs: list, adj_inputs=None,
                 adj_outputs=None) -> Callable[[], None]:
@@ -73,8 +89,7 @@ class Launches:
         adjoint = adj_inputs is not None
         args = list(inputs) + list(outputs)
         adj = [] if not adjoint else list(adj_inputs) + list(adj_outputs)
-        sig = (kernel, dim, tuple(id(a) if isinstance(a, wp.array) else None
-                                  for a in args + adj))
+        sig = (kernel, dim, tuple(id(a) if _held(a) else None for a in args + adj))
         ent = self.cmds.get(key)
         if ent is None or ent[0] != sig:
             cmd = wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs,
@@ -85,7 +100,7 @@ class Launches:
         else:
             cmd, old = ent[1], ent[2]
             for i, a in enumerate(args):
-                if not isinstance(a, wp.array) and _value(a) != _value(old[i]):
+                if not _held(a) and _value(a) != _value(old[i]):
                     cmd.set_param_at_index(i, a)
                     old[i] = a
         if self.skip:
@@ -113,10 +128,10 @@ def _value(a):
     return getattr(a, "value", a)
 
 
-def _adjoints(args: list) -> list:
-    """The adjoint arguments ``wp.Tape.backward`` passes for ``args``: each array's gradient
-    (None without one), None for the rest."""
-    return [a.grad if isinstance(a, wp.array) else None for a in args]
+def _held(a) -> bool:
+    """Whether a launch argument is passed by reference (an array, a ``wp.struct`` of arrays):
+    a recorded launch is kept while these are the same objects."""
+    return a is not None and (isinstance(a, wp.array) or wp.types.is_struct(a))
 
 
 def record(tape: wp.Tape, kernel, dim, inputs: list, outputs: list, device) -> None:

@@ -26,6 +26,7 @@ import kernels
 from kernels import iou as kiou
 from kernels import project as kproject
 from kernels import soft as ksoft
+from kernels.common import sat_marks, view_layout
 
 from ..geometry import Intrinsics
 from .batch import MeshBatch, ViewSet, check_finite, check_inst_view, check_poses, mask_values
@@ -312,6 +313,7 @@ class SoftRasterizer:
         n, ns = views.n_pixels, views.n_sat
         if n == self.px.n and ns == self.px.n_sat:
             return
+        self.marks = None  # (remade below, around the new views of the buffers)
         if n >= 1 << 29:  # a pair record packs pixel * 4 + edge into an int32
             raise ValueError(f"views: at most 2^29 pixels per call, got {n}")
         grow, grow_sat = self.px.needs(n, ns)
@@ -321,6 +323,7 @@ class SoftRasterizer:
                                + self.records.nbytes(self.records.cap, self.np_dtype),
                                f"{n} pixels")
         self.px.ensure(n, ns)
+        self.marks = sat_marks(self.px.sat, self.px.satsum, self.use_skip)
 
     def _check_memory(self, nbytes: int, what: str) -> None:
         """RasterMemoryError (before anything is allocated) when ``nbytes`` of buffers would
@@ -341,10 +344,11 @@ class SoftRasterizer:
         self.K = up.buffer("K", views.K, self.kp.vec4)
         layout = np.concatenate([views.w, views.h, views.off, views.sat_off])
         if old is None or not np.array_equal(layout, old["layout"]):
-            self.view_w, self.view_h, self.view_off, self.sat_off = (
+            # a new bundle when the layout changed (a recorded launch keeps the old one's)
+            self.layout = view_layout(*(
                 up.buffer(name, a, wp.int32, np_dtype=np.int32)
                 for name, a in (("view_w", views.w), ("view_h", views.h),
-                                ("view_off", views.off), ("sat_off", views.sat_off)))
+                                ("view_off", views.off), ("sat_off", views.sat_off))))
         if old is None or not np.array_equal(inst_view, old["inst_view"]):
             self.inst_view = wp.array(inst_view, dtype=wp.int32, device=self.device)
             self.face_view = wp.array(inst_view[self.mesh.face_inst], dtype=wp.int32,
@@ -475,19 +479,18 @@ class SoftRasterizer:
         self.px.parts.fill_(one)
 
     def face_inputs(self, share: int) -> list:
-        """The arguments every scatter kernel starts with: the projection (row 0: every
+        """The arguments every scatter kernel starts with: the projection (row 0 when every
         share reads one), the faces and their views, the view layout and the saturation
-        marks and tables."""
+        marks (``kernels.common.ViewLayout``, ``SatMarks``)."""
         uv = self.uv_k[0 if self._shared_uv else share]
-        return [uv, self.depth, self.geo.faces, self.face_view, self.view_w, self.view_h,
-                self.view_off, self.px.sat, self.px.satsum, self.sat_off]
+        return [uv, self.depth, self.geo.faces, self.face_view, self.layout, self.marks]
 
     def scatter_inputs(self, share: int, store: bool) -> list:
         """``scatter_rec``'s inputs for one thread's share of the faces."""
         s, sc = self.settings, self.scalar
         return self.face_inputs(share) + [
-            self.use_skip, sc(1.0 / s.sigma), sc(s.r2), sc(self.eps_sat), sc(s.znear),
-            sc(s.area_eps), share, self.nb, int(store)]
+            sc(1.0 / s.sigma), sc(s.r2), sc(self.eps_sat), sc(s.znear), sc(s.area_eps), share,
+            self.nb, int(store)]
 
     def scatter_outputs(self, share: int) -> list:
         """``scatter_rec``'s outputs for one thread's share of the faces."""
@@ -608,7 +611,7 @@ class SoftRasterizer:
         tape = wp.Tape()
         L, ki = self._launch, self.ki
         dim_s = (nv, int(out.call.views.h.max()))
-        sums_in = [out.alpha, M, W, self.view_w, self.view_h, self.view_off]
+        sums_in = [out.alpha, M, W, self.layout]
         sums_out = [inter, union]
         L("sums", ki.sums, dim_s, sums_in, sums_out)
         L("ratio", ki.ratio, nv, sums_out, [iou])

@@ -22,6 +22,10 @@ from dataclasses import replace
 import numpy as np
 import warp as wp
 
+from kernels import sat as ksat
+from kernels import variants as kvariants
+from kernels.common import sat_marks
+
 from .batch import MeshBatch, ViewSet
 from .launch import record, run_bands
 from .settings import RasterSettings
@@ -36,10 +40,13 @@ class VariantRasterizer(SoftRasterizer):
 
     def __init__(self, mesh: MeshBatch, settings: RasterSettings | None = None):
         super().__init__(mesh, settings)
+        self.kv = kvariants.kernels(self.scalar)
+        self.kt = ksat.kernels(self.scalar)
         self.no_skip = wp.zeros(1, dtype=wp.int32, device=self.device)
-        self.gtab = self.ks.make_gtab(self.device)
+        self.gtab = self.kv.make_gtab(self.device)
         self._sat_dirty = False  # sat / use_skip hold marks to clear
         self._cap = 0
+        self.no_skip_marks = None
 
     @staticmethod
     def _check_settings(s: RasterSettings) -> None:
@@ -70,39 +77,44 @@ class VariantRasterizer(SoftRasterizer):
             self._bound_parts = wp.zeros((nb, cap), dtype=sc, device=d)
             self._totals = [wp.zeros(cap, dtype=sc, device=d, requires_grad=True)
                             for _ in range(2)] if nb > 1 else None
+        if self.no_skip_marks is None or self.no_skip_marks.sat is not self.px.sat:
+            # the marks with the face skip off (the bound pass, the pair count)
+            self.no_skip_marks = sat_marks(self.px.sat, self.px.satsum, self.no_skip)
         self.logsum_parts, self.bound_parts = self._logsum_parts, self._bound_parts
         if nb == 1:
             self.logsum, self.bound = self._logsum_parts[0][:n], self._bound_parts[0]
         else:
             self.logsum, self.bound = self._totals[0][:n], self._totals[1]
 
-    def generated_inputs(self, share: int, r2: float, skip: wp.array,
+    def generated_inputs(self, share: int, r2: float, face_skip: bool = True,
                          inv_sigma: float | None = None) -> list:
-        """The generated scatter's inputs for one share (r2: cut-off radius^2 px^2; skip: the
-        use-skip flag; inv_sigma: 1 / sigma by default)."""
+        """The generated scatter's inputs for one share (r2: cut-off radius^2 px^2;
+        face_skip: whether it may skip faces by the summed-area table; inv_sigma: 1 / sigma
+        by default)."""
         s, sc = self.settings, self.scalar
-        return self.face_inputs(share) + [
-            skip, sc(1.0 / s.sigma if inv_sigma is None else inv_sigma), sc(r2),
-            sc(self.log_eps), sc(s.znear), sc(s.area_eps), share, self.nb, self.gtab]
+        front = self.face_inputs(share)
+        if not face_skip:
+            front[-1] = self.no_skip_marks
+        return front + [sc(1.0 / s.sigma if inv_sigma is None else inv_sigma), sc(r2),
+                        sc(self.log_eps), sc(s.znear), sc(s.area_eps), share, self.nb,
+                        self.gtab]
 
     def _mark_saturated(self, bound: wp.array) -> None:
         """sat |= (bound < ln eps), then the summed-area table of the unsaturated pixels."""
-        ks, views, px = self.ks, self._last_views, self.px
+        kt, views, px = self.kt, self._last_views, self.px
         self._sat_dirty = True
-        wp.launch(ks.mark_saturated, dim=views.n_pixels,
+        wp.launch(kt.mark_saturated, dim=views.n_pixels,
                   inputs=[bound, self.scalar(math.log(self.settings.eps))], outputs=[px.sat],
                   record_tape=False)
         px.satsum.zero_()
-        wp.launch(ks.sat_rows, dim=(len(views), int(views.h.max())),
-                  inputs=[px.sat, self.view_w, self.view_h, self.view_off, self.sat_off],
+        wp.launch(kt.sat_rows, dim=(len(views), int(views.h.max())),
+                  inputs=[px.sat, self.layout], outputs=[px.satsum], record_tape=False)
+        wp.launch(kt.sat_cols, dim=(len(views), int(views.w.max())), inputs=[self.layout],
                   outputs=[px.satsum], record_tape=False)
-        wp.launch(ks.sat_cols, dim=(len(views), int(views.w.max())),
-                  inputs=[self.view_w, self.view_h, self.sat_off], outputs=[px.satsum],
-                  record_tape=False)
 
     def _before_scatter(self, views: ViewSet, n_share: int) -> None:
         """Clear the last call's marks, then the bound pass (``skip_radius > 0``)."""
-        s, d, ks = self.settings, self.device, self.ks
+        s, d, kv = self.settings, self.device, self.kv
         self._last_views = views
         # use_skip is an array so the backward can switch the summed-area face skip on after
         # the launch was recorded (the tape replays the recorded arguments)
@@ -115,15 +127,15 @@ class VariantRasterizer(SoftRasterizer):
         self.bound_parts.zero_()
 
         def bound(k: int) -> None:
-            wp.launch(ks.scatter["generated"], dim=n_share,
-                      inputs=self.generated_inputs(k, s.skip_radius**2, self.no_skip),
+            wp.launch(kv.scatter["generated"], dim=n_share,
+                      inputs=self.generated_inputs(k, s.skip_radius**2, face_skip=False),
                       outputs=[self.bound_parts[k], self.px.cover], record_tape=False)
             wp.synchronize_device(d)
 
         run_bands(self.nb, bound)
         if self.nb > 1:
             self.bound.zero_()
-            wp.launch(ks.combine, dim=(self.nb, views.n_pixels), inputs=[self.bound_parts],
+            wp.launch(kv.combine, dim=(self.nb, views.n_pixels), inputs=[self.bound_parts],
                       outputs=[self.bound], record_tape=False)
         self._mark_saturated(self.bound)
         self.use_skip.fill_(1)
@@ -133,7 +145,7 @@ class VariantRasterizer(SoftRasterizer):
         if not self._sat_dirty:
             return super()._start_parts(one)
         logs = self.accumulate == "logsum"
-        wp.launch(self.ks.trans_start, dim=(self.nb, self.px.n),
+        wp.launch(self.kt.trans_start, dim=(self.nb, self.px.n),
                   inputs=[self.px.sat, self.scalar(one), self.scalar(-1e30 if logs else 0)],
                   outputs=[self.px.parts], device=self.device, record_tape=False)
 
@@ -144,12 +156,12 @@ class VariantRasterizer(SoftRasterizer):
         self.logsum_parts.zero_()
         self.logsum.zero_()
         self.px.cover.zero_()
-        kernel = self.ks.scatter[self.settings.kernel]
+        kernel = self.kv.scatter[self.settings.kernel]
         r2 = self.settings.r2
 
         def scatter(k: int) -> None:
             record(call.tapes_band[k], kernel, n_share,
-                   self.generated_inputs(k, r2, self.use_skip),
+                   self.generated_inputs(k, r2),
                    [self.logsum_parts[k], self.px.cover], d)
             wp.synchronize_device(d)
 
@@ -158,10 +170,10 @@ class VariantRasterizer(SoftRasterizer):
     def _alpha(self, tape: wp.Tape, alpha: wp.array) -> None:
         if not self._generated:
             return super()._alpha(tape, alpha)
-        ks, d, n = self.ks, self.device, self.px.n
+        kv, d, n = self.kv, self.device, self.px.n
         if self.nb > 1:
-            record(tape, ks.combine, (self.nb, n), [self.logsum_parts], [self.logsum], d)
-        record(tape, ks.alpha, n, [self.logsum, self.px.sat, self.scalar(self.log_eps)],
+            record(tape, kv.combine, (self.nb, n), [self.logsum_parts], [self.logsum], d)
+        record(tape, kv.alpha, n, [self.logsum, self.px.sat, self.scalar(self.log_eps)],
                [alpha], d)
 
     def _before_backward(self) -> None:
@@ -204,8 +216,8 @@ def kept_pairs(mesh: MeshBatch, R0, t, views: ViewSet,
     out = rast.forward([R0], None, [t], views, requires_grad=False)
     unsat = rast.log_sum(out) >= math.log(settings.eps)
     rast.logsum.zero_()
-    wp.launch(rast.ks.scatter["generated"], dim=len(mesh.faces),
-              inputs=rast.generated_inputs(0, settings.r2, rast.no_skip, 1e-30),
+    wp.launch(rast.kv.scatter["generated"], dim=len(mesh.faces),
+              inputs=rast.generated_inputs(0, settings.r2, face_skip=False, inv_sigma=1e-30),
               outputs=[rast.logsum, rast.px.cover], record_tape=False)
     per_pixel = -rast.logsum.numpy().astype(np.float64) / math.log(2)
     return int(round(per_pixel.sum())), int(round(per_pixel[unsat].sum()))
