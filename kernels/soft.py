@@ -261,8 +261,31 @@ def _face_pixels(scalar) -> dict:
     ):
         pass
 
+    @wp.func
+    def face_at(
+        f: wp.int32,
+        uv: wp.array(dtype=vec2),
+        depth: wp.array(dtype=scalar),
+        faces: wp.array(dtype=wp.vec3i),
+        face_view: wp.array(dtype=wp.int32),
+        views: ViewLayout,
+        marks: SatMarks,
+        r: scalar,
+        znear: scalar,
+        area_eps: scalar,
+    ):
+        """Face f's vertex indices, its three projected vertices, its view and the pixels it
+        visits there (:func:`face_box`): what every scatter starts with."""
+        idx = faces[f]
+        p0 = uv[idx[0]]
+        p1 = uv[idx[1]]
+        p2 = uv[idx[2]]
+        k = face_view[f]
+        return idx, p0, p1, p2, k, face_box(idx, p0, p1, p2, depth, k, views, marks, r, znear,
+                                            area_eps)
+
     return dict(face_box=face_box, wide_box=wide_box, face_slopes=face_slopes,
-                row_span=row_span)
+                row_span=row_span, face_at=face_at)
 
 
 face_pixels = family(_face_pixels)
@@ -456,13 +479,9 @@ def _scatter_rec(scalar) -> dict:
             f = wp.tid() * nshares + share
             if f >= faces.shape[0]:
                 return
-            idx = faces[f]
-            p0 = uv[idx[0]]
-            p1 = uv[idx[1]]
-            p2 = uv[idx[2]]
-            k = face_view[f]
             r = wp.sqrt(r2)
-            box = fp.face_box(idx, p0, p1, p2, depth, k, views, marks, r, znear, area_eps)
+            idx, p0, p1, p2, k, box = fp.face_at(f, uv, depth, faces, face_view, views, marks, r,
+                                                 znear, area_eps)
             if box[0] > box[1]:
                 face_rec[f] = wp.vec2i(0, 0)
                 return

@@ -134,13 +134,9 @@ def _scatter(scalar) -> dict:
             f = wp.tid() * nshares + share
             if f >= faces.shape[0]:
                 return
-            idx = faces[f]
-            p0 = uv[idx[0]]
-            p1 = uv[idx[1]]
-            p2 = uv[idx[2]]
-            k = face_view[f]
             r = wp.sqrt(r2)
-            box = fp.face_box(idx, p0, p1, p2, depth, k, views, marks, r, znear, area_eps)
+            idx, p0, p1, p2, k, box = fp.face_at(f, uv, depth, faces, face_view, views, marks, r,
+                                                 znear, area_eps)
             if box[0] > box[1]:
                 return
             w = views.w[k]

@@ -1,11 +1,11 @@
 """The Warp front end: soft and hard rasterisers of packed meshes into packed views.
 
 ``batch`` (meshes, views, validation), ``settings`` (:class:`RasterSettings`), ``launch``
-(recorded launches, thread shares), ``soft`` (the production silhouette and soft IoU),
-``hard`` (z-buffer), ``variants`` (baselines for the benchmarks and tests), ``torch`` (the
-autograd bridge; imported on its own, so this package does not import torch), ``bench`` (the
-rasteriser benchmark's scene). Imports only :mod:`kernels`, Warp, numpy and
-:mod:`nmr6d.geometry`.
+(recorded launches, thread shares), ``buffers`` (per-call buffers that grow and shrink),
+``soft`` (the production silhouette and soft IoU), ``hard`` (z-buffer), ``variants``
+(baselines for the benchmarks and tests), ``torch`` (the autograd bridge; imported on its own,
+so this package does not import torch), ``bench`` (the rasteriser benchmark's scene). Imports
+only :mod:`kernels`, Warp, numpy and :mod:`nmr6d.geometry`.
 """
 
 from .batch import MeshBatch, ViewSet, mask_values
