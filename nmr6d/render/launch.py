@@ -46,8 +46,9 @@ class Launches:
     before; packing every argument again costs more Python time than some of the kernels
     take. A launch site (``key``) keeps its recorded command while its kernel, dimensions and
     array arguments are the same objects (the entry holds them, so their ids stay theirs), and
-    sets changed scalar arguments in place. ``adjoint=True`` launches Warp's generated adjoint
-    (as ``wp.Tape.backward`` does for a recorded launch)."""
+    sets changed scalar arguments and ``wp.struct`` bundles (compared by identity) in place.
+    ``adjoint=True`` launches Warp's generated adjoint (as ``wp.Tape.backward`` does for a
+    recorded launch)."""
 
     def __init__(self, device):
         self.device = device
@@ -89,7 +90,8 @@ class Launches:
         adjoint = adj_inputs is not None
         args = list(inputs) + list(outputs)
         adj = [] if not adjoint else list(adj_inputs) + list(adj_outputs)
-        sig = (kernel, dim, tuple(id(a) if _held(a) else None for a in args + adj))
+        sig = (kernel, dim, tuple(id(a) if isinstance(a, wp.array) else None
+                                  for a in args + adj))
         ent = self.cmds.get(key)
         if ent is None or ent[0] != sig:
             cmd = wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs,
@@ -100,7 +102,8 @@ class Launches:
         else:
             cmd, old = ent[1], ent[2]
             for i, a in enumerate(args):
-                if not _held(a) and _value(a) != _value(old[i]):
+                # (a wp.struct compares by identity: a new bundle is set in place too)
+                if not isinstance(a, wp.array) and _value(a) != _value(old[i]):
                     cmd.set_param_at_index(i, a)
                     old[i] = a
         if self.skip:
@@ -126,12 +129,6 @@ def _no_launch() -> None:
 def _value(a):
     """A kernel argument's value (Warp scalars wrap theirs)."""
     return getattr(a, "value", a)
-
-
-def _held(a) -> bool:
-    """Whether a launch argument is passed by reference (an array, a ``wp.struct`` of arrays):
-    a recorded launch is kept while these are the same objects."""
-    return a is not None and (isinstance(a, wp.array) or wp.types.is_struct(a))
 
 
 def record(tape: wp.Tape, kernel, dim, inputs: list, outputs: list, device) -> None:
