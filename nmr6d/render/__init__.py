@@ -11,7 +11,8 @@ only :mod:`kernels`, Warp, numpy and :mod:`nmr6d.geometry`.
 from .batch import MeshBatch, ViewSet, mask_values
 from .hard import HardRaster, hard_rasterize
 from .settings import RasterMemoryError, RasterSettings
-from .soft import IouOutput, LossGrad, PoseGrad, SoftOutput, SoftRasterizer, silhouette_image
+from .soft import IouOutput, LossGrad, PoseGrad, SoftOutput, SoftRasterizer
+from .variants import silhouette_image
 
 __all__ = [
     "HardRaster",

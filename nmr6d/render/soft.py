@@ -28,7 +28,6 @@ from kernels import project as kproject
 from kernels import soft as ksoft
 from kernels.common import sat_marks, view_layout
 
-from ..geometry import Intrinsics
 from .batch import MeshBatch, ViewSet, check_finite, check_inst_view, check_poses, mask_values
 from .buffers import Pixels, Records
 from .launch import Launches, Uploads, run_bands
@@ -568,21 +567,3 @@ class SoftRasterizer:
         self._up.fill(buf, a.astype(self.np_dtype, copy=False))
         return buf
 
-
-def silhouette_image(vertices, faces, R, t, K: Intrinsics,
-                     settings: RasterSettings | None = None, omega=None) -> np.ndarray:
-    """The soft silhouette [K.height, K.width] float64 of one mesh at pose (R, t), numpy in
-    and out: vertices [N, 3] metres in the pose frame, faces [M, 3], R [3, 3], t [3] metres
-    camera frame, omega [3] radians (left increment, default 0). Baseline settings
-    (``kernel``, ``skip_radius``) run :class:`~nmr6d.render.variants.VariantRasterizer`."""
-    s = settings or RasterSettings()
-    mesh = MeshBatch.pack([(vertices, faces)])
-    if s.is_production:
-        rast = SoftRasterizer(mesh, s)
-    else:
-        from .variants import VariantRasterizer
-
-        rast = VariantRasterizer(mesh, s)
-    views = ViewSet([K])
-    out = rast.forward([R], None if omega is None else [omega], [t], views, requires_grad=False)
-    return views.split(out.alpha.numpy())[0].astype(np.float64)

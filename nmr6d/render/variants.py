@@ -26,6 +26,7 @@ from kernels import sat as ksat
 from kernels import variants as kvariants
 from kernels.common import sat_marks
 
+from ..geometry import Intrinsics
 from .batch import MeshBatch, ViewSet
 from .launch import record, run_bands
 from .settings import RasterSettings
@@ -201,6 +202,18 @@ def rasterizer(mesh: MeshBatch, settings: RasterSettings | None = None) -> SoftR
     :class:`VariantRasterizer`."""
     s = settings or RasterSettings()
     return SoftRasterizer(mesh, s) if s.is_production else VariantRasterizer(mesh, s)
+
+
+def silhouette_image(vertices, faces, R, t, K: Intrinsics,
+                     settings: RasterSettings | None = None, omega=None) -> np.ndarray:
+    """The soft silhouette [K.height, K.width] float64 of one mesh at pose (R, t), numpy in
+    and out: vertices [N, 3] metres in the pose frame, faces [M, 3], R [3, 3], t [3] metres
+    camera frame, omega [3] radians (left increment, default 0). Baseline settings
+    (``kernel``, ``skip_radius``) run :class:`VariantRasterizer` (:func:`rasterizer`)."""
+    rast = rasterizer(MeshBatch.pack([(vertices, faces)]), settings)
+    views = ViewSet([K])
+    out = rast.forward([R], None if omega is None else [omega], [t], views, requires_grad=False)
+    return views.split(out.alpha.numpy())[0].astype(np.float64)
 
 
 def kept_pairs(mesh: MeshBatch, R0, t, views: ViewSet,
