@@ -8,8 +8,10 @@ image's cars together (:func:`nmr6d.refine.gsi.geometric_state_init`), then NMR 
 together (:func:`nmr6d.refine.core.refine_image`: one batched render per step, occlusion aware when
 set, keep best, stop at IoU 0.95), and records per detection the hard mesh-mask IoU before and
 after, the iterations and a status / reason. With ``top_k > 1`` each car is refined with each
-of its k most probable sub-class meshes and keeps the one whose refined silhouette matches the
-mask best (the paper's geometric criterion, applied to the model choice).
+of its k most probable sub-class meshes, all candidates of the image in one batch, and keeps
+the one whose refined silhouette matches the mask best (the paper's geometric criterion,
+applied to the model choice). NMR fits the binarised mask, or with ``mask_target="soft"`` the
+mask head's probabilities.
 
 Poses: rotation R = Rz(c) Ry(b) Rx(a) held fixed unless ``rotation``; translation in metres,
 OpenCV camera frame; masks and boxes in the data-image frame (px, corner origin).
