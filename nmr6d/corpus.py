@@ -1,6 +1,6 @@
 """The 79 car models: the id/name/category table, the Kaggle JSON loader and writer, and a
-deterministic parametric generator of plausible stand-in meshes (see ../shared/REFERENCE.md,
-"Car models").
+deterministic parametric generator of plausible stand-in meshes (docs/conventions.md,
+"Car meshes").
 
 Frames and units
 ----------------

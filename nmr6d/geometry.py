@@ -1,11 +1,11 @@
-"""Camera, pose and frame conventions of nmr6d (see ../shared/REFERENCE.md).
+"""Camera, pose and frame conventions of nmr6d (docs/conventions.md).
 
 Frames and units
 ----------------
 * Camera frame: OpenCV, x right, y down, z forward; metres and radians.
 * Image coordinates (u, v) in pixels with the origin at the top-left *corner* of the top-left
   pixel: pixel (column i, row j) has its centre at (i + 0.5, j + 0.5). With this convention a
-  downscale by s maps u -> s * u exactly, so fx, fy, cx, cy all scale by s (REFERENCE.md).
+  downscale by s maps u -> s * u exactly, so fx, fy, cx, cy all scale by s (docs/conventions.md).
 * Pose (a, b, c, x, y, z): R = Rz(c) @ Ry(b) @ Rx(a) (scipy ``from_euler("xyz", [a, b, c])``,
   extrinsic x then y then z); a about the camera x axis (small tilt), b about y (heading),
   c about z (close to +-pi for upright cars). t = (x, y, z) in metres, camera frame.

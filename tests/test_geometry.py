@@ -1,4 +1,4 @@
-"""Geometry conventions of REFERENCE.md: Euler angles, quaternions, intrinsics, frames."""
+"""Geometry conventions of docs/conventions.md: Euler angles, quaternions, intrinsics, frames."""
 
 from __future__ import annotations
 

@@ -50,7 +50,7 @@ ONE = pytest.approx(1.0, abs=1e-12)  # precision is TP / (TP + FP + eps), as the
 
 def reference_abs(gt, pred, sim_mat, official_acos=False, official_float32=False,
                   carryover=False):
-    """Straight loop transcription of REFERENCE.md "A3DP-Abs" (per image, per area, per
+    """Straight loop transcription of docs/metrics.md "A3DP-Abs" (per image, per area, per
     criterion), used to cross-check the vectorised implementation on random data."""
     areas = [(0.0, 1e10), (0.0, 64.0 ** 2), (64.0 ** 2, 192.0 ** 2), (192.0 ** 2, 1e10)]
     T = 10
@@ -134,7 +134,7 @@ def reference_abs(gt, pred, sim_mat, official_acos=False, official_float32=False
 
 
 def reference_rel(gt, pred):
-    """Loop transcription of REFERENCE.md "A3DP-Rel"."""
+    """Loop transcription of docs/metrics.md "A3DP-Rel"."""
     n_gt = sum(len(v) for v in gt.values())
     aps = []
     for t in range(10):

@@ -1,6 +1,6 @@
 """A seeded A3DP workload like Kaggle scenes, and the metrics' timings on it.
 
-:func:`synthetic_set` (REFERENCE.md, "What real scenes look like"): ground-truth cars with
+:func:`synthetic_set` (the spread of real Kaggle scenes): ground-truth cars with
 a ~ 0.14-0.29 rad, any heading b, c near +-pi, x in [-10, 10] m, y on the road surface
 1.5 + 0.17 z, z in [10, 130] m, areas from the mask-area spread, ids from the 34 Kaggle models.
 Predictions: 85 % of the cars detected with translation noise growing with distance and a few
