@@ -29,9 +29,9 @@ from nmr6d.fsutil import atomic_write_text
 from nmr6d.geometry import quat_to_matrix
 from nmr6d.pipeline import Scorer
 from nmr6d.refine import ImageCoords, native_ious
-from nmr6d.refine.stage import car_input, check_detection, load_models
+from nmr6d.refine.stage import load_models, refinable_cars
 from nmr6d.refine.types import RefineConfig
-from nmr6d.refine.windows import image_sizes, union_mask_box
+from nmr6d.refine.windows import image_sizes
 
 RESULTS = Path(__file__).resolve().parent / "results"
 WEIGHTS = (0.0, 0.01, 0.02, 0.04, 0.08, 0.16, 0.32)
@@ -44,18 +44,15 @@ def evidence(start: dict[str, ImageDetections], refined: dict[str, ImageDetectio
     out = {}
     for iid, im in refined.items():
         s_im = start[iid]
-        idx = [j for j, d in enumerate(s_im.detections)
-               if not check_detection(d, s_im, models, 0.0)]
+        idx, cars = refinable_cars(s_im, models)
         if not idx:
             continue
-        cars = [car_input(s_im.detections[j], models[s_im.detections[j].model_id]) for j in idx]
         R0, t0 = np.stack([c.R for c in cars]), np.stack([c.t for c in cars])
         R1 = np.stack([quat_to_matrix(im.detections[j].quat) for j in idx])
         t1 = np.stack([im.detections[j].t for j in idx])
         iou = native_ious(cars, s_im.intrinsics, np.stack([R0, R1]), np.stack([t0, t1]),
                           occlusion=occlusion, z_order=t0[:, 2])
-        coords = ImageCoords(s_im.intrinsics, image_sizes(cars, s_im.intrinsics,
-                                                          [union_mask_box(c) for c in cars]))
+        coords = ImageCoords(s_im.intrinsics, image_sizes(cars, s_im.intrinsics))
         d2 = (((coords.to_q(t1) - coords.to_q(t0)) / sigma) ** 2).sum(1)
         for k, j in enumerate(idx):
             out[(iid, j)] = (float(iou[1][k] - iou[0][k]), float(d2[k]))

@@ -24,8 +24,8 @@ from nmr6d.fsutil import atomic_write_text
 from nmr6d.gt_detections import match_ground_truth
 from nmr6d.refine import RefineConfig
 from nmr6d.refine.prior import fit_calibration, q_residuals
-from nmr6d.refine.stage import car_input, check_detection, load_models
-from nmr6d.refine.windows import image_sizes, union_mask_box
+from nmr6d.refine.stage import load_models, refinable_cars
+from nmr6d.refine.windows import image_sizes
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -46,13 +46,13 @@ def main(argv: list[str] | None = None) -> int:
     for iid, im in res.items():
         labels = ds.labels[iid]
         matched = match_ground_truth(ds, iid, im)
-        ok = [j for j, d in enumerate(im.detections) if matched[j] is not None
-              and not check_detection(d, im, models, 0.0)]
-        if not ok:
+        idx, cars = refinable_cars(im, models)
+        keep = [k for k, j in enumerate(idx) if matched[j] is not None]
+        if not keep:
             continue
-        cars = [car_input(im.detections[j], models[im.detections[j].model_id]) for j in ok]
-        s = image_sizes(cars, im.intrinsics, [union_mask_box(c) for c in cars], znear)
-        t_true = np.stack([labels[matched[j]].translation for j in ok])
+        cars = [cars[k] for k in keep]
+        s = image_sizes(cars, im.intrinsics, znear=znear)
+        t_true = np.stack([labels[matched[idx[k]]].translation for k in keep])
         resid.append(q_residuals(im.intrinsics, s, np.stack([c.t for c in cars]), t_true))
         sizes.append(s)
     r, s = np.concatenate(resid), np.concatenate(sizes)

@@ -437,3 +437,19 @@ def test_stage_prior_calibration(data, gt_dets, tmp_path) -> None:
                for x, y in zip(a.detections, b.detections, strict=True))
     with pytest.raises(UsageError, match="nope.json"):
         StageConfig(prior_calibration=str(tmp_path / "nope.json"))
+
+
+def test_refinable_cars_are_what_the_stage_refines(data, gt_dets) -> None:
+    import dataclasses
+
+    from nmr6d.refine.stage import load_models, refinable_cars
+
+    res = read_detections(gt_dets)
+    iid = max(res, key=lambda i: len(res[i].detections))
+    dets = list(res[iid].detections)
+    dets.append(dataclasses.replace(dets[0], model_id=77))  # no mesh: left out
+    im = res[iid].replace_detections(dets)
+    idx, cars = refinable_cars(im, load_models(str(data)))
+    assert idx == list(range(len(dets) - 1)) and len(cars) == len(idx)
+    np.testing.assert_array_equal(cars[0].t, dets[0].t)
+    assert cars[0].model_id == dets[0].model_id

@@ -185,6 +185,23 @@ def check_detection(d: DetectionRecord, im: ImageDetections, models: Mapping[int
     return ""
 
 
+def refinable_cars(im: ImageDetections, models: Mapping[int, Any],
+                   min_score: float = 0.0) -> tuple[list[int], list[Any]]:
+    """The detections of ``im`` that the stage would refine (:func:`check_detection` passes
+    and the mask is valid) with their predicted model's mesh: (their indices, their
+    :class:`CarInput`)."""
+    idx, cars = [], []
+    for j, d in enumerate(im.detections):
+        if check_detection(d, im, models, min_score):
+            continue
+        try:
+            cars.append(car_input(d, models[d.model_id]))
+        except ValueError:  # the stage keeps it with the reason K_BAD_MASK
+            continue
+        idx.append(j)
+    return idx, cars
+
+
 def car_input(d: DetectionRecord, model: Any) -> Any:
     """The refiner's input for detection ``d`` with ``model``'s mesh and its binarised mask."""
     from nmr6d.geometry import quat_to_matrix
@@ -226,7 +243,7 @@ def _refine_cars(cars: list[Any], K: Any, cfg: StageConfig, rc: Any,
     entry the mask probabilities NMR fits instead of the binarised mask."""
     from nmr6d.refine.core import refine_image
     from nmr6d.refine.gsi import geometric_state_init
-    from nmr6d.refine.windows import image_sizes, native_ious, union_mask_box
+    from nmr6d.refine.windows import image_sizes, native_ious
 
     t0 = np.stack([c.t for c in cars])
     R0 = np.stack([c.R for c in cars])
@@ -250,7 +267,7 @@ def _refine_cars(cars: list[Any], K: Any, cfg: StageConfig, rc: Any,
                   dataclasses.replace(c, t=t_start[i], mask=soft[i]) for i, c in enumerate(cars)]
         sigma = None
         if cfg.prior_calibration is not None:
-            sizes = image_sizes(starts, K, [union_mask_box(c) for c in starts], rc.raster.znear)
+            sizes = image_sizes(starts, K, znear=rc.raster.znear)
             sigma = _calibration(cfg.prior_calibration).sigma_for(sizes)
         res = refine_image(starts, K, rc, groups, sigma)
         for i, r in enumerate(res):
@@ -519,7 +536,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
 __all__ = [
     "DEFAULT_PRESET", "GSI_MODES", "MASK_TARGETS", "MESH_CHOICES", "PRESETS", "PRESET_MESH",
     "StageConfig",
-    "add_refine_arguments", "car_input", "preset_config",
+    "add_refine_arguments", "car_input", "preset_config", "refinable_cars",
     "check_detection", "config_from_args", "default_config", "load_models", "paper_config",
     "refine", "refine_detections", "refine_task", "register",
 ]

@@ -223,11 +223,12 @@ def long_side(b: tuple[float, float, float, float] | None) -> float:
     return max(b[2] - b[0], b[3] - b[1], 1.0) if b is not None else 1.0
 
 
-def image_sizes(cars: list[CarInput], K: Intrinsics, mboxes: list,
+def image_sizes(cars: list[CarInput], K: Intrinsics, mboxes: list | None = None,
                 znear: float = 0.1) -> np.ndarray:
     """(B,) each car's size on the image, px: the long side of its mesh's box projected at its
-    pose (a partly hidden car's mask box understates it), or of its mask box ``mboxes[i]``
-    when that is larger."""
+    pose (a partly hidden car's mask box understates it), or of its union mask box
+    ``mboxes[i]`` (default: :func:`union_mask_box`) when that is larger."""
+    mboxes = [union_mask_box(c) for c in cars] if mboxes is None else mboxes
     return np.array([max(long_side(mboxes[i]),
                          long_side(projected_box(c.vertices, c.R, c.t, K, znear)))
                      for i, c in enumerate(cars)])
