@@ -424,3 +424,7 @@ def test_measured_prior(car, mask, tmp_path) -> None:
     assert not np.array_equal(plain.t, other.t)
     with pytest.raises(ValueError, match="prior_sigma"):
         refine_image([start], K, cfg, prior_sigma=np.ones((2, 3)))
+    # many equal sizes: fewer bins (no repeated edge); an empty bin keeps the default scale
+    few = fit_calibration(rng.normal(size=(40, 3)), np.r_[np.full(30, 50.0), np.arange(10.0)])
+    assert len(few.edges) < 3 and sum(few.counts) == 40
+    assert all(s == cfg.prior_sigma for s, n in zip(few.sigma, few.counts, strict=True) if n == 0)

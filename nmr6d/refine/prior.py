@@ -22,6 +22,7 @@ from nmr6d.fsutil import atomic_write_text
 from nmr6d.geometry import Intrinsics
 
 from .optim import ImageCoords
+from .types import RefineConfig
 
 # a robust standard deviation: 1.4826 median absolute deviations (exact for a Gaussian)
 _MAD_TO_SIGMA = 1.4826
@@ -92,13 +93,16 @@ def fit_calibration(residuals: np.ndarray, sizes: np.ndarray, bins: int = 4) -> 
     if r.ndim != 2 or r.shape[1] != 3 or len(r) != len(s) or len(r) < bins:
         raise ValueError(f"fit_calibration: need (N, 3) residuals and N sizes, N >= {bins}; "
                          f"got {r.shape} and {s.shape}")
-    edges = np.quantile(s, np.linspace(0, 1, bins + 1)[1:-1])
+    # (equal sizes can make two quantiles one edge: fewer bins then)
+    edges = np.unique(np.quantile(s, np.linspace(0, 1, bins + 1)[1:-1]))
     k = np.searchsorted(edges, s, "left")
     sig, counts = [], []
-    for b in range(bins):
+    for b in range(len(edges) + 1):
         rb = r[k == b]
-        med = np.median(np.abs(rb), 0) if len(rb) else np.full(3, np.nan)
-        sig.append(tuple(float(max(_MIN_SIGMA, _MAD_TO_SIGMA * m)) if np.isfinite(m)
-                         else 0.1 for m in med))
+        if len(rb):
+            med = np.median(np.abs(rb), 0)
+            sig.append(tuple(float(max(_MIN_SIGMA, _MAD_TO_SIGMA * m)) for m in med))
+        else:  # an empty bin keeps the refiner's default scale
+            sig.append(tuple(float(x) for x in RefineConfig().prior_sigma))
         counts.append(int(len(rb)))
     return PriorCalibration(tuple(float(e) for e in edges), tuple(sig), tuple(counts))
