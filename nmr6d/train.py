@@ -618,6 +618,10 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         raise ValueError(f"epochs must be >= 1, got {cfg.epochs}")
     if cfg.batch_size < 1 or cfg.world_size < 1:
         raise ValueError("batch_size and world_size must be >= 1")
+    if cfg.soft_labels is not None and not (math.isfinite(cfg.soft_labels)
+                                            and cfg.soft_labels > 0):
+        raise ValueError(f"soft_labels (--soft-labels) must be a positive temperature, got "
+                         f"{cfg.soft_labels!r}")
     cfg.detector_config()  # a bad preset / scale / crop fails before any work
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -380,6 +380,10 @@ def test_soft_sub_class_labels():
     np.testing.assert_array_equal(Q[5], np.eye(79)[5])  # an unused row stays one-hot
     with pytest.raises(ValueError):
         soft_labels(sim, used, 0.0)
+    from nmr6d.train import TrainConfig, train
+
+    with pytest.raises(ValueError, match="soft_labels"):  # before any data is read
+        train(TrainConfig(data="/nonexistent", out="/nonexistent/ckpt", soft_labels=-1.0))
     rng = np.random.default_rng(0)
     K = Intrinsics(100.0, 100.0, 64.0, 32.0, 128, 64)
     images, targets = _targets(*_scene(rng), K)

@@ -437,6 +437,11 @@ def test_stage_prior_calibration(data, gt_dets, tmp_path) -> None:
                for x, y in zip(a.detections, b.detections, strict=True))
     with pytest.raises(UsageError, match="nope.json"):
         StageConfig(prior_calibration=str(tmp_path / "nope.json"))
+    # the task context round trip (a resume key holds the file's digest)
+    cfg = StageConfig(refine={**kw, "prior_sigma": (0.1, 0.2, 0.3)},
+                      prior_calibration=str(tmp_path / "cal.json"))
+    assert "prior_calibration_digest" in cfg.to_json()
+    assert StageConfig.from_json(cfg.to_json()) == cfg
 
 
 def test_refinable_cars_are_what_the_stage_refines(data, gt_dets) -> None:

@@ -123,6 +123,14 @@ class StageConfig:
             d["prior_calibration_digest"] = file_digest(self.prior_calibration)
         return d
 
+    @staticmethod
+    def from_json(d: Mapping[str, Any]) -> StageConfig:
+        """Inverse of :meth:`to_json` (the calibration's digest is a resume key only)."""
+        c = {k: v for k, v in d.items() if k != "prior_calibration_digest"}
+        c["refine"] = {k: (tuple(v) if isinstance(v, list) else v)
+                       for k, v in c["refine"].items()}
+        return StageConfig(**c)
+
 
 # The refiner settings by name. "paper": the paper's (SGD, lr 0.05, 20 iterations, stop at IoU
 # 0.95, keep best, rotation fixed). "default": what won on detector output on the validation set
@@ -390,10 +398,7 @@ def _cached_detections(path: str, digest: str) -> dict[str, ImageDetections]:
 def refine_task(context: Mapping[str, Any], image_id: str) -> dict:
     """One image of ``refine`` (a :mod:`nmr6d.runner` task): context keys ``data``,
     ``detections`` (a file), ``config`` (:meth:`StageConfig.to_json`)."""
-    c = dict(context["config"])
-    c["refine"] = {k: (tuple(v) if isinstance(v, list) else v) for k, v in c["refine"].items()}
-    c.pop("prior_calibration_digest", None)  # (a resume key only)
-    cfg = StageConfig(**c)
+    cfg = StageConfig.from_json(context["config"])
     im = _cached_detections(context["detections"], context["digest"])[image_id]
     res, timing = refine_detections(im, load_models(context["data"]), cfg)
     return {"image": image_to_json(res), "seconds_gsi": timing["gsi"],
