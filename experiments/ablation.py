@@ -30,12 +30,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 from pathlib import Path
 from typing import Any
 
 from nmr6d.demo import DEMO_CHECKPOINT
+from nmr6d.refine.stage import DEFAULT_PRESET, PRESETS
 from nmr6d.study.ablation import (
+    fusion_file,
     held_out,
     mesh_section,
     save,
@@ -72,6 +75,9 @@ def main(argv: list[str] | None = None) -> int:
     if 1 in sections:
         report["sections"]["1"] = settings_section(vdata, vds, vsc, vgsi, work, W)
         save(report, out_json)
+        # the default settings' fusion weights (nmr6d refine --fusion), beside the report
+        cal = fusion_file(work, PRESETS[DEFAULT_PRESET])
+        shutil.copyfile(cal, Path(args.out).parent / "fusion_default.json")
     if 2 in sections:
         base = report["sections"].get("1", {}).get("chosen", {}).get("settings", {})
         report["sections"]["2"] = mesh_section(vdata, vds, vsc, work, base, W)

@@ -29,7 +29,8 @@ from nmr6d.fsutil import atomic_write_text
 from nmr6d.geometry import quat_to_matrix
 from nmr6d.pipeline import Scorer
 from nmr6d.refine import ImageCoords, native_ious
-from nmr6d.refine.stage import load_models, refinable_cars
+from nmr6d.refine.records import refinable_cars
+from nmr6d.refine.stage import load_models
 from nmr6d.refine.types import RefineConfig
 from nmr6d.refine.windows import image_sizes
 

@@ -24,7 +24,8 @@ from nmr6d.fsutil import atomic_write_text
 from nmr6d.gt_detections import match_ground_truth
 from nmr6d.refine import RefineConfig
 from nmr6d.refine.prior import fit_calibration, q_residuals
-from nmr6d.refine.stage import load_models, refinable_cars
+from nmr6d.refine.records import refinable_cars
+from nmr6d.refine.stage import load_models
 from nmr6d.refine.windows import image_sizes
 
 RESULTS = Path(__file__).resolve().parent / "results"

@@ -381,7 +381,8 @@ def test_soft_mask_target(data, gt_dets, tmp_path):
     import dataclasses
 
     from nmr6d.detections import paste_probs
-    from nmr6d.refine.stage import K_NO_PROBS, load_models
+    from nmr6d.refine.records import K_NO_PROBS
+    from nmr6d.refine.stage import load_models
 
     res = read_detections(gt_dets)
     iid = max(res, key=lambda i: len(res[i].detections))
@@ -407,7 +408,17 @@ def test_soft_mask_target(data, gt_dets, tmp_path):
     kw = {"optimizer": "rprop", "iterations": 6}
     soft, _ = refine_detections(im.replace_detections(back), models,
                                 StageConfig(refine=kw, mask_target="soft"))
-    hard, _ = refine_detections(im.replace_detections(back), models, StageConfig(refine=kw))
+    hard, _ = refine_detections(im.replace_detections(back), models,
+                                StageConfig(refine=kw, mask_target="binary"))
+    # the default ("auto"): the probabilities where a detection has them, else the binary mask
+    auto, _ = refine_detections(im.replace_detections(back), models, StageConfig(refine=kw))
+    assert StageConfig().mask_target == "auto"
+    for a, s_ in zip(auto.detections[:-1], soft.detections[:-1], strict=True):
+        np.testing.assert_array_equal(a.pose, s_.pose)
+    alone, _ = refine_detections(im.replace_detections(back[-1:]), models,
+                                 StageConfig(refine=kw, mask_target="binary"))
+    assert auto.detections[-1].refine.status != S_SKIPPED
+    np.testing.assert_array_equal(auto.detections[-1].t, alone.detections[0].t)
     assert soft.detections[-1].refine.reason == K_NO_PROBS
     assert soft.detections[-1].refine.status == S_SKIPPED
     moved = [d for d in soft.detections[:-1] if d.refine.status == S_REFINED]
@@ -447,7 +458,8 @@ def test_stage_prior_calibration(data, gt_dets, tmp_path) -> None:
 def test_refinable_cars_are_what_the_stage_refines(data, gt_dets) -> None:
     import dataclasses
 
-    from nmr6d.refine.stage import load_models, refinable_cars
+    from nmr6d.refine.records import refinable_cars
+    from nmr6d.refine.stage import load_models
 
     res = read_detections(gt_dets)
     iid = max(res, key=lambda i: len(res[i].detections))

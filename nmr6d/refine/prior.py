@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -52,8 +53,7 @@ class PriorCalibration:
 
     def sigma_for(self, sizes: np.ndarray) -> np.ndarray:
         """(B, 3) the prior sigma of cars of sizes (B,) px."""
-        k = np.searchsorted(np.asarray(self.edges, np.float64), np.asarray(sizes), "left")
-        return np.asarray(self.sigma, np.float64)[k]
+        return np.asarray(self.sigma, np.float64)[size_bin(self.edges, sizes)]
 
     def to_json(self) -> dict:
         return {"format": "nmr6d-prior-calibration", "edges_px": list(self.edges),
@@ -84,6 +84,19 @@ def q_residuals(K: Intrinsics, sizes: np.ndarray, t_est: np.ndarray,
                                                                                np.float64))
 
 
+def quantile_edges(sizes: np.ndarray, bins: int) -> np.ndarray:
+    """The inner edges (px) of ``bins`` size bins of about equal counts (quantiles of
+    ``sizes``); repeated sizes can merge two quantiles into one edge, giving fewer bins."""
+    return np.unique(np.quantile(np.asarray(sizes, np.float64),
+                                 np.linspace(0, 1, bins + 1)[1:-1]))
+
+
+def size_bin(edges: Sequence[float] | np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """The bin of each size (px): bin k holds the sizes up to ``edges[k]`` (and above
+    ``edges[k - 1]``), the last bin those above ``edges[-1]``."""
+    return np.searchsorted(np.asarray(edges, np.float64), np.asarray(sizes, np.float64), "left")
+
+
 def fit_calibration(residuals: np.ndarray, sizes: np.ndarray, bins: int = 4) -> PriorCalibration:
     """Size bins of about equal counts (quantiles of ``sizes`` px), each with the robust
     sigma (1.4826 x the median absolute residual, per coordinate) of its cars' q residuals
@@ -93,9 +106,8 @@ def fit_calibration(residuals: np.ndarray, sizes: np.ndarray, bins: int = 4) -> 
     if r.ndim != 2 or r.shape[1] != 3 or len(r) != len(s) or len(r) < bins:
         raise ValueError(f"fit_calibration: need (N, 3) residuals and N sizes, N >= {bins}; "
                          f"got {r.shape} and {s.shape}")
-    # (equal sizes can make two quantiles one edge: fewer bins then)
-    edges = np.unique(np.quantile(s, np.linspace(0, 1, bins + 1)[1:-1]))
-    k = np.searchsorted(edges, s, "left")
+    edges = quantile_edges(s, bins)
+    k = size_bin(edges, s)
     sig, counts = [], []
     for b in range(len(edges) + 1):
         rb = r[k == b]

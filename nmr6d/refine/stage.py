@@ -10,8 +10,10 @@ set, keep best, stop at IoU 0.95), and records per detection the hard mesh-mask 
 after, the iterations and a status / reason. With ``top_k > 1`` each car is refined with each
 of its k most probable sub-class meshes, all candidates of the image in one batch, and keeps
 the one whose refined silhouette matches the mask best (the paper's geometric criterion,
-applied to the model choice). NMR fits the binarised mask, or with ``mask_target="soft"`` the
-mask head's probabilities.
+applied to the model choice). NMR fits the mask head's probabilities where the detections
+carry them (``mask_target="auto"``, the default), else the binarised mask. With ``fusion`` (a
+:class:`nmr6d.refine.fusion.FusionCalibration` file) each moved translation is then fused with
+its start by the weights measured on a validation split.
 
 Poses: rotation R = Rz(c) Ry(b) Rx(a) held fixed unless ``rotation``; translation in metres,
 OpenCV camera frame; masks and boxes in the data-image frame (px, corner origin).
@@ -36,7 +38,6 @@ from nmr6d.detections import (
     S_REFINED,
     S_SKIPPED,
     S_UNCHANGED,
-    DetectionRecord,
     ImageDetections,
     RefineInfo,
     image_from_json,
@@ -47,6 +48,13 @@ from nmr6d.detections import (
     write_stage_outputs,
 )
 from nmr6d.errors import DefaultsHelpFormatter, UsageError
+from nmr6d.refine.records import (
+    K_BAD_MASK,
+    K_LOW_SCORE,
+    K_NO_PROBS,
+    car_input,
+    check_detection,
+)
 from nmr6d.runner import add_parallel_arguments, file_digest, map_images, report_failures
 
 GSI_MODES = ("paper", "code", "off")
@@ -54,17 +62,10 @@ GSI_MODES = ("paper", "code", "off")
 # the work), or refine only the candidate of the best IoU at the given pose ("screened").
 MESH_CHOICES = ("refined", "screened")  # "code": the released code's rule (refine.gsi "release")
 
-# Reasons a detection is not refined.
-K_EMPTY_MASK = "empty_mask"
-K_OUTSIDE = "mask_outside_frame"
-K_UNKNOWN_MODEL = "unknown_model"
-K_BAD_POSE = "invalid_pose"
-K_LOW_SCORE = "below_min_score"
-K_BAD_MASK = "invalid_mask"
-K_NO_PROBS = "no_mask_probs"  # --mask-target soft, but the detection has no probabilities
-
-# The refiner's target: the binarised mask, or the mask head's probabilities ("soft").
-MASK_TARGETS = ("binary", "soft")
+# The refiner's target: the mask head's probabilities where a detection has them, else the
+# binarised mask ("auto"); always the binarised mask; always the probabilities ("soft": a
+# detection without them is skipped, K_NO_PROBS).
+MASK_TARGETS = ("auto", "binary", "soft")
 
 
 @dataclass(frozen=True)
@@ -76,7 +77,9 @@ class StageConfig:
     mask_target: what NMR fits, the binarised mask or the mask head's probabilities
     (``MASK_TARGETS``; GSI and the checks use the binarised mask); prior_calibration: a
     :class:`nmr6d.refine.prior.PriorCalibration` file whose per-size sigmas replace the
-    translation prior's ``prior_sigma`` (None: the config's for every car)."""
+    translation prior's ``prior_sigma`` (None: the config's for every car); fusion: a
+    :class:`nmr6d.refine.fusion.FusionCalibration` file measured with these refiner settings
+    (None: the refined translations as they are)."""
 
     gsi: str = "paper"
     nmr: bool = True
@@ -84,8 +87,9 @@ class StageConfig:
     min_score: float = 0.0
     top_k: int = 1
     mesh_choice: str = "refined"
-    mask_target: str = "binary"
+    mask_target: str = "auto"
     prior_calibration: str | None = None
+    fusion: str | None = None
 
     def __post_init__(self) -> None:
         if self.gsi not in GSI_MODES:
@@ -106,6 +110,14 @@ class StageConfig:
                 _calibration(self.prior_calibration)
             except ValueError as e:
                 raise UsageError(f"--prior-calibration: {e}") from None
+        if self.fusion is not None:
+            try:
+                cal = _fusion(self.fusion)
+            except ValueError as e:
+                raise UsageError(f"--fusion: {e}") from None
+            if not cal.holds_for(self.refine_config()):
+                raise UsageError(f"--fusion: {self.fusion} was measured with the refiner "
+                                 f"settings {dict(cal.refine)}, not these ({dict(self.refine)})")
 
     def refine_config(self) -> Any:
         from nmr6d.refine.types import RefineConfig
@@ -119,14 +131,15 @@ class StageConfig:
         d = dataclasses.asdict(self)
         d["refine"] = {k: (list(v) if isinstance(v, tuple) else v)
                        for k, v in dict(self.refine).items()}
-        if self.prior_calibration is not None:  # its content, so a changed file is not resumed
-            d["prior_calibration_digest"] = file_digest(self.prior_calibration)
+        for name in _FILES:  # their content, so a changed file is not resumed
+            if d[name] is not None:
+                d[f"{name}_digest"] = file_digest(d[name])
         return d
 
     @staticmethod
     def from_json(d: Mapping[str, Any]) -> StageConfig:
-        """Inverse of :meth:`to_json` (the calibration's digest is a resume key only)."""
-        c = {k: v for k, v in d.items() if k != "prior_calibration_digest"}
+        """Inverse of :meth:`to_json` (the calibrations' digests are resume keys only)."""
+        c = {k: v for k, v in d.items() if k not in {f"{n}_digest" for n in _FILES}}
         c["refine"] = {k: (tuple(v) if isinstance(v, list) else v)
                        for k, v in c["refine"].items()}
         return StageConfig(**c)
@@ -175,48 +188,8 @@ def default_config() -> StageConfig:
 # --------------------------------------------------------------------------------------------
 
 
-def check_detection(d: DetectionRecord, im: ImageDetections, models: Mapping[int, Any],
-                    min_score: float) -> str:
-    """Why ``d`` cannot (or should not) be refined, or "" when it can."""
-    if d.score < min_score:
-        return K_LOW_SCORE
-    if not (np.all(np.isfinite(d.pose)) and np.all(np.isfinite(d.quat))):
-        return K_BAD_POSE
-    if int(d.model_id) not in models:
-        return K_UNKNOWN_MODEL
-    if d.mask_window.size == 0 or not d.mask_window.any():
-        return K_EMPTY_MASK
-    u, v = d.mask_origin
-    h, w = d.mask_window.shape
-    if u >= im.width or v >= im.height or u + w <= 0 or v + h <= 0 or u < 0 or v < 0:
-        return K_OUTSIDE
-    return ""
-
-
-def refinable_cars(im: ImageDetections, models: Mapping[int, Any],
-                   min_score: float = 0.0) -> tuple[list[int], list[Any]]:
-    """The detections of ``im`` that the stage would refine (:func:`check_detection` passes
-    and the mask is valid) with their predicted model's mesh: (their indices, their
-    :class:`CarInput`)."""
-    idx, cars = [], []
-    for j, d in enumerate(im.detections):
-        if check_detection(d, im, models, min_score):
-            continue
-        try:
-            cars.append(car_input(d, models[d.model_id]))
-        except ValueError:  # the stage keeps it with the reason K_BAD_MASK
-            continue
-        idx.append(j)
-    return idx, cars
-
-
-def car_input(d: DetectionRecord, model: Any) -> Any:
-    """The refiner's input for detection ``d`` with ``model``'s mesh and its binarised mask."""
-    from nmr6d.geometry import quat_to_matrix
-    from nmr6d.refine.types import CarInput
-
-    return CarInput(model.pose_vertices(), model.faces, quat_to_matrix(d.quat), d.t,
-                    d.mask_window, d.box, int(model.model_id), d.mask_origin)
+# StageConfig fields that name a file whose content the stage's results depend on
+_FILES = ("prior_calibration", "fusion")
 
 
 @functools.lru_cache(maxsize=4)
@@ -224,6 +197,13 @@ def _calibration(path: str) -> Any:
     from nmr6d.refine.prior import PriorCalibration
 
     return PriorCalibration.load(path)
+
+
+@functools.lru_cache(maxsize=4)
+def _fusion(path: str) -> Any:
+    from nmr6d.refine.fusion import FusionCalibration
+
+    return FusionCalibration.load(path)
 
 
 def _gsi_config(mode: str, occlusion: bool) -> Any:
@@ -234,6 +214,7 @@ def _gsi_config(mode: str, occlusion: bool) -> Any:
 
 @dataclass
 class _Outcome:
+    t_start: np.ndarray
     t: np.ndarray
     R: np.ndarray
     iou_start: float
@@ -245,10 +226,11 @@ class _Outcome:
 
 def _refine_cars(cars: list[Any], K: Any, cfg: StageConfig, rc: Any,
                  timing: dict[str, float], groups: np.ndarray,
-                 soft: list[np.ndarray] | None = None) -> list[_Outcome]:
+                 soft: list[np.ndarray | None] | None = None) -> list[_Outcome]:
     """GSI then NMR for the cars of one image, all candidate meshes side by side (``groups``:
     the car of each entry, as :func:`nmr6d.refine.core.refine_image` takes it); ``soft``: per
-    entry the mask probabilities NMR fits instead of the binarised mask."""
+    entry the mask probabilities NMR fits instead of the binarised mask (None: the binarised
+    mask)."""
     from nmr6d.refine.core import refine_image
     from nmr6d.refine.gsi import geometric_state_init
     from nmr6d.refine.windows import image_sizes, native_ious
@@ -271,7 +253,7 @@ def _refine_cars(cars: list[Any], K: Any, cfg: StageConfig, rc: Any,
     tic = time.perf_counter()
     out = []
     if cfg.nmr:
-        starts = [dataclasses.replace(c, t=t_start[i]) if soft is None else
+        starts = [dataclasses.replace(c, t=t_start[i]) if soft is None or soft[i] is None else
                   dataclasses.replace(c, t=t_start[i], mask=soft[i]) for i, c in enumerate(cars)]
         sigma = None
         if cfg.prior_calibration is not None:
@@ -280,12 +262,13 @@ def _refine_cars(cars: list[Any], K: Any, cfg: StageConfig, rc: Any,
         res = refine_image(starts, K, rc, groups, sigma)
         for i, r in enumerate(res):
             start = r.iou_start if np.isnan(iou_start[i]) else float(iou_start[i])
-            out.append(_Outcome(r.t, r.R, start, float(r.iou_best), r.iterations,
+            out.append(_Outcome(t_start[i], r.t, r.R, start, float(r.iou_best), r.iterations,
                                 bool(np.any(r.t != t0[i]) or np.any(r.R != R0[i])),
                                 r.reason or reasons[i]))
     else:
         for i in range(len(cars)):
-            out.append(_Outcome(t_start[i], R0[i], float(iou_start[i]), float(iou_start[i]), 0,
+            iou = float(iou_start[i])
+            out.append(_Outcome(t_start[i], t_start[i], R0[i], iou, iou, 0,
                                 bool(np.any(t_start[i] != t0[i])), reasons[i]))
     timing["nmr"] += time.perf_counter() - tic
     return out
@@ -325,6 +308,7 @@ def refine_detections(im: ImageDetections, models: Mapping[int, Any],
     soft = cfg.nmr and cfg.mask_target == "soft"
     why = [check_detection(d, im, models, cfg.min_score)
            or (K_NO_PROBS if soft and d.mask_probs is None else "") for d in dets]
+    starts: list[np.ndarray | None] = [None] * len(dets)
     cars, idx = [], []
     for j, d in enumerate(dets):
         if why[j]:
@@ -347,8 +331,9 @@ def refine_detections(im: ImageDetections, models: Mapping[int, Any],
         flat = [c for cands in cars for c in cands]
         groups = np.repeat(np.arange(len(cars)), [len(c) for c in cars])
         probs = None
-        if soft:
-            windows = [dets[j].soft_window() for j in idx]
+        if cfg.nmr and cfg.mask_target != "binary":
+            windows = [None if dets[j].mask_probs is None else dets[j].soft_window()
+                       for j in idx]
             probs = [windows[i] for i in groups]
         best: list[tuple[_Outcome, Any] | None] = [None] * len(cars)
         outcomes = _refine_cars(flat, im.intrinsics, cfg, rc, timing, groups, probs)
@@ -369,7 +354,15 @@ def refine_detections(im: ImageDetections, models: Mapping[int, Any],
             prob = dict(d.top_models).get(int(car.model_id), d.class_prob)
             out[j] = dataclasses.replace(d, pose=pose, quat=q, model_id=int(car.model_id),
                                          class_prob=float(prob), refine=info)
-    return im.replace_detections(out), timing
+            starts[j] = o.t_start
+    res = im.replace_detections(out)
+    if cfg.fusion is not None and cfg.nmr:
+        from nmr6d.refine.fusion import fuse_detections
+
+        tic = time.perf_counter()
+        res = fuse_detections(res, starts, _fusion(cfg.fusion), models)
+        timing["nmr"] += time.perf_counter() - tic
+    return res, timing
 
 
 # --------------------------------------------------------------------------------------------
@@ -475,7 +468,7 @@ def config_from_args(args: argparse.Namespace) -> StageConfig:
         mesh["mesh_choice"] = args.mesh_choice
     return StageConfig(gsi=args.gsi or "paper", nmr=kw.get("iterations", 1) != 0, refine=kw,
                        min_score=args.min_score, mask_target=args.mask_target,
-                       prior_calibration=args.prior_calibration, **mesh)
+                       prior_calibration=args.prior_calibration, fusion=args.fusion, **mesh)
 
 
 def add_refine_arguments(p: argparse.ArgumentParser) -> None:
@@ -498,12 +491,18 @@ def add_refine_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --top-k > 1: 'refined' (default) refines every candidate and "
                         "keeps the best refined IoU (k times the work), 'screened' refines the "
                         "candidate of the best hard IoU at the start pose")
-    p.add_argument("--mask-target", choices=MASK_TARGETS, default="binary",
-                   help="what NMR fits: the binarised mask, or the mask head's probabilities "
-                        "(needs a detections.json whose detections have mask_probs)")
+    p.add_argument("--mask-target", choices=MASK_TARGETS, default="auto",
+                   help="what NMR fits: the mask head's probabilities where a detection has "
+                        "them (mask_probs, written by nmr6d predict), else the binarised mask "
+                        "('auto'); always the binarised mask; always the probabilities "
+                        "('soft': detections without them are skipped)")
     p.add_argument("--prior-calibration", default=None, metavar="FILE",
                    help="per-size translation prior sigmas measured on a validation split "
                         "(experiments/calibrate_prior.py; default: the preset's prior_sigma)")
+    p.add_argument("--fusion", default=None, metavar="FILE",
+                   help="fuse each refined translation with its start by the weights measured "
+                        "on a validation split for these refiner settings "
+                        "(experiments/calibrate_fusion.py; default: no fusion)")
     p.add_argument("--min-score", type=float, default=0.0,
                    help="keep detections below this score unrefined (default 0; the released "
                         "code refined only > 0.8)")
@@ -541,7 +540,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
 __all__ = [
     "DEFAULT_PRESET", "GSI_MODES", "MASK_TARGETS", "MESH_CHOICES", "PRESETS", "PRESET_MESH",
     "StageConfig",
-    "add_refine_arguments", "car_input", "preset_config", "refinable_cars",
-    "check_detection", "config_from_args", "default_config", "load_models", "paper_config",
+    "add_refine_arguments", "config_from_args", "default_config", "load_models", "paper_config",
+    "preset_config",
     "refine", "refine_detections", "refine_task", "register",
 ]

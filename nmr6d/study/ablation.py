@@ -34,6 +34,7 @@ from nmr6d.overlay import write_overlays
 from nmr6d.pipeline import Scorer
 from nmr6d.predict import predict
 from nmr6d.refine import ours_settings
+from nmr6d.refine.fusion import FusionCalibration
 from nmr6d.refine.stage import (
     DEFAULT_PRESET,
     PRESET_MESH,
@@ -42,6 +43,7 @@ from nmr6d.refine.stage import (
     load_models,
     refine,
 )
+from nmr6d.study.fusion import calibrate, cross_fitted, fuse
 from nmr6d.study.plots import cdf_plot
 
 VAL_SEED, HELD_OUT_SEED = 18017, 18018
@@ -61,6 +63,11 @@ SETTINGS: dict[str, dict[str, Any]] = {
 
 
 
+
+
+def setting_tag(name: str) -> str:
+    """The folder-name form of a :data:`SETTINGS` name."""
+    return name.replace(" ", "_").replace("+", "p").replace(".", "").replace(",", "")
 
 
 def errors(ds, res: dict[str, ImageDetections]) -> np.ndarray:
@@ -128,15 +135,27 @@ def shrink(start: dict[str, Any], row: dict[str, Any]) -> float | None:
 
 def choose(sec1: dict[str, Any]) -> dict[str, Any]:
     """The default: the best A3DP-Rel on detector masks among the settings whose error shrink
-    on exact masks is at least 90 % of rprop + annealing's."""
+    on exact masks is at least 90 % of rprop + annealing's; fusion joins it only when its
+    cross-fitted row beats the plain one on both metrics (a calibration file is then needed
+    for every detector and data set, so a tie keeps it out)."""
     gt, det = sec1["ground-truth masks"], sec1["detector masks"]
     ref = shrink(gt["start"], gt["rprop + annealing"]) or 0.0
     ok = [n for n in SETTINGS if (shrink(gt["start"], gt[n]) or 0.0) >= 0.9 * ref]
     pool = ok or list(SETTINGS)
     best = max(pool, key=lambda n: det[n]["rel"])
-    return {"name": best, "settings": SETTINGS[best], "eligible": ok,
+    fused = sec1.get("fused", {}).get(best)
+    use = bool(fused and fused["rel"] > det[best]["rel"]
+               and fused["abs"]["AP"] > det[best]["abs"]["AP"])
+    return {"name": best, "settings": SETTINGS[best], "eligible": ok, "fusion": use,
             "rule": "best A3DP-Rel on detector masks among the settings whose error shrink on "
-                    "exact masks is >= 90 % of rprop + annealing's"}
+                    "exact masks is >= 90 % of rprop + annealing's; with fusion only if that "
+                    "wins both metrics"}
+
+
+def below_start(rows: dict[str, Any], start: dict[str, Any]) -> list[str]:
+    """The rows that end below ``start`` on A3DP-Rel or A3DP-Abs."""
+    return [n for n, r in rows.items()
+            if r["rel"] < start["rel"] or r["abs"]["AP"] < start["abs"]["AP"]]
 
 
 def _tag(name: str) -> str:
@@ -147,7 +166,8 @@ def _tag(name: str) -> str:
 def _single_model_rows(hdata: Path, hds: Any, hsc: Scorer, held: Path, have: dict[str, Path],
                        rot: dict, fixed: dict, mesh: dict, W: int) -> dict[str, Any]:
     """Rows DHBM w/o BWL (when trained), DHBM, + GSI, + GSI + NMR (paper's SGD, w. R, fixed
-    rotation) on the held-out set ``hdata`` (stage outputs under ``held``)."""
+    rotation; the last two also with fusion by the validation set's weights) on the held-out
+    set ``hdata`` (stage outputs under ``held``)."""
     rows: dict[str, Any] = {}
     pdir = held / "predict_dhbm"
     if "DHBM w/o BWL" in have:
@@ -158,12 +178,14 @@ def _single_model_rows(hdata: Path, hds: Any, hsc: Scorer, held: Path, have: dic
     rows["+ GSI"] = summary(hsc, hds, g, s)
     r, s = run_refine(hdata, held / "gsi_dhbm", held / "nmr_paper_dhbm", {}, "off", True, W)
     rows["+ GSI + NMR (paper's SGD settings)"] = summary(hsc, hds, r, s)
-    r, s = run_refine(hdata, held / "gsi_dhbm", held / "nmr_r_dhbm", rot, "off", True, W,
-                      **mesh)
-    rows["+ GSI + NMR (w. R)"] = summary(hsc, hds, r, s)
-    r, s = run_refine(hdata, held / "gsi_dhbm", held / "nmr_dhbm", fixed, "off", True, W,
-                      **mesh)
-    rows["+ GSI + NMR"] = summary(hsc, hds, r, s)
+    models = load_models(str(hdata))
+    for label, st, tag in (("+ GSI + NMR (w. R)", rot, "nmr_r_dhbm"),
+                           ("+ GSI + NMR", fixed, "nmr_dhbm")):
+        r, s = run_refine(hdata, held / "gsi_dhbm", held / tag, st, "off", True, W, **mesh)
+        rows[label] = summary(hsc, hds, r, s)
+        # with the validation set's fusion weights for these settings (section 1)
+        cal = FusionCalibration.load(fusion_file(held.parent, st))
+        rows[f"{label} + fusion"] = summary(hsc, hds, fuse(g, r, cal, models), s)
     return rows
 
 
@@ -269,17 +291,37 @@ def settings_section(vdata: Path, vds: Any, vsc: Scorer, vgsi: dict[str, ImageDe
     gt_res = {i: gt_image_detections(vds, i, rng, 0.07, 0.1, 30) for i in vds.image_ids}
     write_stage_outputs(work / "val" / "gt_masks", gt_res, {"stage": "gt"})
     sec1: dict[str, Any] = {"detector masks": {"start (DHBM + GSI)": summary(vsc, vds, vgsi)},
-                            "ground-truth masks": {"start": summary(vsc, vds, gt_res)}}
+                            "ground-truth masks": {"start": summary(vsc, vds, gt_res)},
+                            "fused": {}}
+    models = load_models(str(vdata))
     for name, st in SETTINGS.items():
-        tag = name.replace(" ", "_").replace("+", "p").replace(".", "").replace(",", "")
+        tag = setting_tag(name)
         r, s = run_refine(vdata, work / "val" / "gsi", work / "val" / f"nmr_{tag}", st, "off",
                           True, W)
         sec1["detector masks"][name] = summary(vsc, vds, r, s)
+        # fusion, 2-fold cross-fitted; the weights of all images for the held-out set
+        sec1["fused"][name] = summary(vsc, vds, cross_fitted(vds, vgsi, r, st, models), s)
+        calibrate(vds, vgsi, r, st).save(work / "val" / f"fusion_{tag}.json")
         r, s = run_refine(vdata, work / "val" / "gt_masks", work / "val" / f"gt_{tag}", st,
                           "off", True, W)
         sec1["ground-truth masks"][name] = summary(vsc, vds, r, s)
     sec1["chosen"] = choose(sec1)
+    start = sec1["detector masks"]["start (DHBM + GSI)"]
+    plain = {n: r for n, r in sec1["detector masks"].items() if n in SETTINGS}
+    sec1["below start"] = {"plain": below_start(plain, start),
+                           "fused": below_start(sec1["fused"], start)}
     return sec1
+
+
+def fusion_file(work: Path, settings: dict[str, Any]) -> Path:
+    """The validation set's fusion calibration (section 1) of the setting ``settings``."""
+    from nmr6d.refine import RefineConfig
+
+    want = RefineConfig(**settings)
+    for name, st in SETTINGS.items():
+        if RefineConfig(**st) == want:
+            return work / "val" / f"fusion_{setting_tag(name)}.json"
+    raise KeyError(f"no section 1 setting equals {settings}")
 
 
 def mesh_section(vdata: Path, vds: Any, vsc: Scorer, work: Path, base: dict[str, Any],

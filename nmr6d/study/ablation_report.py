@@ -100,8 +100,27 @@ def ablation_markdown(report: dict[str, Any]) -> str:
                 sh = shrink(start, r)
                 L.append(_row_line(n, r, {}).replace("| - |", f"| {_fmt(sh)} |", 1))
             L.append("")
+        if s1.get("fused"):
+            start = s1["detector masks"]["start (DHBM + GSI)"]
+            L += ["### On detector masks, with fusion (2-fold cross-fitted)", "",
+                  "Each setting's refined translations fused with the start by weights "
+                  "measured on the other half of the validation images (`nmr6d.refine.fusion`;"
+                  " `nmr6d refine --fusion FILE`).", "", head.replace("| paper ", "| shrink "),
+                  sep, _row_line("start (DHBM + GSI)", start, {}).replace("| - |", "| 1.0000 |",
+                                                                          1)]
+            for n, r in s1["fused"].items():
+                sh = shrink(start, r)
+                L.append(_row_line(f"{n} + fusion", r, {}).replace("| - |", f"| {_fmt(sh)} |",
+                                                                   1))
+            L.append("")
+            bs = s1.get("below start", {})
+            L += ["Settings that end below the start (DHBM + GSI) on A3DP-Rel or A3DP-Abs: "
+                  f"without fusion {', '.join(bs.get('plain', [])) or 'none'}; with fusion "
+                  f"{', '.join(bs.get('fused', [])) or 'none'}.", ""]
         ch = s1["chosen"]
-        L += [f"**Chosen default: {ch['name']}** ({ch['rule']}; eligible: "
+        fus = "" if "fusion" not in ch else (", with fusion" if ch["fusion"] else
+                                             ", without fusion")
+        L += [f"**Chosen default: {ch['name']}{fus}** ({ch['rule']}; eligible: "
               f"{', '.join(ch['eligible']) or 'none'}).", ""]
     if "2" in sec:
         L += ["## 2. Which mesh (validation set, the chosen settings)", "", head, sep]
