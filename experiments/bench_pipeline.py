@@ -1,6 +1,7 @@
 """Time the whole pipeline per image and per stage, ``--workers 1`` beside ``--workers 2``.
 
     python experiments/bench_pipeline.py            # about 5 minutes on 2 cores
+    python experiments/bench_pipeline.py --top-k 3  # each car's 3 most probable meshes
 
 On a fresh quarter-scale synthetic set (``--images``, seed ``--data-seed``), with the detector
 shipped in the package: ``nmr6d run`` (predict, GSI, NMR) from scratch, ``--passes`` times for
@@ -9,13 +10,15 @@ ensemble stage's own cost: the same refined detections twice). Seconds per image
 the per-image work (mean over images) and the stage's wall time over its images (start-up of
 the worker processes and writing the outputs included); the whole pipeline's time per image is
 the sum of the stages' wall times. Also the start-up of ``nmr6d --help`` and ``nmr6d eval
---help``. Tables: ``experiments/results/bench_pipeline.md`` / ``.json``, with the CPU model,
-the load average before and after, and every pass (the spread).
+--help``. Tables: ``experiments/results/bench_pipeline.md`` / ``.json`` (``--top-k K``:
+``bench_pipeline_topK``), with the CPU model, the load average before and after, and every
+pass (the spread).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -25,6 +28,7 @@ import numpy as np
 
 from nmr6d import synth
 from nmr6d.demo import DEMO_CHECKPOINT
+from nmr6d.refine.stage import default_config
 from nmr6d.study.pipeline_bench import cpu_model, help_seconds, one_pass
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -37,8 +41,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data-seed", type=int, default=5151)
     ap.add_argument("--passes", type=int, default=2)
     ap.add_argument("--work", default="/tmp/nmr6d_bench_pipeline")
-    ap.add_argument("--out", default=str(RESULTS / "bench_pipeline"))
+    ap.add_argument("--top-k", type=int, default=1,
+                    help="sub-class meshes refined per car (the default settings otherwise)")
+    ap.add_argument("--out", default=None,
+                    help="table path without suffix (default results/bench_pipeline, "
+                         "results/bench_pipeline_top<K> with --top-k K > 1)")
     args = ap.parse_args(argv)
+    cfg = dataclasses.replace(default_config(), top_k=args.top_k)
+    if args.out is None:
+        args.out = str(RESULTS / ("bench_pipeline" if args.top_k == 1 else
+                                  f"bench_pipeline_top{args.top_k}"))
     work = Path(args.work)
     data = synth.generate_dataset(work / "data", args.images, args.data_seed, 0.25,
                                   progress=False)
@@ -46,19 +58,20 @@ def main(argv: list[str] | None = None) -> int:
     helps = {"nmr6d --help": help_seconds(["--help"]),
              "nmr6d eval --help": help_seconds(["eval", "--help"])}
     # a warm-up pass compiles / loads the kernels once, so every timed pass finds them cached
-    one_pass(data, DEMO_CHECKPOINT, work / "warm", 1, args.images)
+    one_pass(data, DEMO_CHECKPOINT, work / "warm", 1, args.images, cfg)
     passes: dict[int, list[dict]] = {1: [], 2: []}
     for p in range(args.passes):
         for w in (1, 2):
             passes[w].append(one_pass(data, DEMO_CHECKPOINT, work / f"w{w}_p{p}", w,
-                                     args.images))
+                                     args.images, cfg))
     load1 = os.getloadavg()
 
     def best(w: int, kind: str, key: str) -> float:
         return min(r[kind].get(key, float("nan")) for r in passes[w])
 
     lines = [f"# Pipeline speed: {args.images} quarter-scale synthetic images (seed "
-             f"{args.data_seed}), the shipped detector", "",
+             f"{args.data_seed}), the shipped detector, the default settings"
+             + ("" if args.top_k == 1 else f" with --top-k {args.top_k}"), "",
              f"CPU: {cpu_model()}, {os.cpu_count()} cores; load average before "
              f"{load0[0]:.2f}, after {load1[0]:.2f} (1 min); {args.passes} passes per worker "
              "count, best pass shown, every pass in the JSON.", "",
@@ -92,7 +105,8 @@ def main(argv: list[str] | None = None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".md").write_text(table)
     out.with_suffix(".json").write_text(json.dumps(
-        {"images": args.images, "data_seed": args.data_seed, "cpu": cpu_model(),
+        {"images": args.images, "data_seed": args.data_seed, "top_k": args.top_k,
+         "cpu": cpu_model(),
          "load_before": load0, "load_after": load1, "help_seconds": helps,
          "passes": {str(w): v for w, v in passes.items()}}, indent=1) + "\n")
     return 0

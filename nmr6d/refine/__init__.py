@@ -6,6 +6,9 @@
   and the translation prior;
 * :mod:`.gsi`: Geometric State Initialisation (the box-centre ray);
 * :mod:`.core`: :func:`refine_image`, the refiner itself;
+* :mod:`.prior`: the translation prior's scale measured per car size;
+* :mod:`.records`: detection records as the refiner's inputs (checks, reasons, CarInput);
+* :mod:`.fusion`: the refined translation fused with the start by measured weights;
 * :mod:`.stage`: the ``nmr6d refine`` stage on a ``detections.json``.
 
 The names below are importable from here (loaded on first use, so that ``nmr6d refine --help``

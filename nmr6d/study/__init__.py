@@ -24,6 +24,7 @@ The other experiments:
 | ``detector_report`` | its markdown report |
 | ``ablation`` | the runs behind the paper's ablation tables (``ablation.py``) |
 | ``ablation_report`` | its markdown report, agreement with the paper |
+| ``fusion`` | fusion weights measured on a labelled split, the 2-fold cross-fit |
 | ``metrics_bench`` | a seeded A3DP workload and the metrics' timings (``bench_metrics.py``) |
 | ``pipeline_bench`` | one timed pass of the pipeline, the CLI's start-up (``bench_pipeline.py``) |
 

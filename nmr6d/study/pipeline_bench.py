@@ -14,6 +14,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from nmr6d.ensemble import ensemble
 from nmr6d.pipeline import run
@@ -42,13 +43,16 @@ def help_seconds(args: list[str], n: int = 5) -> list[float]:
 
 
 def one_pass(data: Path, checkpoint: Path, out: Path, workers: int,
-             n: int) -> dict[str, dict[str, float]]:
+             n: int, refine_config: Any = None) -> dict[str, dict[str, float]]:
     """One pass with the detector ``checkpoint`` over the ``n`` images of ``data`` into
-    ``out`` (emptied first): per stage its seconds per image (``wall`` and the stage's own
-    keys), ``ensemble`` and ``pipeline`` (the stages' wall times summed)."""
+    ``out`` (emptied first), the refine stage's settings ``refine_config`` (a
+    :class:`nmr6d.refine.stage.StageConfig`; default the package's): per stage its seconds per
+    image (``wall`` and the stage's own keys), ``ensemble`` and ``pipeline`` (the stages' wall
+    times summed)."""
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
-    stages, _ = run(data, [checkpoint], out, workers=workers, progress=False)
+    stages, _ = run(data, [checkpoint], out, refine_config=refine_config, workers=workers,
+                    progress=False)
     total = time.perf_counter() - t0
     rows = {s.kind: dict(s.seconds) for s in stages}
     tic = time.perf_counter()
