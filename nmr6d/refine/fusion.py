@@ -35,7 +35,7 @@ from nmr6d.fsutil import atomic_write_text
 from nmr6d.geometry import Intrinsics
 
 from .optim import ImageCoords
-from .prior import quantile_edges, size_bin
+from .prior import quantile_edges, read_calibration, size_bin
 from .records import car_input
 from .types import RefineConfig
 from .windows import native_ious
@@ -86,16 +86,12 @@ class FusionCalibration:
     @staticmethod
     def load(path: str | os.PathLike) -> FusionCalibration:
         """Read a saved calibration; ValueError naming the file and what is wrong."""
-        try:
-            d = json.loads(Path(path).read_text(encoding="utf-8"))
-            if d.get("format") != FORMAT:
-                raise ValueError("not a fusion calibration (format field)")
-            return FusionCalibration(tuple(float(e) for e in d["edges_px"]),
-                                     tuple(tuple(float(x) for x in w) for w in d["weight_q"]),
-                                     tuple(int(c) for c in d["counts"]),
-                                     _tuples(d.get("refine", {})))
-        except (OSError, KeyError, TypeError, ValueError) as e:
-            raise ValueError(f"{path}: cannot read the fusion calibration ({e})") from None
+        return read_calibration(path, FORMAT, "fusion calibration",
+                                lambda d: FusionCalibration(
+                                    tuple(float(e) for e in d["edges_px"]),
+                                    tuple(tuple(float(x) for x in w) for w in d["weight_q"]),
+                                    tuple(int(c) for c in d["counts"]),
+                                    _tuples(d.get("refine", {}))))
 
 
 def _tuples(d: Mapping[str, Any]) -> dict[str, Any]:

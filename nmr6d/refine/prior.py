@@ -13,9 +13,10 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -24,6 +25,8 @@ from nmr6d.geometry import Intrinsics
 
 from .optim import ImageCoords
 from .types import RefineConfig
+
+T = TypeVar("T")
 
 # a robust standard deviation: 1.4826 median absolute deviations (exact for a Gaussian)
 _MAD_TO_SIGMA = 1.4826
@@ -65,15 +68,24 @@ class PriorCalibration:
     @staticmethod
     def load(path: str | os.PathLike) -> PriorCalibration:
         """Read a saved calibration; ValueError naming the file and what is wrong."""
-        try:
-            d = json.loads(Path(path).read_text(encoding="utf-8"))
-            if d.get("format") != "nmr6d-prior-calibration":
-                raise ValueError("not a prior calibration (format field)")
-            return PriorCalibration(tuple(float(e) for e in d["edges_px"]),
+        return read_calibration(path, "nmr6d-prior-calibration", "prior calibration",
+                                lambda d: PriorCalibration(
+                                    tuple(float(e) for e in d["edges_px"]),
                                     tuple(tuple(float(x) for x in s) for s in d["sigma_q"]),
-                                    tuple(int(c) for c in d["counts"]))
-        except (OSError, KeyError, TypeError, ValueError) as e:
-            raise ValueError(f"{path}: cannot read the prior calibration ({e})") from None
+                                    tuple(int(c) for c in d["counts"])))
+
+
+def read_calibration(path: str | os.PathLike, fmt: str, what: str,
+                     build: Callable[[dict[str, Any]], T]) -> T:
+    """``build`` of the JSON file ``path`` whose ``format`` field is ``fmt``; ValueError naming
+    the file and what is wrong (``what``: the kind of file, for the message)."""
+    try:
+        d = json.loads(Path(path).read_text(encoding="utf-8"))
+        if not isinstance(d, dict) or d.get("format") != fmt:
+            raise ValueError(f"not a {what} (format field)")
+        return build(d)
+    except (OSError, KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{path}: cannot read the {what} ({e})") from None
 
 
 def q_residuals(K: Intrinsics, sizes: np.ndarray, t_est: np.ndarray,
