@@ -159,8 +159,8 @@ DEFAULT_PRESET = "default"
 
 
 # The mesh each preset refines: the predicted sub-class. On the validation set, with the
-# default settings, refining the best of the top 3 gained 1.4 % A3DP-Rel at 3.4x the time and
-# screening them at the start pose nothing (ablation section 2): --top-k is the option.
+# default settings, no top-k choice gained A3DP-Rel (at most +0.1 %; 2-5 % A3DP-Abs at 1.2-7x
+# the refiner's time; ablation section 2): --top-k is the option.
 PRESET_MESH: dict[str, dict[str, Any]] = {
     "paper": {"top_k": 1, "mesh_choice": "refined"},
     "default": {"top_k": 1, "mesh_choice": "refined"},
