@@ -423,6 +423,14 @@ def test_soft_mask_target(data, gt_dets, tmp_path):
     assert soft.detections[-1].refine.status == S_SKIPPED
     moved = [d for d in soft.detections[:-1] if d.refine.status == S_REFINED]
     assert moved
+    # the recorded IoUs are against the binarised mask whatever was fitted
+    from nmr6d.refine.records import car_input
+    from nmr6d.refine.windows import native_ious
+
+    cars = [car_input(d, models[d.model_id]) for d in moved]
+    iou = native_ious(cars, im.intrinsics, np.stack([c.R for c in cars]),
+                      np.stack([c.t for c in cars]))
+    np.testing.assert_allclose([d.refine.iou_after for d in moved], iou, rtol=0, atol=1e-12)
     # a different target gives different poses (the probabilities are not the binary mask)
     assert any(not np.array_equal(a.pose, b.pose)
                for a, b in zip(soft.detections[:-1], hard.detections[:-1], strict=True))

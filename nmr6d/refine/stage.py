@@ -274,6 +274,22 @@ def _refine_cars(cars: list[Any], K: Any, cfg: StageConfig, rc: Any,
     return out
 
 
+def _binary_ious(chosen: list[Any], K: Any) -> None:
+    """Set each (outcome, car) pair's ``iou_start`` / ``iou_after`` to the hard mesh-mask IoU
+    against the car's binarised mask (``car.mask``) at the start and the refined pose, in
+    place: what ``refine.iou_before`` / ``iou_after`` hold whatever NMR fitted."""
+    from nmr6d.refine.windows import native_ious
+
+    if not chosen:
+        return
+    cars = [c for _, c in chosen]
+    R = np.stack([np.stack([c.R for c in cars]), np.stack([o.R for o, _ in chosen])])
+    t = np.stack([np.stack([o.t_start for o, _ in chosen]), np.stack([o.t for o, _ in chosen])])
+    iou = native_ious(cars, K, R, t)
+    for k, (o, _) in enumerate(chosen):
+        o.iou_start, o.iou_after = float(iou[0, k]), float(iou[1, k])
+
+
 def _screen(cars: list[list[Any]], K: Any, rc: Any, timing: dict[str, float]) -> list[Any]:
     """Per car, the candidate mesh of the highest hard mesh-mask IoU at its given pose (one
     hard render per candidate: the cheap alternative to refining every candidate)."""
@@ -340,6 +356,11 @@ def refine_detections(im: ImageDetections, models: Mapping[int, Any],
         for i, o, car in zip(groups, outcomes, flat, strict=True):
             if best[i] is None or o.iou_after > best[i][0].iou_after:
                 best[i] = (o, car)
+        if probs is not None:  # fitted to probabilities: record the binarised mask's IoUs
+            tic = time.perf_counter()
+            _binary_ious([b for i, b in enumerate(best) if windows[i] is not None],
+                         im.intrinsics)
+            timing["nmr"] += time.perf_counter() - tic
         for i, j in enumerate(idx):
             o, car = best[i]
             d = dets[j]
