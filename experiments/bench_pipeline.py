@@ -2,6 +2,7 @@
 
     python experiments/bench_pipeline.py            # about 5 minutes on 2 cores
     python experiments/bench_pipeline.py --top-k 3  # each car's 3 most probable meshes
+    python experiments/bench_pipeline.py --top-k 3 --mesh-choice screened
 
 On a fresh quarter-scale synthetic set (``--images``, seed ``--data-seed``), with the detector
 shipped in the package: ``nmr6d run`` (predict, GSI, NMR) from scratch, ``--passes`` times for
@@ -11,8 +12,8 @@ the per-image work (mean over images) and the stage's wall time over its images 
 the worker processes and writing the outputs included); the whole pipeline's time per image is
 the sum of the stages' wall times. Also the start-up of ``nmr6d --help`` and ``nmr6d eval
 --help``. Tables: ``experiments/results/bench_pipeline.md`` / ``.json`` (``--top-k K``:
-``bench_pipeline_topK``), with the CPU model, the load average before and after, and every
-pass (the spread).
+``bench_pipeline_topK``, ``_topK_screened``), with the CPU model, the load average before
+and after, and every pass (the spread).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import numpy as np
 
 from nmr6d import synth
 from nmr6d.demo import DEMO_CHECKPOINT
-from nmr6d.refine.stage import default_config
+from nmr6d.refine.stage import MESH_CHOICES, default_config
 from nmr6d.study.pipeline_bench import cpu_model, help_seconds, one_pass
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -43,14 +44,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", default="/tmp/nmr6d_bench_pipeline")
     ap.add_argument("--top-k", type=int, default=1,
                     help="sub-class meshes refined per car (the default settings otherwise)")
+    ap.add_argument("--mesh-choice", choices=MESH_CHOICES, default="refined",
+                    help="with --top-k > 1: refine every candidate, or the screened one")
     ap.add_argument("--out", default=None,
                     help="table path without suffix (default results/bench_pipeline, "
-                         "results/bench_pipeline_top<K> with --top-k K > 1)")
+                         "results/bench_pipeline_top<K>[_screened] with --top-k K > 1)")
     args = ap.parse_args(argv)
-    cfg = dataclasses.replace(default_config(), top_k=args.top_k)
+    cfg = dataclasses.replace(default_config(), top_k=args.top_k, mesh_choice=args.mesh_choice)
+    topk = "" if args.top_k == 1 else f"_top{args.top_k}" + (
+        "_screened" if args.mesh_choice == "screened" else "")
     if args.out is None:
-        args.out = str(RESULTS / ("bench_pipeline" if args.top_k == 1 else
-                                  f"bench_pipeline_top{args.top_k}"))
+        args.out = str(RESULTS / f"bench_pipeline{topk}")
     work = Path(args.work)
     data = synth.generate_dataset(work / "data", args.images, args.data_seed, 0.25,
                                   progress=False)
@@ -71,7 +75,8 @@ def main(argv: list[str] | None = None) -> int:
 
     lines = [f"# Pipeline speed: {args.images} quarter-scale synthetic images (seed "
              f"{args.data_seed}), the shipped detector, the default settings"
-             + ("" if args.top_k == 1 else f" with --top-k {args.top_k}"), "",
+             + ("" if args.top_k == 1 else f" with --top-k {args.top_k} --mesh-choice "
+                                           f"{args.mesh_choice}"), "",
              f"CPU: {cpu_model()}, {os.cpu_count()} cores; load average before "
              f"{load0[0]:.2f}, after {load1[0]:.2f} (1 min); {args.passes} passes per worker "
              "count, best pass shown, every pass in the JSON.", "",
@@ -106,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     out.with_suffix(".md").write_text(table)
     out.with_suffix(".json").write_text(json.dumps(
         {"images": args.images, "data_seed": args.data_seed, "top_k": args.top_k,
-         "cpu": cpu_model(),
+         "mesh_choice": args.mesh_choice, "cpu": cpu_model(),
          "load_before": load0, "load_after": load1, "help_seconds": helps,
          "passes": {str(w): v for w, v in passes.items()}}, indent=1) + "\n")
     return 0
