@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from nmr6d.demo import DEMO_CHECKPOINT
-from nmr6d.refine.stage import DEFAULT_PRESET, PRESETS
+from nmr6d.refine.settings import DEFAULT_PRESET, PRESETS
 from nmr6d.study.ablation import (
     fusion_file,
     held_out,

@@ -29,7 +29,7 @@ import numpy as np
 
 from nmr6d import synth
 from nmr6d.demo import DEMO_CHECKPOINT
-from nmr6d.refine.stage import MESH_CHOICES, default_config
+from nmr6d.refine.settings import MESH_CHOICES, default_config
 from nmr6d.study.pipeline_bench import cpu_model, help_seconds, one_pass
 
 RESULTS = Path(__file__).resolve().parent / "results"

@@ -22,7 +22,8 @@ from pathlib import Path
 from nmr6d.detections import read_detections, read_detections_meta
 from nmr6d.fsutil import atomic_write_text
 from nmr6d.pipeline import Scorer
-from nmr6d.refine.stage import StageConfig, load_models
+from nmr6d.refine.settings import StageConfig
+from nmr6d.refine.stage import load_models
 from nmr6d.study.fusion import calibrate, cross_fitted
 
 RESULTS = Path(__file__).resolve().parent / "results"

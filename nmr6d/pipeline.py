@@ -123,11 +123,12 @@ def run(data: str | os.PathLike, ckpts: Sequence[str | os.PathLike], out: str | 
         = None, votes: int | None = None, progress: bool = True,
         image_ids: Sequence[str] | None = None) -> tuple[list[StageRun], dict[str, Any] | None]:
     """The whole pipeline (see the module docs). ``refine_config``: a
-    :class:`nmr6d.refine.stage.StageConfig` (its GSI and NMR run as two stages); ``from_stage``:
+    :class:`nmr6d.refine.settings.StageConfig` (its GSI and NMR run as two stages); ``from_stage``:
     a stage kind (or a stage folder name) to rerun from. Returns the stages and the metrics
     (None when the folder has no labels)."""
     from nmr6d.predict import predict
-    from nmr6d.refine.stage import default_config, refine
+    from nmr6d.refine.settings import default_config
+    from nmr6d.refine.stage import refine
 
     if not ckpts:
         raise UsageError("--ckpt: give at least one checkpoint")
@@ -273,7 +274,7 @@ def timing_table(stages: Sequence[StageRun]) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from nmr6d.refine.stage import config_from_args
+    from nmr6d.refine.cli import config_from_args
 
     stages, metrics = run(args.data, args.ckpt, args.out, part=args.part,
                           refine_config=config_from_args(args), workers=args.workers,
@@ -290,7 +291,7 @@ def _run(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``run`` sub-command (sets ``func``)."""
-    from nmr6d.refine.stage import add_refine_arguments
+    from nmr6d.refine.cli import add_refine_arguments
 
     p = subparsers.add_parser(
         "run", help="the whole pipeline: predict, GSI, NMR, GWME, outputs and metrics",

@@ -19,7 +19,8 @@ from nmr6d.geometry import Intrinsics, project
 from nmr6d.gt_detections import gt_image_detections
 from nmr6d.refine import RefineConfig
 from nmr6d.refine.fusion import FusionCalibration, fit_fusion, fuse_translation
-from nmr6d.refine.stage import StageConfig, load_models, refine
+from nmr6d.refine.settings import StageConfig
+from nmr6d.refine.stage import load_models, refine
 
 K = Intrinsics(500.0, 510.0, 320.0, 240.0, 640, 480)
 

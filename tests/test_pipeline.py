@@ -28,7 +28,8 @@ from nmr6d.detections import (
 from nmr6d.formats import read_apollo_dir, read_submission_csv
 from nmr6d.gt_detections import gt_image_detections
 from nmr6d.refine import CarInput, as_mask
-from nmr6d.refine.stage import StageConfig, refine, refine_detections
+from nmr6d.refine.settings import StageConfig
+from nmr6d.refine.stage import refine, refine_detections
 from nmr6d.runner import map_images
 
 IDS = [2, 20]

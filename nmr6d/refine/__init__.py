@@ -9,7 +9,9 @@
 * :mod:`.prior`: the translation prior's scale measured per car size;
 * :mod:`.records`: detection records as the refiner's inputs (checks, reasons, CarInput);
 * :mod:`.fusion`: the refined translation fused with the start by measured weights;
-* :mod:`.stage`: the ``nmr6d refine`` stage on a ``detections.json``.
+* :mod:`.settings`: what the stage does (StageConfig) and the presets;
+* :mod:`.stage`: the ``nmr6d refine`` stage on a ``detections.json``;
+* :mod:`.cli`: its command line.
 
 The names below are importable from here (loaded on first use, so that ``nmr6d refine --help``
 does not import Warp).

@@ -21,14 +21,12 @@ OpenCV camera frame; masks and boxes in the data-image frame (px, corner origin)
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
-import math
 import os
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -42,12 +40,10 @@ from nmr6d.detections import (
     RefineInfo,
     image_from_json,
     image_to_json,
-    outputs_line,
     quat_to_label_euler,
     read_detections_doc,
     write_stage_outputs,
 )
-from nmr6d.errors import DefaultsHelpFormatter, UsageError
 from nmr6d.refine.records import (
     K_BAD_MASK,
     K_LOW_SCORE,
@@ -55,155 +51,17 @@ from nmr6d.refine.records import (
     car_input,
     check_detection,
 )
-from nmr6d.runner import add_parallel_arguments, file_digest, map_images, report_failures
-
-GSI_MODES = ("paper", "code", "off")
-# With top_k > 1: refine every candidate mesh and keep the best refined IoU ("refined", k times
-# the work), or refine only the candidate of the best IoU at the given pose ("screened").
-MESH_CHOICES = ("refined", "screened")  # "code": the released code's rule (refine.gsi "release")
-
-# The refiner's target: the mask head's probabilities where a detection has them, else the
-# binarised mask ("auto"); always the binarised mask; always the probabilities ("soft": a
-# detection without them is skipped, K_NO_PROBS).
-MASK_TARGETS = ("auto", "binary", "soft")
-
-
-@dataclass(frozen=True)
-class StageConfig:
-    """What ``nmr6d refine`` does: gsi "paper" | "code" | "off"; nmr: run the refiner (off:
-    GSI alone); refine: the refiner's settings as :class:`nmr6d.refine.RefineConfig` keywords
-    (its defaults: the paper's); min_score: detections below it are kept as they are; top_k:
-    sub-class meshes tried per car (1: the predicted one); mesh_choice: how (``MESH_CHOICES``);
-    mask_target: what NMR fits, the binarised mask or the mask head's probabilities
-    (``MASK_TARGETS``; GSI and the checks use the binarised mask); prior_calibration: a
-    :class:`nmr6d.refine.prior.PriorCalibration` file whose per-size sigmas replace the
-    translation prior's ``prior_sigma`` (None: the config's for every car); fusion: a
-    :class:`nmr6d.refine.fusion.FusionCalibration` file measured with these refiner settings
-    (None: the refined translations as they are)."""
-
-    gsi: str = "paper"
-    nmr: bool = True
-    refine: Mapping[str, Any] = field(default_factory=dict)
-    min_score: float = 0.0
-    top_k: int = 1
-    mesh_choice: str = "refined"
-    mask_target: str = "auto"
-    prior_calibration: str | None = None
-    fusion: str | None = None
-
-    def __post_init__(self) -> None:
-        if self.gsi not in GSI_MODES:
-            raise UsageError(f"--gsi must be one of {', '.join(GSI_MODES)}, got {self.gsi!r}")
-        if self.top_k < 1:
-            raise UsageError(f"--top-k must be >= 1, got {self.top_k}")
-        if self.mesh_choice not in MESH_CHOICES:
-            raise UsageError(f"--mesh-choice must be one of {', '.join(MESH_CHOICES)}, got "
-                             f"{self.mesh_choice!r}")
-        if self.mask_target not in MASK_TARGETS:
-            raise UsageError(f"--mask-target must be one of {', '.join(MASK_TARGETS)}, got "
-                             f"{self.mask_target!r}")
-        if not math.isfinite(self.min_score):
-            raise UsageError(f"--min-score must be finite, got {self.min_score!r}")
-        self.refine_config()  # validate the refiner's settings now, not in every image
-        if self.prior_calibration is not None:
-            try:
-                _calibration(self.prior_calibration)
-            except ValueError as e:
-                raise UsageError(f"--prior-calibration: {e}") from None
-        if self.fusion is not None:
-            try:
-                cal = _fusion(self.fusion)
-            except ValueError as e:
-                raise UsageError(f"--fusion: {e}") from None
-            if not cal.holds_for(self.refine_config()):
-                raise UsageError(f"--fusion: {self.fusion} was measured with the refiner "
-                                 f"settings {dict(cal.refine)}, not these ({dict(self.refine)})")
-
-    def refine_config(self) -> Any:
-        from nmr6d.refine.types import RefineConfig
-
-        try:
-            return RefineConfig(**dict(self.refine))
-        except (TypeError, ValueError) as e:
-            raise UsageError(f"refiner settings: {e}") from None
-
-    def to_json(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["refine"] = {k: (list(v) if isinstance(v, tuple) else v)
-                       for k, v in dict(self.refine).items()}
-        for name in _FILES:  # their content, so a changed file is not resumed
-            if d[name] is not None:
-                d[f"{name}_digest"] = file_digest(d[name])
-        return d
-
-    @staticmethod
-    def from_json(d: Mapping[str, Any]) -> StageConfig:
-        """Inverse of :meth:`to_json` (the calibrations' digests are resume keys only)."""
-        c = {k: v for k, v in d.items() if k not in {f"{n}_digest" for n in _FILES}}
-        c["refine"] = {k: (tuple(v) if isinstance(v, list) else v)
-                       for k, v in c["refine"].items()}
-        return StageConfig(**c)
-
-
-# The refiner settings by name. "paper": the paper's (SGD, lr 0.05, 20 iterations, stop at IoU
-# 0.95, keep best, rotation fixed). "default": what won on detector output on the validation set
-# (experiments/ablation.py, docs/pipeline.md "Which settings"): rprop with sigma annealing,
-# occlusion weights, the translation prior and the depth search, refining the rotation too.
-PRESETS: dict[str, dict[str, Any]] = {
-    "paper": {},
-    "default": {"optimizer": "rprop", "sigma_final": 0.05, "sigma_steps": 10,
-                "occlusion": True, "prior_weight": 0.04, "depth_search": 0.12,
-                "rotation": True},
-}
-DEFAULT_PRESET = "default"
-
-
-# The mesh each preset refines: the predicted sub-class. On the validation set, with the
-# default settings, no top-k choice gained A3DP-Rel (at most +0.1 %; 2-5 % A3DP-Abs at 1.2-7x
-# the refiner's time; ablation section 2): --top-k is the option.
-PRESET_MESH: dict[str, dict[str, Any]] = {
-    "paper": {"top_k": 1, "mesh_choice": "refined"},
-    "default": {"top_k": 1, "mesh_choice": "refined"},
-}
-
-
-def preset_config(name: str) -> StageConfig:
-    """The stage settings of a preset (``PRESETS`` / ``PRESET_MESH``), GSI with the paper's
-    rule."""
-    return StageConfig(gsi="paper", refine=PRESETS[name], **PRESET_MESH[name])
-
-
-def paper_config() -> StageConfig:
-    """The paper's GSI and NMR settings."""
-    return preset_config("paper")
-
-
-def default_config() -> StageConfig:
-    """Our default (``DEFAULT_PRESET``)."""
-    return preset_config(DEFAULT_PRESET)
-
+from nmr6d.refine.settings import (
+    StageConfig,
+    default_config,
+    fusion_calibration,
+    prior_calibration,
+)
+from nmr6d.runner import file_digest, map_images, report_failures
 
 # --------------------------------------------------------------------------------------------
 # One image
 # --------------------------------------------------------------------------------------------
-
-
-# StageConfig fields that name a file whose content the stage's results depend on
-_FILES = ("prior_calibration", "fusion")
-
-
-@functools.lru_cache(maxsize=4)
-def _calibration(path: str) -> Any:
-    from nmr6d.refine.prior import PriorCalibration
-
-    return PriorCalibration.load(path)
-
-
-@functools.lru_cache(maxsize=4)
-def _fusion(path: str) -> Any:
-    from nmr6d.refine.fusion import FusionCalibration
-
-    return FusionCalibration.load(path)
 
 
 def _gsi_config(mode: str, occlusion: bool) -> Any:
@@ -258,7 +116,7 @@ def _refine_cars(cars: list[Any], K: Any, cfg: StageConfig, rc: Any,
         sigma = None
         if cfg.prior_calibration is not None:
             sizes = image_sizes(starts, K, znear=rc.raster.znear)
-            sigma = _calibration(cfg.prior_calibration).sigma_for(sizes)
+            sigma = prior_calibration(cfg.prior_calibration).sigma_for(sizes)
         res = refine_image(starts, K, rc, groups, sigma)
         for i, r in enumerate(res):
             start = r.iou_start if np.isnan(iou_start[i]) else float(iou_start[i])
@@ -381,7 +239,7 @@ def refine_detections(im: ImageDetections, models: Mapping[int, Any],
         from nmr6d.refine.fusion import fuse_detections
 
         tic = time.perf_counter()
-        res = fuse_detections(res, starts, _fusion(cfg.fusion), models)
+        res = fuse_detections(res, starts, fusion_calibration(cfg.fusion), models)
         timing["nmr"] += time.perf_counter() - tic
     return res, timing
 
@@ -468,100 +326,4 @@ def refine(data: str | os.PathLike, detections: str | os.PathLike, out: str | os
     return res
 
 
-def config_from_args(args: argparse.Namespace) -> StageConfig:
-    """The :class:`StageConfig` of parsed ``refine`` (or ``run``) arguments."""
-    preset = "paper" if args.paper else DEFAULT_PRESET
-    kw = dict(PRESETS[preset])
-    if args.optimizer is not None:  # an optimiser with its own settings replaces the preset's
-        from nmr6d.refine.types import ours_settings
-
-        kw = {"optimizer": args.optimizer, **ours_settings(args.optimizer)}
-    if args.rotation is not None:
-        kw["rotation"] = args.rotation
-    if args.iterations is not None:
-        kw["iterations"] = args.iterations
-    if args.occlusion:
-        kw["occlusion"] = True
-    mesh = dict(PRESET_MESH[preset])
-    if args.top_k is not None:
-        mesh["top_k"] = args.top_k
-    if args.mesh_choice is not None:
-        mesh["mesh_choice"] = args.mesh_choice
-    return StageConfig(gsi=args.gsi or "paper", nmr=kw.get("iterations", 1) != 0, refine=kw,
-                       min_score=args.min_score, mask_target=args.mask_target,
-                       prior_calibration=args.prior_calibration, fusion=args.fusion, **mesh)
-
-
-def add_refine_arguments(p: argparse.ArgumentParser) -> None:
-    """The refiner's options (shared by ``refine`` and ``run``)."""
-    p.add_argument("--gsi", choices=GSI_MODES, default=None,
-                   help="GSI rule: the paper's (default), the released code's, or off")
-    p.add_argument("--optimizer", choices=("sgd", "rprop", "adam"), default=None,
-                   help="NMR optimiser with its own settings instead of the preset's (default: "
-                        "the default preset, rprop with annealing, occlusion weights, prior and "
-                        "depth search; --paper: sgd)")
-    p.add_argument("--rotation", action=argparse.BooleanOptionalAction, default=None,
-                   help="also refine the rotation (NMR w. R; default on, --paper: off)")
-    p.add_argument("--iterations", type=int, default=None,
-                   help="NMR iterations (default 20; 0: GSI only)")
-    p.add_argument("--occlusion", action="store_true",
-                   help="leave out target pixels that nearer cars' masks cover")
-    p.add_argument("--top-k", type=int, default=None,
-                   help="sub-class meshes tried per car: its k most probable (default 1)")
-    p.add_argument("--mesh-choice", choices=MESH_CHOICES, default=None,
-                   help="with --top-k > 1: 'refined' (default) refines every candidate and "
-                        "keeps the best refined IoU (k times the work), 'screened' refines the "
-                        "candidate of the best hard IoU at the start pose")
-    p.add_argument("--mask-target", choices=MASK_TARGETS, default="auto",
-                   help="what NMR fits: the mask head's probabilities where a detection has "
-                        "them (mask_probs, written by nmr6d predict), else the binarised mask "
-                        "('auto'); always the binarised mask; always the probabilities "
-                        "('soft': detections without them are skipped)")
-    p.add_argument("--prior-calibration", default=None, metavar="FILE",
-                   help="per-size translation prior sigmas measured on a validation split "
-                        "(experiments/calibrate_prior.py; default: the preset's prior_sigma)")
-    p.add_argument("--fusion", default=None, metavar="FILE",
-                   help="fuse each refined translation with its start by the weights measured "
-                        "on a validation split for these refiner settings "
-                        "(experiments/calibrate_fusion.py; default: no fusion)")
-    p.add_argument("--min-score", type=float, default=0.0,
-                   help="keep detections below this score unrefined (default 0; the released "
-                        "code refined only > 0.8)")
-    p.add_argument("--paper", action="store_true",
-                   help="the paper's settings: GSI (paper rule), SGD lr 0.05, 20 iterations, "
-                        "stop at IoU 0.95, rotation fixed")
-
-
-def _run(args: argparse.Namespace) -> int:
-    cfg = config_from_args(args)
-    res = refine(args.data, args.detections, args.out, cfg, workers=args.workers,
-                 ray=args.ray, progress=not args.no_progress)
-    moved = sum(d.refine.status == S_REFINED for r in res.values() for d in r.detections)
-    print(f"{outputs_line(res, args.out)} ({moved} refined)")
-    return 0
-
-
-def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Add the ``refine`` sub-command (sets ``func``)."""
-    p = subparsers.add_parser(
-        "refine", help="GSI + NMR: refine the detections' translations against their masks",
-        description=__doc__.split("\n\n")[1],
-        formatter_class=DefaultsHelpFormatter)
-    p.add_argument("--data", required=True, help="data folder (its car_models_json meshes)")
-    p.add_argument("--detections", required=True,
-                   help="detections.json (or a stage's output folder) to refine")
-    p.add_argument("--out", required=True, help="output folder (a rerun resumes it)")
-    add_refine_arguments(p)
-    add_parallel_arguments(p)
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=_run)
-    return p
-
-
-__all__ = [
-    "DEFAULT_PRESET", "GSI_MODES", "MASK_TARGETS", "MESH_CHOICES", "PRESETS", "PRESET_MESH",
-    "StageConfig",
-    "add_refine_arguments", "config_from_args", "default_config", "load_models", "paper_config",
-    "preset_config",
-    "refine", "refine_detections", "refine_task", "register",
-]
+__all__ = ["load_models", "refine", "refine_detections", "refine_task"]

@@ -35,14 +35,8 @@ from nmr6d.pipeline import Scorer
 from nmr6d.predict import predict
 from nmr6d.refine import ours_settings
 from nmr6d.refine.fusion import FusionCalibration
-from nmr6d.refine.stage import (
-    DEFAULT_PRESET,
-    PRESET_MESH,
-    PRESETS,
-    StageConfig,
-    load_models,
-    refine,
-)
+from nmr6d.refine.settings import DEFAULT_PRESET, PRESET_MESH, PRESETS, StageConfig
+from nmr6d.refine.stage import load_models, refine
 from nmr6d.study.fusion import calibrate, cross_fitted, fuse
 from nmr6d.study.plots import cdf_plot
 

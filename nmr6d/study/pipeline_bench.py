@@ -46,7 +46,7 @@ def one_pass(data: Path, checkpoint: Path, out: Path, workers: int,
              n: int, refine_config: Any = None) -> dict[str, dict[str, float]]:
     """One pass with the detector ``checkpoint`` over the ``n`` images of ``data`` into
     ``out`` (emptied first), the refine stage's settings ``refine_config`` (a
-    :class:`nmr6d.refine.stage.StageConfig`; default the package's): per stage its seconds per
+    :class:`nmr6d.refine.settings.StageConfig`; default the package's): per stage its seconds per
     image (``wall`` and the stage's own keys), ``ensemble`` and ``pipeline`` (the stages' wall
     times summed)."""
     shutil.rmtree(out, ignore_errors=True)

@@ -1,0 +1,115 @@
+"""The ``nmr6d refine`` command line: its options (shared with ``nmr6d run``), the
+:class:`~nmr6d.refine.settings.StageConfig` they make, and the sub-command (the stage itself:
+:mod:`nmr6d.refine.stage`).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from nmr6d.detections import S_REFINED, outputs_line
+from nmr6d.errors import DefaultsHelpFormatter
+from nmr6d.refine import stage
+from nmr6d.refine.settings import (
+    DEFAULT_PRESET,
+    GSI_MODES,
+    MASK_TARGETS,
+    MESH_CHOICES,
+    PRESET_MESH,
+    PRESETS,
+    StageConfig,
+)
+from nmr6d.runner import add_parallel_arguments
+
+
+def config_from_args(args: argparse.Namespace) -> StageConfig:
+    """The :class:`StageConfig` of parsed ``refine`` (or ``run``) arguments."""
+    preset = "paper" if args.paper else DEFAULT_PRESET
+    kw = dict(PRESETS[preset])
+    if args.optimizer is not None:  # an optimiser with its own settings replaces the preset's
+        from nmr6d.refine.types import ours_settings
+
+        kw = {"optimizer": args.optimizer, **ours_settings(args.optimizer)}
+    if args.rotation is not None:
+        kw["rotation"] = args.rotation
+    if args.iterations is not None:
+        kw["iterations"] = args.iterations
+    if args.occlusion:
+        kw["occlusion"] = True
+    mesh = dict(PRESET_MESH[preset])
+    if args.top_k is not None:
+        mesh["top_k"] = args.top_k
+    if args.mesh_choice is not None:
+        mesh["mesh_choice"] = args.mesh_choice
+    return StageConfig(gsi=args.gsi or "paper", nmr=kw.get("iterations", 1) != 0, refine=kw,
+                       min_score=args.min_score, mask_target=args.mask_target,
+                       prior_calibration=args.prior_calibration, fusion=args.fusion, **mesh)
+
+
+def add_refine_arguments(p: argparse.ArgumentParser) -> None:
+    """The refiner's options (shared by ``refine`` and ``run``)."""
+    p.add_argument("--gsi", choices=GSI_MODES, default=None,
+                   help="GSI rule: the paper's (default), the released code's, or off")
+    p.add_argument("--optimizer", choices=("sgd", "rprop", "adam"), default=None,
+                   help="NMR optimiser with its own settings instead of the preset's (default: "
+                        "the default preset, rprop with annealing, occlusion weights, prior and "
+                        "depth search; --paper: sgd)")
+    p.add_argument("--rotation", action=argparse.BooleanOptionalAction, default=None,
+                   help="also refine the rotation (NMR w. R; default on, --paper: off)")
+    p.add_argument("--iterations", type=int, default=None,
+                   help="NMR iterations (default 20; 0: GSI only)")
+    p.add_argument("--occlusion", action="store_true",
+                   help="leave out target pixels that nearer cars' masks cover")
+    p.add_argument("--top-k", type=int, default=None,
+                   help="sub-class meshes tried per car: its k most probable (default 1)")
+    p.add_argument("--mesh-choice", choices=MESH_CHOICES, default=None,
+                   help="with --top-k > 1: 'refined' (default) refines every candidate and "
+                        "keeps the best refined IoU (k times the work), 'screened' refines the "
+                        "candidate of the best hard IoU at the start pose")
+    p.add_argument("--mask-target", choices=MASK_TARGETS, default="auto",
+                   help="what NMR fits: the mask head's probabilities where a detection has "
+                        "them (mask_probs, written by nmr6d predict), else the binarised mask "
+                        "('auto'); always the binarised mask; always the probabilities "
+                        "('soft': detections without them are skipped)")
+    p.add_argument("--prior-calibration", default=None, metavar="FILE",
+                   help="per-size translation prior sigmas measured on a validation split "
+                        "(experiments/calibrate_prior.py; default: the preset's prior_sigma)")
+    p.add_argument("--fusion", default=None, metavar="FILE",
+                   help="fuse each refined translation with its start by the weights measured "
+                        "on a validation split for these refiner settings "
+                        "(experiments/calibrate_fusion.py; default: no fusion)")
+    p.add_argument("--min-score", type=float, default=0.0,
+                   help="keep detections below this score unrefined (default 0; the released "
+                        "code refined only > 0.8)")
+    p.add_argument("--paper", action="store_true",
+                   help="the paper's settings: GSI (paper rule), SGD lr 0.05, 20 iterations, "
+                        "stop at IoU 0.95, rotation fixed")
+
+
+def _run(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    res = stage.refine(args.data, args.detections, args.out, cfg, workers=args.workers,
+                 ray=args.ray, progress=not args.no_progress)
+    moved = sum(d.refine.status == S_REFINED for r in res.values() for d in r.detections)
+    print(f"{outputs_line(res, args.out)} ({moved} refined)")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the ``refine`` sub-command (sets ``func``)."""
+    p = subparsers.add_parser(
+        "refine", help="GSI + NMR: refine the detections' translations against their masks",
+        description=(stage.__doc__ or "").split("\n\n")[1],
+        formatter_class=DefaultsHelpFormatter)
+    p.add_argument("--data", required=True, help="data folder (its car_models_json meshes)")
+    p.add_argument("--detections", required=True,
+                   help="detections.json (or a stage's output folder) to refine")
+    p.add_argument("--out", required=True, help="output folder (a rerun resumes it)")
+    add_refine_arguments(p)
+    add_parallel_arguments(p)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run)
+    return p
+
+
+__all__ = ["add_refine_arguments", "config_from_args", "register"]

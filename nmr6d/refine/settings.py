@@ -1,0 +1,163 @@
+"""What the ``nmr6d refine`` stage does: :class:`StageConfig` (GSI's rule, the refiner's
+settings, the mesh choice, the mask target, the calibration files), the named presets
+("paper", "default": what won on detector output, docs/pipeline.md "Which settings") and the
+calibration files' cached readers. Imports nothing heavy, so ``nmr6d refine --help`` stays
+fast.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from nmr6d.errors import UsageError
+from nmr6d.runner import file_digest
+
+GSI_MODES = ("paper", "code", "off")
+# With top_k > 1: refine every candidate mesh and keep the best refined IoU ("refined", k times
+# the work), or refine only the candidate of the best IoU at the given pose ("screened").
+MESH_CHOICES = ("refined", "screened")  # "code": the released code's rule (refine.gsi "release")
+
+# The refiner's target: the mask head's probabilities where a detection has them, else the
+# binarised mask ("auto"); always the binarised mask; always the probabilities ("soft": a
+# detection without them is skipped, K_NO_PROBS).
+MASK_TARGETS = ("auto", "binary", "soft")
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    """What ``nmr6d refine`` does: gsi "paper" | "code" | "off"; nmr: run the refiner (off:
+    GSI alone); refine: the refiner's settings as :class:`nmr6d.refine.RefineConfig` keywords
+    (its defaults: the paper's); min_score: detections below it are kept as they are; top_k:
+    sub-class meshes tried per car (1: the predicted one); mesh_choice: how (``MESH_CHOICES``);
+    mask_target: what NMR fits, the binarised mask or the mask head's probabilities
+    (``MASK_TARGETS``; GSI and the checks use the binarised mask); prior_calibration: a
+    :class:`nmr6d.refine.prior.PriorCalibration` file whose per-size sigmas replace the
+    translation prior's ``prior_sigma`` (None: the config's for every car); fusion: a
+    :class:`nmr6d.refine.fusion.FusionCalibration` file measured with these refiner settings
+    (None: the refined translations as they are)."""
+
+    gsi: str = "paper"
+    nmr: bool = True
+    refine: Mapping[str, Any] = field(default_factory=dict)
+    min_score: float = 0.0
+    top_k: int = 1
+    mesh_choice: str = "refined"
+    mask_target: str = "auto"
+    prior_calibration: str | None = None
+    fusion: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.gsi not in GSI_MODES:
+            raise UsageError(f"--gsi must be one of {', '.join(GSI_MODES)}, got {self.gsi!r}")
+        if self.top_k < 1:
+            raise UsageError(f"--top-k must be >= 1, got {self.top_k}")
+        if self.mesh_choice not in MESH_CHOICES:
+            raise UsageError(f"--mesh-choice must be one of {', '.join(MESH_CHOICES)}, got "
+                             f"{self.mesh_choice!r}")
+        if self.mask_target not in MASK_TARGETS:
+            raise UsageError(f"--mask-target must be one of {', '.join(MASK_TARGETS)}, got "
+                             f"{self.mask_target!r}")
+        if not math.isfinite(self.min_score):
+            raise UsageError(f"--min-score must be finite, got {self.min_score!r}")
+        self.refine_config()  # validate the refiner's settings now, not in every image
+        if self.prior_calibration is not None:
+            try:
+                prior_calibration(self.prior_calibration)
+            except ValueError as e:
+                raise UsageError(f"--prior-calibration: {e}") from None
+        if self.fusion is not None:
+            try:
+                cal = fusion_calibration(self.fusion)
+            except ValueError as e:
+                raise UsageError(f"--fusion: {e}") from None
+            if not cal.holds_for(self.refine_config()):
+                raise UsageError(f"--fusion: {self.fusion} was measured with the refiner "
+                                 f"settings {dict(cal.refine)}, not these ({dict(self.refine)})")
+
+    def refine_config(self) -> Any:
+        from nmr6d.refine.types import RefineConfig
+
+        try:
+            return RefineConfig(**dict(self.refine))
+        except (TypeError, ValueError) as e:
+            raise UsageError(f"refiner settings: {e}") from None
+
+    def to_json(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["refine"] = {k: (list(v) if isinstance(v, tuple) else v)
+                       for k, v in dict(self.refine).items()}
+        for name in _FILES:  # their content, so a changed file is not resumed
+            if d[name] is not None:
+                d[f"{name}_digest"] = file_digest(d[name])
+        return d
+
+    @staticmethod
+    def from_json(d: Mapping[str, Any]) -> StageConfig:
+        """Inverse of :meth:`to_json` (the calibrations' digests are resume keys only)."""
+        c = {k: v for k, v in d.items() if k not in {f"{n}_digest" for n in _FILES}}
+        c["refine"] = {k: (tuple(v) if isinstance(v, list) else v)
+                       for k, v in c["refine"].items()}
+        return StageConfig(**c)
+
+
+# The refiner settings by name. "paper": the paper's (SGD, lr 0.05, 20 iterations, stop at IoU
+# 0.95, keep best, rotation fixed). "default": what won on detector output on the validation set
+# (experiments/ablation.py, docs/pipeline.md "Which settings"): rprop with sigma annealing,
+# occlusion weights, the translation prior and the depth search, refining the rotation too.
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "default": {"optimizer": "rprop", "sigma_final": 0.05, "sigma_steps": 10,
+                "occlusion": True, "prior_weight": 0.04, "depth_search": 0.12,
+                "rotation": True},
+}
+DEFAULT_PRESET = "default"
+
+
+# The mesh each preset refines: the predicted sub-class. On the validation set, with the
+# default settings, no top-k choice gained A3DP-Rel (at most +0.1 %; 2-5 % A3DP-Abs at 1.2-7x
+# the refiner's time; ablation section 2): --top-k is the option.
+PRESET_MESH: dict[str, dict[str, Any]] = {
+    "paper": {"top_k": 1, "mesh_choice": "refined"},
+    "default": {"top_k": 1, "mesh_choice": "refined"},
+}
+
+
+def preset_config(name: str) -> StageConfig:
+    """The stage settings of a preset (``PRESETS`` / ``PRESET_MESH``), GSI with the paper's
+    rule."""
+    return StageConfig(gsi="paper", refine=PRESETS[name], **PRESET_MESH[name])
+
+
+def paper_config() -> StageConfig:
+    """The paper's GSI and NMR settings."""
+    return preset_config("paper")
+
+
+def default_config() -> StageConfig:
+    """Our default (``DEFAULT_PRESET``)."""
+    return preset_config(DEFAULT_PRESET)
+
+
+# StageConfig fields that name a file whose content the stage's results depend on
+_FILES = ("prior_calibration", "fusion")
+
+
+@functools.lru_cache(maxsize=4)
+def prior_calibration(path: str) -> Any:
+    """The :class:`nmr6d.refine.prior.PriorCalibration` of a file (read once per process)."""
+    from nmr6d.refine.prior import PriorCalibration
+
+    return PriorCalibration.load(path)
+
+
+@functools.lru_cache(maxsize=4)
+def fusion_calibration(path: str) -> Any:
+    """The :class:`nmr6d.refine.fusion.FusionCalibration` of a file (read once per process)."""
+    from nmr6d.refine.fusion import FusionCalibration
+
+    return FusionCalibration.load(path)
