@@ -73,6 +73,10 @@ def test_calibration_file_round_trip_and_errors(tmp_path: Path) -> None:
     assert not back.holds_for(RefineConfig(optimizer="rprop"))
     with pytest.raises(ValueError, match="in \\[0, 1\\]"):
         FusionCalibration((40.0,), ((0.1, 0.2, 1.5), (0.5, 0.6, 1.0)), (3, 4))
+    with pytest.raises(ValueError, match="edges must increase"):
+        FusionCalibration((40.0, 30.0), ((0.1, 0.2, 0.3),) * 3, (1, 1, 1))
+    with pytest.raises(ValueError, match="one weight and count per bin"):
+        FusionCalibration((40.0,), ((0.1, 0.2, 0.3),), (1,))
     with pytest.raises(ValueError, match="optimizer"):
         FusionCalibration((), ((0.1, 0.2, 0.3),), (3,), {"optimizer": "nope"})
     bad = tmp_path / "bad.json"

@@ -35,7 +35,7 @@ from nmr6d.fsutil import atomic_write_text
 from nmr6d.geometry import Intrinsics
 
 from .optim import ImageCoords
-from .prior import quantile_edges, read_calibration, size_bin
+from .prior import check_bins, quantile_edges, read_calibration, size_bin
 from .records import car_input
 from .types import RefineConfig
 from .windows import native_ious
@@ -55,11 +55,7 @@ class FusionCalibration:
     refine: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if not (len(self.edges) + 1 == len(self.weight) == len(self.counts)):
-            raise ValueError("FusionCalibration: need one weight and count per bin, one edge "
-                             "fewer")
-        if any(b <= a for a, b in zip(self.edges, self.edges[1:], strict=False)):
-            raise ValueError(f"FusionCalibration: edges must increase, got {self.edges}")
+        check_bins("FusionCalibration", self.edges, self.weight, self.counts, "weight")
         if not all(len(w) == 3 and all(math.isfinite(x) and 0.0 <= x <= 1.0 for x in w)
                    for w in self.weight):
             raise ValueError(f"FusionCalibration: weights must be 3 numbers in [0, 1] each, "

@@ -44,11 +44,7 @@ class PriorCalibration:
     counts: tuple[int, ...]
 
     def __post_init__(self) -> None:
-        if not (len(self.edges) + 1 == len(self.sigma) == len(self.counts)):
-            raise ValueError("PriorCalibration: need one sigma and count per bin, one edge "
-                             "fewer")
-        if any(b <= a for a, b in zip(self.edges, self.edges[1:], strict=False)):
-            raise ValueError(f"PriorCalibration: edges must increase, got {self.edges}")
+        check_bins("PriorCalibration", self.edges, self.sigma, self.counts, "sigma")
         if not all(len(s) == 3 and all(math.isfinite(x) and x > 0 for x in s)
                    for s in self.sigma):
             raise ValueError(f"PriorCalibration: sigmas must be 3 positive numbers each, got "
@@ -101,6 +97,16 @@ def quantile_edges(sizes: np.ndarray, bins: int) -> np.ndarray:
     ``sizes``); repeated sizes can merge two quantiles into one edge, giving fewer bins."""
     return np.unique(np.quantile(np.asarray(sizes, np.float64),
                                  np.linspace(0, 1, bins + 1)[1:-1]))
+
+
+def check_bins(kind: str, edges: Sequence[float], per_bin: Sequence[Any],
+               counts: Sequence[int], what: str) -> None:
+    """ValueError (naming ``kind``) unless there is one ``what`` and one count per size bin,
+    one edge fewer, and the edges increase."""
+    if not (len(edges) + 1 == len(per_bin) == len(counts)):
+        raise ValueError(f"{kind}: need one {what} and count per bin, one edge fewer")
+    if any(b <= a for a, b in zip(edges, edges[1:], strict=False)):
+        raise ValueError(f"{kind}: edges must increase, got {edges}")
 
 
 def size_bin(edges: Sequence[float] | np.ndarray, sizes: np.ndarray) -> np.ndarray:
