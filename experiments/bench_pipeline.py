@@ -40,7 +40,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--images", type=int, default=40)
     ap.add_argument("--data-seed", type=int, default=5151)
-    ap.add_argument("--passes", type=int, default=2)
+    ap.add_argument("--passes", type=int, default=4,
+                    help="timed passes per worker count (the first --workers 2 pass also starts "
+                         "the worker processes)")
     ap.add_argument("--work", default="/tmp/nmr6d_bench_pipeline")
     ap.add_argument("--top-k", type=int, default=1,
                     help="sub-class meshes refined per car (the default settings otherwise)")
