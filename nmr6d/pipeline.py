@@ -150,7 +150,9 @@ def run(data: str | os.PathLike, ckpts: Sequence[str | os.PathLike], out: str | 
     par = {"workers": workers, "ray": ray, "progress": progress}
     stages: list[StageRun] = []
     finals = []
-    g_cfg, r_cfg = replace(cfg, nmr=False), replace(cfg, gsi="off")  # GSI, then NMR alone
+    # GSI alone on the predicted mesh, then NMR alone (which makes the top-k mesh choice)
+    g_cfg = replace(cfg, nmr=False, top_k=1, mesh_choice="refined")
+    r_cfg = replace(cfg, gsi="off")
     for k, ck in enumerate(ckpts):
         ck = os.fspath(ck)
         names = {s: f"{s}_{k}" for s in ("predict", "gsi", "refine")}

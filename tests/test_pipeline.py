@@ -317,6 +317,25 @@ def test_run_end_to_end_resumes_and_reruns_from_a_stage(data, tiny_ckpt, tmp_pat
                 np.testing.assert_array_equal(x.mask_window, y.mask_window)
 
 
+def test_run_gsi_stage_keeps_the_predicted_mesh_with_top_k(tmp_path):
+    """With --top-k the GSI stage runs GSI on the predicted mesh only; the refine stage makes
+    the mesh choice among the candidates."""
+    from nmr6d.demo import DEMO_CHECKPOINT
+
+    data = synth.generate_dataset(tmp_path / "data", 2, 31, 0.25, progress=False)
+    out = tmp_path / "run"
+    assert main(["run", "--data", str(data), "--ckpt", str(DEMO_CHECKPOINT), "--out", str(out),
+                 "--top-k", "2", "--iterations", "2", "--no-progress"]) == 0
+    pred, gsi = read_detections(out / "predict_0"), read_detections(out / "gsi_0")
+    assert sum(len(im.detections) for im in pred.values()) > 0
+    for iid in pred:
+        assert [d.model_id for d in gsi[iid].detections] == [
+            d.model_id for d in pred[iid].detections]
+    _, meta = read_detections_doc(out / "gsi_0")
+    _, rmeta = read_detections_doc(out / "refine_0")
+    assert meta["config"]["top_k"] == 1 and rmeta["config"]["top_k"] == 2
+
+
 def test_pipeline_demo_writes_overlays_and_table(tiny_ckpt, tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path), "--images", "2", "--ckpt", str(tiny_ckpt),
                  "--workers", "1", "--no-progress", "--seed", "77"]) == 0
