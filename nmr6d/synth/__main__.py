@@ -1,0 +1,7 @@
+"""``python -m nmr6d.synth``: the ``nmr6d synth`` command."""
+
+import sys
+
+from .dataset import main
+
+sys.exit(main(sys.argv[1:]))
