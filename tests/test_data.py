@@ -432,7 +432,7 @@ def test_cli_registers_synth(tmp_path, corpus, monkeypatch):
     args = parser.parse_args(["synth", "--out", str(tmp_path / "d"), "--images", "1",
                               "--scale", "0.05", "--models", "2,20", "--no-progress"])
     assert args.models == [2, 20] and args.scale == 0.05
-    monkeypatch.setattr(synth, "builtin_corpus", lambda: dict(corpus))
+    monkeypatch.setattr(synth.dataset, "builtin_corpus", lambda: dict(corpus))
     assert args.func(args) == 0
     assert (tmp_path / "d" / "train.csv").read_text().startswith("ImageId,PredictionString\n")
     shutil.rmtree(tmp_path / "d")
