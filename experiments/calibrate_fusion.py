@@ -40,6 +40,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--bins", type=int, default=3, help="box size bins (quantiles)")
     ap.add_argument("--out", default=str(RESULTS / "fusion_calibration.json"))
     args = ap.parse_args(argv)
+    try:
+        return _calibrate(args)
+    except (OSError, ValueError) as e:  # a missing or unreadable input: one line, exit 2
+        print(f"calibrate_fusion: {e}", file=sys.stderr)
+        return 2
+
+
+def _calibrate(args: argparse.Namespace) -> int:
     meta = read_detections_meta(args.refined)
     cfg = StageConfig.from_json(meta["config"])
     if cfg.gsi != "off" or cfg.fusion is not None:
