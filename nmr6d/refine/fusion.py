@@ -37,6 +37,7 @@ from nmr6d.geometry import Intrinsics
 from .optim import ImageCoords
 from .prior import check_bins, quantile_edges, read_calibration, size_bin
 from .records import car_input
+from .settings import refine_from_json, refine_to_json
 from .types import RefineConfig
 from .windows import native_ious
 
@@ -60,7 +61,7 @@ class FusionCalibration:
                    for w in self.weight):
             raise ValueError(f"FusionCalibration: weights must be 3 numbers in [0, 1] each, "
                              f"got {self.weight}")
-        RefineConfig(**_tuples(self.refine))  # settings the refiner knows
+        RefineConfig(**refine_from_json(self.refine))  # settings the refiner knows
 
     def weight_for(self, sizes: np.ndarray) -> np.ndarray:
         """(B, 3) the weights of cars of box sizes (B,) px."""
@@ -68,13 +69,12 @@ class FusionCalibration:
 
     def holds_for(self, config: RefineConfig) -> bool:
         """Whether it was measured with the refiner settings ``config``."""
-        return RefineConfig(**_tuples(self.refine)) == config
+        return RefineConfig(**refine_from_json(self.refine)) == config
 
     def to_json(self) -> dict:
         return {"format": FORMAT, "edges_px": list(self.edges),
                 "weight_q": [list(w) for w in self.weight], "counts": list(self.counts),
-                "refine": {k: (list(v) if isinstance(v, tuple) else v)
-                           for k, v in dict(self.refine).items()}}
+                "refine": refine_to_json(self.refine)}
 
     def save(self, path: str | os.PathLike) -> Path:
         return atomic_write_text(path, json.dumps(self.to_json(), indent=1) + "\n")
@@ -87,11 +87,7 @@ class FusionCalibration:
                                     tuple(float(e) for e in d["edges_px"]),
                                     tuple(tuple(float(x) for x in w) for w in d["weight_q"]),
                                     tuple(int(c) for c in d["counts"]),
-                                    _tuples(d.get("refine", {}))))
-
-
-def _tuples(d: Mapping[str, Any]) -> dict[str, Any]:
-    return {k: (tuple(v) if isinstance(v, list) else v) for k, v in dict(d).items()}
+                                    refine_from_json(d.get("refine", {}))))
 
 
 def fit_fusion(r_start: np.ndarray, r_fit: np.ndarray, sizes: np.ndarray, bins: int = 3,
