@@ -37,8 +37,7 @@ from nmr6d.geometry import Intrinsics
 from .optim import ImageCoords
 from .prior import check_bins, quantile_edges, read_calibration, size_bin
 from .records import car_input
-from .settings import refine_from_json, refine_to_json
-from .types import RefineConfig
+from .types import RefineConfig, refine_from_json, refine_to_json
 from .windows import native_ious
 
 FORMAT = "nmr6d-fusion-calibration"

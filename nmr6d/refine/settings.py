@@ -88,6 +88,8 @@ class StageConfig:
             raise UsageError(f"refiner settings: {e}") from None
 
     def to_json(self) -> dict[str, Any]:
+        from nmr6d.refine.types import refine_to_json
+
         d = dataclasses.asdict(self)
         d["refine"] = refine_to_json(self.refine)
         for name in _FILES:  # their content, so a changed file is not resumed
@@ -98,19 +100,11 @@ class StageConfig:
     @staticmethod
     def from_json(d: Mapping[str, Any]) -> StageConfig:
         """Inverse of :meth:`to_json` (the calibrations' digests are resume keys only)."""
+        from nmr6d.refine.types import refine_from_json
+
         c = {k: v for k, v in d.items() if k not in {f"{n}_digest" for n in _FILES}}
         c["refine"] = refine_from_json(c["refine"])
         return StageConfig(**c)
-
-
-def refine_to_json(refine: Mapping[str, Any]) -> dict[str, Any]:
-    """RefineConfig keywords as JSON holds them (tuples as lists)."""
-    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dict(refine).items()}
-
-
-def refine_from_json(refine: Mapping[str, Any]) -> dict[str, Any]:
-    """Inverse of :func:`refine_to_json` (lists back to tuples, as RefineConfig takes them)."""
-    return {k: (tuple(v) if isinstance(v, list) else v) for k, v in dict(refine).items()}
 
 
 # The refiner settings by name. "paper": the paper's (SGD, lr 0.05, 20 iterations, stop at IoU

@@ -9,7 +9,9 @@ corner origin). docs/refiner.md says what each setting does and how it was chose
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -113,6 +115,16 @@ def ours_settings(optimizer: str) -> dict[str, float]:
     if optimizer == "sgd":
         return {}
     return {"sigma_final": RECOMMENDED_SIGMA_FINAL, "sigma_steps": RECOMMENDED_SIGMA_STEPS}
+
+
+def refine_to_json(refine: Mapping[str, Any]) -> dict[str, Any]:
+    """:class:`RefineConfig` keywords as JSON holds them (tuples as lists)."""
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dict(refine).items()}
+
+
+def refine_from_json(refine: Mapping[str, Any]) -> dict[str, Any]:
+    """Inverse of :func:`refine_to_json` (lists back to tuples, as RefineConfig takes them)."""
+    return {k: (tuple(v) if isinstance(v, list) else v) for k, v in dict(refine).items()}
 
 
 @dataclass(frozen=True)
