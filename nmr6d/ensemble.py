@@ -10,8 +10,12 @@ Inputs: the detections of the same images by N_m models (each a stage output, e.
 2. Greedy box NMS: the top remaining detection and every remaining detection whose box IoU
    with it is ``>= box_iou`` (0.55, inclusive) form a cluster, which is removed from the pool.
 3. Model voting: a cluster is kept only when it holds detections of at least N_v distinct
-   models (default N_v = N_m: every model must have seen the car). This removes one model's
-   false positives.
+   models. This removes one model's false positives. The paper sets N_v = N_m (every model
+   must have seen the car; :func:`gwme`'s default); the ``ensemble`` stage and ``nmr6d run``
+   default to a majority, N_v = N_m // 2 + 1 (:func:`majority_votes`: 2 of 2, 2 of 3, 3 of 4),
+   so that one model that misses a car -- or finds nothing at all, e.g. a checkpoint that
+   does not suit the data -- does not remove every car the others agree on. An input without
+   any detection, and a vote that leaves no detection, are warnings naming the input file.
 4. Merge: the translation is the IoU-weighted mean ``t = sum_i(S_i t_i) / sum_i(S_i)`` over the
    models i of the cluster (S_i the mesh-mask IoU); everything else -- rotation (quaternion and
    Euler), model id, top sub-classes, score, class probability, box, mask, area and the refine
@@ -39,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from nmr6d import provenance
 from nmr6d.detections import (
     DETECTIONS_NAME,
     S_ENSEMBLED,
@@ -48,10 +53,17 @@ from nmr6d.detections import (
     image_to_json,
     outputs_line,
     read_detections_doc,
+    read_detections_meta,
     write_stage_outputs,
 )
 from nmr6d.errors import UsageError
 from nmr6d.runner import add_parallel_arguments, file_digest, map_images, report_failures
+
+
+def majority_votes(n_models: int) -> int:
+    """The stage's default N_v: the fewest models that are a majority of ``n_models``."""
+    return int(n_models) // 2 + 1
+
 
 BOX_IOU = 0.55  # the paper's NMS threshold; a cluster takes box IoU >= this (inclusive)
 REASON_GWME = "gwme"  # refine.reason of a merged detection
@@ -105,7 +117,8 @@ def gwme(inputs: Sequence[ImageDetections], ious: Sequence[Sequence[float]] | No
     frame are taken from ``inputs[0]``). ``ious[m][j]``: the mesh-mask IoU in [0, 1] of
     ``inputs[m].detections[j]`` (default: each record's ``refine.iou_after``; ValueError when
     one is missing). ``votes``: N_v, the distinct models a cluster needs (default N_m =
-    ``len(inputs)``; 1..N_m). ``box_iou``: a detection joins a cluster when its box
+    ``len(inputs)``, the paper's; the stage's default is :func:`majority_votes`; 1..N_m).
+    ``box_iou``: a detection joins a cluster when its box
     IoU with the cluster's head is ``>=`` this. ``mean``: the plain mean-average ensemble.
 
     Each model contributes ONE translation to a cluster's mean, its best member's (highest IoU;
@@ -284,6 +297,7 @@ def ensemble(detection_files: Sequence[str | os.PathLike], data: str | os.PathLi
              progress: bool = True) -> dict[str, ImageDetections]:
     """GWME (or with ``mean`` the mean-average ensemble) of the models whose detections files
     (or stage folders holding ``detections.json``) are ``detection_files``, one per model;
+    ``votes``: N_v (default :func:`majority_votes`, not the paper's N_m: see the module docs);
     writes the stage's outputs into ``out`` (:func:`nmr6d.detections.write_stage_outputs`) and
     returns them.
 
@@ -292,13 +306,16 @@ def ensemble(detection_files: Sequence[str | os.PathLike], data: str | os.PathLi
     inputs (``refine.iou_after`` None, e.g. straight from ``predict``) are rendered from
     ``data``'s ``car_models_json`` (UsageError naming the file when ``data`` is None). Per
     image, resumable, in ``workers`` processes or on Ray (:func:`nmr6d.runner.map_images`);
-    an image that fails (e.g. an unknown model id) is reported and left out.
+    an image that fails (e.g. an unknown model id) is reported and left out. With ``data``,
+    every input must be of that folder's images (:func:`nmr6d.provenance.check`). A model
+    without any detection, and a vote that leaves none, are warnings on stderr naming the
+    input file(s).
     """
     files = [_detections_file(f) for f in detection_files]
     if len(files) < 2:
         raise UsageError(f"--detections needs at least 2 files (one per model), got "
                          f"{len(files)}")
-    n_votes = len(files) if votes is None else int(votes)
+    n_votes = majority_votes(len(files)) if votes is None else int(votes)
     if not 1 <= n_votes <= len(files):
         raise UsageError(f"--votes must be in 1..{len(files)} (the number of --detections "
                          f"files), got {votes}")
@@ -323,6 +340,14 @@ def ensemble(detection_files: Sequence[str | os.PathLike], data: str | os.PathLi
     if data is not None and not (Path(data) / CORPUS_DIR).is_dir():
         raise FileNotFoundError(2, "car models folder not found", os.fspath(Path(data) /
                                                                              CORPUS_DIR))
+    if data is not None:
+        for f, doc in zip(files, docs, strict=True):
+            provenance.check(doc, f, data, read_detections_meta(f))
+    n_in = [sum(len(r.detections) for r in doc.values()) for doc in docs]
+    for f, doc, n in zip(files, docs, n_in, strict=True):
+        if n == 0:
+            _warn(f"model {f} has no detections in any of its {len(doc)} image(s): it votes "
+                  f"for no car (a car needs {n_votes} of {len(files)} models)")
 
     context = {"inputs": [os.fspath(f) for f in files], "digests": digests,
                "data": None if data is None else os.fspath(data), "votes": n_votes,
@@ -338,6 +363,13 @@ def ensemble(detection_files: Sequence[str | os.PathLike], data: str | os.PathLi
         secs.append(r.get("seconds", 0.0))
         computed += int(r.get("computed_ious", 0))
     report_failures("ensemble", failed)
+    n_out = sum(len(r.detections) for r in res.values())
+    if n_out == 0 and sum(n_in) > 0:
+        empty = [os.fspath(f) for f, n in zip(files, n_in, strict=True) if n == 0]
+        _warn(f"the vote left no detection: none of the {sum(n_in)} input detections was "
+              f"seen by {n_votes} of the {len(files)} models"
+              + (f" (no detections at all: {', '.join(empty)})" if empty else "")
+              + "; --votes 1 keeps every car")
     write_stage_outputs(out, res, {
         "stage": "ensemble", "method": "mean" if mean else "gwme",
         "inputs": context["inputs"], "votes": n_votes, "mean": bool(mean),
@@ -368,7 +400,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                         "inputs lack (needed only then)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--votes", type=int, default=None, metavar="N",
-                   help="keep a car seen by at least N distinct models (default: all of them)")
+                   help="keep a car seen by at least N distinct models (default: a majority, "
+                        "N // 2 + 1 of N models; the paper used all N)")
     p.add_argument("--mean", action="store_true",
                    help="the plain mean-average ensemble instead (order by score, unweighted "
                         "mean translation), for comparison")
@@ -379,4 +412,4 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 __all__ = ["BOX_IOU", "box_ious", "ensemble", "ensemble_task", "fill_ious", "gwme",
-           "mesh_mask_ious", "register"]
+           "majority_votes", "mesh_mask_ious", "register"]

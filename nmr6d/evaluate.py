@@ -19,7 +19,15 @@ Inputs (:mod:`nmr6d.formats`): a ``.csv`` ground truth is read as Kaggle ``train
   A ``train.csv`` has none; with ``--data DIR`` they are counted from ``DIR/train_instances``
   (pixels at the data resolution times ``frame_scale ** -2``, the scale of the folder's camera
   against the Kaggle frame). When some car still has none, those six values are n/a.
-* ``--data DIR`` alone makes ``--gt`` default to ``DIR/train.csv``.
+* ``--data DIR`` alone makes ``--gt`` default to ``DIR/train.csv``. A folder holding
+  ApolloScape's own ``DIR/sim_mat.txt`` is scored with that matrix (validated: 79 x 79,
+  symmetric, diagonal 1, values in [0, 1]); ``--sim-mat F`` overrides both. Which matrix was
+  used is said on stderr and recorded in the ``--json`` output (``sim_mat``).
+* Ground truth is told from predictions by content (:mod:`nmr6d.kinds`): a swapped
+  ``--gt`` / ``--pred`` (or predictions given as ground truth, or the reverse) is refused with
+  one line saying which is which.
+* ``--pred`` may also be an nmr6d detections file or stage folder (its cars with model ids
+  and areas); with ``--data`` it must be of that folder's images (:mod:`nmr6d.provenance`).
 * ``--official`` reproduces the official ApolloScape evaluator's rotation distance: poses cast
   to float32 first and no clip of the acos argument (``--official-acos``: the missing clip
   alone, in float64).
@@ -43,14 +51,15 @@ import numpy as np
 
 from nmr6d.errors import UsageError
 from nmr6d.formats import (
-    N_CAR_MODELS,
     PoseTable,
     atomic_write_text,
     read_apollo_dir,
     read_submission_csv,
     read_train_csv,
 )
-from nmr6d.metrics import check_sim_mat, evaluate_abs, evaluate_rel
+from nmr6d.kinds import GT, PRED, sniff
+from nmr6d.metrics import evaluate_abs, evaluate_rel
+from nmr6d.metrics.simmat import read_sim_mat
 
 
 class EvalError(UsageError):
@@ -96,9 +105,50 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     return p
 
 
-def _load(path: Path, role: str) -> PoseTable:
+def _check_roles(gt_path: Path, pred_path: Path) -> None:
+    """Refuse predictions given as ground truth, ground truth given as predictions, or both
+    swapped: one line saying what each file is (:func:`nmr6d.kinds.sniff`)."""
+    if not (gt_path.exists() and pred_path.exists()):
+        return  # the reader names the missing one
+    g, p = sniff(gt_path), sniff(pred_path)
+    if not (g.readable and p.readable):
+        return  # a malformed file: its reader names the file and line first
+    if g.role == PRED and p.role == GT:
+        raise EvalError(f"--gt and --pred are swapped: --gt {gt_path} is predictions "
+                        f"({g.what}) and --pred {pred_path} is ground truth ({p.what}); pass "
+                        f"--gt {pred_path} --pred {gt_path}")
+    if g.role == PRED:
+        raise EvalError(f"--gt {gt_path} is predictions, not ground truth: {g.what}")
+    if p.role == GT:
+        raise EvalError(f"--pred {pred_path} is ground truth, not predictions: {p.what}")
+
+
+def _detections_file(path: Path) -> Path | None:
+    """The nmr6d detections file that ``path`` is or holds, else None."""
+    from nmr6d.detections import DETECTIONS_NAME
+
+    f = path / DETECTIONS_NAME if path.is_dir() else path
+    if f.is_file() and f.suffix.lower() == ".json" and sniff(f).role == PRED:
+        return f
+    return None
+
+
+def _load_detections(f: Path, data: Path | None) -> PoseTable:
+    from nmr6d import provenance
+    from nmr6d.detections import read_detections_doc, to_submission
+
+    images, meta = read_detections_doc(f)
+    if data is not None:
+        provenance.check(images, f, data, meta)
+    return PoseTable(to_submission(images))
+
+
+def _load(path: Path, role: str, data: Path | None = None) -> PoseTable:
     if not path.exists():
         raise EvalError(f"{role} not found: {path}")
+    dets = _detections_file(path) if role == "predictions" else None
+    if dets is not None:
+        return _load_detections(dets, data)
     if path.is_dir():
         return read_apollo_dir(path)
     if path.suffix.lower() != ".csv":
@@ -108,17 +158,17 @@ def _load(path: Path, role: str) -> PoseTable:
 
 
 def load_sim_mat(path: Path) -> np.ndarray:
-    """Read a 79 x 79 shape similarity matrix from ``.npy`` or whitespace-separated text."""
+    """Read a 79 x 79 shape similarity matrix from ``.npy`` or whitespace-separated text,
+    validated (:func:`nmr6d.metrics.simmat.read_sim_mat`: errors name the file and line)."""
     if not path.exists():
         raise EvalError(f"similarity matrix not found: {path}")
-    try:
-        m = np.load(path) if path.suffix.lower() == ".npy" else np.loadtxt(path, ndmin=2)
-    except (ValueError, OSError) as e:
-        raise EvalError(f"{path}: cannot read a similarity matrix ({e})") from None
-    try:
-        return check_sim_mat(m)
-    except ValueError as e:
-        raise EvalError(f"{path}: {e} ({N_CAR_MODELS}x{N_CAR_MODELS} expected)") from None
+    return read_sim_mat(path)
+
+
+def _say_sim_mat(source: dict[str, str]) -> None:
+    how = {"option": "--sim-mat", "file": "the data folder's own (ApolloScape's) file",
+           "computed": "computed from the meshes (nmr6d.similarity)"}[source["source"]]
+    print(f"nmr6d eval: similarity matrix: {source['path']} ({how})", file=sys.stderr)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -139,21 +189,23 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
     gt_path = args.gt if args.gt is not None else (data / "train.csv" if data else None)
     if gt_path is None:
         raise EvalError("--gt is required (or --data DIR, whose train.csv is the default)")
-    sim_mat = None
+    sim_mat, sim_source = None, None
     if want_abs:
         if args.sim_mat is not None:
             sim_mat = load_sim_mat(args.sim_mat)
+            sim_source = {"source": "option", "path": str(args.sim_mat)}
         elif data is not None:
-            from nmr6d.similarity import folder_similarity
+            from nmr6d.similarity import data_similarity
 
-            sim_mat = folder_similarity(data)
+            sim_mat, sim_source = data_similarity(data)
         else:
             raise EvalError(
                 "A3DP-Abs needs the 79x79 shape similarity matrix: --data DIR (computed from "
                 "DIR/car_models_json and cached) or --sim-mat F (.npy or text, e.g. "
                 "ApolloScape's sim_mat.txt). Use --metric rel to evaluate without it.")
+    _check_roles(gt_path, args.pred)
     gt = _load(gt_path, "ground truth")
-    pred = _load(args.pred, "predictions")
+    pred = _load(args.pred, "predictions", data)
     if not any(pred.values()):
         print(f"nmr6d eval: warning: {args.pred} holds no predictions "
               f"({'no <ImageId>.json file' if not pred else 'no car'}); every ground-truth car "
@@ -164,9 +216,12 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         raise EvalError(f"{len(unknown)} prediction image(s) of {args.pred} are not in the "
                         f"ground truth {gt_path}: {shown}")
     report: dict[str, Any] = {"gt": str(gt_path), "pred": str(args.pred)}
+    if sim_source is not None:
+        _say_sim_mat(sim_source)
+        report["sim_mat"] = sim_source
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # absurd poses: no match
         if want_abs:
-            report["abs"] = _abs(args, data, gt, pred, sim_mat)
+            report["abs"] = {**_abs(args, data, gt, pred, sim_mat), "sim_mat": sim_source}
         if want_rel:
             if want_abs:
                 print()

@@ -171,9 +171,11 @@ def run(data: str | os.PathLike, ckpts: Sequence[str | os.PathLike], out: str | 
         stages.append(s)
         finals.append(s.folder)
     if len(ckpts) > 1:
-        from nmr6d.ensemble import ensemble
+        from nmr6d.ensemble import ensemble, majority_votes
 
-        ek = {"inputs": [_stage_key(f) for f in finals], "votes": votes}
+        # the resolved N_v (the default changed from all models to a majority)
+        ek = {"inputs": [_stage_key(f) for f in finals],
+              "votes": majority_votes(len(finals)) if votes is None else votes}
         stages.append(_run_stage("ensemble", "ensemble", o, ek, lambda f: ensemble(
             [x / DETECTIONS_NAME for x in finals], data, f, votes=votes, **par),
             rerun_from("ensemble", "ensemble"), n))
@@ -192,17 +194,19 @@ def _count_images(data: str, part: str) -> int:
 
 class Scorer:
     """A3DP-Rel and A3DP-Abs of detections against a data folder's labels: the folder's own
-    similarity matrix (its ``car_models_json``) and ground-truth areas (full-resolution px, from
+    similarity matrix (its ``sim_mat.txt``, else that of its ``car_models_json``) and
+    ground-truth areas (full-resolution px, from
     its per-image meta or, where it has none, its instance masks), loaded once."""
 
     def __init__(self, data: str | os.PathLike, part: str = "train"):
         from nmr6d.data import gt_areas_from_instances, load_kaggle
         from nmr6d.formats import PoseTable
-        from nmr6d.similarity import folder_similarity
+        from nmr6d.similarity import data_similarity
 
         self.ds = load_kaggle(data, part=part)
         self.labelled = part == "train" and any(self.ds.labels.values())
-        self.sim = folder_similarity(data) if self.labelled else None
+        # the folder's own sim_mat.txt (ApolloScape's) when it has one, else its meshes'
+        self.sim, self.sim_source = data_similarity(data) if self.labelled else (None, None)
         self.gt = PoseTable({i: self.ds.cars(i) for i in self.ds.image_ids})
         gt_areas_from_instances(data, self.gt)
 
@@ -216,7 +220,8 @@ class Scorer:
         has_area = all(c.area is not None for t in (gt, pred) for cars in t.values()
                        for c in cars)
         return {"rel": evaluate_rel(gt, pred).to_dict(),
-                "abs": evaluate_abs(gt, pred, self.sim, require_area=has_area).to_dict(),
+                "abs": {**evaluate_abs(gt, pred, self.sim, require_area=has_area).to_dict(),
+                        "sim_mat": self.sim_source},
                 "iou": _iou_summary(res)}
 
 
@@ -310,7 +315,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--score-threshold", type=float, default=None,
                    help="minimum detection score (default: the checkpoint's)")
     p.add_argument("--votes", type=int, default=None,
-                   help="GWME: distinct models a cluster needs (default: all of them)")
+                   help="GWME: distinct models a cluster needs (default: a majority, N // 2 + 1 "
+                        "of N checkpoints; the paper used all N)")
     add_refine_arguments(p)
     add_parallel_arguments(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bars")

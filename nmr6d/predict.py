@@ -39,6 +39,7 @@ from nmr6d.detections import (
 )
 from nmr6d.detector import DualHeadsDetector, net_intrinsics, paste_mask, prepare_image
 from nmr6d.geometry import Intrinsics
+from nmr6d.provenance import data_record
 from nmr6d.runner import add_parallel_arguments, file_digest, map_images, report_failures
 
 # --------------------------------------------------------------------------------------------
@@ -244,6 +245,7 @@ def predict(data: str | os.PathLike, ckpt: str | os.PathLike, out: str | os.Path
         secs.append(r.get("seconds", 0.0))
     report_failures("predict", failed)
     write_stage_outputs(out, res, {"stage": "predict", "checkpoint": os.fspath(ckpt),
+                                   "data": data_record(data, part),
                                    "score_threshold": thr, "failed": failed,
                                    "seconds_per_image": float(np.mean(secs)) if secs else 0.0})
     return res

@@ -17,6 +17,12 @@ border raises a warning (its IoUs are then cropped). The hard z-buffer rasterise
 (:func:`nmr6d.render.hard_rasterize`) renders every model into its own view of a
 :class:`~nmr6d.render.ViewSet` in one launch per heading.
 
+A data folder's matrix (:func:`data_similarity`, what ``nmr6d eval --data`` and ``nmr6d run``
+score with): ApolloScape's own ``DIR/sim_mat.txt`` when the folder holds one (validated by
+:func:`nmr6d.metrics.simmat.read_sim_mat`; the official evaluator scores with that file, and
+the matrix computed here differs from it by up to 0.0082 on the 79 real meshes), else the
+matrix of ``DIR/car_models_json`` computed here (:func:`folder_similarity`).
+
 Caching: the matrix is stored as ``.npy`` with a ``.key`` text file beside it holding
 :func:`corpus_hash` of the models (and the render settings); a later call with the same models
 loads it. A cached file without a key (e.g. an official ``sim_mat.npy``) is trusted as is.
@@ -45,6 +51,8 @@ SIM_TRANSLATION = np.array([0.0, 0.0, 5.5])
 #: The render window (pixels, corner-origin).
 SIM_INTRINSICS = Intrinsics(160.0, 160.0, 128.0, 128.0, 256, 256)
 SIM_FILE = "sim_mat.npy"
+#: ApolloScape's matrix file, looked for at the top of a data folder.
+APOLLO_SIM_FILE = "sim_mat.txt"
 _SETTINGS_TAG = "nmr6d-sim-v1 t=(0,0,5.5) b=linspace(0,pi,10) a=c=0 K=256x256 f=160 hard"
 
 
@@ -190,8 +198,29 @@ def folder_similarity(data: str | os.PathLike) -> np.ndarray:
     return sim
 
 
+def data_similarity(data: str | os.PathLike) -> tuple[np.ndarray, dict[str, str]]:
+    """The similarity matrix a data folder is scored with, and where it came from.
+
+    ``DIR/sim_mat.txt`` (ApolloScape's file) when present, read and validated (79 x 79, or the
+    size of ``DIR/car_models_json``; symmetric, diagonal 1, values in [0, 1]; a bad file is a
+    ValueError naming it and the line), else :func:`folder_similarity` of the folder's meshes.
+    Returns ((79, 79) float64 ``[pred_id, gt_id]``, ``{"source": "file" | "computed",
+    "path": the file or the mesh folder}``).
+    """
+    from nmr6d.metrics.simmat import read_sim_mat
+
+    root = Path(data)
+    f = root / APOLLO_SIM_FILE
+    if f.is_file():
+        meshes = root / "car_models_json"
+        n = len(list(meshes.glob("*.json"))) if meshes.is_dir() else None
+        return read_sim_mat(f, size=n), {"source": "file", "path": os.fspath(f)}
+    return folder_similarity(root), {"source": "computed",
+                                     "path": os.fspath(root / "car_models_json")}
+
+
 __all__ = [
-    "SIM_HEADINGS", "SIM_INTRINSICS", "SIM_TRANSLATION", "compute_similarity", "corpus_hash",
-    "corpus_similarity", "default_cache_dir", "folder_similarity", "silhouettes",
-    "similarity_matrix",
+    "APOLLO_SIM_FILE", "SIM_HEADINGS", "SIM_INTRINSICS", "SIM_TRANSLATION", "compute_similarity",
+    "corpus_hash", "corpus_similarity", "data_similarity", "default_cache_dir",
+    "folder_similarity", "silhouettes", "similarity_matrix",
 ]

@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from nmr6d import provenance
 from nmr6d.detections import (
     S_REFINED,
     S_SKIPPED,
@@ -42,6 +43,7 @@ from nmr6d.detections import (
     image_to_json,
     quat_to_label_euler,
     read_detections_doc,
+    read_detections_meta,
     write_stage_outputs,
 )
 from nmr6d.refine.records import (
@@ -300,6 +302,8 @@ def refine(data: str | os.PathLike, detections: str | os.PathLike, out: str | os
         raise FileNotFoundError(2, "detections file not found", str(src))
     digest = file_digest(src)
     inputs = _cached_detections(os.fspath(src.resolve()), digest)
+    src_meta = read_detections_meta(src)
+    provenance.check(inputs, src, data, src_meta)  # detections of another folder: refused
     ids = list(inputs) if image_ids is None else list(image_ids)
     context = {"data": os.fspath(data), "detections": os.fspath(src.resolve()),
                "digest": digest, "config": cfg.to_json()}
@@ -321,6 +325,7 @@ def refine(data: str | os.PathLike, detections: str | os.PathLike, out: str | os
     report_failures("refine", failed)
     write_stage_outputs(out, res, {
         "stage": "refine" if cfg.nmr else "gsi", "input": os.fspath(src),
+        **({"data": src_meta["data"]} if "data" in src_meta else {}),
         "config": cfg.to_json(), "failed": failed,
         "seconds_per_image": {k: float(np.mean(v)) if v else 0.0 for k, v in secs.items()}})
     return res
