@@ -6,8 +6,10 @@ imports the other.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import os
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +25,14 @@ CHECKPOINT_VERSION = 1
 
 class CheckpointError(ValueError):
     """A checkpoint file that exists but cannot be used (corrupt, wrong format or model)."""
+
+
+def image_ids_record(image_ids: Iterable[str]) -> dict[str, Any]:
+    """What a checkpoint records of the folder it was trained on (``data_ids``): the number of
+    images and the SHA-256 of their sorted ids, one a line -- all that its train / val split
+    depends on (:meth:`nmr6d.data.KaggleDataset.split`), whatever the folder's path."""
+    ids = sorted(str(i) for i in image_ids)
+    return {"n": len(ids), "sha256": hashlib.sha256("\n".join(ids).encode()).hexdigest()}
 
 
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
@@ -85,8 +95,8 @@ def export_checkpoint(src: str | os.PathLike, dst: str | os.PathLike,
     ck = load_checkpoint(src)
     model = {k: (v.half() if half and v.is_floating_point() else v)
              for k, v in ck["model"].items()}
-    keep = {k: ck[k] for k in ("format", "version", "config", "train_config", "step", "epoch",
-                               "iteration") if k in ck}
+    keep = {k: ck[k] for k in ("format", "version", "config", "train_config", "data_ids",
+                               "step", "epoch", "iteration") if k in ck}
     atomic_torch_save({**keep, "model": model, "exported": {"half": bool(half)}}, dst)
     return Path(dst)
 
@@ -94,6 +104,6 @@ def export_checkpoint(src: str | os.PathLike, dst: str | os.PathLike,
 
 __all__ = [
     "CHECKPOINT_FORMAT", "CHECKPOINT_NAME", "CHECKPOINT_VERSION", "CheckpointError",
-    "atomic_torch_save", "checkpoint_file", "export_checkpoint", "load_checkpoint",
-    "load_detector",
+    "atomic_torch_save", "checkpoint_file", "export_checkpoint", "image_ids_record",
+    "load_checkpoint", "load_detector",
 ]

@@ -325,6 +325,9 @@ def ensemble(detection_files: Sequence[str | os.PathLike], data: str | os.PathLi
             raise UsageError(f"--out {out} would overwrite the input {f}")
     digests = [file_digest(f) if f.is_file() else "" for f in files]
     docs = [_cached_doc(os.fspath(f), h) for f, h in zip(files, digests, strict=True)]
+    if data is not None:
+        for f, doc in zip(files, docs, strict=True):
+            provenance.check(doc, f, data, read_detections_meta(f))
 
     ids: list[str] = list(dict.fromkeys(i for doc in docs for i in doc))
     for f, doc in zip(files, docs, strict=True):
@@ -340,9 +343,6 @@ def ensemble(detection_files: Sequence[str | os.PathLike], data: str | os.PathLi
     if data is not None and not (Path(data) / CORPUS_DIR).is_dir():
         raise FileNotFoundError(2, "car models folder not found", os.fspath(Path(data) /
                                                                              CORPUS_DIR))
-    if data is not None:
-        for f, doc in zip(files, docs, strict=True):
-            provenance.check(doc, f, data, read_detections_meta(f))
     n_in = [sum(len(r.detections) for r in doc.values()) for doc in docs]
     for f, doc, n in zip(files, docs, n_in, strict=True):
         if n == 0:

@@ -194,19 +194,40 @@ def predict_task(context: Mapping[str, Any], image_id: str) -> dict:
 
 def split_ids(ds: KaggleDataset, ckpt: str | os.PathLike, split: str) -> list[str]:
     """The images of ``ds`` in the training run's ``split`` ("val": held out, "train": trained
-    on), recomputed from the checkpoint's val_fraction and seed (``KaggleDataset.split``)."""
-    from nmr6d.checkpoint import load_checkpoint
+    on), recomputed from the checkpoint's val_fraction and seed (``KaggleDataset.split``).
+
+    The split exists only on the folder the checkpoint was trained on (the same image ids:
+    its ``data_ids`` record, or for a checkpoint without one the same folder path); on any
+    other folder it would pick an arbitrary few images, none of which the detector saw, so
+    that is refused (UsageError, one line with the counts)."""
+    from nmr6d.checkpoint import image_ids_record, load_checkpoint
     from nmr6d.errors import UsageError
 
     if split not in ("train", "val"):
         raise UsageError(f"--split must be 'train' or 'val', got {split!r}")
-    tc = load_checkpoint(ckpt).get("train_config", {})
+    ck = load_checkpoint(ckpt)
+    tc = ck.get("train_config", {})
     vf = float(tc.get("val_fraction", 0.0) or 0.0)
     if vf <= 0:
         raise UsageError(f"--split {split}: {ckpt} was trained without --val-fraction, so it "
                          "has no held-out images")
     train_part, val_part = ds.split(vf, int(tc.get("seed", 0)))
-    return list((val_part if split == "val" else train_part).image_ids)
+    picked = list((val_part if split == "val" else train_part).image_ids)
+    rec, here = ck.get("data_ids"), image_ids_record(ds.image_ids)
+    trained_on = str(tc.get("data", "?"))
+    if isinstance(rec, dict):
+        same = rec.get("sha256") == here["sha256"]
+        what = f"{rec.get('n', '?')} images of {trained_on}"
+    else:  # a checkpoint from before data_ids: only the path tells
+        same = os.path.isdir(trained_on) and os.path.samefile(trained_on, ds.root)
+        what = f"{trained_on}, whose image list it does not record"
+    if not same:
+        raise UsageError(
+            f"--split {split}: {ckpt} was trained on another folder ({what}) than {ds.root} "
+            f"({here['n']} images): its {split} split does not exist here and would pick "
+            f"{len(picked)} of the {here['n']} images, all new to the detector; drop --split "
+            f"to predict on all {here['n']}")
+    return picked
 
 
 def predict(data: str | os.PathLike, ckpt: str | os.PathLike, out: str | os.PathLike, *,

@@ -66,6 +66,7 @@ from nmr6d.checkpoint import (
     CheckpointError,
     atomic_torch_save,
     export_checkpoint,
+    image_ids_record,
     load_checkpoint,
     load_detector,
 )
@@ -429,6 +430,7 @@ def _train_loop(rank: int, cfg: TrainConfig, device: torch.device) -> dict[str, 
         atomic_torch_save({
             "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
             "config": dcfg.to_dict(), "train_config": _cfg_dict(cfg),
+            "data_ids": image_ids_record(ds.image_ids),  # predict --split checks the folder
             "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
             "loss": {k: v.detach().cpu() for k, v in loss.state_dict().items()},
             "optimizer": opt.state_dict(), "step": step, "epoch": epoch_, "iteration": it_,

@@ -222,14 +222,18 @@ def test_stage_end_to_end(tmp_path, capsys) -> None:
 
     got, meta = read_detections_doc(tmp_path / "o1")
     assert list(got) == ["i0", "i1", "i2"]
-    assert meta["stage"] == "ensemble" and meta["votes"] == 3 and meta["mean"] is False
+    # the stage's default N_v is a majority (2 of 3), not the paper's all (3)
+    assert meta["stage"] == "ensemble" and meta["votes"] == 2 and meta["mean"] is False
     assert meta["inputs"][0].endswith("detections.json") and len(meta["inputs"]) == 3
     assert meta["seconds_per_image"] >= 0
     for iid in got:  # the stage is gwme per image (a missing image: no detections)
         ins = [res.get(iid, image()) for res in models]
-        assert image_to_json(got[iid]) == image_to_json(gwme(ins))
+        assert image_to_json(got[iid]) == image_to_json(gwme(ins, votes=2))
     assert len(got["i0"].detections) == 2  # model 1's extra car has one vote of 3
-    assert got["i2"].detections == []  # model 2 saw nothing there
+    assert len(got["i2"].detections) == 2  # model 2 saw nothing there: 2 of 3 still agree
+    # the paper's N_v = N_m: a car must be seen by all three, so i2 keeps none
+    assert main([*base, "--out", str(tmp_path / "o5"), "--votes", "3"]) == 0
+    assert read_detections(tmp_path / "o5")["i2"].detections == []
     assert (tmp_path / "o1" / "submission.csv").read_text().startswith("ImageId")
     assert sorted(p.name for p in (tmp_path / "o1" / "results").iterdir())[:2] == [
         "i0.json", "i1.json"]

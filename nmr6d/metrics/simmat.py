@@ -93,24 +93,27 @@ def read_sim_mat(path: str | os.PathLike, size: int | None = None) -> np.ndarray
     def at(i: int, j: int) -> str:
         return f"{src} {where} {i + 1}, column {j + 1}"
 
+    def v(i: int, j: int) -> str:
+        return repr(float(m[i, j]))
+
     bad = np.argwhere(~np.isfinite(m))
     if bad.size:
         i, j = bad[0]
-        raise ValueError(f"{at(i, j)}: {m[i, j]!r} is not finite")
+        raise ValueError(f"{at(i, j)}: {v(i, j)} is not finite")
     bad = np.argwhere((m < 0) | (m > 1))
     if bad.size:
         i, j = bad[0]
-        raise ValueError(f"{at(i, j)}: {m[i, j]!r} is outside [0, 1] (a silhouette IoU)")
+        raise ValueError(f"{at(i, j)}: {v(i, j)} is outside [0, 1] (a silhouette IoU)")
     bad = np.flatnonzero(np.abs(np.diag(m) - 1.0) > SIM_TOL)
     if bad.size:
         i = int(bad[0])
         raise ValueError(f"{at(i, i)}: the diagonal must be 1 (a model is its own shape), "
-                         f"got {m[i, i]!r}")
+                         f"got {v(i, i)}")
     bad = np.argwhere(np.abs(m - m.T) > SIM_TOL)
     if bad.size:
         i, j = bad[0]
-        raise ValueError(f"{at(i, j)}: {m[i, j]!r} but {where} {j + 1}, column {i + 1}: "
-                         f"{m[j, i]!r} (the matrix must be symmetric)")
+        raise ValueError(f"{at(i, j)}: {v(i, j)} but {where} {j + 1}, column {i + 1}: "
+                         f"{v(j, i)} (the matrix must be symmetric)")
     if n == N_CAR_MODELS:
         return m
     full = np.zeros((N_CAR_MODELS, N_CAR_MODELS))
