@@ -19,8 +19,8 @@ border raises a warning (its IoUs are then cropped). The hard z-buffer rasterise
 
 A data folder's matrix (:func:`data_similarity`, what ``nmr6d eval --data`` and ``nmr6d run``
 score with): ApolloScape's own ``DIR/sim_mat.txt`` when the folder holds one (validated by
-:func:`nmr6d.metrics.simmat.read_sim_mat`; the official evaluator scores with that file, and
-the matrix computed here differs from it by up to 0.0082 on the 79 real meshes), else the
+:func:`nmr6d.metrics.simmat.read_sim_mat`; the official evaluator scores with that file; a
+matrix computed from the 79 real meshes was reported up to 0.0082 away from it), else the
 matrix of ``DIR/car_models_json`` computed here (:func:`folder_similarity`).
 
 Caching: the matrix is stored as ``.npy`` with a ``.key`` text file beside it holding
