@@ -10,11 +10,13 @@ and a results folder share their ``<ImageId>.json`` lists of cars, so a swapped 
   first number is >= 4 (no angle in radians) or whose last one is > 1.5 (no confidence in
   [0, 1]); predictions when some car's first number is not a whole number (an angle, never a
   model id).
-* ApolloScape folder: ground truth when a car has ``visible_rate`` (only ground truth carries
-  it) or no car has a ``score``; predictions when no car has ``visible_rate`` and some car has
-  a ``score`` other than 1.0. A folder holding ``detections.json`` (an nmr6d stage's output)
-  and an nmr6d ``detections.json`` file are predictions.
-* Otherwise (no car, every score 1.0, unreadable): unknown, and the reader decides.
+* ApolloScape folder: predictions when some car has a ``score`` other than 1.0 (the official
+  results files carry ``score`` and ``visible_rate``); ground truth when no car has a
+  ``score`` (the official ground truth) or every score is 1.0 and cars carry
+  ``visible_rate`` (ground truth as nmr6d writes it). A folder holding ``detections.json``
+  (an nmr6d stage's output) and an nmr6d ``detections.json`` file are predictions.
+* Otherwise (no car, every score 1.0 without ``visible_rate``, unreadable): unknown, and the
+  reader decides.
 
 Only the first :data:`MAX_FILES` files of a folder are looked at: enough to tell, cheap on a
 full data set.
@@ -108,12 +110,13 @@ def _apollo_kind(folder: Path) -> Kind:
             if "score" in c:
                 n_score += 1
                 n_score1 += c["score"] == 1.0
-    if n_vis:
-        return Kind(GT, "an ApolloScape ground-truth folder (its cars carry visible_rate)")
-    if n_cars and not n_score:
-        return Kind(GT, "an ApolloScape ground-truth folder (its cars carry no score)")
     if n_score > n_score1:
         return Kind(PRED, "an ApolloScape results folder (its cars carry detection scores)")
+    if n_cars and not n_score:
+        return Kind(GT, "an ApolloScape ground-truth folder (its cars carry no score)")
+    if n_cars and n_vis:
+        return Kind(GT, "an ApolloScape ground-truth folder (visible_rate and every score 1.0, "
+                        "as nmr6d writes ground truth)")
     return Kind(None, "an ApolloScape folder")
 
 

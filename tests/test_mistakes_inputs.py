@@ -141,6 +141,19 @@ def test_eval_apollo_ground_truth_as_predictions_is_refused(a, files, capsys):
     _one_line(capsys, "eval", f"--pred {files / 'gt_dir'} is ground truth", "visible_rate")
 
 
+def test_eval_takes_official_style_results_with_visible_rate(a, files, tmp_path, capsys):
+    # ApolloScape's own results files carry score and visible_rate: predictions, not refused
+    res = tmp_path / "res"
+    res.mkdir()
+    for p in (files / "res").iterdir():
+        cars = json.loads(p.read_text())
+        (res / p.name).write_text(json.dumps([{**c, "visible_rate": 1.0} for c in cars]))
+    assert main(["eval", "--gt", str(a / "train.csv"), "--pred", str(res), "--metric", "rel",
+                 "--json", str(tmp_path / "o.json")]) == 0
+    assert json.loads((tmp_path / "o.json").read_text())["rel"]["mAP"] > 0.9
+    capsys.readouterr()
+
+
 def test_eval_right_way_round_still_scores(a, files, capsys):
     # the same files the right way round: exit 0 and a real score (A3DP-Rel ignores shape)
     assert main(["eval", "--gt", str(a / "train.csv"), "--pred", str(files / "sub.csv"),
