@@ -298,8 +298,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--part", choices=("train", "test"), default="train",
                    help="which images: train_images or test_images")
     p.add_argument("--split", choices=("train", "val"), default=None,
-                   help="only the training run's held-out (val) or trained-on images "
-                        "(default: all)")
+                   help="only the training run's held-out (val) or trained-on images, on the "
+                        "folder it was trained on (another folder is refused; default: all)")
     p.add_argument("--score-threshold", type=float, default=None,
                    help="minimum detection score (default: the checkpoint's, 0.3)")
     p.add_argument("--threads", type=int, default=None, help="torch threads")

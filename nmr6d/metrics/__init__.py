@@ -6,6 +6,12 @@ under a second per metric on one core (``experiments/bench_metrics.py``).
 
 Poses are ``a b c x y z`` (radians, metres, OpenCV camera frame; R = Rz(c) Ry(b) Rx(a)).
 
+Modules (one job each; everything public is importable from ``nmr6d.metrics``):
+``common`` (thresholds, image order, batching), ``distances`` (pose distances of both
+metrics), ``simmat`` (the shape similarity matrix: validation, ``sim_mat.txt`` files),
+``a3dp_abs`` (matching, COCO accumulation, :class:`AbsResult`), ``a3dp_rel`` (matching,
+average precision, :class:`RelResult`), ``area`` (:func:`mesh_area`).
+
 A3DP-Abs
 --------
 * Pair distances: shape similarity ``sim_mat[pred_id, gt_id]``; translation ``|t_p - t_g|`` in
