@@ -76,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int, default=20, help="refiner iterations (20)")
     p.add_argument("--stop-iou", type=float, default=0.95,
                    help="refiners stop once the hard IoU exceeds this (0.95, the paper's; "
-                        "> 1: never)")
+                        "1: never; must lie in (0, 1])")
     p.add_argument("--prior-weight", type=float, default=PRIOR_WEIGHT,
                    help=f"translation prior weight of the *_p pipelines ({PRIOR_WEIGHT})")
     p.add_argument("--pipelines", default="", help="comma list (default all)")

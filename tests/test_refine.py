@@ -108,7 +108,7 @@ def test_sigma_annealing_removes_depth_bias(car, mask) -> None:
     """At a fixed sigma 0.5 the soft silhouette's fat edge leaves the refined car too far away
     (the soft optimum); annealing to 0.05 brings the depth error down (refine module docs)."""
     start = CarInput(*car, R_TRUE, T_TRUE + DELTA, mask)
-    base = dict(optimizer="rprop", iterations=20, stop_iou=1.01, roi_max_px=64)
+    base = dict(optimizer="rprop", iterations=20, stop_iou=1.0, roi_max_px=64)
     fixed = refine_car(start, K, RefineConfig(**base))
     anneal = refine_car(start, K, RefineConfig(**base, sigma_final=0.05))
     dz_fixed, dz_anneal = fixed.t[2] - T_TRUE[2], anneal.t[2] - T_TRUE[2]
@@ -287,7 +287,7 @@ def test_lr_means_metres_at_any_roi_size(car, mask) -> None:
     start = T_TRUE + [0.3, 0.1, 0.0]
     moves = {}
     for px in (64, 128):
-        cfg = RefineConfig(iterations=5, stop_iou=1.1, roi_max_px=px)
+        cfg = RefineConfig(iterations=5, stop_iou=1.0, roi_max_px=px)
         r = refine_car(CarInput(*car, R_TRUE, start, mask), K, cfg)
         moves[px] = r.t_history[-1] - start
     a, b = moves[64], moves[128]

@@ -85,6 +85,16 @@ class CarInput:
         self.R = np.asarray(self.R, dtype=np.float64).reshape(3, 3)
         self.t = np.asarray(self.t, dtype=np.float64).reshape(3)
         self.mask = as_mask(self.mask, "mask")
+        v, f = self.vertices, self.faces
+        if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0 or not np.all(np.isfinite(v)):
+            raise ValueError(f"CarInput: vertices must be a non-empty, finite (N, 3) array, "
+                             f"got shape {v.shape}")
+        if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0 or f.dtype.kind not in "iu":
+            raise ValueError(f"CarInput: faces must be a non-empty (M, 3) integer array, got "
+                             f"shape {f.shape} of {f.dtype}")
+        if f.min() < 0 or f.max() >= len(v):
+            raise ValueError(f"CarInput: faces index vertices 0..{len(v) - 1}, got indices "
+                             f"{int(f.min())}..{int(f.max())}")
         if not (np.all(np.isfinite(self.R)) and np.all(np.isfinite(self.t))):
             raise ValueError("CarInput: R and t must be finite")
         if self.box is not None:
@@ -182,6 +192,8 @@ class RefineConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be positive and finite, got {v!r}")
+        if not (math.isfinite(self.stop_iou) and 0.0 < self.stop_iou <= 1.0):
+            raise ValueError(f"stop_iou must lie in (0, 1], got {self.stop_iou!r}")
         if self.iterations < 0:
             raise ValueError(f"iterations must be >= 0, got {self.iterations}")
         if self.roi_max_px < 8:

@@ -14,6 +14,7 @@ Every check raises a ValueError naming the argument, before any launch.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from types import SimpleNamespace
 
@@ -205,6 +206,21 @@ def check_rotations(name: str, R: np.ndarray) -> None:
         b = int(bad[0])
         raise ValueError(f"{name}[{b}] is not a rotation: |R R^T - I| = {err[b]:.3g} "
                          f"(tolerance {_ROT_TOL:g}), det = {det[b]:.6g}")
+
+
+_K_FIELDS = ("fx", "fy", "cx", "cy")
+
+
+def check_views(views: ViewSet, dtype: str) -> None:
+    """ValueError naming the view and the field when an intrinsic is not finite in ``dtype``
+    (fx = 1e39 is finite in float64 but inf in a float32 rasteriser: NaN gradients)."""
+    big = float(np.finfo(NP_DTYPES[dtype]).max)
+    for k, row in enumerate(views.K):
+        for name, x in zip(_K_FIELDS, row, strict=True):
+            if not (math.isfinite(x) and abs(x) <= big):
+                raise ValueError(f"views[{k}].{name} = {float(x)!r} is beyond {dtype}'s range "
+                                 f"(|x| <= {big:.3g}): rescale the view or use "
+                                 "dtype='float64'")
 
 
 def check_inst_view(B: int, inst_view, views: ViewSet) -> np.ndarray:

@@ -15,7 +15,7 @@ from kernels import hard as khard
 from kernels import project as kproject
 from kernels.common import view_layout
 
-from .batch import MeshBatch, ViewSet, check_finite, check_inst_view, check_poses
+from .batch import MeshBatch, ViewSet, check_finite, check_inst_view, check_poses, check_views
 from .launch import run_bands
 from .settings import DTYPES, NP_DTYPES
 
@@ -55,6 +55,7 @@ def hard_rasterize(
     check_finite("meshes vertices", mesh.vertices, dtype)
     R, _, t = check_poses(B, R, None, t, dtype, rname="R")
     iv = check_inst_view(B, inst_view, views)
+    check_views(views, dtype)
     sc, npd = DTYPES[dtype], NP_DTYPES[dtype]
     kp, kh = kproject.kernels(sc), khard.kernels(sc)
     d = wp.get_device(device)

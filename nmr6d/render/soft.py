@@ -28,7 +28,15 @@ from kernels import project as kproject
 from kernels import soft as ksoft
 from kernels.common import sat_marks, view_layout
 
-from .batch import MeshBatch, ViewSet, check_finite, check_inst_view, check_poses, mask_values
+from .batch import (
+    MeshBatch,
+    ViewSet,
+    check_finite,
+    check_inst_view,
+    check_poses,
+    check_views,
+    mask_values,
+)
 from .buffers import Pixels, Records
 from .launch import Launches, Uploads, run_bands
 from .settings import DTYPES, NP_DTYPES, RasterMemoryError, RasterSettings
@@ -37,9 +45,11 @@ from .settings import DTYPES, NP_DTYPES, RasterMemoryError, RasterSettings
 @dataclass(frozen=True, eq=False)
 class SoftCall:
     """What one forward leaves for its backward: its number (the rasteriser's buffers hold
-    this call's state while it is the latest), settings, inputs as given (R0 [B, 3, 3], omega
-    [B, 3] rad, t [B, 3] m, inst_view [B]; for a rerun), the pose arrays whose gradients the
-    backward fills, and its tapes (projection, one per thread share, per-pixel pass)."""
+    this call's state while it is the latest), settings, its inputs (R0 [B, 3, 3], omega
+    [B, 3] rad, t [B, 3] m, inst_view [B]; for a rerun: copies of numpy inputs, so changing
+    the caller's arrays in place later changes nothing; Warp arrays of omega and t as
+    given), the pose arrays whose gradients the backward fills, and its tapes (projection,
+    one per thread share, per-pixel pass)."""
 
     generation: int
     settings: RasterSettings
@@ -267,12 +277,13 @@ class SoftRasterizer:
         B, dtype = self.mesh.n_instances, self.settings.dtype
         if not isinstance(views, ViewSet):
             raise ValueError("views must be a ViewSet")
+        check_views(views, dtype)
         if omega is None:
             omega = np.zeros((B, 3))
         if not isinstance(omega, wp.array) and not isinstance(t, wp.array):
             R0, omega, t = check_poses(B, R0, omega, t, dtype)
         else:
-            R0 = check_poses(B, R0, np.zeros((B, 3)), np.zeros((B, 3)))[0]
+            R0 = check_poses(B, R0, np.zeros((B, 3)), np.zeros((B, 3)), dtype)[0]
             for name, a in (("omega", omega), ("t", t)):
                 if not isinstance(a, wp.array):
                     check_finite(name, np.asarray(a, np.float64), dtype)
@@ -290,8 +301,12 @@ class SoftRasterizer:
         output's ``alpha`` is a buffer the next forward overwrites, unless ``fresh_output``
         (a new array each call, as the torch bridge needs for the tensors it hands out).
         """
-        given = (R0, omega, t, inst_view)
         R0, omega, t, iv = self._check_inputs(R0, omega, t, views, inst_view)
+        # the call keeps copies of what it may read again (a rerun for the torch bridge): a
+        # caller's array changed in place afterwards must not change this call's gradient
+        # (Warp arrays of omega / t are read zero-copy; the bridge guards its tensors)
+        given = tuple(a if isinstance(a, wp.array) else np.array(a, copy=True)
+                      for a in (R0, omega, t)) + (iv.copy(),)
         self._ensure_pixels(views)
         alpha = (wp.zeros(views.n_pixels, dtype=self.scalar, device=self.device,
                           requires_grad=True) if fresh_output else self.px.alpha)
@@ -496,8 +511,9 @@ class SoftRasterizer:
         ones) leaves pixels out with 0."""
         self._current(out, "iou_forward")
         n, nv, d = out.alpha.shape[0], len(out.call.views), self.device
-        M = self._flat(mask, "mask", n, self.px.mask)
-        W = self._flat(np.ones(n) if weight is None else weight, "weight", n, self.px.weight)
+        M = self._flat(mask, "mask", out.call.views, self.px.mask)
+        W = self._flat(np.ones(n) if weight is None else weight, "weight", out.call.views,
+                       self.px.weight)
         if self._iou is None or self._iou[0].shape != (nv,):
             self._iou = [wp.zeros(nv, dtype=self.scalar, device=d, requires_grad=True)
                          for _ in range(3)]
@@ -549,10 +565,12 @@ class SoftRasterizer:
         return LossGrad(iou, gt.numpy().astype(np.float64), go.numpy().astype(np.float64),
                         out.alpha.numpy().copy())
 
-    def _flat(self, a, name: str, n: int, buf: wp.array) -> wp.array:
-        """``a`` as a flat [n] array of the rasteriser's dtype: a Warp array as it is, numpy
-        copied into ``buf``, validated first (:func:`mask_values`; a Warp array on the CPU is
-        read in place)."""
+    def _flat(self, a, name: str, views: ViewSet, buf: wp.array) -> wp.array:
+        """``a`` as a flat [n_pixels] array of the rasteriser's dtype: a Warp array as it is,
+        numpy copied into ``buf``, validated first (:func:`mask_values`; a Warp array on the
+        CPU is read in place). numpy may also be the one view's [h, w] image; any other shape
+        is a ValueError (a [w, h] image has the right pixel count but would be scrambled)."""
+        n = views.n_pixels
         if isinstance(a, wp.array):
             if a.shape != (n,) or a.dtype != self.scalar:
                 raise ValueError(f"{name}: need a flat ({n},) {self.settings.dtype} array, got "
@@ -561,8 +579,11 @@ class SoftRasterizer:
                 mask_values(name, a.numpy(), weight=name == "weight")
             return a
         a = np.asarray(a)
-        if a.size != n:
-            raise ValueError(f"{name}: need {n} pixels, got {a.size}")
+        image = (int(views.h[0]), int(views.w[0]))
+        if a.shape != (n,) and (len(views) > 1 or a.shape != image):
+            one = f" or the view's (h, w) = {image}" if len(views) == 1 else ""
+            raise ValueError(f"{name}: need shape ({n},) (the views' pixels, packed){one}, "
+                             f"got {a.shape}")
         a = mask_values(name, a.reshape(-1), weight=name == "weight")
         self._up.fill(buf, a.astype(self.np_dtype, copy=False))
         return buf

@@ -1,8 +1,8 @@
 """The study's timing benchmarks (wall clock and CPU time of this process, one thread).
 
 :func:`bench_single_car`: ``iterations`` forced refiner steps of one car whose start window is
-capped at 128 px on its long side (``stop_iou`` > 1; repeats per car, median per car, median
-over cars). :func:`bench_image`: :func:`nmr6d.refine.refine_image` on 10 cars of one image,
+capped at 128 px on its long side (``stop_iou`` = 1, never exceeded; repeats per car, median
+per car, median over cars). :func:`bench_image`: :func:`nmr6d.refine.refine_image` on 10 cars of one image,
 with the paper's stop rule and with every step forced. Both start from the study's records
 (start poses, GT masks).
 """
@@ -54,7 +54,7 @@ def bench_single_car(ds: KaggleDataset, K: Intrinsics, corpus: dict, records: li
     if not chosen:
         return out
     for opt in optimizers:
-        cfg = RefineConfig(optimizer=opt, iterations=iterations, stop_iou=1.01,
+        cfg = RefineConfig(optimizer=opt, iterations=iterations, stop_iou=1.0,
                            **ours_settings(opt))
         refine_car(chosen[0], K, cfg)  # warm-up
         walls, cpus, steps = [], [], []
@@ -103,7 +103,7 @@ def bench_image(ds: KaggleDataset, K: Intrinsics, corpus: dict, records: list[Ca
     for opt in optimizers:
         for forced in (False, True):
             cfg = RefineConfig(optimizer=opt, iterations=iterations,
-                               stop_iou=1.01 if forced else 0.95, **ours_settings(opt))
+                               stop_iou=1.0 if forced else 0.95, **ours_settings(opt))
             refine_image(sets[0][:2], K, cfg)  # warm-up
             walls, cpus = [], []
             for cars in sets:
