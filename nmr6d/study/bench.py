@@ -2,9 +2,9 @@
 
 :func:`bench_single_car`: ``iterations`` forced refiner steps of one car whose start window is
 capped at 128 px on its long side (``stop_iou`` = 1, never exceeded; repeats per car, median
-per car, median over cars). :func:`bench_image`: :func:`nmr6d.refine.refine_image` on 10 cars of one image,
-with the paper's stop rule and with every step forced. Both start from the study's records
-(start poses, GT masks).
+per car, median over cars). :func:`bench_image`: :func:`nmr6d.refine.refine_image` on 10 cars
+of one image, with the paper's stop rule and with every step forced. Both start from the
+study's records (start poses, GT masks).
 """
 
 from __future__ import annotations
