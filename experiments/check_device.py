@@ -12,13 +12,17 @@ of the window) with the soft rasteriser on both devices and compares, per case:
 * the same in float64 (the device's logsum path against the CPU's product path: rounding
   only, 1e-12 in A and 1e-10 in the gradient), and, on the device, the custom kernel's
   gradient against Warp's generated adjoint;
+* in float64 at 64^2, the device's silhouette and gradient against the numpy reference
+  rasteriser (``nmr6d.reference``: independent code, so an error shared by the CPU and the
+  device kernels, e.g. in an adjoint, fails here; eps 1e-12, so the interior skip is exact);
 * on the CPU, its own logsum path against its product path (what the tests hold equal);
 * the hard z-buffer (depth, instance ids) of two overlapping cars;
 * timing of forward and forward + backward at 256^2 on both devices (medians).
 
 It prints a table and saves ``experiments/results/check_<device>.{md,json}``; the exit status
 is 1 when a comparison exceeds its tolerance. ``--device cpu`` runs the same checks CPU against
-CPU (a smoke test of the script itself, with the "device" side in the logsum formulation).
+CPU (the "device" side in the logsum formulation): the reference rows then check the CPU
+kernels against independent code.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ import numpy as np
 import warp as wp
 
 import kernels
+from nmr6d import reference as ref
 from nmr6d.corpus import generate_model
 from nmr6d.fsutil import atomic_write_text
 from nmr6d.geometry import euler_to_matrix
@@ -44,7 +49,8 @@ RESULTS = Path(__file__).resolve().parent / "results"
 # coverage / ids: a pixel centre exactly on an edge may fall either way under the device's
 # own rounding (fused multiply-adds), so a few pixels may differ
 TOL = {"A": 2e-5, "cover": 3, "grad": 1e-4, "A64": 1e-12, "grad64dev": 1e-10, "grad64": 1e-9,
-       "depth": 1e-5, "inst": 0.999}
+       "depth": 1e-5, "inst": 0.999, "Aref": 1e-10, "gradref": 1e-8}
+OMEGA = np.array([0.01, -0.02, 0.015])
 
 
 def _rel(a: np.ndarray, b: np.ndarray) -> float:
@@ -52,7 +58,7 @@ def _rel(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def soft_case(v, f, res: int, device: str, dtype: str = "float32", kernel: str = "custom",
-              accumulate: str = "auto"):
+              accumulate: str = "auto", eps: float = 1e-4):
     """(A, cover, dL/d(t, omega)) of the soft IoU loss against a shifted silhouette
     (accumulate "auto": product on the CPU, logsum on a GPU)."""
     K = br.framed_view(v, f, res)
@@ -60,12 +66,35 @@ def soft_case(v, f, res: int, device: str, dtype: str = "float32", kernel: str =
     mesh = MeshBatch.pack([(v, f)])
     mask = br.target_mask(mesh, views)
     rast = rasterizer(mesh, RasterSettings(dtype=dtype, kernel=kernel, device=device,
-                                           accumulate=accumulate))
-    out = rast.forward([br.POSE_R], [[0.01, -0.02, 0.015]], [br.POSE_T], views)
+                                           accumulate=accumulate, eps=eps))
+    out = rast.forward([br.POSE_R], [OMEGA], [br.POSE_T], views)
     cover = out.cover.numpy().copy()
     gt, go = rast.iou_backward(rast.iou_forward(out, mask.ravel()), -np.ones(len(views)))
     grad = np.concatenate([gt.numpy()[0], go.numpy()[0]]).astype(np.float64)
     return out.alpha.numpy().astype(np.float64), cover, grad, rast, views
+
+
+def reference_case(v, f, res: int, eps: float) -> tuple[np.ndarray, np.ndarray]:
+    """(A, dL/d(t, omega)) of :func:`soft_case`'s loss from the numpy reference rasteriser."""
+    K = br.framed_view(v, f, res)
+    mask = br.target_mask(MeshBatch.pack([(v, f)]), ViewSet([K]))
+    sigma = RasterSettings().sigma
+    A = ref.render_soft_ref(v, f, br.POSE_R, OMEGA, br.POSE_T, K, sigma=sigma, eps=eps)
+    _, gt, go = ref.loss_and_grad_ref(v, f, br.POSE_R, OMEGA, br.POSE_T, K, mask,
+                                      sigma=sigma, eps=eps)
+    return A.ravel(), np.concatenate([gt, go])
+
+
+def reference_checks(v, f, device: str) -> list[tuple[str, float, float, bool]]:
+    """(check, value, tolerance, pass): the device's float64 silhouette and gradient at 64^2
+    against the numpy reference's (eps 1e-12)."""
+    A_d, _, g_d = soft_case(v, f, 64, device, "float64", "custom", "logsum", eps=1e-12)[:3]
+    A_r, g_r = reference_case(v, f, 64, 1e-12)
+    d, e = float(np.abs(A_d - A_r).max()), _rel(g_d, g_r)
+    return [(f"float64 A 64^2 {device} vs numpy reference max |diff|", d, TOL["Aref"],
+             d <= TOL["Aref"]),
+            (f"float64 grad 64^2 {device} vs numpy reference", e, TOL["gradref"],
+             e <= TOL["gradref"])]
 
 
 def timing(rast: SoftRasterizer, views: ViewSet, reps: int = 11) -> tuple[float, float]:
@@ -118,6 +147,8 @@ def run(device: str) -> tuple[list[dict], bool]:
     g_g = soft_case(v, f, 128, device, "float64", "generated")[2]
     e = _rel(g_c, g_g)
     add("float64 custom vs generated adjoint", e, TOL["grad64"], e <= TOL["grad64"])
+    for row in reference_checks(v, f, device):
+        add(*row)
     A_l, _, g_l = soft_case(v, f, 128, "cpu", "float64", accumulate="logsum")[:3]
     d, e = float(np.abs(A_l - A_cpu).max()), _rel(g_l, g_cpu)
     add("float64 cpu logsum vs product: A", d, TOL["A64"], d <= TOL["A64"])
