@@ -1,6 +1,6 @@
 """Fusion of the refined translation with the start (nmr6d.refine.fusion): the fitted weights,
-the fused translation, the calibration file, and the stage's --fusion against the same fusion
-applied afterwards."""
+the fused translation, the calibration file, and the stage's --fusion against the fused
+translation and IoU computed by hand."""
 
 from __future__ import annotations
 
@@ -101,37 +101,70 @@ def scene(tmp_path_factory):
     return data, root
 
 
+def _fused_by_hand(K_: Intrinsics, S: float, t0: np.ndarray, tf: np.ndarray,
+                   w: tuple[float, float, float]) -> np.ndarray:
+    """q0 + w (q_fit - q0) in q = (u_c / S, v_c / S, ln z), written out (m, camera frame)."""
+    def q(t):
+        return np.array([(K_.fx * t[0] / t[2] + K_.cx) / S, (K_.fy * t[1] / t[2] + K_.cy) / S,
+                         np.log(t[2])])
+
+    a, b = q(t0), q(tf)
+    u, v, lz = a + np.asarray(w) * (b - a)
+    z = np.exp(lz)
+    return np.array([(u * S - K_.cx) * z / K_.fx, (v * S - K_.cy) * z / K_.fy, z])
+
+
+def _full_frame_iou(d, im, model) -> float:
+    """The hard IoU of detection d's mesh at its pose against its binarised mask, whole
+    image (one car alone: no occlusion)."""
+    from nmr6d.geometry import quat_to_matrix
+    from nmr6d.render import MeshBatch, ViewSet, hard_rasterize
+
+    h = hard_rasterize(MeshBatch.pack([(model.pose_vertices(), model.faces)]),
+                       [quat_to_matrix(d.quat)], [d.t], ViewSet([im.intrinsics])).instance[0] == 0
+    m = d.full_mask(im.width, im.height)
+    return float((h & m).sum() / (h | m).sum())
+
+
 def test_stage_fusion_equals_fusion_afterwards(scene, tmp_path: Path) -> None:
-    """``refine --fusion`` gives what fusing the unfused stage's output with its input gives
-    (nmr6d.study.fusion.fuse); the fused translation lies between start and fit; a calibration
-    of other refiner settings is refused, naming the file."""
-    from nmr6d.study.fusion import calibrate, fuse
+    """``refine --fusion`` moves each refined car to q0 + w (q_fit - q0) of its start and the
+    unfused stage's translation (written out here, not through the fusion code), keeps the
+    refined rotation, and records the hard IoU of the fused pose (rendered here, whole frame);
+    cars it did not move come back as the unfused stage left them; a calibration of other
+    refiner settings is refused, naming the file."""
+    from nmr6d.refine.fusion import box_size
+    from nmr6d.study.fusion import calibrate
 
     data, root = scene
     kw = {"optimizer": "rprop", "iterations": 8}
+    w = (0.5, 0.25, 0.75)
     start = read_detections(root / "start")
     plain = refine(data, root / "start", tmp_path / "plain", StageConfig(gsi="off", refine=kw),
                    progress=False)
     cal = calibrate(load_kaggle(data), start, plain, kw, bins=1)
-    cal = FusionCalibration(cal.edges, ((0.5, 0.25, 0.75),), cal.counts, kw)
+    cal = FusionCalibration(cal.edges, (w,), cal.counts, kw)
     cal.save(tmp_path / "fusion.json")
     cfg = StageConfig(gsi="off", refine=kw, fusion=str(tmp_path / "fusion.json"))
     assert "fusion_digest" in cfg.to_json() and StageConfig.from_json(cfg.to_json()) == cfg
     fused = refine(data, root / "start", tmp_path / "fused", cfg, progress=False)
-    after = fuse(start, plain, cal, load_models(str(data)))
-    n = 0
+    models = load_models(str(data))
+    n = n_iou_moved = 0
     for iid in start:
-        for d0, p, f, a in zip(start[iid].detections, plain[iid].detections,
-                               fused[iid].detections, after[iid].detections, strict=True):
-            np.testing.assert_array_equal(f.pose, a.pose)
-            assert f.refine.iou_after == a.refine.iou_after
+        im = fused[iid]
+        for d0, p, f in zip(start[iid].detections, plain[iid].detections, im.detections,
+                            strict=True):
             if p.refine.status == S_REFINED and not np.array_equal(p.t, d0.t):
                 n += 1
-                z = np.log([d0.t[2], f.t[2], p.t[2]])
-                assert abs(z[1] - (0.25 * z[0] + 0.75 * z[2])) < 1e-9
-                assert 0.0 <= f.refine.iou_after <= 1.0
+                want = _fused_by_hand(im.intrinsics, box_size(p), d0.t, p.t, w)
+                np.testing.assert_allclose(f.t, want, rtol=1e-12, atol=1e-12)
+                np.testing.assert_array_equal(f.quat, p.quat)
+                iou = _full_frame_iou(f, im, models[int(f.model_id)])
+                assert f.refine.iou_after == pytest.approx(iou, abs=1e-9)
+                n_iou_moved += abs(iou - p.refine.iou_after) > 1e-6
+                assert f.refine.iou_before == p.refine.iou_before
             else:
                 np.testing.assert_array_equal(f.pose, p.pose)
-    assert n > 0
+                assert f.refine == p.refine
+    assert n > 0 and n_iou_moved > 0  # (fusion moved cars, and their IoUs with them)
     with pytest.raises(UsageError, match="fusion.json was measured"):
         StageConfig(gsi="off", refine={"optimizer": "rprop"}, fusion=str(tmp_path / "fusion.json"))
