@@ -225,7 +225,11 @@ def test_stage_end_to_end(tmp_path, capsys) -> None:
     # the stage's default N_v is a majority (2 of 3), not the paper's all (3)
     assert meta["stage"] == "ensemble" and meta["votes"] == 2 and meta["mean"] is False
     assert meta["inputs"][0].endswith("detections.json") and len(meta["inputs"]) == 3
-    assert meta["seconds_per_image"] >= 0
+    # the mean of the per-image seconds the runner recorded (out/images/<id>.json)
+    per_image = [json.loads((tmp_path / "o1" / "images" / f"{i}.json").read_text())
+                 ["result"]["seconds"] for i in got]
+    assert min(per_image) > 0
+    assert meta["seconds_per_image"] == pytest.approx(float(np.mean(per_image)), rel=1e-12)
     for iid in got:  # the stage is gwme per image (a missing image: no detections)
         ins = [res.get(iid, image()) for res in models]
         assert image_to_json(got[iid]) == image_to_json(gwme(ins, votes=2))

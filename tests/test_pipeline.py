@@ -27,6 +27,7 @@ from nmr6d.detections import (
 )
 from nmr6d.formats import read_apollo_dir, read_submission_csv
 from nmr6d.gt_detections import gt_image_detections
+from nmr6d.metrics import evaluate_rel
 from nmr6d.refine import CarInput, as_mask
 from nmr6d.refine.settings import StageConfig
 from nmr6d.refine.stage import refine, refine_detections
@@ -268,6 +269,17 @@ def tiny_ckpt(data, tmp_path_factory) -> Path:
     return out
 
 
+def _check_run_metrics(data: Path, out: Path, metrics: dict) -> None:
+    """Each stage's row is A3DP-Rel of that stage's own output, scored here from its files."""
+    ds = load_kaggle(data)
+    gt = {i: ds.cars(i) for i in ds.image_ids}
+    for stage in ("predict_0", "refine_0", "ensemble"):
+        res = read_detections(out / stage)
+        want = evaluate_rel({i: gt[i] for i in res},
+                            {i: [d.car_pose() for d in r.detections] for i, r in res.items()})
+        assert metrics[stage]["rel"]["mAP"] == pytest.approx(want.map, abs=1e-12), stage
+
+
 def test_run_end_to_end_resumes_and_reruns_from_a_stage(data, tiny_ckpt, tmp_path, capsys):
     out = tmp_path / "run"
     args = ["run", "--data", str(data), "--ckpt", str(tiny_ckpt), str(tiny_ckpt), "--out",
@@ -281,7 +293,7 @@ def test_run_end_to_end_resumes_and_reruns_from_a_stage(data, tiny_ckpt, tmp_pat
     assert "A3DP-Rel" in printed and "+ GSI + NMR + GWME" in printed
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics) >= {"predict_0", "gsi_0", "refine_0", "ensemble"}
-    assert 0.0 <= metrics["refine_0"]["rel"]["mAP"] <= 1.0
+    _check_run_metrics(data, out, metrics)
     before = read_detections(out / "refine_0")
     # a rerun skips every finished stage
     assert main(args) == 0
@@ -294,11 +306,12 @@ def test_run_end_to_end_resumes_and_reruns_from_a_stage(data, tiny_ckpt, tmp_pat
         for x, y in zip(before[iid].detections, after[iid].detections, strict=True):
             np.testing.assert_array_equal(x.pose, y.pose)
             assert x.refine == y.refine
-    # the ensemble of two copies of one model keeps every refined car
+    # the ensemble of two copies of one model keeps every refined car (this checkpoint finds
+    # none at 0.2; the demo checkpoint's run below holds it with cars)
     ens = read_detections(out / "ensemble")
     ref = read_detections(out / "refine_0")
-    assert sum(len(r.detections) for r in ens.values()) <= sum(
-        len(r.detections) for r in ref.values())
+    assert list(ens) == list(ref)
+    assert [len(r.detections) for r in ens.values()] == [len(r.detections) for r in ref.values()]
     assert main(args + ["--from", "nope"]) == 2
     assert "--from" in capsys.readouterr().err
     # a missing checkpoint: one line naming it
@@ -319,15 +332,26 @@ def test_run_end_to_end_resumes_and_reruns_from_a_stage(data, tiny_ckpt, tmp_pat
 
 def test_run_gsi_stage_keeps_the_predicted_mesh_with_top_k(tmp_path):
     """With --top-k the GSI stage runs GSI on the predicted mesh only; the refine stage makes
-    the mesh choice among the candidates."""
+    the mesh choice among the candidates. Two copies of the demo checkpoint: their ensemble
+    keeps every refined car, and the run's metrics are its stages' own."""
     from nmr6d.demo import DEMO_CHECKPOINT
 
     data = synth.generate_dataset(tmp_path / "data", 2, 31, 0.25, progress=False)
     out = tmp_path / "run"
-    assert main(["run", "--data", str(data), "--ckpt", str(DEMO_CHECKPOINT), "--out", str(out),
+    ck = str(DEMO_CHECKPOINT)
+    assert main(["run", "--data", str(data), "--ckpt", ck, ck, "--out", str(out),
                  "--top-k", "2", "--iterations", "2", "--no-progress"]) == 0
     pred, gsi = read_detections(out / "predict_0"), read_detections(out / "gsi_0")
     assert sum(len(im.detections) for im in pred.values()) > 0
+    # the ensemble of two copies of one model keeps every refined car, where it went
+    ens, ref = read_detections(out / "ensemble"), read_detections(out / "refine_0")
+    assert list(ens) == list(ref)
+    for iid in ref:
+        got = sorted(tuple(np.round(d.t, 9)) for d in ens[iid].detections)
+        assert got == sorted(tuple(np.round(d.t, 9)) for d in ref[iid].detections), iid
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["refine_0"]["rel"]["mAP"] > 0
+    _check_run_metrics(data, out, metrics)
     for iid in pred:
         assert [d.model_id for d in gsi[iid].detections] == [
             d.model_id for d in pred[iid].detections]

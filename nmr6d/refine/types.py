@@ -145,7 +145,8 @@ class RefineConfig:
       lr_rot: SGD step for omega, rad per unit of dIoU/drad; adaptive_step /
       adaptive_step_rot: rprop's initial step or Adam's lr in the image-aligned coordinates
       (a fraction of the car's size or depth) and for omega (rad).
-    * iterations: gradient steps at most; stop_iou: stop once the hard IoU exceeds it;
+    * iterations: gradient steps at most; stop_iou: stop once the hard IoU exceeds it (in
+      (0, 1]; 1 never stops early);
       rotation: also refine the so(3) increment omega (the paper's "NMR w. R").
     * roi_max_px: a window's long side cap (window px); roi_margin: margin as a fraction of
       the union box's long side, at least roi_margin_px (image px); min_mask_pixels: masks with
