@@ -46,7 +46,9 @@ class _SoftSilhouette(torch.autograd.Function):
     When another forward replaced that output's state (a second render before this
     backward), the backward first reruns this call's forward with its own inputs and settings
     (``SoftRasterizer.rerun``), so each backward gets its own forward's gradient in any order
-    (tests/test_bridge.py)."""
+    (tests/test_bridge.py); R0 and inst_view are read from the call's own copies there, so
+    changing the caller's R0 (numpy, or a tensor sharing its memory) in place between the
+    forward and the backward changes nothing (tests/test_render_defects.py)."""
 
     @staticmethod
     def forward(ctx, t, omega, rast: SoftRasterizer, R0, views: ViewSet, inst_view):
