@@ -215,6 +215,8 @@ def check_views(views: ViewSet, dtype: str) -> None:
     """ValueError naming the view and the field when an intrinsic is not finite in ``dtype``
     (fx = 1e39 is finite in float64 but inf in a float32 rasteriser: NaN gradients)."""
     big = float(np.finfo(NP_DTYPES[dtype]).max)
+    if np.all(np.abs(views.K) <= big):  # (False for NaN and inf too)
+        return
     for k, row in enumerate(views.K):
         for name, x in zip(_K_FIELDS, row, strict=True):
             if not (math.isfinite(x) and abs(x) <= big):
