@@ -2,8 +2,15 @@
 
 Each stage module exposes ``register(subparsers)``, which adds its sub-parser and sets
 ``func(args) -> int`` on it. Only the invoked command's module is imported (``nmr6d --help``
-imports no stage, so neither torch nor Warp), and every command shares one error path
-(:mod:`nmr6d.errors`): a user's mistake is one line on stderr and exit code 2.
+imports no stage, so neither torch nor Warp; a command's ``--help`` imports torch or Warp
+only where its options need them, i.e. nowhere), and every command shares one error path
+(:mod:`nmr6d.errors`): a user's mistake is one line on stderr and exit code 2, a parse error
+too (:class:`nmr6d.cliargs.Parser`).
+
+Conventions: ``nmr6d --version``; ``python -m nmr6d`` is ``nmr6d``; bare ``nmr6d`` prints the
+help on stderr with exit code 2 (no command given is a usage error); ``-v`` and ``--debug`` go
+before or after the command; exit codes 0 (done), 2 (a usage error: nothing or only what was
+finished is written), 130 (interrupted).
 """
 
 from __future__ import annotations
@@ -14,12 +21,14 @@ import os
 import sys
 import traceback
 
-from nmr6d.errors import EXIT_USAGE, USER_ERRORS, user_message
+from nmr6d import __version__
+from nmr6d.cliargs import Parser, add_common
+from nmr6d.errors import EXIT_USAGE, is_user_error, user_message
 
 # command -> (module, one-line help), in the order --help lists them.
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("nmr6d.demo", "refine one built-in car's translation and show the result"),
-    "synth": ("nmr6d.synth", "write a synthetic Kaggle-format data set"),
+    "synth": ("nmr6d.synth.cli", "write a synthetic Kaggle-format data set"),
     "prepare": ("nmr6d.prepare", "render instance masks of a real Kaggle / ApolloScape set"),
     "train": ("nmr6d.train", "train the dual-heads detector on a Kaggle-format folder"),
     "predict": ("nmr6d.predict", "detect cars with a trained detector"),
@@ -43,19 +52,20 @@ def _command(argv: list[str]) -> str | None:
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     """The parser; the full sub-parser (and its module) only for the command in ``argv``
     (all commands' modules when ``argv`` is None)."""
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="nmr6d",
         description="Neural Mesh Refiner: 6-DoF car pose refinement by differentiable "
-        "silhouette rendering (Warp kernels on the CPU).")
-    parser.add_argument("-v", "--verbose", action="store_true",
-                        help="say more (e.g. which Warp device runs)")
-    parser.add_argument("--debug", action="store_true",
-                        help="show the traceback of an error (also NMR6D_DEBUG=1)")
+        "silhouette rendering (Warp kernels on the CPU).",
+        epilog="'nmr6d COMMAND --help' shows a command's options. Exit codes: 0 done, 2 a "
+        "usage error (one line on stderr), 130 interrupted.")
+    parser.add_argument("--version", action="version", version=f"nmr6d {__version__}")
+    add_common(parser, top=True)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     want = None if argv is None else _command(argv)
     for name, (module, help_) in COMMANDS.items():
         if argv is None or name == want:
             importlib.import_module(module).register(sub)
+            add_common(sub.choices[name])
         else:  # listed in --help, parsed only when invoked (then its module is loaded)
             sub.add_parser(name, help=help_)
     return parser
@@ -63,7 +73,14 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_parser(argv).parse_args(argv)
+    parser = build_parser(argv)
+    if not argv:  # bare ``nmr6d``: what it can do, as a usage error
+        parser.print_help(sys.stderr)
+        return EXIT_USAGE
+    args, extra = parser.parse_known_args(argv)
+    if extra:  # said by the command's parser: "nmr6d run: error: unrecognized arguments: ..."
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        sub.choices[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
     if args.verbose:
         os.environ["NMR6D_VERBOSE"] = "1"
     try:
@@ -73,7 +90,9 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except BrokenPipeError:  # stdout closed by the reader (e.g. ``| head``)
         return 0
-    except USER_ERRORS as e:
+    except Exception as e:
+        if not is_user_error(e):
+            raise  # a bug: its traceback
         if args.debug or os.environ.get("NMR6D_DEBUG"):
             traceback.print_exc()
         print(f"nmr6d {args.command}: error: {user_message(e)}", file=sys.stderr)

@@ -42,23 +42,16 @@ def run_pipeline_demo(out: Path = Path("demo_out"), images: int = 20, seed: int 
                       refine_config: Any = None) -> PipelineDemo:
     """Synthesize the held-out set, run the pipeline, write the overlays (see module docs)."""
     from nmr6d import synth
-    from nmr6d.data import load_kaggle
-    from nmr6d.detections import read_detections
-    from nmr6d.overlay import write_overlays
+    from nmr6d.overlay import write_stage_overlays
     from nmr6d.pipeline import run
-    from nmr6d.refine.stage import load_models
 
     tic = time.perf_counter()
     out = Path(out)
     data = synth.generate_dataset(out / "data", images, seed, DEMO_SCALE, progress=progress)
     stages, metrics = run(data, [ckpt], out / "run", refine_config=refine_config,
                           workers=workers, progress=progress)
-    before = read_detections(out / "run" / "predict_0")
-    after = read_detections(out / "run" / "refine_0")
-    ds = load_kaggle(data)
-    paths = write_overlays(out / "overlays", {i: ds.load_image(i) for i in ds.image_ids},
-                           before, after, load_models(str(data)),
-                           {i: ds.cars(i) for i in ds.image_ids})
+    paths = write_stage_overlays(data, out / "run" / "predict_0", out / "run" / "refine_0",
+                                 out / "overlays")
     return PipelineDemo(data, out / "run", stages, metrics, paths, time.perf_counter() - tic)
 
 
@@ -77,6 +70,7 @@ def _report(d: PipelineDemo) -> str:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from nmr6d.cliargs import add_progress, nonneg_int, positive_int
     from nmr6d.demo_one_car import add_arguments
 
     p = sub.add_parser("demo", help="the whole pipeline on built-in data (--one-car: one car)",
@@ -85,12 +79,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--one-car", action="store_true",
                    help="refine one car's translation instead (SGD vs rprop)")
     p.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder")
-    p.add_argument("--images", type=int, default=20, help="held-out synthetic images")
-    p.add_argument("--seed", type=int, default=None,
+    p.add_argument("--images", type=positive_int, default=20, help="held-out synthetic images")
+    p.add_argument("--seed", type=nonneg_int, default=None,
                    help=f"data seed (default {DEMO_SEED}; --one-car: 0)")
     p.add_argument("--ckpt", type=Path, default=DEMO_CHECKPOINT, help="detector checkpoint")
-    p.add_argument("--workers", type=int, default=2, help="processes for the per-image work")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--workers", type=positive_int, default=2,
+                   help="processes for the per-image work")
+    add_progress(p)
     add_arguments(p)
     p.set_defaults(func=_main)
 
@@ -101,7 +96,7 @@ def _main(args: argparse.Namespace) -> int:
 
         return main(args)
     d = run_pipeline_demo(args.out, args.images, DEMO_SEED if args.seed is None else args.seed,
-                          args.ckpt, args.workers, not args.no_progress)
+                          args.ckpt, args.workers, args.progress)
     print(_report(d))
     return 0
 

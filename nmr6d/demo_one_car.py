@@ -20,12 +20,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .corpus import builtin_corpus
 from .fsutil import atomic_write_image
 from .geometry import Intrinsics, euler_to_matrix
 from .overlay import outline
-from .refine import OPTIMIZERS, CarInput, RefineConfig, ours_settings, refine_car
-from .render import MeshBatch, ViewSet, hard_rasterize
+
+# the optimisers compared (nmr6d.refine.types.OPTIMIZERS; the refiner, Warp and the meshes load
+# when there is work, so ``nmr6d demo --help`` stays light)
+OPTIMIZERS = ("sgd", "rprop", "adam")
 
 
 @dataclass
@@ -55,6 +56,8 @@ class DemoResult:
 def render_mask(vertices: np.ndarray, faces: np.ndarray, R: np.ndarray, t: np.ndarray,
                 K: Intrinsics) -> np.ndarray:
     """Hard silhouette (K.height, K.width) bool of one car at (R, t), t in metres."""
+    from .render import MeshBatch, ViewSet, hard_rasterize
+
     out = hard_rasterize(MeshBatch.pack([(vertices, faces)]), [R], [t], ViewSet([K]))
     return out.instance[0] >= 0
 
@@ -86,6 +89,9 @@ def run_demo(model_id: int = 20, seed: int = 0, z_error: float = 0.10, lateral: 
              scale: float = 0.25, optimizers: tuple[str, ...] = ("sgd", "rprop"),
              iterations: int = 20, out: Path | None = Path("demo_out")) -> DemoResult:
     """Run the demo; see the module docstring. ``z_error`` is relative, ``lateral`` in metres."""
+    from .corpus import builtin_corpus
+    from .refine import CarInput, RefineConfig, ours_settings, refine_car
+
     corpus = builtin_corpus()
     if model_id not in corpus:
         raise ValueError(f"--model must be a corpus id 0..78, got {model_id}")
@@ -134,13 +140,18 @@ def _report(r: DemoResult) -> str:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The one-car demo's options (on ``nmr6d demo``)."""
-    p.add_argument("--model", type=int, default=20, help="--one-car: corpus model id (0-78)")
-    p.add_argument("--z-error", type=float, default=0.10,
-                   help="--one-car: relative depth error")
-    p.add_argument("--lateral", type=float, default=0.3, help="--one-car: lateral error, metres")
+    from .cliargs import finite_float, float_in, int_in, positive_int
+
+    p.add_argument("--model", type=int_in(0, 78), default=20,
+                   help="--one-car: corpus model id (0-78)")
+    p.add_argument("--z-error", type=float_in(-0.5, 0.5), default=0.10,
+                   help="--one-car: relative depth error, -0.5 to 0.5")
+    p.add_argument("--lateral", type=finite_float, default=0.3,
+                   help="--one-car: lateral error, metres")
     p.add_argument("--optimizers", nargs="+", choices=OPTIMIZERS, default=["sgd", "rprop"],
                    help="--one-car: optimisers to compare")
-    p.add_argument("--iterations", type=int, default=20, help="--one-car: NMR iterations")
+    p.add_argument("--iterations", type=positive_int, default=20,
+                   help="--one-car: NMR iterations")
 
 
 def main(args: argparse.Namespace) -> int:

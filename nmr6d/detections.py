@@ -35,6 +35,7 @@ DETECTIONS_NAME = "detections.json"
 SUBMISSION_NAME = "submission.csv"
 APOLLO_NAME = "results"
 MASK_THRESHOLD = 0.5
+TOP_MODELS = 5  # sub-classes a detection records (top_models): the detector keeps its top 5
 TOP_MODELS = 5
 
 # Status of a detection after a stage.

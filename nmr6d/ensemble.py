@@ -380,13 +380,15 @@ def ensemble(detection_files: Sequence[str | os.PathLike], data: str | os.PathLi
 
 def _run(args: argparse.Namespace) -> int:
     res = ensemble(args.detections, args.data, args.out, votes=args.votes, mean=args.mean,
-                   workers=args.workers, ray=args.ray, progress=not args.no_progress)
+                   workers=args.workers, ray=args.ray, progress=args.progress)
     print(outputs_line(res, args.out))
     return 0
 
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``ensemble`` sub-command (sets ``func``)."""
+    from nmr6d.cliargs import add_progress, positive_int
+
     p = subparsers.add_parser(
         "ensemble", help="merge several models' detections (Geometric Weighted Model Ensemble)",
         description="Geometric Weighted Model Ensemble: pool the detections of several models, "
@@ -399,14 +401,14 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="data folder whose car_models_json renders the mesh-mask IoUs the "
                         "inputs lack (needed only then)")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--votes", type=int, default=None, metavar="N",
+    p.add_argument("--votes", type=positive_int, default=None, metavar="N",
                    help="keep a car seen by at least N distinct models (default: a majority, "
                         "N // 2 + 1 of N models; the paper used all N)")
     p.add_argument("--mean", action="store_true",
                    help="the plain mean-average ensemble instead (order by score, unweighted "
                         "mean translation), for comparison")
     add_parallel_arguments(p)
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_progress(p)
     p.set_defaults(func=_run)
     return p
 

@@ -3,7 +3,7 @@
 Usage::
 
     nmr6d eval [--data DIR] --gt train.csv|apollo_gt_dir --pred submission.csv|results_dir \\
-               --metric abs|rel|both [--sim-mat F] [--official] [--json OUT]
+               [--metric abs|rel|both] [--sim-mat F] [--official] [--json OUT]
 
 Inputs (:mod:`nmr6d.formats`): a ``.csv`` ground truth is read as Kaggle ``train.csv``
 (``model_id a b c x y z`` per car), a ``.csv`` prediction file as a Kaggle submission
@@ -77,8 +77,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "<ImageId>.json (default with --data: DIR/train.csv)")
     p.add_argument("--pred", required=True, type=Path,
                    help="predictions: Kaggle submission .csv or an ApolloScape results folder")
-    p.add_argument("--metric", choices=("abs", "rel", "both"), required=True,
-                   help="A3DP-Abs (ApolloScape), A3DP-Rel (Kaggle) or both")
+    p.add_argument("--metric", choices=("abs", "rel", "both"), default=None,
+                   help="A3DP-Abs (ApolloScape), A3DP-Rel (Kaggle) or both (default: both, "
+                        "A3DP-Abs left out with a note where the inputs cannot give it)")
     p.add_argument("--sim-mat", type=Path, default=None,
                    help="79x79 shape similarity matrix (.npy or text); abs needs it or --data")
     p.add_argument("--official", action="store_true",
@@ -181,8 +182,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> dict[str, Any]:
-    want_abs = args.metric in ("abs", "both")
-    want_rel = args.metric in ("rel", "both")
+    metric = args.metric or "both"
+    want_abs = metric in ("abs", "both")
+    want_rel = metric in ("rel", "both")
     data = args.data
     if data is not None and not data.is_dir():
         raise EvalError(f"--data {data}: no such folder")
@@ -198,6 +200,10 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
             from nmr6d.similarity import data_similarity
 
             sim_mat, sim_source = data_similarity(data)
+        elif args.metric is None:  # the default asked for both: the one it can give
+            want_abs = False
+            print("nmr6d eval: note: A3DP-Abs left out: it needs --data DIR or --sim-mat F "
+                  "(--metric abs asks for it)", file=sys.stderr)
         else:
             raise EvalError(
                 "A3DP-Abs needs the 79x79 shape similarity matrix: --data DIR (computed from "
@@ -215,6 +221,11 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         shown = ", ".join(unknown[:5]) + (", ..." if len(unknown) > 5 else "")
         raise EvalError(f"{len(unknown)} prediction image(s) of {args.pred} are not in the "
                         f"ground truth {gt_path}: {shown}")
+    if want_abs and args.metric is None and any(
+            c.model_id is None for cars in pred.values() for c in cars):
+        want_abs, sim_source = False, None
+        print(f"nmr6d eval: note: A3DP-Abs left out: {args.pred} has no car model ids (a "
+              "Kaggle submission); pass an ApolloScape results folder for it", file=sys.stderr)
     report: dict[str, Any] = {"gt": str(gt_path), "pred": str(args.pred)}
     if sim_source is not None:
         _say_sim_mat(sim_source)

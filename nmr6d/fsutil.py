@@ -16,7 +16,10 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes, fsync: bool = 
     flush to disk: still safe against a killed process, not against a power cut."""
     dst = Path(path)
     dst.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=dst.parent, prefix=f".{dst.name}.", suffix=".tmp")
+    try:
+        fd, tmp = tempfile.mkstemp(dir=dst.parent, prefix=f".{dst.name}.", suffix=".tmp")
+    except OSError as e:  # name the file meant, not the temporary
+        raise type(e)(e.errno, e.strerror, str(dst)) from e
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
@@ -27,11 +30,14 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes, fsync: bool = 
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual mode
         os.replace(tmp, dst)
-    except BaseException:
+    except BaseException as e:
         try:
             os.unlink(tmp)
         except OSError:
             pass
+        if isinstance(e, OSError) and e.filename is None and e.errno is not None:
+            # a failed write (full disk, I/O error) names no file: name the destination
+            raise type(e)(e.errno, e.strerror or os.strerror(e.errno), str(dst)) from e
         raise
     return dst
 

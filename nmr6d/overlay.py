@@ -117,6 +117,30 @@ def write_overlays(folder: str | os.PathLike, images: Mapping[str, np.ndarray],
     return out
 
 
+def write_stage_overlays(data: str | os.PathLike, before: str | os.PathLike,
+                         after: str | os.PathLike, folder: str | os.PathLike,
+                         part: str = "train") -> list[Path]:
+    """The overlays of a run: the detections of stage folder (or file) ``before`` (e.g. the
+    run's predict_0) and ``after`` (refine_0) on the images of ``data`` (its labels, when it has
+    them, colour the refined outlines), one image at a time, into ``folder/<ImageId>.png`` with
+    the colours explained in ``folder/legend.txt``; returns the image paths."""
+    from nmr6d.data import load_kaggle
+    from nmr6d.detections import read_detections
+    from nmr6d.fsutil import atomic_write_text
+    from nmr6d.refine.stage import load_models
+
+    ds = load_kaggle(data, part=part)
+    b, a = read_detections(before), read_detections(after)
+    labelled = part == "train" and any(ds.labels.values())
+    models = load_models(os.fspath(data))
+    paths = []
+    for iid in (i for i in ds.image_ids if i in a and i in b):
+        gt = {iid: ds.cars(iid)} if labelled else None
+        paths += write_overlays(folder, {iid: ds.load_image(iid)}, b, a, models, gt)
+    atomic_write_text(Path(folder) / "legend.txt", legend() + "\n")
+    return paths
+
+
 def legend() -> str:
     """One line saying what the colours mean."""
     return ("white: mesh before refinement; thick: after, red = no A3DP-Rel criterion met, "
@@ -124,4 +148,4 @@ def legend() -> str:
 
 
 __all__ = ["criterion_colour", "draw_overlay", "legend", "outline", "strictest_criteria",
-           "write_overlays"]
+           "write_overlays", "write_stage_overlays"]

@@ -287,17 +287,29 @@ def _run(args: argparse.Namespace) -> int:
                           refine_config=config_from_args(args), workers=args.workers,
                           ray=args.ray, from_stage=args.from_stage,
                           score_threshold=args.score_threshold, votes=args.votes,
-                          progress=not args.no_progress)
+                          progress=args.progress)
     print(timing_table(stages))
     if metrics is not None:
         print()
         print(metrics_table(metrics, stages))
     print(f"\noutputs: {Path(args.out)}/<stage>/ (detections.json, submission.csv, results/)")
+    if args.overlays:
+        from nmr6d.overlay import legend, write_stage_overlays
+
+        for s in stages:
+            if s.kind == "refine":  # the detector's poses against the refined ones
+                k = s.name.rpartition("_")[2]
+                folder = Path(args.out) / "overlays" / s.name
+                write_stage_overlays(args.data, Path(args.out) / f"predict_{k}", s.folder,
+                                     folder, part=args.part)
+                print(f"overlays: {folder}/<ImageId>.png")
+        print(f"overlays: {legend()}")
     return 0
 
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``run`` sub-command (sets ``func``)."""
+    from nmr6d.cliargs import add_progress, positive_int, probability
     from nmr6d.refine.cli import add_refine_arguments
 
     p = subparsers.add_parser(
@@ -312,14 +324,18 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="train_images (scored when labelled) or test_images")
     p.add_argument("--from", dest="from_stage", default=None, metavar="STAGE",
                    help=f"rerun from this stage ({', '.join(STAGE_KINDS)})")
-    p.add_argument("--score-threshold", type=float, default=None,
-                   help="minimum detection score (default: the checkpoint's)")
-    p.add_argument("--votes", type=int, default=None,
+    p.add_argument("--score-threshold", type=probability, default=None,
+                   help="minimum detection score, 0 to 1 (default: the checkpoint's)")
+    p.add_argument("--votes", type=positive_int, default=None,
                    help="GWME: distinct models a cluster needs (default: a majority, N // 2 + 1 "
                         "of N checkpoints; the paper used all N)")
+    p.add_argument("--overlays", action="store_true",
+                   help="also draw the paper's Fig. 5 overlays (mask, mesh outline before and "
+                        "after refinement, coloured by the A3DP-Rel criterion met) into "
+                        "OUT/overlays/refine_<k>/, with legend.txt")
     add_refine_arguments(p)
     add_parallel_arguments(p)
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_progress(p)
     p.set_defaults(func=_run)
     return p
 

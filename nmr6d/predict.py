@@ -18,13 +18,10 @@ import functools
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
-from tqdm import tqdm
 
-from nmr6d.checkpoint import checkpoint_file, load_detector
 from nmr6d.data import KaggleDataset, frame_scale, load_kaggle
 from nmr6d.detections import (
     MASK_THRESHOLD,
@@ -37,10 +34,14 @@ from nmr6d.detections import (
     quat_to_label_euler,
     write_stage_outputs,
 )
-from nmr6d.detector import DualHeadsDetector, net_intrinsics, paste_mask, prepare_image
 from nmr6d.geometry import Intrinsics
 from nmr6d.provenance import data_record
 from nmr6d.runner import add_parallel_arguments, file_digest, map_images, report_failures
+
+if TYPE_CHECKING:  # torch and the detector load when there is work (--help stays light)
+    import torch
+
+    from nmr6d.detector import DualHeadsDetector
 
 # --------------------------------------------------------------------------------------------
 # Zero-copy hand-over to Warp
@@ -65,6 +66,8 @@ class DetectionBatch:
     masks: torch.Tensor
 
     def __post_init__(self) -> None:
+        import torch
+
         want = {"image_index": torch.int32, "boxes": torch.float32, "scores": torch.float32,
                 "model_ids": torch.int32, "quats": torch.float32, "t": torch.float32,
                 "masks": torch.uint8}
@@ -79,6 +82,8 @@ class DetectionBatch:
     @staticmethod
     def from_records(images: Sequence[ImageDetections]) -> DetectionBatch:
         """Stack the detections of images of one size (masks decoded to full frames)."""
+        import torch
+
         sizes = {(r.width, r.height) for r in images}
         if len(sizes) > 1:
             raise ValueError(f"a DetectionBatch needs images of one size, got {sorted(sizes)}")
@@ -126,6 +131,10 @@ def predict_image(model: DualHeadsDetector, image: np.ndarray, K: Intrinsics,
                   score_threshold: float | None = None) -> ImageDetections:
     """Detect the cars of one RGB uint8 (H, W, 3) image with intrinsics ``K`` (its own frame).
     Boxes and masks in that frame (px); poses in the camera frame (radians, metres)."""
+    import torch
+
+    from nmr6d.detector import net_intrinsics, paste_mask, prepare_image
+
     cfg = model.cfg
     x, tf = prepare_image(image, cfg)
     Kn = net_intrinsics(K, tf)
@@ -161,16 +170,22 @@ def predict_dataset(model: DualHeadsDetector, ds: KaggleDataset,
     ids = list(ds.image_ids if image_ids is None else image_ids)
     out = {}
     model.eval()
-    for iid in tqdm(ids, desc="predict", unit="img", disable=not progress):
-        img = ds.load_image(iid)
-        out[iid] = predict_image(model, img, ds.intrinsics((img.shape[1], img.shape[0])),
-                                 score_threshold)
+    from nmr6d.progress import progress_bar
+
+    with progress_bar(len(ids), "predict", enabled=progress) as bar:
+        for iid in ids:
+            img = ds.load_image(iid)
+            out[iid] = predict_image(model, img, ds.intrinsics((img.shape[1], img.shape[0])),
+                                     score_threshold)
+            bar.update(1)
     return out
 
 
 @functools.lru_cache(maxsize=4)
 def _cached_detector(ckpt: str, digest: str = "") -> DualHeadsDetector:
     # keyed by the checkpoint's content digest too: a retrained file is loaded again
+    from nmr6d.checkpoint import load_detector
+
     model = load_detector(ckpt)
     model.eval()
     return model
@@ -241,6 +256,8 @@ def predict(data: str | os.PathLike, ckpt: str | os.PathLike, out: str | os.Path
     and crop are the checkpoint's (what training used). ``split`` ("val" / "train", train part
     only): the training run's held-out / trained-on images (:func:`split_ids`). An image that
     fails (e.g. an unreadable file) is reported and left out."""
+    from nmr6d.checkpoint import checkpoint_file
+
     ck_file = checkpoint_file(ckpt)
     digest = file_digest(ck_file) if ck_file.is_file() else ""
     model = _cached_detector(os.fspath(ckpt), digest)  # the checkpoint's errors surface here
@@ -274,9 +291,11 @@ def predict(data: str | os.PathLike, ckpt: str | os.PathLike, out: str | os.Path
 
 def _run(args: argparse.Namespace) -> int:
     if args.threads:
+        import torch
+
         torch.set_num_threads(args.threads)
     res = predict(args.data, args.ckpt, args.out, part=args.part, split=args.split,
-                  score_threshold=args.score_threshold, progress=not args.no_progress,
+                  score_threshold=args.score_threshold, progress=args.progress,
                   workers=args.workers, ray=args.ray)
     print(outputs_line(res, args.out))
     return 0
@@ -284,6 +303,7 @@ def _run(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``predict`` sub-command (sets ``func``)."""
+    from nmr6d.cliargs import add_progress, positive_int, probability
     from nmr6d.errors import DefaultsHelpFormatter
 
     p = subparsers.add_parser(
@@ -300,11 +320,11 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--split", choices=("train", "val"), default=None,
                    help="only the training run's held-out (val) or trained-on images, on the "
                         "folder it was trained on (another folder is refused; default: all)")
-    p.add_argument("--score-threshold", type=float, default=None,
-                   help="minimum detection score (default: the checkpoint's, 0.3)")
-    p.add_argument("--threads", type=int, default=None, help="torch threads")
+    p.add_argument("--score-threshold", type=probability, default=None,
+                   help="minimum detection score, 0 to 1 (default: the checkpoint's, 0.3)")
+    p.add_argument("--threads", type=positive_int, default=None, help="torch threads")
     add_parallel_arguments(p)
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_progress(p)
     p.set_defaults(func=_run)
     return p
 

@@ -46,14 +46,12 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from nmr6d import formats
-from nmr6d.corpus import CarModel, load_corpus
 from nmr6d.data import (
     CAMERA_FILE,
     ApolloInstanceDataset,
@@ -67,13 +65,15 @@ from nmr6d.data import (
 from nmr6d.errors import DefaultsHelpFormatter, UsageError
 from nmr6d.fsutil import atomic_write_bytes, atomic_write_text
 from nmr6d.geometry import Intrinsics
-from nmr6d.synth import render_scene
 
 META_FORMAT = "nmr6d-prepare"
 META_VERSION = 1
 EXAMPLES = 3  # examples shown per kind of problem
 
 PathLike = str | os.PathLike
+
+if TYPE_CHECKING:  # the meshes and the renderer load when there is work (--help stays light)
+    from nmr6d.corpus import CarModel
 
 
 @dataclass
@@ -169,6 +169,8 @@ def _prepare_image(root: Path, image_id: str, cars: list[formats.CarPose],
     scale = frame_scale(K)
     poses = np.array([c.pose for c in cars], dtype=np.float64).reshape(-1, 6)
     if cars:
+        from nmr6d.synth import render_scene
+
         scene = render_scene([(models[c.model_id].pose_vertices(), models[c.model_id].faces)
                               for c in cars], poses, K, threads)
         inst = scene.instance_png(list(range(len(cars))))
@@ -203,6 +205,8 @@ def prepare_kaggle(root: PathLike, *, workers: int = 1, strict: bool = False,
         raise UsageError(f"--workers must be >= 1, got {workers}")
     report = PrepareReport(root, strict=strict)
     table = _read_rows(root, report)
+    from nmr6d.corpus import load_corpus
+
     models = load_corpus(root / "car_models_json")
     img_dir = root / "train_images"
     if not img_dir.is_dir():
@@ -231,7 +235,9 @@ def prepare_kaggle(root: PathLike, *, workers: int = 1, strict: bool = False,
         import kernels
 
         kernels.load("cpu")  # before launching from several threads (see kernels.load)
-    bar = tqdm(total=len(todo), desc="prepare", unit="img", disable=not progress)
+    from nmr6d.progress import progress_bar
+
+    bar = progress_bar(len(todo), "prepare", enabled=progress)
 
     cam = root / CAMERA_FILE
     frame = read_camera_file(cam)[0] if cam.is_file() else Intrinsics.kaggle()
@@ -327,7 +333,7 @@ def prepare(data: PathLike, out: PathLike | None = None, *, workers: int = 1,
 
 def _run(args: argparse.Namespace) -> int:
     report = prepare(args.data, args.out, workers=args.workers, strict=args.strict,
-                     progress=not args.no_progress, threads=args.threads, camera=args.camera)
+                     progress=args.progress, threads=args.threads, camera=args.camera)
     for line in report.lines():
         print(f"nmr6d prepare: {line}", file=sys.stderr)
     print(report.summary())
@@ -336,6 +342,8 @@ def _run(args: argparse.Namespace) -> int:
 
 def register(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``prepare`` sub-command (sets ``func``)."""
+    from nmr6d.cliargs import add_progress, positive_int
+
     p = subparsers.add_parser(
         "prepare", help="render instance masks of a real Kaggle / ApolloScape set",
         description="Render train_instances/ and train_meta/ (what training needs) from the "
@@ -348,10 +356,11 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                    help="ApolloScape only: the Kaggle-format folder to write (default DATA/kaggle)")
     p.add_argument("--camera", default="Camera_5",
                    help="ApolloScape only: which camera's images to take")
-    p.add_argument("--workers", type=int, default=1, help="images rendered at once")
-    p.add_argument("--threads", type=int, default=1, help="rasteriser threads per image")
+    p.add_argument("--workers", type=positive_int, default=1, help="images rendered at once")
+    p.add_argument("--threads", type=positive_int, default=1,
+                   help="rasteriser threads per image")
     p.add_argument("--strict", action="store_true", help="stop at the first bad row or file")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_progress(p)
     p.set_defaults(func=_run)
     return p
 

@@ -33,8 +33,6 @@ from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
 
-from tqdm import tqdm
-
 from nmr6d import fsutil
 from nmr6d.errors import UsageError
 
@@ -232,8 +230,14 @@ def map_images(task: Task, context: Mapping[str, Any], image_ids: Sequence[str],
         stream = _processes(task, context, todo, workers)
     else:
         stream = _serial(task, context, todo)
-    bar = tqdm(total=len(ids), initial=len(ids) - len(todo), desc=desc, unit="img",
-               disable=not progress)
+    from nmr6d.progress import progress_bar
+
+    # the bar names the stage (its folder, e.g. refine_0 in a run) and the model
+    label = desc if sd is None or sd.name == desc else (
+        sd.name if sd.name.startswith(desc) else f"{desc} {sd.name}")
+    if context.get("ckpt"):
+        label += f" (model {os.path.basename(os.path.normpath(os.fspath(context['ckpt'])))})"
+    bar = progress_bar(len(ids), label, initial=len(ids) - len(todo), enabled=progress)
     with bar:
         for iid, res in stream:
             _save(sd, key, iid, res)
@@ -256,7 +260,9 @@ def report_failures(stage: str, failed: Mapping[str, str], shown: int = 3) -> No
 
 def add_parallel_arguments(p: Any) -> None:
     """``--workers N`` and ``--ray [ADDRESS]`` on an argparse parser."""
-    p.add_argument("--workers", type=int, default=1,
+    from nmr6d.cliargs import positive_int
+
+    p.add_argument("--workers", type=positive_int, default=1,
                    help="images in this many processes (default 1; results are identical)")
     p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
                    help="run the per-image work as Ray tasks on the cluster at ADDRESS "

@@ -50,41 +50,34 @@ from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
-import torch
-import torch.distributed as dist
-from tqdm import tqdm
 
 from nmr6d import fsutil
-from nmr6d.checkpoint import (
-    CHECKPOINT_FORMAT,
-    CHECKPOINT_NAME,
-    CHECKPOINT_VERSION,
-    CheckpointError,
-    atomic_torch_save,
-    export_checkpoint,
-    image_ids_record,
-    load_checkpoint,
-    load_detector,
-)
 from nmr6d.data import KaggleDataset, load_kaggle
-from nmr6d.detector import (
-    PAPER_INIT_WEIGHTS,
-    DetectorConfig,
-    DetectorLoss,
-    DualHeadsDetector,
-    InputTransform,
-    Targets,
-    TrainModule,
-    net_intrinsics,
-    prepare_array,
-    prepare_image,
-)
+from nmr6d.devices import check_torch_device
 from nmr6d.errors import DefaultsHelpFormatter
 from nmr6d.geometry import euler_to_quat
+
+# torch, the detector and the checkpoints load where there is work (``train --help`` stays light)
+if TYPE_CHECKING:
+    import torch
+
+    from nmr6d.detector import DetectorConfig, DualHeadsDetector, InputTransform, Targets
+
+_CHECKPOINT_NAMES = ("CHECKPOINT_NAME", "CheckpointError", "atomic_torch_save",
+                     "export_checkpoint", "load_checkpoint", "load_detector")
+
+
+def __getattr__(name: str) -> Any:
+    """``nmr6d.train.load_checkpoint`` and the other checkpoint names, from nmr6d.checkpoint."""
+    if name in _CHECKPOINT_NAMES:
+        from nmr6d import checkpoint
+
+        return getattr(checkpoint, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 VAL_IDS_NAME = "val_ids.json"
 VAL_METRICS_NAME = "val_metrics.json"
@@ -161,6 +154,8 @@ def detector_config_for(name: str) -> DetectorConfig:
     """The model preset ``name``: "base" (the default: ~1.7 M parameters, widths 16-128) or
     "tiny" (:meth:`DetectorConfig.tiny`: a few thousand parameters for tests and smoke runs;
     it learns little)."""
+    from nmr6d.detector import DetectorConfig
+
     if name == "base":
         return DetectorConfig()
     if name == "tiny":
@@ -192,6 +187,10 @@ def load_sample(ds: KaggleDataset, image_id: str, cfg: DetectorConfig,
     Raises FileNotFoundError naming the instance PNG when the folder has none (training needs
     the per-car masks of a synthetic set).
     """
+    import torch
+
+    from nmr6d.detector import Targets, net_intrinsics, prepare_array, prepare_image
+
     img = ds.load_image(image_id)
     H, W = img.shape[:2]
     x, tf = prepare_image(img, cfg)
@@ -241,6 +240,8 @@ def load_sample(ds: KaggleDataset, image_id: str, cfg: DetectorConfig,
 
 def collate(samples: Sequence[Sample]) -> tuple[torch.Tensor, list[Targets]]:
     """Stack same-size samples -> (uint8 (B, 3, Hp, Wp), targets)."""
+    import torch
+
     shapes = {tuple(s.image.shape) for s in samples}
     if len(shapes) != 1:
         raise ValueError(f"images of one batch must share their size, got {sorted(shapes)}")
@@ -248,6 +249,8 @@ def collate(samples: Sequence[Sample]) -> tuple[torch.Tensor, list[Targets]]:
 
 
 def _targets_to(t: Targets, device: torch.device) -> Targets:
+    from nmr6d.detector import Targets
+
     return Targets(*(getattr(t, f.name).to(device) for f in fields(Targets)))
 
 
@@ -349,6 +352,8 @@ def _shape_targets(cfg: TrainConfig, ds: Any, ids: list[str]) -> torch.Tensor | 
     label (None without soft labels)."""
     if cfg.soft_labels is None:
         return None
+    import torch
+
     from nmr6d.similarity import folder_similarity, soft_labels
 
     used = {int(c.model_id) for i in ids for c in ds.labels[i]}
@@ -357,6 +362,8 @@ def _shape_targets(cfg: TrainConfig, ds: Any, ids: list[str]) -> torch.Tensor | 
 
 
 def _check_resume(ck: dict[str, Any], cfg: TrainConfig, dcfg: DetectorConfig, path: Path) -> None:
+    from nmr6d.detector import DetectorConfig
+
     old = ck.get("train_config", {})
     diff = [f"{k} {old[k]!r} -> {getattr(cfg, k)!r}" for k in TrainConfig.RESUME_KEYS
             if k in old and old[k] != getattr(cfg, k)]
@@ -370,13 +377,16 @@ def _check_resume(ck: dict[str, Any], cfg: TrainConfig, dcfg: DetectorConfig, pa
 
 def _worker(rank: int, cfg: TrainConfig, init_file: str | None) -> dict[str, Any]:
     """Train on one process (rank ``rank`` of ``cfg.world_size``); returns a summary."""
+    import torch
+    import torch.distributed as dist
+
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     ws = int(cfg.world_size)
     device = torch.device(cfg.device if cfg.device != "cuda" else f"cuda:{rank}")
     if ws > 1:
         backend = "nccl" if device.type == "cuda" else "gloo"
-        dist.init_process_group(backend, init_method=f"file://{init_file}", rank=rank,
+        dist.init_process_group(backend, init_method=rendezvous_url(init_file), rank=rank,
                                 world_size=ws)
     try:
         return _train_loop(rank, cfg, device)
@@ -386,6 +396,19 @@ def _worker(rank: int, cfg: TrainConfig, init_file: str | None) -> dict[str, Any
 
 
 def _train_loop(rank: int, cfg: TrainConfig, device: torch.device) -> dict[str, Any]:
+    import torch
+
+    from nmr6d.checkpoint import (
+        CHECKPOINT_FORMAT,
+        CHECKPOINT_NAME,
+        CHECKPOINT_VERSION,
+        atomic_torch_save,
+        image_ids_record,
+        load_checkpoint,
+    )
+    from nmr6d.detector import PAPER_INIT_WEIGHTS, DetectorLoss, DualHeadsDetector, TrainModule
+    from nmr6d.progress import progress_bar
+
     out = Path(cfg.out)
     ws = int(cfg.world_size)
     dcfg = cfg.detector_config()
@@ -440,8 +463,8 @@ def _train_loop(rank: int, cfg: TrainConfig, device: torch.device) -> dict[str, 
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
     stop_at = total if cfg.stop_after is None else min(total, int(cfg.stop_after))
-    bar = tqdm(total=stop_at, initial=min(step, stop_at), desc="train", unit="step",
-               disable=not (cfg.progress and rank == 0))
+    bar = progress_bar(stop_at, "train", unit="step", initial=min(step, stop_at),
+                       enabled=cfg.progress and rank == 0)
     t_start = time.perf_counter()
     steps_run = 0
     mf = torch.channels_last if cfg.channels_last else torch.contiguous_format
@@ -605,6 +628,20 @@ def _cfg_dict(cfg: TrainConfig) -> dict[str, Any]:
     return {k: v for k, v in asdict(cfg).items()}
 
 
+def rendezvous_file(folder: str | os.PathLike) -> str:
+    """The DDP rendezvous file in ``folder``, as an absolute path: in ``file://`` + a relative
+    path the first component would be read as a host name and the processes would wait for
+    ever."""
+    return os.path.join(os.path.abspath(folder), "rendezvous")
+
+
+def rendezvous_url(init_file: str) -> str:
+    """``file://`` URL of an absolute rendezvous file (ValueError for a relative one)."""
+    if not os.path.isabs(init_file):
+        raise ValueError(f"the rendezvous file must be an absolute path, got {init_file!r}")
+    return f"file://{init_file}"
+
+
 def _spawn_entry(rank: int, cfg: TrainConfig, init_file: str, result_dir: str) -> None:
     res = _worker(rank, cfg, init_file)
     if rank == 0:
@@ -625,6 +662,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         raise ValueError(f"soft_labels (--soft-labels) must be a positive temperature, got "
                          f"{cfg.soft_labels!r}")
     cfg.detector_config()  # a bad preset / scale / crop fails before any work
+    check_torch_device(cfg.device, int(cfg.world_size))  # before any work
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     if cfg.world_size == 1:
@@ -634,7 +672,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     import torch.multiprocessing as mp
 
     with tempfile.TemporaryDirectory(dir=out, prefix=".ddp_") as tmp:
-        init_file = os.path.join(tmp, "rendezvous")
+        init_file = rendezvous_file(tmp)
         mp.spawn(_spawn_entry, args=(cfg, init_file, tmp), nprocs=int(cfg.world_size), join=True)
         return json.loads(Path(tmp, "summary.json").read_text())
 
@@ -645,40 +683,49 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from nmr6d.cliargs import (
+        add_progress,
+        nonneg_int,
+        open_fraction,
+        positive_float,
+        positive_int,
+    )
+
     p.add_argument("--data", required=True,
                    help="Kaggle-format folder with train_instances/ (nmr6d synth, or nmr6d "
                         "prepare for a real download)")
     p.add_argument("--out", required=True, help="checkpoint folder (a rerun resumes it)")
-    p.add_argument("--epochs", type=int, default=1, help="passes over the training images")
-    p.add_argument("--seed", type=int, default=0, help="seed of weights, data order, jitter")
-    p.add_argument("--batch-size", type=int, default=4, help="images per process and step")
-    p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (AdamW)")
-    p.add_argument("--val-fraction", type=float, default=0.0,
+    p.add_argument("--epochs", type=positive_int, default=1, help="passes over the training images")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="seed of weights, data order, jitter")
+    p.add_argument("--batch-size", type=positive_int, default=4, help="images per process and step")
+    p.add_argument("--lr", type=positive_float, default=1e-3, help="peak learning rate (AdamW)")
+    p.add_argument("--val-fraction", type=open_fraction, default=0.0,
                    help="hold out this seeded fraction of the images; scored at the end into "
                         "OUT/val_metrics.json")
     p.add_argument("--fixed-weights", action="store_true",
                    help="fixed loss weights 1, 8, 2 instead of the Bayesian ones (w/o BWL)")
-    p.add_argument("--max-steps", type=int, default=None,
+    p.add_argument("--max-steps", type=positive_int, default=None,
                    help="train this many steps at most: shortens the lr schedule (default: "
                         "all epochs)")
-    p.add_argument("--input-scale", type=float, default=None,
+    p.add_argument("--input-scale", type=positive_float, default=None,
                    help="network px per data-image px (default: the preset's, 1.0; e.g. 0.25 "
                         "for full-resolution 3384x2710 frames)")
-    p.add_argument("--crop-top", type=float, default=None,
+    p.add_argument("--crop-top", type=open_fraction, default=None,
                    help="fraction of the image rows cut at the top (default: the preset's, "
                         "1480/2710 as the paper)")
-    p.add_argument("--save-every", type=int, default=200, help="steps between checkpoints")
-    p.add_argument("--world-size", type=int, default=1,
+    p.add_argument("--save-every", type=positive_int, default=200, help="steps between checkpoints")
+    p.add_argument("--world-size", type=positive_int, default=1,
                    help="local processes for DistributedDataParallel")
-    p.add_argument("--threads", type=int, default=None,
+    p.add_argument("--threads", type=positive_int, default=None,
                    help="torch threads per process (default: torch's)")
     p.add_argument("--model", choices=("base", "tiny"), default="base",
                    help="model preset: base (~1.7 M parameters) or tiny (tests and smoke runs; "
                         "learns little)")
-    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="torch device")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
+                   help="torch device (cuda: checked before any work)")
     p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--soft-labels", type=float, default=None, metavar="TAU",
+    add_progress(p)
+    p.add_argument("--soft-labels", type=positive_float, default=None, metavar="TAU",
                    help="sub-class soft labels from the data's similarity matrix at "
                         "temperature TAU (e.g. 0.02; default: one-hot labels)")
 
@@ -689,7 +736,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                        bayesian=not args.fixed_weights, max_steps=args.max_steps,
                        save_every=args.save_every, world_size=args.world_size,
                        threads=args.threads, model=args.model, device=args.device,
-                       restart=args.restart, progress=not args.no_progress,
+                       restart=args.restart, progress=args.progress,
                        input_scale=args.input_scale, crop_top=args.crop_top,
                        soft_labels=args.soft_labels)
 
@@ -713,8 +760,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 __all__ = [
-    "CHECKPOINT_NAME", "CheckpointError", "Sample", "TrainConfig", "atomic_torch_save",
-    "export_checkpoint",
-    "collate", "detector_config_for", "load_checkpoint", "load_detector", "load_sample",
-    "plot_weights", "register", "score_validation", "train", "write_logs",
+    "Sample", "TrainConfig", "collate", "detector_config_for", "load_sample",
+    "plot_weights", "register", "rendezvous_file", "rendezvous_url", "score_validation",
+    "train", "write_logs", *_CHECKPOINT_NAMES,
 ]

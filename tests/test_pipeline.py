@@ -222,8 +222,9 @@ def test_refine_cli_errors(data, gt_dets, tmp_path, capsys):
     assert main(["refine", "--data", str(data), "--detections", str(tmp_path / "x.json"),
                  "--out", str(tmp_path / "o")]) == 2
     assert "x.json" in capsys.readouterr().err
-    assert main(base + ["--data", str(data), "--top-k", "0"]) == 2
-    assert "--top-k" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:  # refused when the command line is read
+        main(base + ["--data", str(data), "--top-k", "0"])
+    assert e.value.code == 2 and "--top-k" in capsys.readouterr().err
     bad = tmp_path / "d"
     shutil.copytree(gt_dets, bad)
     (bad / "detections.json").write_text('{"format": "nmr6d-detections", "version": 2, '

@@ -13,11 +13,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from nmr6d.detections import TOP_MODELS
+
 from .config import DetectorConfig
 from .pose import box_features, box_world, decode_rotation, decode_translation
 from .roi import roi_align, rois_from_boxes
 
-TOP_K_CLASSES = 5  # sub-class candidates kept per detection (detections.json top_models)
+TOP_K_CLASSES = TOP_MODELS  # sub-class candidates kept per detection (detections.json top_models)
 _MEAN = 0.45 * 255.0
 _STD = 0.25 * 255.0
 

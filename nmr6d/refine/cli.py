@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import argparse
 
-from nmr6d.detections import S_REFINED, outputs_line
+from nmr6d.cliargs import add_progress, int_in, nonneg_int, probability
+from nmr6d.detections import S_REFINED, TOP_MODELS, outputs_line
 from nmr6d.errors import DefaultsHelpFormatter
 from nmr6d.refine import stage
 from nmr6d.refine.settings import (
@@ -34,8 +35,8 @@ def config_from_args(args: argparse.Namespace) -> StageConfig:
         kw["rotation"] = args.rotation
     if args.iterations is not None:
         kw["iterations"] = args.iterations
-    if args.occlusion:
-        kw["occlusion"] = True
+    if args.occlusion is not None:
+        kw["occlusion"] = args.occlusion
     mesh = dict(PRESET_MESH[preset])
     if args.top_k is not None:
         mesh["top_k"] = args.top_k
@@ -56,12 +57,14 @@ def add_refine_arguments(p: argparse.ArgumentParser) -> None:
                         "depth search; --paper: sgd)")
     p.add_argument("--rotation", action=argparse.BooleanOptionalAction, default=None,
                    help="also refine the rotation (NMR w. R; default on, --paper: off)")
-    p.add_argument("--iterations", type=int, default=None,
+    p.add_argument("--iterations", type=nonneg_int, default=None,
                    help="NMR iterations (default 20; 0: GSI only)")
-    p.add_argument("--occlusion", action="store_true",
-                   help="leave out target pixels that nearer cars' masks cover")
-    p.add_argument("--top-k", type=int, default=None,
-                   help="sub-class meshes tried per car: its k most probable (default 1)")
+    p.add_argument("--occlusion", action=argparse.BooleanOptionalAction, default=None,
+                   help="leave out target pixels that nearer cars' masks cover (default on, "
+                        "--paper: off)")
+    p.add_argument("--top-k", type=int_in(1, TOP_MODELS), default=None,
+                   help=f"sub-class meshes tried per car: its k most probable, 1 to "
+                        f"{TOP_MODELS} (the sub-classes a detection records; default 1)")
     p.add_argument("--mesh-choice", choices=MESH_CHOICES, default=None,
                    help="with --top-k > 1: 'refined' (default) refines every candidate and "
                         "keeps the best refined IoU (k times the work), 'screened' refines the "
@@ -78,7 +81,7 @@ def add_refine_arguments(p: argparse.ArgumentParser) -> None:
                    help="fuse each refined translation with its start by the weights measured "
                         "on a validation split for these refiner settings "
                         "(experiments/calibrate_fusion.py; default: no fusion)")
-    p.add_argument("--min-score", type=float, default=0.0,
+    p.add_argument("--min-score", type=probability, default=0.0,
                    help="keep detections below this score unrefined (default 0; the released "
                         "code refined only > 0.8)")
     p.add_argument("--paper", action="store_true",
@@ -89,7 +92,7 @@ def add_refine_arguments(p: argparse.ArgumentParser) -> None:
 def _run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     res = stage.refine(args.data, args.detections, args.out, cfg, workers=args.workers,
-                 ray=args.ray, progress=not args.no_progress)
+                 ray=args.ray, progress=args.progress)
     moved = sum(d.refine.status == S_REFINED for r in res.values() for d in r.detections)
     print(f"{outputs_line(res, args.out)} ({moved} refined)")
     return 0
@@ -107,7 +110,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder (a rerun resumes it)")
     add_refine_arguments(p)
     add_parallel_arguments(p)
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_progress(p)
     p.set_defaults(func=_run)
     return p
 

@@ -75,18 +75,35 @@ settings (seed, scale, models, corpus) is refused.
 Modules, one job each, in the order they build on each other: :mod:`.common` (format, angles,
 per-model data), :mod:`.render` (silhouettes through the hard z-buffer), :mod:`.layout`
 (scene sampling), :mod:`.appearance` (background and shading), :mod:`.image` (one image),
-:mod:`.dataset` (the folder on disk and the ``nmr6d synth`` command).
+:mod:`.dataset` (the folder on disk), :mod:`.cli` (the ``nmr6d synth`` command). The names
+below load their module on first use (``nmr6d synth --help`` imports no renderer).
 """
 
 from __future__ import annotations
 
-from .common import canonical_euler
-from .dataset import JPEG_QUALITY, TEST_OFFSET, generate_dataset, main, register
-from .image import SynthImage, generate_image, image_id_for
-from .render import SceneRender, render_alone, render_instances, render_scene
+import importlib
+from typing import Any
 
-__all__ = [
-    "JPEG_QUALITY", "TEST_OFFSET", "SceneRender", "SynthImage", "canonical_euler",
-    "generate_dataset", "generate_image", "image_id_for", "main", "register", "render_alone",
-    "render_instances", "render_scene",
-]
+# name -> the submodule that defines it
+_WHERE = {
+    "canonical_euler": "common", "JPEG_QUALITY": "dataset", "TEST_OFFSET": "dataset",
+    "generate_dataset": "dataset", "main": "cli", "register": "cli", "SynthImage": "image",
+    "generate_image": "image", "image_id_for": "image", "SceneRender": "render",
+    "render_alone": "render", "render_instances": "render", "render_scene": "render",
+}
+_SUBMODULES = ("appearance", "cli", "common", "dataset", "image", "layout", "render")
+
+
+def __getattr__(name: str) -> Any:
+    if name in _WHERE:
+        return getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
+    if name in _SUBMODULES:
+        return importlib.import_module(f".{name}", __name__)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_WHERE, *_SUBMODULES])
+
+
+__all__ = sorted(_WHERE)

@@ -1,10 +1,9 @@
 """The synthetic data set on disk: atomic per-image files, resuming, the rebuilt train.csv and the
-folder's settings (:func:`generate_dataset`), and the ``nmr6d synth`` command.
+folder's settings (:func:`generate_dataset`); the ``nmr6d synth`` command is :mod:`.cli`.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -14,14 +13,14 @@ from typing import Any
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from nmr6d import formats
-from nmr6d.corpus import KAGGLE_TRAIN_IDS, CarModel, builtin_corpus, load_corpus, write_corpus
+from nmr6d.corpus import KAGGLE_TRAIN_IDS, CarModel, builtin_corpus, write_corpus
 from nmr6d.data import CAMERA_FILE, write_camera_file
 from nmr6d.formats import CarPose
 from nmr6d.fsutil import atomic_write_bytes
 from nmr6d.geometry import Intrinsics
+from nmr6d.progress import progress_iter
 from nmr6d.similarity import corpus_hash
 
 from .common import FORMAT, VERSION, model_data
@@ -106,7 +105,7 @@ def generate_dataset(out: str | os.PathLike, n_images: int, seed: int = 0,
         models: the corpus (id -> CarModel); default the built-in one (``builtin_corpus()``). All
             of it is written to ``car_models_json/``.
         model_ids: ids cars are drawn from (uniformly); default ``KAGGLE_TRAIN_IDS``.
-        progress: show a tqdm bar.
+        progress: show a progress bar (nmr6d.progress).
         threads: rasteriser row bands.
         on_image: called (index, image id) after each image is written (tests use it).
         n_test: also write a test part of this many images: ``test_images/<id>.jpg`` (and
@@ -157,7 +156,7 @@ def generate_dataset(out: str | os.PathLike, n_images: int, seed: int = 0,
     mds = [model_data(corpus[i]) for i in ids]
     rows: dict[str, list[CarPose]] = {}
     seen: dict[str, int] = {}
-    for index in tqdm(range(n_images), desc="synth", unit="img", disable=not progress):
+    for index in progress_iter(range(n_images), n_images, "synth", enabled=progress):
         iid = image_id_for(seed, index)
         if iid in seen:
             raise RuntimeError(f"image id collision: {iid} for images {seen[iid]} and {index}")
@@ -171,7 +170,7 @@ def generate_dataset(out: str | os.PathLike, n_images: int, seed: int = 0,
                 on_image(index, iid)
         rows[iid] = [CarPose(c["model_id"], c["pose"]) for c in meta["cars"]]
     formats.write_train_csv(out / "train.csv", rows)
-    for k in tqdm(range(int(n_test)), desc="synth test", unit="img", disable=not progress):
+    for k in progress_iter(range(int(n_test)), int(n_test), "synth test", enabled=progress):
         index = TEST_OFFSET + k
         iid = image_id_for(seed, index)
         if (out / "test_images" / f"{iid}.jpg").is_file():
@@ -184,57 +183,3 @@ def generate_dataset(out: str | os.PathLike, n_images: int, seed: int = 0,
             ".jpg", cv2.cvtColor(im.rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY,
                                                                JPEG_QUALITY]))
     return out
-
-
-def _parse_ids(text: str) -> list[int] | None:
-    if text == "kaggle":
-        return None
-    if text == "all":
-        return list(range(79))
-    try:
-        return [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--models: expected 'kaggle', 'all' or a comma list "
-                                         f"of ids, got {text!r}") from None
-
-
-def _run(args: argparse.Namespace) -> int:
-    models = load_corpus(args.corpus) if args.corpus else None
-    generate_dataset(args.out, args.images, args.seed, args.scale, models=models,
-                     model_ids=args.models, progress=not args.no_progress, threads=args.threads,
-                     n_test=args.test_images)
-    return 0
-
-
-def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Add the ``synth`` sub-command (sets ``func``)."""
-    p = subparsers.add_parser(
-        "synth", help="write a synthetic Kaggle-format data set",
-        description="Write (or resume) a synthetic Kaggle PKU/Baidu-format folder: train.csv, "
-                    "train_images, train_masks, car_models_json, camera, plus train_instances "
-                    "(uint16 PNG) and train_meta (JSON) extras.")
-    p.add_argument("--out", required=True, help="output folder (a rerun resumes it)")
-    p.add_argument("--images", type=int, required=True, help="number of images")
-    p.add_argument("--test-images", type=int, default=0,
-                   help="also write a test part (test_images/, no labels) of this many images "
-                        "(default 0)")
-    p.add_argument("--seed", type=int, default=0, help="data-set seed (default 0)")
-    p.add_argument("--scale", type=float, default=0.25,
-                   help="scale of the 3384x2710 Kaggle frame (default 0.25: 846x678)")
-    p.add_argument("--models", type=_parse_ids, default=None,
-                   help="model ids to draw from: 'kaggle' (default, the 34 Kaggle train ids), "
-                        "'all' or a comma list")
-    p.add_argument("--corpus", default=None,
-                   help="folder of Kaggle car JSON models (default: the built-in corpus)")
-    p.add_argument("--threads", type=int, default=1, help="rasteriser threads (default 1)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=_run)
-    return p
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="nmr6d")
-    register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["synth", *(argv or [])] if argv is not None else None)
-    return int(args.func(args) or 0)
-
