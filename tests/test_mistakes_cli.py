@@ -420,10 +420,13 @@ def test_eval_default_leaves_out_abs_with_a_note_where_it_cannot(eval_files, cap
     assert "abs" not in rep and rep["rel"]["mAP"] > 0.9
     err = capsys.readouterr().err
     assert "A3DP-Abs left out" in err and str(f["sub"]) in err
-    # asked for explicitly, it is still an error
+    # asked for explicitly, it is still an error (after the line saying which matrix)
     assert main(["eval", "--gt", str(f["gt"]), "--pred", str(f["sub"]), "--sim-mat",
                  str(f["sim"]), "--metric", "both"]) == 2
-    _one_line(capsys, "eval", "car model")
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("nmr6d eval: error: ") and "car model" in last
 
 
 def test_progress_is_plain_named_lines_off_a_terminal(tmp_path, capsys):
