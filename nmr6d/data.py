@@ -61,6 +61,16 @@ _CAM_LINE = re.compile(r"^\s*([A-Za-z_]+)\s*[=:]\s*([^;#]+?)\s*;?\s*(#.*)?$")
 _CAM_KEYS = ("fx", "fy", "cx", "cy")
 
 
+def is_truncated_jpeg(raw: bytes) -> bool:
+    """Whether ``raw`` is a JPEG cut short: no end-of-image marker (FF D9) after its last
+    start-of-scan (FF DA). libjpeg decodes such a file with a warning only, the missing rows
+    grey. (A marker pair cannot occur inside entropy-coded data; an EXIF thumbnail's markers
+    lie before the main image's scans.) False for other formats."""
+    if raw[:2] != b"\xff\xd8":
+        return False
+    return raw.rfind(b"\xff\xd9") < raw.rfind(b"\xff\xda")
+
+
 def read_camera_file(path: PathLike) -> tuple[Intrinsics, bool]:
     """Parse a Kaggle ``camera_intrinsic.txt`` -> (intrinsics, size_given).
 
@@ -260,9 +270,13 @@ class KaggleDataset:
         p = self.image_path(image_id)
         if not p.is_file():
             raise FileNotFoundError(f"{p}: image not found")
-        im = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        raw = p.read_bytes()
+        im = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR) if raw else None
         if im is None:
             raise ValueError(f"{p}: cannot decode the image")
+        if is_truncated_jpeg(raw):
+            raise ValueError(f"{p}: truncated JPEG (no end-of-image marker after its last "
+                             "scan; the decoder would fill the rest with grey)")
         return cv2.cvtColor(im, cv2.COLOR_BGR2RGB)
 
     def ignore_mask(self, image_id: str) -> np.ndarray | None:
@@ -533,7 +547,7 @@ def gt_areas_from_instances(data: PathLike, gt: PoseTable) -> int:
 __all__ = [
     "APOLLO_CAMERAS", "CAMERA_FILE", "ApolloInstanceDataset", "KaggleDataset",
     "format_camera_file", "frame_scale", "gt_areas_from_instances", "intrinsics_for_size",
-    "is_apollo_instance_folder",
+    "is_apollo_instance_folder", "is_truncated_jpeg",
     "load_apollo_instance", "load_apollo_poses", "load_kaggle", "read_camera_file",
     "write_camera_file",
 ]

@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -416,6 +416,16 @@ def to_submission(results: Mapping[str, ImageDetections]) -> dict[str, list[CarP
     return {iid: [d.car_pose() for d in r.detections] for iid, r in results.items()}
 
 
+def with_failed(results: Mapping[str, ImageDetections], order: Sequence[str],
+                failed: Mapping[str, str], blank: Callable[[str], ImageDetections]
+                ) -> dict[str, ImageDetections]:
+    """``results`` in ``order``, a failed image (in ``failed``, id -> reason) as an empty
+    prediction ``blank(id)``: a stage's outputs hold every image of its part, so a Kaggle
+    submission has every row (the reasons are in the detections file's ``failed``)."""
+    return {i: results[i] if i in results else blank(i) for i in order
+            if i in results or i in failed}
+
+
 def write_stage_outputs(out: str | os.PathLike, results: Mapping[str, ImageDetections],
                         meta: Mapping[str, Any] | None = None) -> Path:
     """Write a stage's outputs into the folder ``out``: ``detections.json``, the Kaggle
@@ -444,5 +454,5 @@ __all__ = [
     "paste_probs", "read_detections", "read_detections_doc", "read_detections_meta",
     "rle_decode",
     "rle_encode", "to_submission",
-    "write_detections", "write_stage_outputs",
+    "with_failed", "write_detections", "write_stage_outputs",
 ]

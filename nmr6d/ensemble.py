@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from nmr6d import provenance
+from nmr6d import outdir, provenance
 from nmr6d.detections import (
     DETECTIONS_NAME,
     S_ENSEMBLED,
@@ -54,6 +54,7 @@ from nmr6d.detections import (
     outputs_line,
     read_detections_doc,
     read_detections_meta,
+    with_failed,
     write_stage_outputs,
 )
 from nmr6d.errors import UsageError
@@ -291,6 +292,9 @@ def _warn(msg: str) -> None:
     print(f"nmr6d ensemble: warning: {msg}", file=sys.stderr)
 
 
+@outdir.stage("ensemble", inputs={
+    "detection_files": outdir.each("detections", _detections_file),
+    "data": None})
 def ensemble(detection_files: Sequence[str | os.PathLike], data: str | os.PathLike | None,
              out: str | os.PathLike, *, votes: int | None = None, mean: bool = False,
              box_iou: float = BOX_IOU, workers: int = 1, ray: str | None = None,
@@ -306,7 +310,8 @@ def ensemble(detection_files: Sequence[str | os.PathLike], data: str | os.PathLi
     inputs (``refine.iou_after`` None, e.g. straight from ``predict``) are rendered from
     ``data``'s ``car_models_json`` (UsageError naming the file when ``data`` is None). Per
     image, resumable, in ``workers`` processes or on Ray (:func:`nmr6d.runner.map_images`);
-    an image that fails (e.g. an unknown model id) is reported and left out. With ``data``,
+    an image that fails (e.g. an unknown model id) is reported and gets an empty prediction
+    (listed in the outputs' ``failed``). With ``data``,
     every input must be of that folder's images (:func:`nmr6d.provenance.check`). A model
     without any detection, and a vote that leaves none, are warnings on stderr naming the
     input file(s).
@@ -370,6 +375,8 @@ def ensemble(detection_files: Sequence[str | os.PathLike], data: str | os.PathLi
               f"seen by {n_votes} of the {len(files)} models"
               + (f" (no detections at all: {', '.join(empty)})" if empty else "")
               + "; --votes 1 keeps every car")
+    res = with_failed(res, ids, failed, lambda i: next(
+        doc[i] for doc in docs if i in doc).replace_detections([]))
     write_stage_outputs(out, res, {
         "stage": "ensemble", "method": "mean" if mean else "gwme",
         "inputs": context["inputs"], "votes": n_votes, "mean": bool(mean),

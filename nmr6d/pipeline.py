@@ -7,8 +7,10 @@ and saved as ``metrics.md`` / ``metrics.json``.
 
 Each stage's outputs (the :mod:`nmr6d.detections` contract) are kept under ``--out/<stage>/``
 (``predict_<k>``, ``gsi_<k>``, ``refine_<k>`` for checkpoint k, ``ensemble``). A stage that
-finished with the same inputs and settings is skipped on a rerun (its ``stage.json`` holds
-their key); an interrupted one resumes image by image; ``--from STAGE`` reruns from a stage.
+finished with the same inputs and settings is skipped on a rerun (its marker,
+:mod:`nmr6d.outdir`, holds its identity); an interrupted one resumes image by image;
+``--from STAGE`` reruns from a stage. A rerun into the same ``--out`` with other settings or
+inputs is refused (one line naming what differs): give it another ``--out``.
 """
 
 from __future__ import annotations
@@ -16,16 +18,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from nmr6d import fsutil
+from nmr6d import fsutil, outdir
 from nmr6d.detections import (
     DETECTIONS_NAME,
     ImageDetections,
@@ -33,7 +34,7 @@ from nmr6d.detections import (
     read_detections_meta,
 )
 from nmr6d.errors import DefaultsHelpFormatter, UsageError
-from nmr6d.runner import IMAGES_DIR, add_parallel_arguments, context_key
+from nmr6d.runner import add_parallel_arguments
 
 STAGE_KINDS = ("predict", "gsi", "refine", "ensemble")
 STAGE_FILE = "stage.json"
@@ -65,24 +66,22 @@ def _stage_record(folder: Path) -> dict[str, Any] | None:
     return rec if isinstance(rec, dict) else None
 
 
-def _run_stage(name: str, kind: str, out: Path, key_parts: Mapping[str, Any],
-               fn: Callable[[Path], Any], rerun: bool, n_images: int) -> StageRun:
+def _run_stage(name: str, kind: str, out: Path, fn: Any, kw: Mapping[str, Any],
+               n_images: int) -> StageRun:
+    """Run the stage function ``fn(out=out / name, **kw)`` unless its folder holds its
+    complete output for the same identity (:func:`nmr6d.outdir.finished`)."""
     folder = out / name
-    key = context_key(key_parts)
-    if rerun and folder.exists():
-        shutil.rmtree(folder / IMAGES_DIR, ignore_errors=True)
-        (folder / STAGE_FILE).unlink(missing_ok=True)
     rec = _stage_record(folder)
-    if rec is not None and rec.get("key") == key:
+    if rec is not None and outdir.finished(folder, fn.identity(out=folder, **kw)):
         return StageRun(name, kind, folder, rec.get("seconds", {}), skipped=True)
     tic = time.perf_counter()
-    fn(folder)
+    fn(out=folder, **kw)
     wall = (time.perf_counter() - tic) / max(1, n_images)
     per = read_detections_meta(folder).get("seconds_per_image", {})
     seconds = dict(per) if isinstance(per, dict) else {"work": float(per)}
     seconds["wall"] = wall
     fsutil.atomic_write_text(folder / STAGE_FILE, json.dumps(
-        {"name": name, "kind": kind, "key": key, "seconds": seconds}, indent=1) + "\n")
+        {"name": name, "kind": kind, "seconds": seconds}, indent=1) + "\n")
     return StageRun(name, kind, folder, seconds)
 
 
@@ -101,22 +100,20 @@ def _downstream(name: str, kind: str, from_stage: str | None) -> bool:
     return name.rpartition("_")[2] == f_index and order(kind) >= order(f_kind)
 
 
-def _file_id(path: str) -> dict[str, Any]:
-    """A checkpoint's identity for a stage key: its path, size and modification time."""
-    from nmr6d.checkpoint import checkpoint_file
-
-    f = checkpoint_file(path)
-    st = f.stat() if f.is_file() else None
-    return {"path": os.path.abspath(path), "size": st.st_size if st else None,
-            "mtime": st.st_mtime_ns if st else None}
+def _ckpt_file(path: Any) -> Path:
+    p = Path(path)
+    return p / "last.pt" if p.is_dir() else p  # nmr6d.checkpoint.checkpoint_file, torch-free
 
 
-def _stage_key(folder: Path) -> str:
-    """The key of a finished stage (what a later stage's key includes)."""
-    rec = _stage_record(folder)
-    return str(rec.get("key", "")) if rec else ""
+def _config_inputs(cfg: Any) -> dict[str, Any]:
+    from nmr6d.refine.stage import _config_inputs as files
+
+    return files(cfg)
 
 
+@outdir.stage("run", inputs={"data": None, "ckpts": outdir.each("checkpoint", _ckpt_file),
+                             "refine_config": _config_inputs},
+              not_settings=(*outdir.NOT_SETTINGS, "from_stage"), settings_too=("refine_config",))
 def run(data: str | os.PathLike, ckpts: Sequence[str | os.PathLike], out: str | os.PathLike,
         *, part: str = "train", refine_config: Any = None, workers: int = 1,
         ray: str | None = None, from_stage: str | None = None, score_threshold: float | None
@@ -137,16 +134,17 @@ def run(data: str | os.PathLike, ckpts: Sequence[str | os.PathLike], out: str | 
         raise UsageError(f"--from must be one of {', '.join(STAGE_KINDS)} (or a stage folder "
                          f"such as refine_0), got {from_stage!r}")
     cfg = refine_config or default_config()
-    o = Path(out)
-    o.mkdir(parents=True, exist_ok=True)
+    o = Path(out)  # claimed by outdir.stage (checked, marked) before this line runs
     data = os.fspath(data)
 
-    def rerun_from(name: str, kind: str) -> bool:
-        return _downstream(name, kind, from_stage)
-
+    # --from: every stage it reruns forgets its results first, all of them before any runs
+    # (an interrupted rerun then resumes, whatever the new inputs' digests)
+    kinds = [(f"{s}_{k}", s) for k in range(len(ckpts)) for s in ("predict", "gsi", "refine")]
+    for name, kind in kinds + ([("ensemble", "ensemble")] if len(ckpts) > 1 else []):
+        if _downstream(name, kind, from_stage):
+            outdir.reopen(o / name)
+            (o / name / STAGE_FILE).unlink(missing_ok=True)
     n = len(image_ids) if image_ids is not None else _count_images(data, part)
-    common = {"data": os.path.abspath(data), "part": part,
-              "images": None if image_ids is None else list(image_ids)}
     par = {"workers": workers, "ray": ray, "progress": progress}
     stages: list[StageRun] = []
     finals = []
@@ -154,31 +152,27 @@ def run(data: str | os.PathLike, ckpts: Sequence[str | os.PathLike], out: str | 
     g_cfg = replace(cfg, nmr=False, top_k=1, mesh_choice="refined")
     r_cfg = replace(cfg, gsi="off")
     for k, ck in enumerate(ckpts):
-        ck = os.fspath(ck)
         names = {s: f"{s}_{k}" for s in ("predict", "gsi", "refine")}
-        pk = {**common, "ckpt": _file_id(ck), "score_threshold": score_threshold}
-        s = _run_stage(names["predict"], "predict", o, pk, lambda f, ck=ck: predict(
-            data, ck, f, part=part, image_ids=image_ids, score_threshold=score_threshold,
-            **par), rerun_from(names["predict"], "predict"), n)
+        s = _run_stage(names["predict"], "predict", o, predict, dict(
+            data=data, ckpt=os.fspath(ck), part=part, image_ids=image_ids,
+            score_threshold=score_threshold, **par), n)
         stages.append(s)
-        gk = {"input": _stage_key(s.folder), "config": g_cfg.to_json()}
-        s = _run_stage(names["gsi"], "gsi", o, gk, lambda f, src=s.folder: refine(
-            data, src, f, g_cfg, **par), rerun_from(names["gsi"], "gsi"), n)
+        s = _run_stage(names["gsi"], "gsi", o, refine, dict(
+            data=data, detections=s.folder, config=g_cfg, image_ids=image_ids, **par),
+            n)
         stages.append(s)
-        rk = {"input": _stage_key(s.folder), "config": r_cfg.to_json()}
-        s = _run_stage(names["refine"], "refine", o, rk, lambda f, src=s.folder: refine(
-            data, src, f, r_cfg, **par), rerun_from(names["refine"], "refine"), n)
+        s = _run_stage(names["refine"], "refine", o, refine, dict(
+            data=data, detections=s.folder, config=r_cfg, image_ids=image_ids, **par),
+            n)
         stages.append(s)
         finals.append(s.folder)
     if len(ckpts) > 1:
         from nmr6d.ensemble import ensemble, majority_votes
 
-        # the resolved N_v (the default changed from all models to a majority)
-        ek = {"inputs": [_stage_key(f) for f in finals],
-              "votes": majority_votes(len(finals)) if votes is None else votes}
-        stages.append(_run_stage("ensemble", "ensemble", o, ek, lambda f: ensemble(
-            [x / DETECTIONS_NAME for x in finals], data, f, votes=votes, **par),
-            rerun_from("ensemble", "ensemble"), n))
+        # the resolved N_v, so the key follows a change of the default (now a majority)
+        stages.append(_run_stage("ensemble", "ensemble", o, ensemble, dict(
+            detection_files=[x / DETECTIONS_NAME for x in finals], data=data,
+            votes=majority_votes(len(finals)) if votes is None else votes, **par), n))
     metrics = score_run(data, part, stages)
     if metrics is not None:
         fsutil.atomic_write_text(o / "metrics.json", json.dumps(metrics, indent=1) + "\n")

@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from nmr6d import outdir
 from nmr6d.data import KaggleDataset, frame_scale, load_kaggle
 from nmr6d.detections import (
     MASK_THRESHOLD,
@@ -32,6 +33,7 @@ from nmr6d.detections import (
     image_to_json,
     outputs_line,
     quat_to_label_euler,
+    with_failed,
     write_stage_outputs,
 )
 from nmr6d.geometry import Intrinsics
@@ -245,6 +247,13 @@ def split_ids(ds: KaggleDataset, ckpt: str | os.PathLike, split: str) -> list[st
     return picked
 
 
+def _ckpt_input(ckpt: Any) -> dict[str, Any]:
+    from nmr6d.checkpoint import checkpoint_file
+
+    return {"checkpoint": checkpoint_file(ckpt)}
+
+
+@outdir.stage("predict", inputs={"data": None, "ckpt": _ckpt_input})
 def predict(data: str | os.PathLike, ckpt: str | os.PathLike, out: str | os.PathLike, *,
             part: str = "train", split: str | None = None,
             image_ids: Sequence[str] | None = None, score_threshold: float | None = None,
@@ -255,7 +264,8 @@ def predict(data: str | os.PathLike, ckpt: str | os.PathLike, out: str | os.Path
     (:func:`nmr6d.detections.write_stage_outputs`); returns the detections. The input scale
     and crop are the checkpoint's (what training used). ``split`` ("val" / "train", train part
     only): the training run's held-out / trained-on images (:func:`split_ids`). An image that
-    fails (e.g. an unreadable file) is reported and left out."""
+    fails (e.g. an unreadable or truncated file) is reported and gets an empty prediction.
+    ``out`` is claimed first (:func:`nmr6d.outdir.stage`)."""
     from nmr6d.checkpoint import checkpoint_file
 
     ck_file = checkpoint_file(ckpt)
@@ -282,11 +292,22 @@ def predict(data: str | os.PathLike, ckpt: str | os.PathLike, out: str | os.Path
         res[iid] = image_from_json(r["image"], f"predict {iid}")
         secs.append(r.get("seconds", 0.0))
     report_failures("predict", failed)
+    res = with_failed(res, ids, failed, functools.partial(_blank, ds, next(iter(res.values()),
+                                                                         None)))
     write_stage_outputs(out, res, {"stage": "predict", "checkpoint": os.fspath(ckpt),
                                    "data": data_record(data, part),
                                    "score_threshold": thr, "failed": failed,
                                    "seconds_per_image": float(np.mean(secs)) if secs else 0.0})
     return res
+
+
+def _blank(ds: KaggleDataset, like: ImageDetections | None, image_id: str) -> ImageDetections:
+    """The empty prediction of an image that failed: the size of the images that did not
+    (else the camera file's frame)."""
+    if like is not None:
+        return like.replace_detections([])
+    K = ds.camera_frame()
+    return ImageDetections(K.width, K.height, K, [], Frame(frame_scale(K)))
 
 
 def _run(args: argparse.Namespace) -> int:

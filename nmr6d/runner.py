@@ -10,7 +10,9 @@ loads what it needs (cached per process). :func:`map_images` runs it over the im
   is an optional extra). The results do not depend on how they are run: each image is
   computed alone, with one torch thread, in the same order of operations.
 * resumably: each finished image is written atomically to ``<stage_dir>/images/<id>.json``
-  together with a key of the context; a rerun with the same context skips it.
+  together with a key; a rerun with the same key skips it. In a folder claimed by a stage
+  (:func:`nmr6d.outdir.stage`) the key is the stage's identity (every setting and every
+  input's digest, :class:`nmr6d.outdir.Identity`); elsewhere it is a hash of the context.
 * robustly: an exception in one image becomes that image's ``{"error": message}`` result
   (reported, never fatal); nothing already finished is lost.
 
@@ -33,7 +35,7 @@ from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
 
-from nmr6d import fsutil
+from nmr6d import fsutil, outdir
 from nmr6d.errors import UsageError
 
 Task = Callable[[Mapping[str, Any], str], dict]
@@ -50,12 +52,8 @@ def context_key(context: Mapping[str, Any]) -> str:
 
 def file_digest(path: str | os.PathLike) -> str:
     """A short content hash of a file: what a task's context names besides the path, so that
-    per-process caches and the resume key change when the file does."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()[:16]
+    per-process caches change when the file does (:func:`nmr6d.outdir.file_digest`)."""
+    return outdir.file_digest(path)
 
 
 def _safe_file_name(image_id: str) -> str:
@@ -221,7 +219,7 @@ def map_images(task: Task, context: Mapping[str, Any], image_ids: Sequence[str],
         raise UsageError(f"--workers must be >= 1, got {workers}")
     ids = list(image_ids)
     sd = None if stage_dir is None else Path(stage_dir)
-    key = context_key(context)
+    key = outdir.active_key(sd) or context_key(context)
     results = _load_done(sd, key, ids)
     todo = [i for i in ids if i not in results]
     if ray is not None:
@@ -248,14 +246,17 @@ def map_images(task: Task, context: Mapping[str, Any], image_ids: Sequence[str],
     return {i: results[i] for i in ids}
 
 
-def report_failures(stage: str, failed: Mapping[str, str], shown: int = 3) -> None:
-    """Say on stderr how many images a stage could not process, with the first few reasons."""
+def report_failures(stage: str, failed: Mapping[str, str], shown: int = 3,
+                    kept: str = "each gets an empty prediction") -> None:
+    """Say on stderr how many images a stage could not process, with the first few reasons
+    (all of them are in the stage's detections.json, ``failed``); ``kept``: what the outputs
+    hold for them."""
     if not failed:
         return
     first = "; ".join(f"{i}: {m}" for i, m in list(failed.items())[:shown])
     more = f" (and {len(failed) - shown} more)" if len(failed) > shown else ""
-    print(f"nmr6d {stage}: warning: {len(failed)} image(s) failed and were left out: "
-          f"{first}{more}", file=sys.stderr)
+    print(f"nmr6d {stage}: warning: {len(failed)} image(s) failed ({kept}; reasons in "
+          f"detections.json): {first}{more}", file=sys.stderr)
 
 
 def add_parallel_arguments(p: Any) -> None:

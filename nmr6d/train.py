@@ -55,7 +55,7 @@ from typing import TYPE_CHECKING, Any
 import cv2
 import numpy as np
 
-from nmr6d import fsutil
+from nmr6d import fsutil, outdir
 from nmr6d.data import KaggleDataset, load_kaggle
 from nmr6d.devices import check_torch_device
 from nmr6d.errors import DefaultsHelpFormatter
@@ -664,7 +664,11 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     cfg.detector_config()  # a bad preset / scale / crop fails before any work
     check_torch_device(cfg.device, int(cfg.world_size))  # before any work
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    # checked and marked before any work; the checkpoint's own settings decide a resume
+    from nmr6d.checkpoint import CHECKPOINT_NAME
+
+    outdir.claim(out, None, {"data": cfg.data}, command="train",
+                 adopt=lambda folder, names: (folder / CHECKPOINT_NAME).is_file())
     if cfg.world_size == 1:
         return _worker(0, cfg, None)
     if cfg.threads is None:  # do not oversubscribe the cores with N processes

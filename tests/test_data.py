@@ -15,6 +15,7 @@ import pytest
 
 from nmr6d import data, formats, similarity, synth
 from nmr6d.corpus import builtin_corpus, load_corpus
+from nmr6d.errors import UsageError
 from nmr6d.formats import CarPose
 from nmr6d.geometry import Intrinsics, euler_to_matrix
 from nmr6d.render import MeshBatch, ViewSet, hard_rasterize
@@ -360,7 +361,7 @@ def test_resume_after_interruption_matches_uninterrupted_run(synth_dir, corpus, 
     _generate(out, corpus, on_image=lambda i, _id: redone.append(i))
     assert redone == [1, 3]  # finished images are not redone
     assert _files(out) == _files(synth_dir)
-    with pytest.raises(ValueError, match="seed"):
+    with pytest.raises(UsageError, match="setting seed"):  # nmr6d.outdir's refusal
         _generate(out, corpus, seed=SEED + 1)
 
 

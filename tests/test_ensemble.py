@@ -290,7 +290,8 @@ def test_stage_renders_missing_ious_from_the_data_folder(tmp_path, capsys) -> No
     err = capsys.readouterr().err
     assert "1 image(s) failed" in err and "model id 33" in err  # reported, not fatal
     out, meta = read_detections_doc(tmp_path / "o")
-    assert list(out) == ["a"] and meta["computed_ious"] == 2 and "b" in meta["failed"]
+    assert list(out) == ["a", "b"] and meta["computed_ious"] == 2 and "b" in meta["failed"]
+    assert out["b"].detections == []  # a failed image keeps its (empty) row
     (d,) = out["a"].detections
     assert d.source == 0 and d.refine.iou_after > 0.99  # the pose that made the mask
     assert d.refine.iou_before == d.refine.iou_after

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from nmr6d import provenance
+from nmr6d import outdir, provenance
 from nmr6d.detections import (
     S_REFINED,
     S_SKIPPED,
@@ -286,6 +286,19 @@ def _gain(results: Mapping[str, dict]) -> dict[str, str]:
     return {"mean IoU gain": f"{np.mean(gains):+.4f}" if gains else "-"}
 
 
+def _detections_input(path: Any) -> dict[str, Any]:
+    p = Path(path)
+    return {"detections": p / "detections.json" if p.is_dir() else p}
+
+
+def _config_inputs(cfg: StageConfig | None) -> dict[str, Any]:
+    """The files a refiner configuration reads (their digests are part of the stage's key)."""
+    cfg = cfg or default_config()
+    return {"fusion": cfg.fusion, "prior_calibration": cfg.prior_calibration}
+
+
+@outdir.stage("refine", inputs={"data": None, "detections": _detections_input,
+                                "config": _config_inputs}, settings_too=("config",))
 def refine(data: str | os.PathLike, detections: str | os.PathLike, out: str | os.PathLike,
            config: StageConfig | None = None, *, workers: int = 1, ray: str | None = None,
            progress: bool = True, image_ids: Sequence[str] | None = None
@@ -322,7 +335,7 @@ def refine(data: str | os.PathLike, detections: str | os.PathLike, out: str | os
         secs["gsi"].append(r["seconds_gsi"])
         secs["nmr"].append(r["seconds_nmr"])
         secs["total"].append(r["seconds"])
-    report_failures("refine", failed)
+    report_failures("refine", failed, kept="each kept unrefined")
     write_stage_outputs(out, res, {
         "stage": "refine" if cfg.nmr else "gsi", "input": os.fspath(src),
         **({"data": src_meta["data"]} if "data" in src_meta else {}),

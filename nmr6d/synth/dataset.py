@@ -14,7 +14,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from nmr6d import formats
+from nmr6d import formats, outdir
 from nmr6d.corpus import KAGGLE_TRAIN_IDS, CarModel, builtin_corpus, write_corpus
 from nmr6d.data import CAMERA_FILE, write_camera_file
 from nmr6d.formats import CarPose
@@ -112,8 +112,9 @@ def generate_dataset(out: str | os.PathLike, n_images: int, seed: int = 0,
             ``test_masks/``), no labels, image k being index ``TEST_OFFSET + k`` of the same
             generator (ids never collide with the train part's).
 
-    Returns the folder. Reruns resume (see the module docstring); ValueError when the folder
-    holds a set generated with another seed, scale, model list or corpus.
+    Returns the folder. Reruns resume (see the module docstring); UsageError when the folder
+    holds a set generated with another seed, scale, model list or corpus, or files synth did
+    not write (:func:`nmr6d.outdir.claim`).
     """
     n_images = int(n_images)
     if n_images < 0:
@@ -129,12 +130,17 @@ def generate_dataset(out: str | os.PathLike, n_images: int, seed: int = 0,
         raise ValueError(f"model_ids {missing} are not in the corpus")
     K = Intrinsics.kaggle(scale)
     out = Path(out)
-    for sub in ("train_images", "train_masks", "train_instances", "train_meta"):
-        (out / sub).mkdir(parents=True, exist_ok=True)
     config = {"format": FORMAT, "version": VERSION, "seed": int(seed), "scale": float(scale),
               "width": K.width, "height": K.height, "model_ids": ids,
               "corpus_hash": corpus_hash(corpus)}
     cfg_path = out / "synth_config.json"
+    # a folder of ours (or written by synth before markers), never one with foreign content
+    # such as a Kaggle download; the number of images is not part of the identity (a rerun
+    # extends the set)
+    claimed = outdir.claim(out, outdir.Identity("synth", config, {}),
+                 adopt=lambda folder, names: (folder / cfg_path.name).is_file())
+    for sub in ("train_images", "train_masks", "train_instances", "train_meta"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
     if cfg_path.is_file():
         try:
             old = json.loads(cfg_path.read_text(encoding="utf-8"))
@@ -182,4 +188,5 @@ def generate_dataset(out: str | os.PathLike, n_images: int, seed: int = 0,
         _write(out / "test_images" / f"{iid}.jpg", _encode(  # last: marks the image done
             ".jpg", cv2.cvtColor(im.rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY,
                                                                JPEG_QUALITY]))
+    claimed.finish(images=n_images, test_images=int(n_test))
     return out
