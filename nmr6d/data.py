@@ -271,12 +271,12 @@ class KaggleDataset:
         if not p.is_file():
             raise FileNotFoundError(f"{p}: image not found")
         raw = p.read_bytes()
+        if is_truncated_jpeg(raw):  # libjpeg would only warn, and fill the rest with grey
+            raise ValueError(f"{p}: truncated JPEG (no end-of-image marker after its last "
+                             "scan)")
         im = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR) if raw else None
         if im is None:
             raise ValueError(f"{p}: cannot decode the image")
-        if is_truncated_jpeg(raw):
-            raise ValueError(f"{p}: truncated JPEG (no end-of-image marker after its last "
-                             "scan; the decoder would fill the rest with grey)")
         return cv2.cvtColor(im, cv2.COLOR_BGR2RGB)
 
     def ignore_mask(self, image_id: str) -> np.ndarray | None:

@@ -175,6 +175,11 @@ def _say_sim_mat(source: dict[str, str]) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run ``nmr6d eval`` on parsed arguments; returns 0. Mistakes raise :class:`EvalError` /
     ValueError / OSError naming the file, which ``nmr6d.cli`` prints as one line (exit 2)."""
+    if args.json is not None:  # never over an input, and writable: checked before any work
+        from nmr6d.outdir import check_file_out
+
+        check_file_out(args.json, {"gt": args.gt, "pred": args.pred, "data": args.data,
+                                   "sim_mat": args.sim_mat}, flag="--json")
     report = _run(args)
     if args.json is not None:
         atomic_write_text(args.json, json.dumps(report, indent=2) + "\n")

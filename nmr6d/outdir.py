@@ -137,17 +137,23 @@ class Identity:
         """What differs between this identity and a marker's (its names, settings first)."""
         old_s = doc.get("settings") if isinstance(doc.get("settings"), Mapping) else {}
         old_i = doc.get("inputs") if isinstance(doc.get("inputs"), Mapping) else {}
-        new_s = _jsonable(self.settings)
-        diff = [f"setting {k}" for k in sorted(set(new_s) | set(old_s))
-                if _canon(new_s.get(k)) != _canon(old_s.get(k))]
+        diff = [f"setting {k}" for k in _leaf_diff(_jsonable(self.settings), old_s, "")]
         old_d = {k: (v.get("digest") if isinstance(v, Mapping) else v) for k, v in old_i.items()}
         diff += [f"input {k}" for k in sorted(set(self.inputs) | set(old_d))
                  if self.inputs.get(k) != old_d.get(k)]
+        if len(diff) > 4:
+            diff = [*diff[:4], f"{len(diff) - 4} more"]
         return diff or ["its identity"]
 
 
-def _canon(v: Any) -> str:
-    return json.dumps(v, sort_keys=True, default=str)
+def _leaf_diff(a: Any, b: Any, path: str) -> list[str]:
+    """The dotted names of the leaves where two JSON values differ."""
+    if isinstance(a, Mapping) and isinstance(b, Mapping):
+        return [d for k in sorted(set(a) | set(b), key=str)
+                for d in _leaf_diff(a.get(k), b.get(k), f"{path}.{k}" if path else str(k))]
+    same = json.dumps(a, sort_keys=True, default=str) == json.dumps(b, sort_keys=True,
+                                                                    default=str)
+    return [] if same else [path]
 
 
 # --------------------------------------------------------------------------------------------
@@ -167,6 +173,21 @@ class Claim:
     @property
     def key(self) -> str | None:
         return None if self.identity is None else self.identity.key
+
+    @contextlib.contextmanager
+    def active(self) -> Iterator[Claim]:
+        """While inside, :func:`active_key` of the folder is this claim's key: the per-image
+        results the runner writes there carry the stage's identity."""
+        path = self.folder.resolve()
+        prev = _ACTIVE.get(path)
+        _ACTIVE[path] = self
+        try:
+            yield self
+        finally:
+            if prev is None:
+                _ACTIVE.pop(path, None)
+            else:
+                _ACTIVE[path] = prev
 
     def finish(self, **record: Any) -> None:
         """Mark the folder's output complete (``record``: e.g. the failed images)."""
@@ -301,6 +322,26 @@ def claim(out: PathLike, identity: Identity | None, inputs: Mapping[str, PathLik
     return Claim(o, identity, doc)
 
 
+def check_file_out(path: PathLike, inputs: Mapping[str, PathLike | None] = (), *,
+                   flag: str = "--out") -> Path:
+    """Check, before any work, that the single file ``path`` (e.g. ``eval --json``) can be
+    written: not a folder, not an input nor inside an input folder, its folder writable."""
+    import tempfile
+
+    p = Path(path)
+    if p.is_dir():
+        raise UsageError(f"{flag} {p}: is a folder, not a file")
+    _check_not_input(p, dict(inputs), flag)
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as e:
+        raise _os_error(p, e, flag) from None
+    return p
+
+
 # --------------------------------------------------------------------------------------------
 # The stage decorator
 # --------------------------------------------------------------------------------------------
@@ -344,7 +385,7 @@ def stage(command: str, inputs: Mapping[str, Resolver | None],
         def wrapper(*args: Any, **kwargs: Any) -> Any:
             ident, paths, out = resolve(*args, **kwargs)
             c = claim(out, ident, paths)
-            with _active(c):
+            with c.active():
                 result = fn(*args, **kwargs)
             c.finish()
             return result
@@ -353,20 +394,6 @@ def stage(command: str, inputs: Mapping[str, Resolver | None],
         return wrapper
 
     return deco
-
-
-@contextlib.contextmanager
-def _active(c: Claim) -> Iterator[Claim]:
-    path = c.folder.resolve()
-    prev = _ACTIVE.get(path)
-    _ACTIVE[path] = c
-    try:
-        yield c
-    finally:
-        if prev is None:
-            _ACTIVE.pop(path, None)
-        else:
-            _ACTIVE[path] = prev
 
 
 def each(prefix: str, resolve: Callable[[Any], PathLike | None] | None = None) -> Resolver:
@@ -380,5 +407,6 @@ def each(prefix: str, resolve: Callable[[Any], PathLike | None] | None = None) -
     return r
 
 
-__all__ = ["MARKER", "Claim", "Identity", "active_key", "claim", "digest", "each",
+__all__ = ["MARKER", "Claim", "Identity", "active_key", "check_file_out", "claim", "digest",
+           "each",
            "file_digest", "finished", "folder_digest", "read_marker", "reopen", "stage"]
