@@ -54,7 +54,7 @@ class StageRun:
 
 
 def _stage_record(folder: Path) -> dict[str, Any] | None:
-    """A finished stage's ``stage.json`` (name, kind, key, seconds), or None when the stage has
+    """A finished stage's ``stage.json`` (name, kind, seconds), or None when the stage has
     not finished (no record, or no detections file beside it)."""
     p = folder / STAGE_FILE
     if not (p.is_file() and (folder / DETECTIONS_NAME).is_file()):
