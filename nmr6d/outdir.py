@@ -57,7 +57,14 @@ PathLike = str | os.PathLike
 
 
 def file_digest(path: PathLike) -> str:
-    """A short content hash (SHA-256) of a file."""
+    """A short content hash (SHA-256) of a file (remembered per path, size and modification
+    time: a stage and ``nmr6d run`` ask for a large checkpoint's several times)."""
+    st = os.stat(path)
+    return _content_digest(os.path.abspath(path), st.st_size, st.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=64)
+def _content_digest(path: str, size: int, mtime_ns: int) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
@@ -342,6 +349,21 @@ def check_file_out(path: PathLike, inputs: Mapping[str, PathLike | None] = (), *
     return p
 
 
+def check_writable(folder: PathLike, flag: str = "--out") -> Path:
+    """Check, before any work, that files can be written into the existing ``folder`` (a
+    command that writes in place, e.g. ``prepare --data``): one line naming ``flag`` if not."""
+    import tempfile
+
+    f = Path(folder)
+    try:
+        fd, tmp = tempfile.mkstemp(dir=f, prefix=".nmr6d-probe.", suffix=".tmp")
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as e:
+        raise _os_error(f, e, flag) from None
+    return f
+
+
 # --------------------------------------------------------------------------------------------
 # The stage decorator
 # --------------------------------------------------------------------------------------------
@@ -407,6 +429,6 @@ def each(prefix: str, resolve: Callable[[Any], PathLike | None] | None = None) -
     return r
 
 
-__all__ = ["MARKER", "Claim", "Identity", "active_key", "check_file_out", "claim", "digest",
-           "each",
+__all__ = ["MARKER", "Claim", "Identity", "active_key", "check_file_out", "check_writable",
+           "claim", "digest", "each",
            "file_digest", "finished", "folder_digest", "read_marker", "reopen", "stage"]

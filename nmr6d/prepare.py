@@ -51,7 +51,7 @@ from typing import TYPE_CHECKING, Any
 import cv2
 import numpy as np
 
-from nmr6d import formats
+from nmr6d import formats, outdir
 from nmr6d.data import (
     CAMERA_FILE,
     ApolloInstanceDataset,
@@ -203,6 +203,7 @@ def prepare_kaggle(root: PathLike, *, workers: int = 1, strict: bool = False,
         raise FileNotFoundError(f"{root}: no such folder")
     if workers < 1:
         raise UsageError(f"--workers must be >= 1, got {workers}")
+    outdir.check_writable(root, "--data")  # written in place: a read-only folder fails here
     report = PrepareReport(root, strict=strict)
     table = _read_rows(root, report)
     from nmr6d.corpus import load_corpus
@@ -303,6 +304,18 @@ def apollo_to_kaggle(ds: ApolloInstanceDataset, out: PathLike, report: PrepareRe
     return out
 
 
+def _prepared_before(folder: Path, names: list[str]) -> bool:
+    """Whether ``folder`` is a Kaggle-format view written by prepare before markers existed
+    (its meta files say "nmr6d-prepare")."""
+    meta = next(iter(sorted((folder / "train_meta").glob("*.json"))), None)
+    if meta is None:
+        return False
+    try:
+        return json.loads(meta.read_text(encoding="utf-8")).get("format") == "nmr6d-prepare"
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 def prepare(data: PathLike, out: PathLike | None = None, *, workers: int = 1,
             strict: bool = False, progress: bool = True, threads: int = 1,
             camera: str = "Camera_5") -> PrepareReport:
@@ -312,6 +325,9 @@ def prepare(data: PathLike, out: PathLike | None = None, *, workers: int = 1,
     if is_apollo_instance_folder(data):
         ds = load_apollo_instance(data, camera=camera, strict=strict)
         target = Path(out) if out is not None else data / "kaggle"
+        # a folder of ours (prepare's own earlier output), never one with foreign content;
+        # the default lies inside the ApolloScape folder by design, so no input check
+        outdir.claim(target, None, command="prepare", adopt=_prepared_before)
         pre = PrepareReport(target, strict=strict)
         apollo_to_kaggle(ds, target, pre)
         report = prepare_kaggle(target, workers=workers, strict=strict, progress=progress,
