@@ -263,11 +263,13 @@ def test_out_under_a_file(data, dets, tmp_path, capsys):
     assert f.read_text() == "keep\n"
 
 
-def test_read_only_out(data, dets, tmp_path, capsys, monkeypatch):
+@pytest.fixture
+def read_only(tmp_path, monkeypatch):
+    """A read-only folder (as root, who ignores the mode, its writes fail as a user's would)."""
     ro = tmp_path / "ro"
     ro.mkdir()
     ro.chmod(0o555)
-    if os.geteuid() == 0:  # root ignores the mode: the write fails as it would for a user
+    if os.geteuid() == 0:
         real = fsutil.tempfile.mkstemp
 
         def mkstemp(*a, **k):
@@ -276,12 +278,40 @@ def test_read_only_out(data, dets, tmp_path, capsys, monkeypatch):
             return real(*a, **k)
 
         monkeypatch.setattr(fsutil.tempfile, "mkstemp", mkstemp)
-    try:
-        assert _refine(data, dets, ro) == 2
-        one_error(capsys, "refine", f"--out {ro}: cannot write there (Permission denied)")
-        assert list(ro.iterdir()) == []
-    finally:
-        ro.chmod(0o755)
+    yield ro
+    ro.chmod(0o755)
+
+
+def test_read_only_out(data, dets, read_only, capsys):
+    assert _refine(data, dets, read_only) == 2
+    one_error(capsys, "refine", f"--out {read_only}: cannot write there (Permission denied)")
+    assert list(read_only.iterdir()) == []
+
+
+def test_prepare_in_a_read_only_data_folder(data, read_only, capsys):
+    for name in ("train.csv", "car_models_json", "train_images"):
+        (shutil.copytree if (data / name).is_dir() else shutil.copyfile)(data / name,
+                                                                         read_only / name)
+    before = tree_hash(read_only)
+    assert main(["prepare", "--data", str(read_only), "--no-progress"]) == 2
+    one_error(capsys, "prepare", f"--data {read_only}: cannot write there (Permission denied)")
+    assert tree_hash(read_only) == before
+
+
+def test_train_into_a_folder_with_foreign_files(data, tmp_path, capsys):
+    home = tmp_path / "home"
+    home.mkdir()
+    (home / "thesis.tex").write_text("mine\n")
+    assert main(["train", "--data", str(data), "--out", str(home), "--max-steps", "1",
+                 "--model", "tiny", "--no-progress"]) == 2
+    one_error(capsys, "train", str(home), "thesis.tex")
+    assert sorted(p.name for p in home.iterdir()) == ["thesis.tex"]
+
+
+def test_eval_json_is_a_folder(data, dets, tmp_path, capsys):
+    assert main(["eval", "--data", str(data), "--pred", str(dets / "submission.csv"),
+                 "--metric", "rel", "--json", str(tmp_path)]) == 2
+    one_error(capsys, "eval", f"--json {tmp_path}: is a folder, not a file")
 
 
 # ---------------------------------------------------------------------------- images
