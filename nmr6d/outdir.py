@@ -56,15 +56,22 @@ PathLike = str | os.PathLike
 # --------------------------------------------------------------------------------------------
 
 
+_CACHE_FROM = 4 << 20  # bytes: larger files' digests are remembered (see file_digest)
+
+
 def file_digest(path: PathLike) -> str:
-    """A short content hash (SHA-256) of a file (remembered per path, size and modification
-    time: a stage and ``nmr6d run`` ask for a large checkpoint's several times)."""
+    """A short content hash (SHA-256) of a file. A large one's (a checkpoint, which a stage
+    and ``nmr6d run`` ask for several times) is remembered per path, inode, size and
+    modification time; a small one is always read (a rewrite within the clock's tick would
+    keep its size and time)."""
     st = os.stat(path)
-    return _content_digest(os.path.abspath(path), st.st_size, st.st_mtime_ns)
+    if st.st_size < _CACHE_FROM:
+        return _content_digest.__wrapped__(os.fspath(path), 0, 0, 0)
+    return _content_digest(os.path.abspath(path), st.st_ino, st.st_size, st.st_mtime_ns)
 
 
 @functools.lru_cache(maxsize=64)
-def _content_digest(path: str, size: int, mtime_ns: int) -> str:
+def _content_digest(path: str, ino: int, size: int, mtime_ns: int) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
