@@ -282,9 +282,15 @@ def read_only(tmp_path, monkeypatch):
     ro.chmod(0o755)
 
 
-def test_read_only_out(data, dets, read_only, capsys):
-    assert _refine(data, dets, read_only) == 2
-    one_error(capsys, "refine", f"--out {read_only}: cannot write there (Permission denied)")
+@pytest.mark.parametrize("command", ["refine", "predict", "run", "synth"])
+def test_read_only_out(data, dets, read_only, capsys, command):
+    ck = ["--ckpt", str(DEMO_CHECKPOINT)]
+    argv = {"refine": ["--data", str(data), "--detections", str(dets), *REFINE],
+            "predict": ["--data", str(data), *ck, "--no-progress"],
+            "run": ["--data", str(data), *ck, *REFINE],
+            "synth": ["--images", "1", "--no-progress"]}[command]
+    assert main([command, *argv, "--out", str(read_only)]) == 2
+    one_error(capsys, command, f"--out {read_only}: cannot write there (Permission denied)")
     assert list(read_only.iterdir()) == []
 
 
