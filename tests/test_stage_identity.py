@@ -244,3 +244,20 @@ def test_run_skip_and_refusal_read_the_identity(data, tmp_path, capsys):
     with pytest.raises(UsageError, match="input fusion"):
         refine(data, out / "gsi_0", out / "refine_0", dataclasses.replace(
             cfg, fusion=_fusion(tmp_path / "f2.json", 0.9, refine_kw)), progress=False)
+
+
+def test_a_calibration_file_rewritten_in_place_is_read_again(tmp_path):
+    """A process (a reused worker, a study script) that read a calibration file reads it again
+    once it changed: the new key must come with the new weights."""
+    from nmr6d.refine.settings import fusion_calibration, prior_calibration
+
+    refine_kw = {**PRESETS["default"], **KW}
+    fus, pri = tmp_path / "f.json", tmp_path / "p.json"
+    _fusion(fus, 0.5, refine_kw)
+    _prior(pri, 0.02)
+    assert fusion_calibration(str(fus)).weight == ((0.5, 0.5, 0.5),)
+    assert prior_calibration(str(pri)).sigma == ((0.02, 0.02, 0.02),)
+    _fusion(fus, 0.6, refine_kw)
+    _prior(pri, 0.03)
+    assert fusion_calibration(str(fus)).weight == ((0.6, 0.6, 0.6),)
+    assert prior_calibration(str(pri)).sigma == ((0.03, 0.03, 0.03),)

@@ -149,17 +149,31 @@ def default_config() -> StageConfig:
 _FILES = ("prior_calibration", "fusion")
 
 
-@functools.lru_cache(maxsize=4)
 def prior_calibration(path: str) -> Any:
-    """The :class:`nmr6d.refine.prior.PriorCalibration` of a file (read once per process)."""
-    from nmr6d.refine.prior import PriorCalibration
+    """The :class:`nmr6d.refine.prior.PriorCalibration` of a file (parsed once per process
+    per content: a file rewritten in place is read again, also in a reused worker)."""
+    return _calibration("prior", path, _digest_or_none(path))
 
-    return PriorCalibration.load(path)
 
-
-@functools.lru_cache(maxsize=4)
 def fusion_calibration(path: str) -> Any:
-    """The :class:`nmr6d.refine.fusion.FusionCalibration` of a file (read once per process)."""
+    """The :class:`nmr6d.refine.fusion.FusionCalibration` of a file (parsed once per process
+    per content, as :func:`prior_calibration`)."""
+    return _calibration("fusion", path, _digest_or_none(path))
+
+
+def _digest_or_none(path: str) -> str | None:
+    try:
+        return file_digest(path)
+    except OSError:
+        return None  # the loader names the missing file
+
+
+@functools.lru_cache(maxsize=8)
+def _calibration(kind: str, path: str, digest: str | None) -> Any:
+    if kind == "prior":
+        from nmr6d.refine.prior import PriorCalibration
+
+        return PriorCalibration.load(path)
     from nmr6d.refine.fusion import FusionCalibration
 
     return FusionCalibration.load(path)
