@@ -43,7 +43,7 @@ from pathlib import Path
 from typing import Any
 
 from nmr6d import fsutil
-from nmr6d.errors import UsageError
+from nmr6d.errors import UsageError, user_message
 
 MARKER = "nmr6d_out.json"
 FORMAT = "nmr6d-output"
@@ -275,11 +275,21 @@ def _check_not_input(out: Path, inputs: Mapping[str, PathLike | None], flag: str
 
 
 def _os_error(out: Path, e: OSError, flag: str) -> UsageError:
-    why = e.strerror or type(e).__name__
-    if isinstance(e, (NotADirectoryError, FileExistsError)) or e.errno in (errno.ENOTDIR,
-                                                                          errno.EEXIST):
-        why = "a file is in the way (need a folder)"
-    return UsageError(f"{flag} {out}: cannot write there ({why})")
+    """One line naming ``flag`` and the folder, with the file system's words and hint
+    (:func:`nmr6d.errors.user_message`, e.g. "Read-only file system (...: choose another
+    --out)")."""
+    why = user_message(OSError(e.errno, e.strerror)) if e.strerror else type(e).__name__
+    return UsageError(f"{flag} {out}: cannot write there: {why}")
+
+
+def _check_no_file_above(out: Path, flag: str) -> None:
+    """A path through a file (``file.txt/sub``) is named as such before anything else."""
+    for p in out.absolute().parents:
+        if p.exists():
+            if not p.is_dir():
+                raise _os_error(out, NotADirectoryError(errno.ENOTDIR,
+                                                        os.strerror(errno.ENOTDIR)), flag)
+            return
 
 
 def _write_marker(folder: Path, doc: Mapping[str, Any], flag: str) -> None:
@@ -302,6 +312,7 @@ def claim(out: PathLike, identity: Identity | None, inputs: Mapping[str, PathLik
     cmd = identity.command if identity is not None else str(command)
     if o.exists() and not o.is_dir():
         raise UsageError(f"{flag} {o}: is a file, not a folder")
+    _check_no_file_above(o, flag)
     paths = dict(inputs)
     _check_not_input(o, paths, flag)
     try:
@@ -345,6 +356,7 @@ def check_file_out(path: PathLike, inputs: Mapping[str, PathLike | None] = (), *
     p = Path(path)
     if p.is_dir():
         raise UsageError(f"{flag} {p}: is a folder, not a file")
+    _check_no_file_above(p, flag)
     _check_not_input(p, dict(inputs), flag)
     try:
         p.parent.mkdir(parents=True, exist_ok=True)

@@ -259,7 +259,7 @@ def test_out_under_a_file(data, dets, tmp_path, capsys):
     f = tmp_path / "file.txt"
     f.write_text("keep\n")
     assert _refine(data, dets, f / "sub") == 2
-    one_error(capsys, "refine", str(f / "sub"), "cannot write there")
+    one_error(capsys, "refine", f"--out {f / 'sub'}: cannot write there: Not a directory")
     assert f.read_text() == "keep\n"
 
 
@@ -290,7 +290,7 @@ def test_read_only_out(data, dets, read_only, capsys, command):
             "run": ["--data", str(data), *ck, *REFINE],
             "synth": ["--images", "1", "--no-progress"]}[command]
     assert main([command, *argv, "--out", str(read_only)]) == 2
-    one_error(capsys, command, f"--out {read_only}: cannot write there (Permission denied)")
+    one_error(capsys, command, f"--out {read_only}: cannot write there: Permission denied")
     assert list(read_only.iterdir()) == []
 
 
@@ -300,7 +300,7 @@ def test_prepare_in_a_read_only_data_folder(data, read_only, capsys):
                                                                          read_only / name)
     before = tree_hash(read_only)
     assert main(["prepare", "--data", str(read_only), "--no-progress"]) == 2
-    one_error(capsys, "prepare", f"--data {read_only}: cannot write there (Permission denied)")
+    one_error(capsys, "prepare", f"--data {read_only}: cannot write there: Permission denied")
     assert tree_hash(read_only) == before
 
 
