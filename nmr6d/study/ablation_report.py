@@ -1,8 +1,11 @@
 """The ablation's report: ``ablation.md`` and the agreement of each step with the paper.
 
 :func:`ablation_markdown` writes the three sections' tables (the paper's numbers beside ours);
-:func:`agreement_lines` says per step whether the change in A3DP-Rel agrees in sign with the
-paper's (:data:`PAPER_TABLE4`).
+:func:`agreement_lines` says per step whether the change in A3DP-Rel has the sign of the
+paper's (:data:`PAPER_TABLE4`) and always by how much, ours and the paper's;
+:func:`rotation_order_lines` whether the paper's order of NMR with the rotation fixed above
+NMR w. R holds, and what section 1 says about why; :func:`mesh_lines` which mesh choices beat
+the predicted mesh on both metrics.
 """
 
 from __future__ import annotations
@@ -26,31 +29,128 @@ STEPS = [("DHBM", "DHBM w/o BWL"), ("+ GSI", "DHBM"), ("+ GSI + NMR (w. R)", "+ 
 
 PAPER_BASE = {"+ GSI + NMR + GWME": "+ GSI + NMR", "mean ensemble": "+ GSI + NMR"}
 
+# What a step compares: two detectors (nothing was moved: no share of moved detections),
+# a stage on the same detections (the share it moved), or an ensemble (it keeps and merges
+# detections, so a share moved and the mean IoU of what it keeps are not a refinement's)
+STEP_KIND = {"DHBM": "detectors", "+ GSI": "stage", "+ GSI + NMR (w. R)": "stage",
+             "+ GSI + NMR": "stage", "+ GSI + NMR + GWME": "ensemble",
+             "mean ensemble": "ensemble"}
+
+
+def _pct(delta: float, base: float) -> str:
+    return "-" if not base else f"{100 * delta / base:+.1f} %"
+
+
+def step_verdict(ours: float, ours_base: float, paper: float | None,
+                 paper_base: float | None) -> str:
+    """Whether a step agrees with the paper, always with both magnitudes: "agrees in sign"
+    only when our change and the paper's are both non-zero with the same sign, then how large
+    ours is against the paper's (absolute, relative to the row each builds on, and the ratio
+    of the relative changes); "**disagrees**" (opposite signs, or one of them zero) with both
+    changes; without a paper row, our change alone."""
+    o = f"ours {ours:+.4f} ({_pct(ours, ours_base)})"
+    if paper is None or paper_base is None:
+        return f"no paper row; {o}"
+    p = f"the paper's {paper:+.3f} ({_pct(paper, paper_base)})"
+    same = ours != 0 and paper != 0 and (ours > 0) == (paper > 0)
+    if not same:
+        return f"**disagrees**: {o}, {p}"
+    ratio = (ours / ours_base) / (paper / paper_base) if ours_base and paper_base else None
+    size = "" if ratio is None else f"; ours is {ratio:.1f}x the paper's relative change"
+    return f"agrees in sign: {o}, {p}{size}"
 
 
 def agreement_lines(rows: dict[str, Any]) -> list[str]:
-    """One line per step: our A3DP-Rel change, the paper's, whether the sign agrees, and what
-    the refiner measurably did (mean mesh-mask IoU, median relative translation error)."""
+    """One line per step: whether the A3DP-Rel change agrees in sign with the paper's and by
+    how much (:func:`step_verdict`), our A3DP-Abs change, and what the step measurably did:
+    for a stage the share of detections it moved, for a stage or an ensemble the median
+    relative translation error and the mean mesh-mask IoU (for an ensemble: of the detections
+    it keeps); for two detectors neither share nor IoU (nothing was refined)."""
     out = []
     for row, base in STEPS:
         if row not in rows or base not in rows:
             continue
         ours = rows[row]["rel"] - rows[base]["rel"]
         pb = PAPER_BASE.get(row, base)
-        paper = (PAPER_TABLE4[row] - PAPER_TABLE4[pb]
-                 if row in PAPER_TABLE4 and pb in PAPER_TABLE4 else None)
-        agree = "-" if paper is None else ("agrees" if (ours > 0) == (paper > 0) else
-                                           "**disagrees**")
+        have = row in PAPER_TABLE4 and pb in PAPER_TABLE4
+        verdict = step_verdict(ours, rows[base]["rel"],
+                               PAPER_TABLE4[row] - PAPER_TABLE4[pb] if have else None,
+                               PAPER_TABLE4[pb] if have else None)
+        d_abs = rows[row]["abs"]["AP"] - rows[base]["abs"]["AP"]
+        kind = STEP_KIND.get(row, "stage")
         e0, e1 = rows[base].get("median_rel_t_error"), rows[row].get("median_rel_t_error")
+        why = [f"A3DP-Abs {d_abs:+.4f} ({_pct(d_abs, rows[base]['abs']['AP'])})"]
+        if kind == "stage":
+            why.append(f"{100 * rows[row].get('moved', 0):.0f} % of the detections moved")
+        why.append(f"median rel. t error {_fmt(e0)} -> {_fmt(e1)}")
         i0, i1 = rows[base]["iou"].get("mean_after"), rows[row]["iou"].get("mean_after")
-        why = (f"{100 * rows[row].get('moved', 0):.0f} % of the detections moved, median rel. "
-               f"t error {_fmt(e0)} -> {_fmt(e1)}")
-        if i1 is not None:
-            why += f", mean mesh-mask IoU {_fmt(i0)} -> {_fmt(i1)}"
-        ptxt = "-" if paper is None else f"{paper:+.3f}"
-        out.append(f"- `{row}` vs `{base}`: {ours:+.4f} (paper {ptxt} vs `{pb}`): {agree}; "
-                   f"{why}.")
+        if i1 is not None and kind != "detectors":
+            kept = " (of the detections it keeps)" if kind == "ensemble" else ""
+            why.append(f"mean mesh-mask IoU {_fmt(i0)} -> {_fmt(i1)}{kept}")
+        out.append(f"- `{row}` vs `{base}` (paper: vs `{pb}`): {verdict}; " +
+                   ", ".join(why) + ".")
     return out
+
+
+def rotation_order_lines(rows: dict[str, Any], sec1: dict[str, Any] | None) -> list[str]:
+    """Whether the paper's order of the two NMR rows (the rotation fixed above NMR w. R) holds
+    on the held-out ``rows``, and, from section 1 (``sec1``, validation), what refining the
+    rotation does on detector masks (start rotations the detector's) and on ground-truth masks
+    (start rotations exact), for the paper's SGD and for our settings."""
+    fixed, rot = "+ GSI + NMR", "+ GSI + NMR (w. R)"
+    if fixed not in rows or rot not in rows:
+        return []
+    ours = rows[fixed]["rel"] - rows[rot]["rel"]
+    paper = PAPER_TABLE4[fixed] - PAPER_TABLE4[rot]
+    order = ("as in the paper" if (ours > 0) == (paper > 0) and ours != 0 else
+             "**reversed** against the paper")
+    out = [f"The order of the two NMR rows is {order}: the paper's NMR with the rotation fixed "
+           f"is {paper:+.3f} A3DP-Rel above its NMR w. R ({PAPER_TABLE4[fixed]:.3f} against "
+           f"{PAPER_TABLE4[rot]:.3f}); here the rotation fixed is {ours:+.4f} against w. R "
+           f"({rows[fixed]['rel']:.4f} against {rows[rot]['rel']:.4f})."]
+    pairs = [("paper SGD", "NMR w. R (SGD)"), ("+ depth search", "+ depth search, w. R")]
+    if not sec1 or not all(a in sec1.get(c, {}) and b in sec1.get(c, {}) for a, b in pairs
+                           for c in ("detector masks", "ground-truth masks")):
+        return out
+    det, gt = sec1["detector masks"], sec1["ground-truth masks"]
+    parts = []
+    for a, b in pairs:
+        parts.append(f"`{a}` -> `{b}`: {det[a]['rel']:.4f} -> {det[b]['rel']:.4f} on detector "
+                     f"masks, {gt[a]['rel']:.4f} -> {gt[b]['rel']:.4f} on ground-truth masks")
+    helps = all(det[b]["rel"] > det[a]["rel"] for a, b in pairs)
+    costs = all(gt[b]["rel"] < gt[a]["rel"] for a, b in pairs)
+    why = ("Why, from section 1 (validation): refining the rotation too (" + "; ".join(parts) +
+           ")")
+    if helps and costs:
+        why += (" pays only where the start rotation is the detector's, and costs where it is "
+                "exact (the ground-truth masks start from the labelled rotation), with either "
+                "optimiser. The paper fixes the rotation because its regressed rotation \"is "
+                "of high accuracy comparing with the regressed translation\" (its refiner "
+                "section); ours is not (the shipped detector's rotation errors: "
+                "`nmr6d/assets/detector_demo_quality.md`), so here refining it pays, and only "
+                "on exact start rotations does it cost, as in the paper.")
+    else:
+        why += "."
+    return out + ["", why]
+
+
+def mesh_lines(sec2: dict[str, Any]) -> list[str]:
+    """Which rows of section 2 are above the predicted mesh (``top-1``) on both metrics, and
+    by how much."""
+    if "top-1" not in sec2:
+        return []
+    b = sec2["top-1"]
+    both = [n for n, r in sec2.items() if n != "top-1" and not n.startswith("oracle")
+            and r["rel"] > b["rel"] and r["abs"]["AP"] > b["abs"]["AP"]]
+    if not both:
+        return ["No top-k choice is above the predicted mesh (top-1) on both metrics."]
+    parts = []
+    for n in both:
+        dr, da = sec2[n]["rel"] - b["rel"], sec2[n]["abs"]["AP"] - b["abs"]["AP"]
+        parts.append(f"{n}: A3DP-Rel {dr:+.4f} ({_pct(dr, b['rel'])}), A3DP-Abs {da:+.4f} "
+                     f"({_pct(da, b['abs']['AP'])})")
+    txt = "; ".join(parts)
+    return [f"Above the predicted mesh (top-1) on both metrics: {txt}."]
 
 
 def _fmt(v: float | None) -> str:
@@ -125,6 +225,7 @@ def ablation_markdown(report: dict[str, Any]) -> str:
     if "2" in sec:
         L += ["## 2. Which mesh (validation set, the chosen settings)", "", head, sep]
         L += [_row_line(n, r, {}) for n, r in sec["2"].items()] + [""]
+        L += mesh_lines(sec["2"]) + [""]
     if "3" in sec:
         s3 = sec["3"]
         L += [f"## 3. Table 4 / Table 3 rows (held-out set, {s3['images']} images)", "",
@@ -137,8 +238,12 @@ def ablation_markdown(report: dict[str, Any]) -> str:
         L += ["The refiner's default (section 1's choice) refines the rotation too, so our full "
               "system is `+ GSI + NMR (w. R)` and GWME merges that; `+ GSI + NMR` keeps the "
               "rotation fixed, as the paper's row of that name.", ""]
-        L += ["Does each step agree with the paper (the change in A3DP-Rel from the row it "
-              "builds on)?", ""] + agreement_lines(s3["rows"]) + [""]
+        L += ["Does each step agree with the paper? A step agrees when its change in A3DP-Rel "
+              "from the row it builds on has the sign of the paper's; each line gives both "
+              "changes, absolute and relative to that row, and the ratio of the relative "
+              "changes (the paper's values are on the real Kaggle data, ours on synthetic "
+              "data).", ""] + agreement_lines(s3["rows"]) + [""]
+        L += rotation_order_lines(s3["rows"], sec.get("1")) + [""]
         st = s3["score_thresholds"]
         L += [f"Score threshold on `{st['rows_of']}`:", "",
               "| score >= | detections | A3DP-Rel | A3DP-Abs |", "|---|---|---|---|"]
