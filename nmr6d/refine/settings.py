@@ -121,8 +121,9 @@ DEFAULT_PRESET = "default"
 
 
 # The mesh each preset refines: the predicted sub-class. On the validation set, with the
-# default settings, no top-k choice gained A3DP-Rel (at most +0.1 %; 2-5 % A3DP-Abs at 1.2-7x
-# the refiner's time; ablation section 2): --top-k is the option.
+# default settings, only top-3 screened beat it on both metrics, by +0.0001 A3DP-Rel (+0.1 %)
+# and +3.9 % A3DP-Abs, a difference 100 images do not resolve (ablation section 2,
+# docs/pipeline.md): --top-k is the option.
 PRESET_MESH: dict[str, dict[str, Any]] = {
     "paper": {"top_k": 1, "mesh_choice": "refined"},
     "default": {"top_k": 1, "mesh_choice": "refined"},
