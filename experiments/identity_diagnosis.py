@@ -97,9 +97,12 @@ def main(argv: list[str] | None = None) -> int:
     work, W = Path(args.work), args.workers
     sections = {int(x) for x in args.sections.split(",")}
     out_json = Path(args.out).with_suffix(".json")
-    report: dict[str, Any] = {"command": " ".join(["python", *sys.argv]), "sections": {}}
+    report: dict[str, Any] = {"commands": [], "sections": {}}
     if out_json.is_file():  # sections run separately accumulate in one report
-        report["sections"] = json.loads(out_json.read_text()).get("sections", {})
+        old = json.loads(out_json.read_text())
+        report = {"commands": old.get("commands", []), "sections": old.get("sections", {})}
+    cmd = " ".join(["python", *sys.argv])
+    report["commands"] = [c for c in report["commands"] if c != cmd] + [cmd]
     vdata, vds, vsc, _ = validation_start(work, args.val_images, DEMO_CHECKPOINT, W)
     if 1 in sections:
         pred = read_detections(work / "val" / "predict_dhbm")

@@ -26,7 +26,14 @@ from nmr6d.study.identity import (
     split_of,
     training_log,
 )
-from nmr6d.study.identity_gap import best_iou, expected_translation, fit_box, refine_scaled
+from nmr6d.study.identity_gap import (
+    best_iou,
+    expected_size_pairs,
+    expected_translation,
+    fit_box,
+    fit_dims,
+    refine_scaled,
+)
 
 IDS = [2, 20, 50]
 
@@ -98,6 +105,22 @@ def test_fit_box_puts_the_mesh_in_the_other_box() -> None:
     s = b.dimensions() / a.dimensions()
     np.testing.assert_allclose(np.diff(f.vertices, axis=0), np.diff(a.vertices, axis=0) * s,
                                atol=1e-12)
+    g = fit_dims(a, np.array([1.5, 1.2, 4.0]), 1001)
+    np.testing.assert_allclose(g.dimensions(), [1.5, 1.2, 4.0], atol=1e-12)
+    np.testing.assert_allclose(g.vertices.min(0) + g.vertices.max(0),
+                               a.vertices.min(0) + a.vertices.max(0), atol=1e-12)  # same centre
+
+
+def test_expected_size_pairs_average_the_candidates_boxes(scene) -> None:
+    _, _, res = scene
+    full = builtin_corpus()
+    iid = next(iter(res))
+    d = dataclasses.replace(res[iid].detections[0], model_id=2, class_prob=0.6,
+                            top_models=[(2, 0.6), (20, 0.3), (50, 0.1)])
+    (pair,) = expected_size_pairs({iid: res[iid].replace_detections([d])}, full, 2)[iid]
+    assert pair[:2] == [0, 2]
+    want = (0.6 * full[2].dimensions() + 0.3 * full[20].dimensions()) / 0.9
+    np.testing.assert_allclose(pair[2], want)
 
 
 @pytest.fixture(scope="module")
@@ -168,3 +191,57 @@ def test_expected_translation_weights_the_candidates(scene) -> None:
     got = expected_translation(runs, 2, "p")[iid].detections[0]
     np.testing.assert_allclose(got.t, ts[0])
     assert best_iou(runs, 3)[iid].detections[0].t[2] == 40.0
+
+
+RESULTS = Path(__file__).resolve().parents[1] / "experiments" / "results"
+
+
+def _committed() -> dict:
+    import json
+
+    return json.loads((RESULTS / "identity_diagnosis.json").read_text())
+
+
+def test_committed_identity_report_is_rendered_from_its_json() -> None:
+    from nmr6d.study.identity_report import identity_markdown
+
+    assert identity_markdown(_committed()) == (RESULTS / "identity_diagnosis.md").read_text()
+
+
+def test_gap_split_parts_add_up_both_ways_round() -> None:
+    from nmr6d.study.identity_report import gap_split
+
+    rows = {n: {"rel": v, "abs": {"AP": v / 2}} for n, v in (
+        ("predicted", 0.10), ("predicted shape, true size", 0.15),
+        ("true shape, predicted size", 0.11), ("true", 0.17))}
+    g = gap_split(rows, "rel")
+    assert g["gap"] == pytest.approx(0.07)
+    assert g["size (shape predicted)"] == pytest.approx(0.05)
+    assert g["shape (size true)"] == pytest.approx(0.02)
+    assert g["shape (size predicted)"] == pytest.approx(0.01)
+    assert g["size (shape true)"] == pytest.approx(0.06)
+    assert gap_split(rows, "abs")["gap"] == pytest.approx(0.035)
+
+
+def test_findings_follow_the_numbers() -> None:
+    """The verdicts flip when the numbers they rest on do."""
+    import copy
+
+    from nmr6d.study.identity_report import findings
+
+    rep = _committed()
+    text = "\n".join(findings(rep))
+    s1, s2 = rep["sections"]["1"], rep["sections"]["2"]
+    under = s2["trained on"]["accuracy"]["top1"] - s1["accuracy"]["top1"] < 0.05
+    assert ("**Undertrained**" in text) == under and ("**Overfitted**" in text) != under
+    big = max(s1["by_length"], key=lambda r: r["bin"][0])
+    assert ("**Starved for pixels**" in text) == (big["top1"] >= 0.2)
+    flip = copy.deepcopy(rep)
+    f1, f2 = flip["sections"]["1"], flip["sections"]["2"]
+    f2["trained on"]["accuracy"]["top1"] = f1["accuracy"]["top1"] + (0.0 if not under else 0.3)
+    max(f1["by_length"], key=lambda r: r["bin"][0])["top1"] = 0.1 if big["top1"] >= 0.2 else 0.4
+    text2 = "\n".join(findings(flip))
+    assert ("**Undertrained**" in text2) != under
+    assert ("**Starved for pixels**" in text2) != (big["top1"] >= 0.2)
+    # every finding quotes its numbers
+    assert f"{100 * s1['accuracy']['top1']:.1f} %" in text

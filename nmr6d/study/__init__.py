@@ -25,6 +25,9 @@ The other experiments:
 | ``ablation`` | the runs behind the paper's ablation tables (``ablation.py``) |
 | ``ablation_report`` | its markdown report, agreement with the paper |
 | ``fusion`` | fusion weights measured on a labelled split, the 2-fold cross-fit |
+| ``identity`` | the sub-class head per matched car: accuracy, similarity, size, category |
+| ``identity_gap`` | the oracle mesh's gap split into size and shape, top-k expected translation |
+| ``identity_report`` | the identity diagnosis's report (``identity_diagnosis.py``) |
 | ``metrics_bench`` | a seeded A3DP workload and the metrics' timings (``bench_metrics.py``) |
 | ``pipeline_bench`` | one timed pass of the pipeline, the CLI's start-up (``bench_pipeline.py``) |
 

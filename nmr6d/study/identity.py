@@ -184,14 +184,27 @@ def concentration(cars: Sequence[CarID], top: int = 8) -> dict[str, Any]:
 
 
 def dimension_errors(cars: Sequence[CarID], dims: Mapping[int, np.ndarray]) -> dict[str, Any]:
-    """Median relative error |d_pred - d_true| / d_true of the predicted mesh's bounding-box
-    width, height, length (``dims[id]``: (width x, height y, length z) metres,
-    :meth:`nmr6d.corpus.CarModel.dimensions`), over the matched cars."""
+    """Median relative error |d - d_true| / d_true of the bounding-box width, height, length
+    (``dims[id]``: (width x, height y, length z) metres,
+    :meth:`nmr6d.corpus.CarModel.dimensions`) over the matched cars: of the predicted mesh
+    (``predicted``), and of the extents expected over the detector's most probable
+    sub-classes weighted by their probabilities (``expected over the top-5``)."""
     if not cars:
         return {}
-    e = np.array([np.abs(dims[c.pred] - dims[c.true]) / dims[c.true] for c in cars])
-    return {axis: float(np.median(e[:, k])) for k, axis in enumerate(("width", "height",
-                                                                      "length"))}
+    axes = ("width", "height", "length")
+
+    def expected(c: CarID) -> np.ndarray:
+        ids = [m for m in c.top[:5] if m in dims]
+        w = np.array([p for m, p in zip(c.top[:5], c.prob[:5], strict=True) if m in dims])
+        return np.average(np.stack([dims[m] for m in ids]), axis=0, weights=w) \
+            if w.sum() > 0 else dims[c.pred]
+
+    out = {}
+    for name, get in (("predicted", lambda c: dims[c.pred]), ("expected over the top-5",
+                                                               expected)):
+        e = np.array([np.abs(get(c) - dims[c.true]) / dims[c.true] for c in cars])
+        out[name] = {a: float(np.median(e[:, k])) for k, a in enumerate(axes)}
+    return out
 
 
 def diagnose(cars: Sequence[CarID], sim: np.ndarray, models: Sequence[int],

@@ -10,6 +10,9 @@ only the mesh each matched car is refined with changes:
   is the true mesh's (:func:`fit_box`: width x, height y, length z in the model's stored frame,
   box centre onto box centre);
 * ``true shape, predicted size``: the true mesh scaled into the predicted mesh's box;
+* ``predicted shape, size expected over the top-K``: the predicted mesh scaled to the box
+  extents expected over the detector's K most probable sub-classes (weights their
+  probabilities; an inference-only remedy, :func:`expected_size_pairs`);
 * ``true``: the true mesh (the ablation's oracle).
 
 The refined model id is the predicted one in every row, so A3DP-Abs's shape term is the same
@@ -64,6 +67,15 @@ def fit_box(src: CarModel, box_of: CarModel, model_id: int) -> CarModel:
     return CarModel(int(model_id), f"{src.name}~{box_of.name}", src.category, v, src.faces)
 
 
+def fit_dims(src: CarModel, dims: np.ndarray, model_id: int) -> CarModel:
+    """``src``'s mesh scaled per axis about its bounding box's centre to the extents ``dims``
+    (width x, height y, length z; metres, stored frame), as a model of id ``model_id``."""
+    lo, hi = src.vertices.min(0), src.vertices.max(0)
+    scale = np.asarray(dims, np.float64) / np.maximum(hi - lo, 1e-9)
+    v = (lo + hi) / 2 + (src.vertices - (lo + hi) / 2) * scale
+    return CarModel(int(model_id), f"{src.name}~dims", src.category, v, src.faces)
+
+
 class _WithExtra(Mapping[int, CarModel]):
     """A data folder's models and a few more (the image's rescaled meshes)."""
 
@@ -88,7 +100,8 @@ def scaled_refine_task(context: Mapping[str, Any], image_id: str) -> dict:
     """One image of the refine stage with per-car meshes (a :mod:`nmr6d.runner` task).
     context: ``data`` (the folder), ``detections`` (a file) and its ``digest``, ``config``
     (:meth:`StageConfig.to_json`), ``pairs``: image id -> [[detection index, shape id, box id],
-    ...] (the mesh of ``shape id`` fitted to the box of ``box id``)."""
+    ...] (the mesh of ``shape id`` fitted to the box of ``box id``, :func:`fit_box`, or, when
+    the third entry is a list, scaled to those extents, :func:`fit_dims`)."""
     from nmr6d.refine.settings import StageConfig
     from nmr6d.refine.stage import _cached_detections, load_models, refine_detections
 
@@ -98,7 +111,8 @@ def scaled_refine_task(context: Mapping[str, Any], image_id: str) -> dict:
     extra, dets = {}, list(im.detections)
     for j, shape, box in context["pairs"].get(image_id, []):
         mid = SCALED_ID0 + int(j)
-        extra[mid] = fit_box(base[int(shape)], base[int(box)], mid)
+        extra[mid] = (fit_dims(base[int(shape)], np.asarray(box), mid) if isinstance(box, list)
+                      else fit_box(base[int(shape)], base[int(box)], mid))
         dets[j] = dataclasses.replace(dets[j], model_id=mid, top_models=[])
     res, timing = refine_detections(im.replace_detections(dets), _WithExtra(base, extra), cfg)
     # the refined detections carry the predicted model again (A3DP-Abs's shape term)
@@ -174,6 +188,24 @@ def size_shape_pairs(ds: Any, res: Mapping[str, ImageDetections], which: str
     return out
 
 
+def expected_size_pairs(res: Mapping[str, ImageDetections], models: Mapping[int, CarModel],
+                        K: int) -> dict[str, list[list[Any]]]:
+    """Per image the [detection index, predicted id, extents] of every detection: its
+    predicted mesh to be scaled to the box extents expected over its ``K`` most probable
+    sub-classes, weighted by their probabilities (inference only: no label is used)."""
+    out: dict[str, list[list[Any]]] = {}
+    for iid, im in res.items():
+        for j, d in enumerate(im.detections):
+            probs = dict(d.top_models)
+            ids = [m for m in d.candidate_models(K) if m in models]
+            w = np.array([probs.get(m, d.class_prob if m == d.model_id else 0.0) for m in ids])
+            if d.model_id not in models or not ids or w.sum() <= 0:
+                continue
+            e = np.average(np.stack([models[m].dimensions() for m in ids]), axis=0, weights=w)
+            out.setdefault(iid, []).append([j, int(d.model_id), [float(x) for x in e]])
+    return out
+
+
 def expected_translation(runs: Sequence[Mapping[str, ImageDetections]], K: int, weighting: str
                          ) -> dict[str, ImageDetections]:
     """Per detection, the translation expected over the refined translations of its first
@@ -239,6 +271,9 @@ def gap_section(vdata: Path, vds: Any, vsc: Any, gsi: Path, work: Path,
         return sdir, work / f"nmr_{name}"
 
     st = dict(settings)
+    from nmr6d.refine.stage import load_models
+
+    models = load_models(os.fspath(vdata))
     runs = []
     for k in range(1, K + 1):
         sin, sout = stage(f"k{k}", src if k == 1 else with_models(vds, src, f"k{k}"))
@@ -249,6 +284,9 @@ def gap_section(vdata: Path, vds: Any, vsc: Any, gsi: Path, work: Path,
         sdir = work / f"nmr_{which}"
         r, s = refine_scaled(vdata, gsi, sdir, st, size_shape_pairs(vds, src, which), W)
         sec[name] = row(r, s)
+    sdir = work / f"nmr_expected_size_top{K}"
+    r, s = refine_scaled(vdata, gsi, sdir, st, expected_size_pairs(src, models, K), W)
+    sec[f"predicted shape, size expected over the top-{K}"] = row(r, s)
     sin, sout = stage("true", with_models(vds, src, "true"))
     r, s = run_refine(vdata, sin, sout, st, "off", True, W)
     pred_id = {i: im.replace_detections([dataclasses.replace(x, model_id=d.model_id)
@@ -273,6 +311,7 @@ def gap_section(vdata: Path, vds: Any, vsc: Any, gsi: Path, work: Path,
                         "stage_seconds_true": stage_seconds(sout)}}
 
 
-__all__ = ["SCALED_ID0", "WEIGHTINGS", "best_iou", "expected_translation", "fit_box",
+__all__ = ["SCALED_ID0", "WEIGHTINGS", "best_iou", "expected_size_pairs",
+           "expected_translation", "fit_box", "fit_dims",
            "gap_section", "refine_scaled", "scaled_refine_task", "size_shape_pairs",
            "with_models"]

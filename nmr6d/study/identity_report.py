@@ -9,6 +9,9 @@ from typing import Any
 
 from nmr6d.corpus import model_info
 
+#: A head that names the model for at least this share of the largest cars is starved for
+#: pixels on the others (the issue's held-out top-1 target).
+STARVED_TOP1 = 0.20
 #: A head whose training-set top-1 is within this many points of its validation top-1 has
 #: not fitted its training images (it generalises what little it learnt).
 FIT_GAP = 0.05
@@ -16,6 +19,12 @@ FIT_GAP = 0.05
 
 def _p(v: float | None) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{100 * v:.1f} %"
+
+
+def _se(r: dict[str, Any]) -> float | None:
+    """The binomial standard error of a bin's top-1 share."""
+    p, n = r.get("top1"), r.get("n", 0)
+    return None if p is None or not n else math.sqrt(p * (1 - p) / n)
 
 
 def _f(v: float | None, d: int = 4) -> str:
@@ -40,14 +49,15 @@ def _accuracy_table(s: dict[str, Any]) -> list[str]:
 
 
 def _bins_table(rows: list[dict[str, Any]], what: str) -> list[str]:
-    L = [f"| box {what} (px) | stride-4 cells | cars | top-1 | top-5 | among 5 most similar | "
-         "mean similarity | right category | mean top-1 prob. |",
+    L = [f"| box {what} (px) | stride-4 cells | cars | top-1 (+- s.e.) | top-5 | "
+         "among 5 most similar | mean similarity | right category | mean top-1 prob. |",
          "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lo, hi = r["bin"]
         rng = f"{lo}-{hi}" if hi < 10_000 else f">= {lo}"
         cells = f"{lo / 4:g}-{hi / 4:g}" if hi < 10_000 else f">= {lo / 4:g}"
-        L.append(f"| {rng} | {cells} | {r['n']} | {_p(r['top1'])} | {_p(r['top5'])} | "
+        L.append(f"| {rng} | {cells} | {r['n']} | {_p(r['top1'])} +- {_p(_se(r))} | "
+                 f"{_p(r['top5'])} | "
                  f"{_p(r['in_5_most_similar'])} | {_f(r['mean_sim'], 3)} | "
                  f"{_p(r['category'])} | {_f(r['mean_top1_prob'], 3)} |")
     return L
@@ -80,7 +90,7 @@ def _concentration_lines(c: dict[str, Any]) -> list[str]:
 
 
 def _sets_table(s1: dict[str, Any], s2: dict[str, Any]) -> list[str]:
-    L = ["| images | images | matched cars | top-1 | top-5 | among 5 most similar | "
+    L = ["| set | images | matched cars | top-1 | top-5 | among 5 most similar | "
          "right category | mean top-1 prob. |", "|---|---|---|---|---|---|---|---|"]
     sets = [(f"trained on (of the first {s2['images']} of its training set)", s2["trained on"]),
             ("its own held-out (same first images)", s2["its own held-out"]),
@@ -94,13 +104,14 @@ def _sets_table(s1: dict[str, Any], s2: dict[str, Any]) -> list[str]:
 
 
 def _pipeline_table(rows: dict[str, Any]) -> list[str]:
+    # no seconds: measured while other jobs shared the cores, they say nothing here
     L = ["| mesh refined | A3DP-Rel | A3DP-Abs | Abs c0 | Abs c5 | median rel. t error | "
-         "mean mesh-mask IoU | s / image |", "|---|---|---|---|---|---|---|---|"]
+         "mean mesh-mask IoU |", "|---|---|---|---|---|---|---|"]
     for n, r in rows.items():
         a = r["abs"]
         L.append(f"| {n} | {_f(r['rel'])} | {_f(a['AP'])} | {_f(a.get('AP_c0'))} | "
                  f"{_f(a.get('AP_c5'))} | {_f(r.get('median_rel_t_error'))} | "
-                 f"{_f(r['iou'].get('mean_after'), 3)} | {_f(r.get('seconds'), 2)} |")
+                 f"{_f(r['iou'].get('mean_after'), 3)} |")
     return L
 
 
@@ -133,16 +144,19 @@ def findings(report: dict[str, Any]) -> list[str]:
             f"{_f(a['mean_top1_prob'], 3)}: it is close to uniform and knows it.")
         big = max(s1["by_length"], key=lambda r: r["bin"][0])
         small = min(s1["by_length"], key=lambda r: r["bin"][0])
-        starved = big["top1"] is not None and small["top1"] is not None and \
-            big["top1"] >= 2 * max(small["top1"], 1e-9) and big["top1"] >= 0.2
+        # starved: given the pixels (the largest boxes), the head would name the model
+        starved = big["top1"] is not None and big["top1"] >= STARVED_TOP1
+        head = ("Starved for pixels" if starved else
+                "Pixels help, but are not where most of it is lost")
         out.append(
-            f"- **{'Starved for pixels' if starved else 'Not mainly starved for pixels'}**: "
-            f"top-1 is {_p(small['top1'])} on boxes under {small['bin'][1]} px long and "
-            f"{_p(big['top1'])} on boxes of {big['bin'][0]} px and more "
-            f"(>= {big['bin'][0] // 4} stride-4 cells, where the 14 x 14 RoI has more cells "
-            f"than it samples); the category does follow the size "
-            f"({_p(small['category'])} -> {_p(big['category'])}), so pixels help the coarse "
-            f"shape, but even the largest cars' sub-class stays near chance.")
+            f"- **{head}**: "
+            f"top-1 is {_p(small['top1'])} +- {_p(_se(small))} on boxes under "
+            f"{small['bin'][1]} px long ({small['n']} cars) and {_p(big['top1'])} +- "
+            f"{_p(_se(big))} on boxes of {big['bin'][0]} px and more ({big['n']} cars; "
+            f">= {big['bin'][0] // 4} stride-4 cells, more than the RoI's 14 bins); the "
+            f"category follows the size more clearly ({_p(small['category'])} -> "
+            f"{_p(big['category'])}). Even where the RoI has all the pixels it can use, the "
+            f"sub-class is {'right' if starved else 'wrong'} for most cars.")
         out.append(
             f"- **Confused between similar shapes, partly**: the predicted model is among the "
             f"true one's 5 most similar shapes for {_p(a['in_5_most_similar'])} (chance "
@@ -200,21 +214,61 @@ def findings(report: dict[str, Any]) -> list[str]:
         cand = s3["candidates"]
         top1 = cand["top-1"]
         best = max((n for n in cand if n != "top-1"), key=lambda n: cand[n]["rel"])
+        exp = next((n for n in r if n.startswith("predicted shape, size expected")), None)
+        etxt = "" if exp is None else (
+            f"; the predicted mesh scaled to the size expected over the top-{s3['K']} "
+            f"sub-classes (no new head) gives {_f(r[exp]['rel'])} / "
+            f"{_f(r[exp]['abs']['AP'])} ({r[exp]['rel'] - top1['rel']:+.4f} / "
+            f"{r[exp]['abs']['AP'] - top1['abs']['AP']:+.4f})")
         out.append(
-            f"- **Over the candidates**: the best inference-only remedy here is `{best}`: "
+            f"- **Inference-only remedies**: the best here is `{best}`: "
             f"A3DP-Rel {_f(cand[best]['rel'])} / A3DP-Abs {_f(cand[best]['abs']['AP'])} "
             f"against top-1's {_f(top1['rel'])} / {_f(top1['abs']['AP'])} "
             f"({cand[best]['rel'] - top1['rel']:+.4f} / "
-            f"{cand[best]['abs']['AP'] - top1['abs']['AP']:+.4f}); the true mesh is "
-            f"{_f(r['true']['rel'])}.")
+            f"{cand[best]['abs']['AP'] - top1['abs']['AP']:+.4f}), at {s3['K']} refiner runs "
+            f"per image{etxt}; the true mesh gives {_f(r['true']['rel'])}.")
+        if g["gap"] > 0:
+            out.append(_first_remedy(s3, r, g, size, exp, sec.get("1")))
     return out
+
+
+def _first_remedy(s3: dict[str, Any], r: dict[str, Any], g: dict[str, float], size: float,
+                  exp: str | None, s1: dict[str, Any] | None) -> str:
+    """Which remedy of issue 29's item 2 to try first, and why, from the size / shape split."""
+    true_size = r["predicted shape, true size"]["rel"]
+    frac = true_size / r["true"]["rel"]
+    de = (s1 or {}).get("dimension_errors", {}).get("predicted", {})
+    dtxt = "" if not de else (
+        f" (the predicted mesh's box is off by a median {_p(de.get('width'))} in width, "
+        f"{_p(de.get('height'))} in height, {_p(de.get('length'))} in length)")
+    if size >= 0.5:
+        why = (f"- **Try first: a car-dimensions head whose output rescales the chosen mesh "
+               f"before NMR.** The size carries {100 * size:.0f} % of the oracle gap"
+               f"{dtxt}: the predicted mesh at the true size reaches {_f(true_size)}, "
+               f"{100 * frac:.0f} % of the true mesh's {_f(r['true']['rel'])}, while the true "
+               f"shape at the predicted size adds {g['shape (size predicted)']:+.4f}. A size "
+               "is three continuous numbers per car, an L1 target that does not need the "
+               "34-way identity right, which the pipeline now gets only through the identity")
+        if exp is not None:
+            ex = (s1 or {}).get("dimension_errors", {}).get("expected over the top-5", {})
+            etxt = "" if not ex else (
+                f" (box error {_p(ex.get('width'))} / {_p(ex.get('height'))} / "
+                f"{_p(ex.get('length'))})")
+            why += (f"; it has to be read from the image, and to within a few per cent: the "
+                    f"size averaged over the sub-class guesses{etxt} gives {_f(r[exp]['rel'])}")
+        return why + (". Then the sub-class head's training (it has not fitted its own "
+                      "training images), which a better shape only partly pays for.")
+    return (f"- **Try first: the sub-class head itself.** The shape carries "
+            f"{100 * (1 - size):.0f} % of the oracle gap; the true size alone reaches "
+            f"{_f(true_size)} against the true mesh's {_f(r['true']['rel'])}.")
 
 
 def identity_markdown(report: dict[str, Any]) -> str:
     """The report as markdown."""
     sec = report["sections"]
     L = ["# Where the model identity is lost (the shipped detector)", "",
-         f"Command: `{report['command']}`", "",
+         "Commands (sections run separately accumulate in one report): " + "; ".join(
+             f"`{c}`" for c in report.get("commands", [])) + ".", "",
          "The shipped detector (`nmr6d/assets/detector_demo.pt`) on the ablation's validation "
          "set (quarter-scale synthetic, seed 18017; the held-out seed is not used). A "
          "detection counts for the car whose visible mask its mask overlaps best (IoU >= "
@@ -233,8 +287,9 @@ def identity_markdown(report: dict[str, Any]) -> str:
         L += ["Concentration:", ""] + _concentration_lines(s1["concentration"]) + [""]
         de = s1.get("dimension_errors", {})
         if de:
-            L += ["Median relative error of the predicted mesh's bounding box against the "
-                  "true mesh's: " + ", ".join(f"{k} {_p(v)}" for k, v in de.items()) + ".", ""]
+            L += ["Median relative error of the bounding box against the true mesh's: " +
+                  "; ".join(f"{n}: " + ", ".join(f"{k} {_p(v)}" for k, v in d.items())
+                            for n, d in de.items()) + ".", ""]
     s2 = sec.get("2")
     if s1 and s2:
         L += ["## 2. Trained-on images against held-out ones", "",
@@ -276,4 +331,4 @@ def identity_markdown(report: dict[str, Any]) -> str:
     return "\n".join(L) + "\n"
 
 
-__all__ = ["FIT_GAP", "findings", "gap_split", "identity_markdown"]
+__all__ = ["FIT_GAP", "STARVED_TOP1", "findings", "gap_split", "identity_markdown"]
