@@ -20,7 +20,7 @@ held-out seed is never touched) with the shipped detector (``nmr6d/assets/detect
    top-k refined candidates.
 
 Writes ``experiments/results/identity_diagnosis.{md,json}``; stage outputs under ``--work``
-(resumed on a rerun).
+(a fresh folder: the stages refuse a folder whose data they did not see).
 """
 
 from __future__ import annotations
