@@ -25,7 +25,8 @@ complete with the identity it would run (:func:`finished`), and the claim refuse
 whose identity differs. A stage function's identity is made by :func:`stage` from *all* its
 arguments (bar the ones that do not change a result: ``workers``, ``ray``, ``progress``) with
 every input path replaced by the digest of what it names: a file by its content (SHA-256), a
-folder (a data folder) by the relative path, size and modification time of every file in it.
+folder (a data folder) by the relative path, size and content of every file in it (an image's
+head and tail).
 """
 
 from __future__ import annotations
@@ -79,10 +80,32 @@ def _content_digest(path: str, ino: int, size: int, mtime_ns: int) -> str:
     return h.hexdigest()[:16]
 
 
+_IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+_IMAGE_ENDS = 16 << 10  # bytes of an image's head and of its tail that its digest reads
+
+
+def _file_fingerprint(p: Path, size: int) -> bytes:
+    """What a folder digest takes of one file: the whole content, or for an image (a data
+    folder can hold gigabytes of them) its size, head and tail (the JPEG/PNG header and the
+    end of the data), so a rewrite of the same bytes or a copy keeps the digest and a changed
+    or truncated image changes it."""
+    h = hashlib.sha256()
+    with open(p, "rb") as f:
+        if p.suffix.lower() in _IMAGE_SUFFIXES and size > 2 * _IMAGE_ENDS:
+            h.update(f.read(_IMAGE_ENDS))
+            f.seek(-_IMAGE_ENDS, os.SEEK_END)
+            h.update(f.read(_IMAGE_ENDS))
+        else:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                h.update(chunk)
+    return h.digest()
+
+
 def folder_digest(path: PathLike) -> str:
-    """A short hash of a folder's files: each one's relative path, size and modification time
-    (not their content: a data folder can hold gigabytes of images). Our own marker and hidden
-    files are left out."""
+    """A short hash of a folder's files: each one's relative path, size and content (an
+    image's head and tail: :func:`_file_fingerprint`), not their modification times, so a
+    regenerated or copied folder with the same bytes keeps its digest. Our own marker and
+    hidden files are left out."""
     root = Path(path)
     h = hashlib.sha256()
     for dirpath, dirnames, filenames in os.walk(root):
@@ -92,11 +115,11 @@ def folder_digest(path: PathLike) -> str:
                 continue
             p = Path(dirpath) / name
             try:
-                st = p.stat()
+                size = p.stat().st_size
+                fp = _file_fingerprint(p, size)
             except OSError:
                 continue
-            h.update(f"{p.relative_to(root).as_posix()}\0{st.st_size}\0{st.st_mtime_ns}\n"
-                     .encode())
+            h.update(f"{p.relative_to(root).as_posix()}\0{size}\0".encode() + fp + b"\n")
     return h.hexdigest()[:16]
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -261,3 +262,34 @@ def test_a_calibration_file_rewritten_in_place_is_read_again(tmp_path):
     _prior(pri, 0.03)
     assert fusion_calibration(str(fus)).weight == ((0.6, 0.6, 0.6),)
     assert prior_calibration(str(pri)).sigma == ((0.03, 0.03, 0.03),)
+
+
+def test_folder_digest_follows_content_not_modification_times(tmp_path):
+    """A data folder regenerated with the same bytes, or copied (new modification times),
+    is the same input; a changed or truncated image is another (the bug: digests by mtime
+    made every rerun of a regenerated work folder refuse 'input data')."""
+    full = builtin_corpus()
+    root = synth.generate_dataset(tmp_path / "d", 1, 5, 0.1, models={2: full[2]},
+                                  model_ids=(2,), progress=False)
+    big = root / "train_images" / "big.jpg"
+    big.write_bytes(np.random.default_rng(0).integers(0, 256, 100_000, np.uint8).tobytes())
+    d0 = outdir.folder_digest(root)
+    synth.generate_dataset(root, 1, 5, 0.1, models={2: full[2]}, model_ids=(2,),
+                           progress=False)  # rewrites train.csv and the camera file
+    assert outdir.folder_digest(root) == d0
+    for p in root.rglob("*"):
+        if p.is_file():
+            os.utime(p, (1, 1))
+    assert outdir.folder_digest(root) == d0
+    copy = tmp_path / "copy"
+    shutil.copytree(root, copy, copy_function=shutil.copyfile)
+    assert outdir.folder_digest(copy) == d0
+    blob = bytearray(big.read_bytes())
+    blob[-3] ^= 1
+    (copy / "train_images" / "big.jpg").write_bytes(bytes(blob))
+    assert outdir.folder_digest(copy) != d0
+    (copy / "train_images" / "big.jpg").write_bytes(bytes(blob[:-1000]))
+    assert outdir.folder_digest(copy) != d0
+    csv = copy / "train.csv"
+    csv.write_text(csv.read_text().replace("2 ", "3 ", 1))
+    assert outdir.folder_digest(copy) != outdir.folder_digest(root)
