@@ -6,6 +6,11 @@ perspective-correct ``1 / z = sum_k l_k / z_k`` with ``l_k`` the screen barycent
 depth wins; ties go to the smaller face index. Two passes (depth by ``atomic_min``, then the face
 id of the winning depth) keep this deterministic. As in ``soft``, a launch takes one band of rows
 so concurrent launches write disjoint pixels. Not differentiable (it is for masks and IoU).
+
+``cover`` is the coverage alone (one pass, no depth): a pixel is 1 when an active face of an
+instance rendered into its view covers it, by the same rule, over the same pixels, as
+``zpass``. Where each view shows one instance (the refiner's native IoU: every car alone in its
+window) that is exactly where ``finish`` gives that instance.
 """
 
 import warp as wp
@@ -94,6 +99,50 @@ def _zbuffer(scalar) -> dict:
                         wp.atomic_min(fid, pix, f)
 
     @wp.kernel(enable_backward=False)
+    def cover(
+        uv: wp.array(dtype=vec2),
+        depth: wp.array(dtype=scalar),
+        faces: wp.array(dtype=wp.vec3i),
+        face_view: wp.array(dtype=wp.int32),
+        views: ViewLayout,
+        znear: scalar,
+        area_eps: scalar,
+        band: wp.int32,
+        nbands: wp.int32,
+        covered: wp.array(dtype=wp.int32),
+    ):
+        """covered = 1 where an active face covers the pixel centre (``zpass``'s faces, rows and
+        spans; every writer writes the same 1, so the order does not matter)."""
+        f = wp.tid()
+        idx = faces[f]
+        p0 = uv[idx[0]]
+        p1 = uv[idx[1]]
+        p2 = uv[idx[2]]
+        if not fn.face_active(depth[idx[0]], depth[idx[1]], depth[idx[2]], p0, p1, p2, znear,
+                              area_eps):
+            return
+        k = face_view[f]
+        w = views.w[k]
+        off = views.off[k]
+        jr = fn.axis_range(p0[1], p1[1], p2[1], scalar(0.0), views.h[k])
+        ir = fn.axis_range(p0[0], p1[0], p2[0], scalar(0.0), w)
+        if jr[0] > jr[1] or ir[0] > ir[1]:
+            return
+        narrow = ir[1] - ir[0] < 4
+        sl = vec3()
+        if not narrow:
+            sl = fn.edge_slopes(p0, p1, p2)
+        for j in range(fn.first_row(jr[0], band, nbands), jr[1] + 1, nbands):
+            py = scalar(j) + scalar(0.5)
+            span = ir
+            if not narrow:
+                xs = fn.strip_xrange(p0, p1, p2, sl, py, py)
+                span = fn.pixel_range(xs[0], xs[1], w)
+            for i in range(span[0], span[1] + 1):
+                if fn.tri_inside(vec2(scalar(i) + scalar(0.5), py), p0, p1, p2):
+                    covered[off + j * w + i] = 1
+
+    @wp.kernel(enable_backward=False)
     def finish(
         fid: wp.array(dtype=wp.int32),
         face_inst: wp.array(dtype=wp.int32),
@@ -110,7 +159,7 @@ def _zbuffer(scalar) -> dict:
         else:
             inst[p] = face_inst[f]
 
-    return dict(zpass=zpass, finish=finish)
+    return dict(zpass=zpass, cover=cover, finish=finish)
 
 
 kernels = family(_zbuffer)

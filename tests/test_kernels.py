@@ -16,7 +16,14 @@ from kernels import common
 from nmr6d import reference as ref
 from nmr6d.corpus import generate_model
 from nmr6d.geometry import Intrinsics, euler_to_matrix, so3_exp
-from nmr6d.render import MeshBatch, RasterSettings, ViewSet, hard_rasterize, silhouette_image
+from nmr6d.render import (
+    MeshBatch,
+    RasterSettings,
+    ViewSet,
+    hard_cover,
+    hard_rasterize,
+    silhouette_image,
+)
 from nmr6d.render.launch import run_bands
 from nmr6d.render.variants import rasterizer
 
@@ -737,6 +744,30 @@ def test_soft_forward_coverage_equals_hard_mask(kernel, threads):
     hard = hard_rasterize(mesh, Rs, ts, views, iv).instance
     assert (hard[0] >= 0).sum() > 200 and (hard[1] >= 0).sum() > 50
     for k in range(2):
+        np.testing.assert_array_equal(cover[k], (hard[k] >= 0).astype(np.int32))
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_hard_cover_equals_hard_mask(dtype, threads):
+    """hard_cover (coverage alone, no depth) is the z-buffer's coverage: per view the union of
+    its instances' hard masks; a car half behind znear keeps only its front faces; with one car
+    a view (the refiner's native IoU), the car's own hard mask."""
+    meshes = [car_mesh(20), car_mesh(70), car_mesh(5), car_mesh(20)]
+    Rs = [CAR_R, euler_to_matrix([0.1, 1.2, np.pi]), CAR_R, CAR_R]
+    ts = [np.array([-0.8, 0.3, 9.0]), np.array([0.9, 0.5, 12.0]), np.array([0.2, 0.4, 10.0]),
+          np.array([0.0, 0.3, 1.2])]
+    K = Intrinsics(110.0, 110.0, 32.0, 16.0, 64, 36)
+    wide = Intrinsics(15.0, 15.0, 32.0, 16.0, 64, 36)
+    views = ViewSet([K, K.roi((0.0, 0.0, 64.0, 36.0), 40, 24), wide])
+    iv = [0, 0, 1, 2]
+    mesh = MeshBatch.pack(meshes)
+    kw = dict(dtype=dtype, threads=threads, znear=1.0)
+    cover = views.split(hard_cover(mesh, Rs, ts, views, iv, **kw))
+    hard = hard_rasterize(mesh, Rs, ts, views, iv, **kw).instance
+    assert (hard[0] >= 0).sum() > 200 and (hard[1] >= 0).sum() > 50
+    assert 0 < (hard[2] >= 0).sum() < hard[2].size  # partly clipped by znear
+    for k in range(3):
         np.testing.assert_array_equal(cover[k], (hard[k] >= 0).astype(np.int32))
 
 

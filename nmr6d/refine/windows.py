@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from nmr6d.geometry import Intrinsics, project
-from nmr6d.render import MeshBatch, ViewSet, hard_rasterize
+from nmr6d.render import MeshBatch, ViewSet, hard_cover
 
 from .types import CarInput
 
@@ -195,13 +195,13 @@ def native_ious(cars: list[CarInput], K: Intrinsics, R: np.ndarray, t: np.ndarra
     z = T[0, :, 2] if z_order is None else np.asarray(z_order)
     masks, weights = targets(cars, wins, z, occlusion, mboxes, groups)
     views = ViewSet([w.K for w in wins])
-    M, W, own = views.pack(masks, "masks"), views.pack(weights, "weights"), views.pix_view()
+    M, W = views.pack(masks, "masks"), views.pack(weights, "weights")
     out = []
     for Rs, ts in zip(RS, T, strict=True):
-        hr = hard_rasterize(mesh, Rs, ts, views, np.arange(B), znear=znear, threads=threads,
-                            device=device)
-        # car i renders alone into view i: its hard mask is where view i shows instance i
-        out.append(hard_ious(views.pack(hr.instance) == own, M, W, views.off))
+        # car i renders alone into view i: its hard mask is view i's coverage (no z-buffer)
+        cov = hard_cover(mesh, Rs, ts, views, np.arange(B), znear=znear, threads=threads,
+                         device=device)
+        out.append(hard_ious(cov, M, W, views.off))
     return np.stack(out) if t.ndim == 3 else out[0]
 
 

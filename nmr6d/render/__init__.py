@@ -9,7 +9,7 @@ only :mod:`kernels`, Warp, numpy and :mod:`nmr6d.geometry`.
 """
 
 from .batch import MeshBatch, ViewSet, mask_values
-from .hard import HardRaster, hard_rasterize
+from .hard import HardRaster, hard_cover, hard_rasterize
 from .settings import RasterMemoryError, RasterSettings
 from .soft import IouOutput, LossGrad, PoseGrad, SoftOutput, SoftRasterizer
 from .variants import silhouette_image
@@ -25,6 +25,7 @@ __all__ = [
     "SoftOutput",
     "SoftRasterizer",
     "ViewSet",
+    "hard_cover",
     "hard_rasterize",
     "mask_values",
     "silhouette_image",
