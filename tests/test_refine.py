@@ -14,6 +14,7 @@ from nmr6d.corpus import builtin_corpus
 from nmr6d.geometry import Intrinsics, euler_to_matrix, so3_exp
 from nmr6d.refine import (
     R_BEHIND,
+    R_CONVERGED,
     R_INVALID,
     R_NO_GAIN,
     R_SMALL_MASK,
@@ -206,6 +207,44 @@ def test_at_truth_stops_at_once(car, mask) -> None:
     assert r.iterations == 0 and r.reason == R_STOP_IOU
     assert r.iou_start == pytest.approx(1.0)
     np.testing.assert_array_equal(r.t, T_TRUE)
+
+
+def test_stop_patience_stops_a_car_that_no_longer_improves(car, mask) -> None:
+    """With stop_patience k a car stops k steps after its last keep-best gain, with the same
+    steps up to there as without the rule (the reason: converged)."""
+    start = CarInput(*car, R_TRUE, T_TRUE + DELTA, mask)
+    base = dict(optimizer="rprop", stop_iou=1.0, iterations=20)
+    full = refine_car(start, K, RefineConfig(**base))
+    hist = np.array(full.history)
+    k = 3
+    # the first step at which the best so far is k steps old
+    run = np.maximum.accumulate(hist)
+    last_gain = [max(j for j in range(i + 1) if hist[j] == run[i] and
+                     (j == 0 or hist[j] > run[j - 1])) for i in range(len(hist))]
+    stops = [i for i in range(len(hist)) if i - last_gain[i] >= k]
+    assert stops and stops[0] < 20  # the trajectory plateaus within the budget
+    r = refine_car(start, K, RefineConfig(**base, stop_patience=k))
+    assert r.reason == R_CONVERGED and r.iterations == stops[0]
+    assert r.history == full.history[:stops[0] + 1]
+    np.testing.assert_array_equal(r.t, full.t)  # the best pose came before the stop
+    with pytest.raises(ValueError, match="stop_patience"):
+        RefineConfig(stop_patience=0)
+
+
+def test_stop_step_stops_when_rprop_steps_shrink(car, mask) -> None:
+    """With stop_step a car stops once rprop's step sizes all fell below that share of the
+    first step, before the budget; its result is the same as the full run's when the best pose
+    came earlier."""
+    start = CarInput(*car, R_TRUE, T_TRUE + DELTA, mask)
+    base = dict(optimizer="rprop", stop_iou=1.0, iterations=20)
+    full = refine_car(start, K, RefineConfig(**base))
+    r = refine_car(start, K, RefineConfig(**base, stop_step=0.3))
+    assert r.reason == R_CONVERGED and r.iterations < 20
+    assert r.history == full.history[:r.iterations]  # the last step's pose is not looked at
+    if full.best_iteration < r.iterations:
+        np.testing.assert_array_equal(r.t, full.t)
+    with pytest.raises(ValueError, match="stop_step"):
+        RefineConfig(optimizer="sgd", stop_step=0.1)
 
 
 # ------------------------------------------------------------------------------------------

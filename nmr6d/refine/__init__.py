@@ -25,7 +25,7 @@ from typing import Any
 _EXPORTS = {
     "types": ("CarInput", "RefineConfig", "RefineResult", "as_mask", "ours_settings",
               "OPTIMIZERS", "REFINED", "UNCHANGED", "SKIPPED", "R_STOP_IOU", "R_MAX_ITER",
-              "R_INVALID", "R_NO_GAIN", "R_SMALL_MASK", "R_BEHIND",
+              "R_INVALID", "R_NO_GAIN", "R_SMALL_MASK", "R_BEHIND", "R_CONVERGED",
               "RECOMMENDED_SIGMA_FINAL", "RECOMMENDED_SIGMA_STEPS", "RECOMMENDED_PRIOR_WEIGHT"),
     "windows": ("Window", "make_window", "mask_box", "native_ious", "projected_box",
                 "resample_to_window"),

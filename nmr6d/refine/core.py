@@ -27,6 +27,7 @@ from nmr6d.render import MeshBatch, SoftRasterizer, ViewSet
 from .optim import SGD, Adam, Rprop, TranslationPrior, make_optimizer
 from .types import (
     R_BEHIND,
+    R_CONVERGED,
     R_INVALID,
     R_MAX_ITER,
     R_NO_GAIN,
@@ -129,6 +130,8 @@ class _Track:
                 self.active[i], self.reason[i] = False, R_STOP_IOU
             elif it == cfg.iterations:
                 self.active[i], self.reason[i] = False, R_MAX_ITER
+            elif cfg.stop_patience is not None and it - self.best_it[i] >= cfg.stop_patience:
+                self.active[i], self.reason[i] = False, R_CONVERGED
 
 
 def refine_image(cars: list[CarInput], K: Intrinsics, config: RefineConfig | None = None,
@@ -204,12 +207,16 @@ def _steps(im: _Image, t: np.ndarray, track: _Track, optimizer: SGD | Rprop | Ad
         gt = gt.numpy().astype(np.float64)
         go = go.numpy().astype(np.float64) if cfg.rotation else np.zeros((B, 3))
         t_new, omega_new = optimizer.step(t, omega, gt, go, active)
+        small = (optimizer.converged(cfg.stop_step) if cfg.stop_step is not None
+                 else np.zeros(B, bool))
         for i in np.flatnonzero(active):
             track.steps[i] += 1
             if not (np.all(np.isfinite(t_new[i])) and np.all(np.isfinite(omega_new[i]))
                     and t_new[i, 2] > cfg.raster.znear):
                 active[i], track.reason[i] = False, R_INVALID
                 t_new[i], omega_new[i] = t[i], omega[i]
+            elif small[i]:  # the steps left are too small to matter: no need to look
+                active[i], track.reason[i] = False, R_CONVERGED
         t, omega = t_new, omega_new
 
 

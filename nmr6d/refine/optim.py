@@ -121,8 +121,13 @@ class Rprop(_ImageAligned):
                  B: int):
         super().__init__(cfg, coords, prior, B)
         self.prev_g = np.zeros_like(self.delta)
+        self.delta0 = self.delta.copy()
         self.dmax = 5.0 * self.delta
         self.dmin = 1e-4 * self.delta
+
+    def converged(self, tol: float) -> np.ndarray:
+        """(B,) True where every step size is below ``tol`` times its initial one."""
+        return np.all(self.delta < tol * self.delta0, axis=1)
 
     def direction(self, g: np.ndarray, active: np.ndarray) -> np.ndarray:
         a = active

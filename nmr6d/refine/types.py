@@ -24,6 +24,7 @@ REFINED, UNCHANGED, SKIPPED = "refined", "unchanged", "skipped"
 R_STOP_IOU = "stop_iou"  # the hard IoU exceeded stop_iou
 R_MAX_ITER = "max_iterations"  # the iteration budget ran out
 R_INVALID = "invalid_pose"  # an iterate went non-finite or behind znear; stopped there
+R_CONVERGED = "converged"  # no keep-best gain for stop_patience steps, or rprop's steps shrank
 R_NO_GAIN = "no_improvement"  # no pose beat the start in the native check
 R_SMALL_MASK = "mask_too_small"
 R_BEHIND = "behind_camera"
@@ -161,6 +162,9 @@ class RefineConfig:
     * prior_weight: when > 0 (rprop / adam), the steps, keep-best and the depth search maximise
       ``IoU - prior_weight / 2 * sum(((q - q0) / prior_sigma)^2)``, q the image-aligned
       coordinates (u_c / S, v_c / S, ln z), q0 the given translation's.
+    * stop_patience: when set, a car stops (reason "converged") once its keep-best objective
+      has not improved for that many steps; stop_step: when set (rprop), a car stops once
+      every one of its step sizes is below ``stop_step`` times its initial step.
     """
 
     optimizer: str = "sgd"
@@ -182,6 +186,8 @@ class RefineConfig:
     depth_search_steps: int = 13
     prior_weight: float = 0.0
     prior_sigma: tuple[float, float, float] = (0.1, 0.1, 0.07)
+    stop_patience: int | None = None
+    stop_step: float | None = None
     raster: RasterSettings = RasterSettings()
 
     def __post_init__(self) -> None:
@@ -215,6 +221,17 @@ class RefineConfig:
             raise ValueError(f"prior_sigma must be 3 positive values, got {self.prior_sigma!r}")
         if self.depth_search_steps < 2:
             raise ValueError(f"depth_search_steps must be >= 2, got {self.depth_search_steps}")
+        if self.stop_patience is not None and (isinstance(self.stop_patience, bool)
+                                               or int(self.stop_patience) != self.stop_patience
+                                               or self.stop_patience < 1):
+            raise ValueError(f"stop_patience must be an integer >= 1 or None, got "
+                             f"{self.stop_patience!r}")
+        v = self.stop_step
+        if v is not None and not (math.isfinite(v) and 0 < v < 1):
+            raise ValueError(f"stop_step must lie in (0, 1) or be None, got {v!r}")
+        if v is not None and self.optimizer != "rprop":
+            raise ValueError("stop_step applies to rprop's step sizes, not to "
+                             f"{self.optimizer!r}")
         v = self.sigma_final
         if v is not None and not (math.isfinite(v) and v > 0):
             raise ValueError(f"sigma_final must be positive and finite (window px^2), got {v!r}")
