@@ -117,7 +117,7 @@ def instrument(timers: Timers, rasts: list) -> None:
             (soft.SoftRasterizer, "iou_forward", "soft Python", None),
             (soft.SoftRasterizer, "iou_backward", "soft Python", None),
             (soft.SoftRasterizer, "__init__", "soft: new rasteriser", None),
-            (windows, "hard_cover", "{phase}: hard renders", None),
+            (windows.HardCover, "__call__", "{phase}: hard renders", None),
             (windows, "targets", "{phase}: targets", None),
             (core._Image, "of", "setup (pack meshes, sizes)", None),
     ):

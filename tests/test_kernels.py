@@ -17,6 +17,7 @@ from nmr6d import reference as ref
 from nmr6d.corpus import generate_model
 from nmr6d.geometry import Intrinsics, euler_to_matrix, so3_exp
 from nmr6d.render import (
+    HardCover,
     MeshBatch,
     RasterSettings,
     ViewSet,
@@ -769,6 +770,30 @@ def test_hard_cover_equals_hard_mask(dtype, threads):
     assert 0 < (hard[2] >= 0).sum() < hard[2].size  # partly clipped by znear
     for k in range(3):
         np.testing.assert_array_equal(cover[k], (hard[k] >= 0).astype(np.int32))
+
+
+def test_hard_cover_reused_for_new_poses_and_views():
+    """A HardCover called again with other poses, other views (sizes) and another inst_view
+    gives what a fresh z-buffer render gives each time (its buffers and replayed launches
+    follow the inputs)."""
+    meshes = [car_mesh(20), car_mesh(70)]
+    mesh = MeshBatch.pack(meshes)
+    K = Intrinsics(110.0, 110.0, 32.0, 16.0, 64, 36)
+    calls = [
+        ([CAR_R, CAR_R], [[-0.8, 0.3, 9.0], [0.9, 0.5, 12.0]], [K, K], [0, 1]),
+        ([CAR_R, CAR_R], [[-0.5, 0.3, 8.0], [0.6, 0.4, 11.0]], [K, K], [0, 1]),
+        ([CAR_R, CAR_R], [[-0.5, 0.3, 8.0], [0.6, 0.4, 11.0]],
+         [K.roi((0.0, 0.0, 64.0, 36.0), 40, 24), K], [0, 1]),
+        ([CAR_R, CAR_R], [[-0.5, 0.3, 8.0], [0.6, 0.4, 11.0]], [K, K], [1, 0]),
+    ]
+    for threads in (1, 2):
+        cover = HardCover(mesh, threads=threads)
+        for Rs, ts, Ks, iv in calls:
+            views = ViewSet(Ks)
+            got = cover(Rs, np.array(ts), views, iv)
+            inst = views.pack(hard_rasterize(mesh, Rs, np.array(ts), views, iv).instance)
+            assert got.sum() > 100
+            np.testing.assert_array_equal(got, (inst >= 0).astype(np.int32))
 
 
 def test_hard_raster_nearer_car_occludes():

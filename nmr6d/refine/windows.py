@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from nmr6d.geometry import Intrinsics, project
-from nmr6d.render import MeshBatch, ViewSet, hard_cover
+from nmr6d.render import HardCover, MeshBatch, ViewSet
 
 from .types import CarInput
 
@@ -197,11 +197,10 @@ def native_ious(cars: list[CarInput], K: Intrinsics, R: np.ndarray, t: np.ndarra
     views = ViewSet([w.K for w in wins])
     M, W = views.pack(masks, "masks"), views.pack(weights, "weights")
     out = []
+    cover = HardCover(mesh, znear=znear, threads=threads, device=device)
     for Rs, ts in zip(RS, T, strict=True):
         # car i renders alone into view i: its hard mask is view i's coverage (no z-buffer)
-        cov = hard_cover(mesh, Rs, ts, views, np.arange(B), znear=znear, threads=threads,
-                         device=device)
-        out.append(hard_ious(cov, M, W, views.off))
+        out.append(hard_ious(cover(Rs, ts, views, np.arange(B)), M, W, views.off))
     return np.stack(out) if t.ndim == 3 else out[0]
 
 

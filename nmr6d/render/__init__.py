@@ -9,12 +9,13 @@ only :mod:`kernels`, Warp, numpy and :mod:`nmr6d.geometry`.
 """
 
 from .batch import MeshBatch, ViewSet, mask_values
-from .hard import HardRaster, hard_cover, hard_rasterize
+from .hard import HardCover, HardRaster, hard_cover, hard_rasterize
 from .settings import RasterMemoryError, RasterSettings
 from .soft import IouOutput, LossGrad, PoseGrad, SoftOutput, SoftRasterizer
 from .variants import silhouette_image
 
 __all__ = [
+    "HardCover",
     "HardRaster",
     "IouOutput",
     "LossGrad",

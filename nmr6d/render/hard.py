@@ -16,7 +16,7 @@ from kernels import project as kproject
 from kernels.common import view_layout
 
 from .batch import MeshBatch, ViewSet, check_finite, check_inst_view, check_poses, check_views
-from .launch import run_bands
+from .launch import Launches, Uploads, run_bands
 from .settings import DTYPES, NP_DTYPES
 
 
@@ -125,6 +125,80 @@ def hard_rasterize(
     )
 
 
+class HardCover:
+    """Coverage alone (:func:`hard_cover`) of one :class:`MeshBatch`, called again and again
+    (the depth search's poses, the final check's): the mesh is checked and uploaded once, the
+    poses, intrinsics and view layout are refilled in place and the launches replayed
+    (:class:`~.launch.Uploads`, :class:`~.launch.Launches`), as the soft rasteriser does."""
+
+    def __init__(self, mesh: MeshBatch, *, znear: float = 0.1, area_eps: float = 1e-8,
+                 threads: int = 1, dtype: str = "float32", device: str = "cpu"):
+        kernels.init()
+        if dtype not in DTYPES:
+            raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
+        if not (math.isfinite(znear) and znear > 0):
+            raise ValueError(f"znear must be positive (metres), got {znear!r}")
+        check_finite("meshes vertices", mesh.vertices, dtype)
+        self.mesh, self.dtype, self.nb = mesh, dtype, int(threads)
+        self.sc, self.npd = DTYPES[dtype], NP_DTYPES[dtype]
+        self.kp, self.kh = kproject.kernels(self.sc), khard.kernels(self.sc)
+        self.device = d = wp.get_device(device)
+        kernels.load(d)  # before any thread launches (see kernels.load)
+        self.geo = mesh.device_arrays(d, self.npd, self.kp.vec3)
+        nv = len(mesh.vertices)
+        self.uv = wp.zeros((self.nb, nv), dtype=self.kp.vec2, device=d)
+        self.uv_k = [self.uv[k] for k in range(self.nb)]
+        self.depth = wp.zeros(nv, dtype=self.sc, device=d)
+        self.znear, self.area_eps = self.sc(znear), self.sc(area_eps)
+        self._up = Uploads(d, self.npd)
+        self._launch = Launches(d)
+        self._layout_key = None
+        self._inst_view = None
+        self.covered = None
+
+    def __call__(self, R, t, views: ViewSet, inst_view=None) -> np.ndarray:
+        """Flat [n_pixels] int32 coverage of every instance at (R (B, 3, 3), t (B, 3) metres,
+        camera frame) in its view (``inst_view``, default view 0); a new array each call."""
+        mesh, up, kp, d = self.mesh, self._up, self.kp, self.device
+        R, _, t = check_poses(mesh.n_instances, R, None, t, self.dtype, rname="R")
+        iv = check_inst_view(mesh.n_instances, inst_view, views)
+        check_views(views, self.dtype)
+        key = np.concatenate([views.w, views.h, views.off, views.sat_off])
+        if self._layout_key is None or not np.array_equal(key, self._layout_key):
+            self.layout = view_layout(*(
+                up.buffer(name, a, wp.int32, np_dtype=np.int32)
+                for name, a in (("w", views.w), ("h", views.h), ("off", views.off),
+                                ("sat_off", views.sat_off))))
+            self._layout_key = key
+        if self._inst_view is None or not np.array_equal(iv, self._inst_view):
+            self.iv = wp.array(iv, dtype=wp.int32, device=d)
+            self.face_view = wp.array(iv[mesh.face_inst], dtype=wp.int32, device=d)
+            self._inst_view = iv.copy()
+        n = views.n_pixels
+        if self.covered is None or self.covered.shape != (n,):
+            self.covered = wp.zeros(n, dtype=wp.int32, device=d)
+        else:
+            self.covered.zero_()
+        Rw = up.buffer("R", R, kp.mat33)
+        tw = up.buffer("t", t, kp.vec3)
+        Kw = up.buffer("K", views.K, kp.vec4)
+        L, geo = self._launch, self.geo
+        with wp.ScopedDevice(d):
+            L("project", kp.project, (self.nb, len(mesh.vertices)),
+              [geo.verts, geo.vert_inst, self.iv, Rw, tw, Kw], [self.uv, self.depth])
+            face_in = [geo.faces, self.face_view, self.layout, self.znear, self.area_eps]
+            cmds = [L.prepare(("cover", k), self.kh.cover, len(mesh.faces),
+                              [self.uv_k[k], self.depth, *face_in, k, self.nb],
+                              [self.covered]) for k in range(self.nb)]
+
+            def one(k: int) -> None:
+                cmds[k]()
+                wp.synchronize_device(d)
+
+            run_bands(self.nb, one)
+        return self.covered.numpy().copy()
+
+
 def hard_cover(
     mesh: MeshBatch,
     R,
@@ -142,19 +216,6 @@ def hard_cover(
     where a face of an instance rendered into the pixel's view covers it (the coverage rule of
     :func:`hard_rasterize`, one pass, no depth). Where each view shows one instance this equals
     ``hard_rasterize(...).instance == that instance``, at a fraction of its work. Poses and
-    arguments as :func:`hard_rasterize`."""
-    R, t, iv, sc, npd, d = _setup(mesh, R, t, views, inst_view, znear, dtype, device)
-    kh = khard.kernels(sc)
-    nb = int(threads)
-    with wp.ScopedDevice(d):
-        _, uv, depth, geo = _project(mesh, R, t, views, iv, nb, sc, npd, d)
-        covered = wp.zeros(views.n_pixels, dtype=wp.int32)
-
-        def one(k: int) -> None:
-            wp.launch(kh.cover, dim=len(mesh.faces),
-                      inputs=[uv[k], depth, *geo, sc(znear), sc(area_eps), k, nb],
-                      outputs=[covered], record_tape=False)
-            wp.synchronize_device(d)
-
-        run_bands(nb, one)
-    return covered.numpy()
+    arguments as :func:`hard_rasterize`; :class:`HardCover` for many calls on one mesh."""
+    return HardCover(mesh, znear=znear, area_eps=area_eps, threads=threads, dtype=dtype,
+                     device=device)(R, t, views, inst_view)
