@@ -1,4 +1,4 @@
-"""The refine stage's answers and time, this code beside a baseline checkout, side by side.
+"""The refine stage's answers and time, this code beside a baseline checkout, image by image.
 
     git archive <commit> | tar -x -C /tmp/nmr6d_base      # the code to compare with
     python experiments/bench_refine.py --baseline /tmp/nmr6d_base
@@ -10,14 +10,18 @@ under ``--work``; never the held-out set) it runs the default refiner (NMR after
 ablation runs it: ``PRESETS["default"]``, top-1, the mask head's probabilities) for each
 variant: ``baseline`` (the package at ``--baseline``, the default settings), ``this`` (this
 checkout, the default settings) and each ``--try NAME=JSON`` (this checkout, the default
-settings updated with the JSON's refiner keywords). Each variant runs in a fresh process,
-one worker, one thread; the passes interleave the variants (pass 1: all variants, pass 2: all
-variants, ...) so that a load change hits them alike, and each variant's time is its stage's
-per-image work (mean over images). Prints and saves a table (``--out``, default
+settings updated with the JSON's refiner keywords).
+
+Each variant is a worker process (one thread) that refines the images it is sent
+(:func:`nmr6d.refine.stage.refine_task`, the stage's per-image work) and times each; the
+driver sends every image to every variant in turn (the order rotating from image to image),
+``--passes`` times, so a change of the machine's load hits all variants alike, and compares
+the variants image by image. Prints and saves a table (``--out``, default
 ``experiments/results/bench_refine.{md,json}``): A3DP-Rel / A3DP-Abs and their change
-relative to ``baseline`` (or to ``this`` without one), soft calls (gradient steps) per car,
-seconds per image per pass, and the ratio of each pass's time to the reference's in the same
-pass (the speed-up: the median over passes), with the CPU and the load before and after.
+relative to the first variant, the largest translation difference from it, gradient steps
+per car, seconds per image (the sum over images of each image's fastest pass) and the
+speed-up (the first variant's time over this one's, of those sums; the median and quartiles
+of the per-image ratios beside it), with the CPU and the load average before and after.
 """
 
 from __future__ import annotations
@@ -25,9 +29,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -37,42 +41,66 @@ RESULTS = Path(__file__).resolve().parent / "results"
 HERE = Path(__file__).resolve().parent.parent
 
 
-def worker(args: argparse.Namespace) -> int:
-    """One variant's run: refine the GSI output, score it, write a JSON line to ``--result``."""
-    from nmr6d.data import load_kaggle
-    from nmr6d.pipeline import Scorer
-    from nmr6d.refine.settings import DEFAULT_PRESET, PRESETS
-    from nmr6d.study.ablation import run_refine, summary
+def serve(args: argparse.Namespace) -> int:
+    """A worker: per line of stdin (an image id), refine it and answer one JSON line."""
+    from nmr6d.refine.settings import DEFAULT_PRESET, PRESETS, StageConfig
+    from nmr6d.refine.stage import refine_task
+    from nmr6d.runner import file_digest
 
     work = Path(args.work)
-    vdata = work / "val" / "data"
+    src = work / "val" / "gsi" / "detections.json"
     settings = dict(PRESETS[DEFAULT_PRESET], **json.loads(args.settings))
-    out = Path(args.result).with_suffix("")
-    shutil.rmtree(out, ignore_errors=True)  # a stage output resumes: start from nothing
-    res, secs = run_refine(vdata, work / "val" / "gsi", out, settings, "off", True, 1)
-    s = summary(Scorer(vdata), load_kaggle(vdata), res, secs)
+    context = {"data": str(work / "val" / "data"), "detections": str(src),
+               "digest": file_digest(src),
+               "config": StageConfig(gsi="off", nmr=True, refine=settings).to_json()}
+    for line in sys.stdin:
+        iid = line.strip()
+        t0 = time.perf_counter()
+        r = refine_task(context, iid)
+        secs = time.perf_counter() - t0
+        print(json.dumps({"image": iid, "seconds": secs, "result": r["image"]}), flush=True)
+    return 0
+
+
+class Worker:
+    def __init__(self, code: Path, settings: dict[str, Any], args: argparse.Namespace):
+        env = dict(os.environ, PYTHONPATH=str(code))
+        self.proc = subprocess.Popen(
+            [sys.executable, str(Path(__file__).resolve()), "--serve", "--work", args.work,
+             "--settings", json.dumps(settings)],
+            env=env, cwd=str(code), stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+
+    def refine(self, iid: str) -> dict[str, Any]:
+        self.proc.stdin.write(iid + "\n")
+        self.proc.stdin.flush()
+        line = self.proc.stdout.readline()
+        if not line:
+            raise RuntimeError(f"worker ended on image {iid} (exit {self.proc.wait()})")
+        return json.loads(line)
+
+    def close(self) -> None:
+        self.proc.stdin.close()
+        self.proc.wait()
+
+
+def score(vdata: Path, results: dict[str, dict]) -> dict[str, Any]:
+    from nmr6d.data import load_kaggle
+    from nmr6d.detections import image_from_json
+    from nmr6d.pipeline import Scorer
+    from nmr6d.study.ablation import summary
+
+    res = {iid: image_from_json(r, f"image {iid}") for iid, r in results.items()}
+    s = summary(Scorer(vdata), load_kaggle(vdata), res)
     dets = [d for im in res.values() for d in im.detections]
     steps = [d.refine.iterations for d in dets if d.refine.status != "skipped"]
     reasons: dict[str, int] = {}
     for d in dets:
         reasons[d.refine.reason] = reasons.get(d.refine.reason, 0) + 1
-    Path(args.result).write_text(json.dumps({
-        "rel": s["rel"], "abs": s["abs"]["AP"], "iou": s["iou"], "seconds": secs,
-        "median_rel_t_error": s["median_rel_t_error"], "moved": s["moved"],
-        "steps_per_car": float(np.mean(steps)) if steps else 0.0, "reasons": reasons,
-        "poses": {iid: [list(map(float, d.t)) for d in im.detections]
-                  for iid, im in res.items()}}) + "\n")
-    shutil.rmtree(out, ignore_errors=True)
-    return 0
-
-
-def run_variant(code: Path, settings: dict[str, Any], args: argparse.Namespace,
-                result: Path) -> dict[str, Any]:
-    env = dict(os.environ, PYTHONPATH=str(code))
-    subprocess.run([sys.executable, str(Path(__file__).resolve()), "--worker", "--work",
-                    args.work, "--settings", json.dumps(settings), "--result", str(result)],
-                   env=env, check=True, cwd=str(code))
-    return json.loads(result.read_text())
+    return {"rel": s["rel"], "abs": s["abs"]["AP"], "iou": s["iou"],
+            "median_rel_t_error": s["median_rel_t_error"], "moved": s["moved"],
+            "steps_per_car": float(np.mean(steps)) if steps else 0.0, "reasons": reasons,
+            "t": {iid: [list(map(float, d.t)) for d in im.detections]
+                  for iid, im in res.items()}}
 
 
 def max_shift(a: dict, b: dict) -> float:
@@ -84,7 +112,7 @@ def max_shift(a: dict, b: dict) -> float:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--images", type=int, default=40, help="validation images (a subset)")
-    ap.add_argument("--passes", type=int, default=3)
+    ap.add_argument("--passes", type=int, default=2)
     ap.add_argument("--work", default="/tmp/nmr6d_bench_refine")
     ap.add_argument("--baseline", default=None, help="a checkout of the code to compare with")
     ap.add_argument("--try", dest="tries", action="append", default=[],
@@ -92,19 +120,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-this", action="store_true",
                     help="leave out this code's default (only --baseline and --try)")
     ap.add_argument("--out", default=str(RESULTS / "bench_refine"))
-    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--serve", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--settings", default="{}", help=argparse.SUPPRESS)
-    ap.add_argument("--result", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    if args.worker:
-        return worker(args)
+    if args.serve:
+        return serve(args)
     from nmr6d.demo import DEMO_CHECKPOINT
+    from nmr6d.detections import read_detections
     from nmr6d.fsutil import atomic_write_text
     from nmr6d.study.ablation import VAL_SEED, validation_start
     from nmr6d.study.pipeline_bench import cpu_model
 
     work = Path(args.work)
-    validation_start(work, args.images, DEMO_CHECKPOINT, 1)
+    vdata = validation_start(work, args.images, DEMO_CHECKPOINT, 1)[0]
+    ids = sorted(read_detections(work / "val" / "gsi"))
     variants: dict[str, tuple[Path, dict[str, Any]]] = {}
     if args.baseline:
         variants["baseline"] = (Path(args.baseline).resolve(), {})
@@ -113,50 +142,62 @@ def main(argv: list[str] | None = None) -> int:
     for t in args.tries:
         name, js = t.split("=", 1)
         variants[name] = (HERE, json.loads(js))
-    ref = next(iter(variants))
-    # warm-up: every code's kernels compiled and cached before the timed passes
-    for name, (code, st) in variants.items():
-        if code != HERE or name == ref:
-            run_variant(code, st, args, work / f"warm_{name}.json")
+    names = list(variants)
+    workers = {n: Worker(c, s, args) for n, (c, s) in variants.items()}
+    for w in workers.values():  # warm-up: kernels compiled or loaded, meshes read
+        w.refine(ids[0])
     load0 = os.getloadavg()
-    runs: dict[str, list[dict]] = {n: [] for n in variants}
+    secs: dict[str, dict[str, list[float]]] = {n: {i: [] for i in ids} for n in names}
+    results: dict[str, dict[str, dict]] = {n: {} for n in names}
+    t0 = time.perf_counter()
     for p in range(args.passes):
-        for name, (code, st) in variants.items():
-            runs[name].append(run_variant(code, st, args, work / f"{name}_{p}.json"))
-            print(f"pass {p} {name}: {runs[name][-1]['seconds']:.3f} s / image", flush=True)
+        for k, iid in enumerate(ids):
+            for j in range(len(names)):
+                n = names[(j + k + p) % len(names)]
+                r = workers[n].refine(iid)
+                secs[n][iid].append(r["seconds"])
+                results[n][iid] = r["result"]
+        print(f"pass {p + 1} of {args.passes} done ({time.perf_counter() - t0:.0f} s)",
+              flush=True)
     load1 = os.getloadavg()
-    base = runs[ref][0]
-    lines = [f"# Refine stage: this code beside {'the baseline' if args.baseline else ref}, "
-             f"{args.images} validation images (seed {VAL_SEED}), the default settings", "",
+    for w in workers.values():
+        w.close()
+    scores = {n: score(vdata, results[n]) for n in names}
+    ref = names[0]
+    base = scores[ref]
+    best = {n: np.array([min(secs[n][i]) for i in ids]) for n in names}
+    lines = [f"# Refine stage: {', '.join(names)}; {len(ids)} validation images (seed "
+             f"{VAL_SEED}), the default settings", "",
              f"CPU: {cpu_model()}, {os.cpu_count()} cores; load average before "
-             f"{load0[0]:.2f}, after {load1[0]:.2f} (1 min); one process, one thread per "
-             f"variant; {args.passes} interleaved passes; speed-up: the median over passes of "
-             f"{ref}'s time over the variant's in the same pass.", "",
-             "| variant | settings | A3DP-Rel | A3DP-Abs | vs " + ref + " | max |dt| m | "
-             "steps / car | s / image (passes) | speed-up |", "|---" * 9 + "|"]
-    for name, rs in runs.items():
-        r = rs[0]
-        secs = [x["seconds"] for x in rs]
-        ratio = float(np.median([b["seconds"] / x["seconds"]
-                                 for b, x in zip(runs[ref], rs, strict=True)]))
+             f"{load0[0]:.2f}, after {load1[0]:.2f} (1 min; a loaded machine inflates the "
+             f"seconds, the ratios are what to read); one thread per variant; each image sent "
+             f"to every variant in turn, {args.passes} passes, each image's fastest pass.", "",
+             f"| variant | settings | A3DP-Rel | A3DP-Abs | vs {ref} (Rel / Abs) | max |dt| "
+             f"vs {ref}, m | steps / car | s / image | speed-up vs {ref} | per-image ratio: "
+             "median (quartiles) |", "|---" * 10 + "|"]
+    for n in names:
+        r = scores[n]
         drel = 100 * (r["rel"] - base["rel"]) / base["rel"] if base["rel"] else float("nan")
         dabs = 100 * (r["abs"] - base["abs"]) / base["abs"] if base["abs"] else float("nan")
-        st = json.dumps(variants[name][1]) if variants[name][1] else "default"
-        lines.append(f"| {name} | `{st}` | {r['rel']:.4f} | {r['abs']:.4f} | {drel:+.2f} % / "
-                     f"{dabs:+.2f} % | {max_shift(r['poses'], base['poses']):.2g} | "
-                     f"{r['steps_per_car']:.1f} | {', '.join(f'{s:.3f}' for s in secs)} | "
-                     f"{ratio:.2f}x |")
+        ratio = best[ref] / best[n]
+        q1, med, q3 = np.percentile(ratio, [25, 50, 75])
+        st = json.dumps(variants[n][1]) if variants[n][1] else "default"
+        lines.append(
+            f"| {n} | `{st}` | {r['rel']:.4f} | {r['abs']:.4f} | {drel:+.2f} % / {dabs:+.2f} % "
+            f"| {max_shift(r['t'], base['t']):.2g} | {r['steps_per_car']:.1f} | "
+            f"{best[n].mean():.3f} | {best[ref].sum() / best[n].sum():.2f}x | "
+            f"{med:.2f}x ({q1:.2f}-{q3:.2f}) |")
     table = "\n".join(lines) + "\n"
     print(table)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out.with_suffix(".md"), table)
     atomic_write_text(out.with_suffix(".json"), json.dumps(
-        {"images": args.images, "seed": VAL_SEED, "cpu": cpu_model(), "load_before": load0,
-         "load_after": load1, "reference": ref,
+        {"images": len(ids), "seed": VAL_SEED, "cpu": cpu_model(), "load_before": load0,
+         "load_after": load1, "passes": args.passes, "reference": ref,
          "variants": {n: {"code": str(c), "settings": s} for n, (c, s) in variants.items()},
-         "runs": {n: [{k: v for k, v in x.items() if k != "poses"} for x in rs]
-                  for n, rs in runs.items()}}, indent=1) + "\n")
+         "scores": {n: {k: v for k, v in s.items() if k != "t"} for n, s in scores.items()},
+         "seconds": secs}, indent=1) + "\n")
     return 0
 
 

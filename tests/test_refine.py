@@ -209,24 +209,33 @@ def test_at_truth_stops_at_once(car, mask) -> None:
     np.testing.assert_array_equal(r.t, T_TRUE)
 
 
+def first_patience_stop(history: list[float], k: int, start: int = 0) -> int | None:
+    """The first step at which the best IoU so far was reached k steps ago, counting from
+    step ``start`` at the earliest (None: never)."""
+    best, best_it = -np.inf, 0
+    for i, h in enumerate(history):
+        if h > best:
+            best, best_it = h, i
+        if i - max(best_it, start) >= k:
+            return i
+    return None
+
+
 def test_stop_patience_stops_a_car_that_no_longer_improves(car, mask) -> None:
     """With stop_patience k a car stops k steps after its last keep-best gain, with the same
-    steps up to there as without the rule (the reason: converged)."""
+    steps up to there as without the rule (the reason: converged); with sigma annealing the
+    count starts at the annealing's last step at the earliest."""
     start = CarInput(*car, R_TRUE, T_TRUE + DELTA, mask)
-    base = dict(optimizer="rprop", stop_iou=1.0, iterations=20)
-    full = refine_car(start, K, RefineConfig(**base))
-    hist = np.array(full.history)
     k = 3
-    # the first step at which the best so far is k steps old
-    run = np.maximum.accumulate(hist)
-    last_gain = [max(j for j in range(i + 1) if hist[j] == run[i] and
-                     (j == 0 or hist[j] > run[j - 1])) for i in range(len(hist))]
-    stops = [i for i in range(len(hist)) if i - last_gain[i] >= k]
-    assert stops and stops[0] < 20  # the trajectory plateaus within the budget
-    r = refine_car(start, K, RefineConfig(**base, stop_patience=k))
-    assert r.reason == R_CONVERGED and r.iterations == stops[0]
-    assert r.history == full.history[:stops[0] + 1]
-    np.testing.assert_array_equal(r.t, full.t)  # the best pose came before the stop
+    for extra, first in (({}, 0), ({"sigma_final": 0.05, "sigma_steps": 8}, 7)):
+        base = dict(optimizer="rprop", stop_iou=1.0, iterations=20, **extra)
+        full = refine_car(start, K, RefineConfig(**base))
+        stop = first_patience_stop(full.history, k, first)
+        assert stop is not None and first + k <= stop < 20  # it plateaus within the budget
+        r = refine_car(start, K, RefineConfig(**base, stop_patience=k))
+        assert r.reason == R_CONVERGED and r.iterations == stop
+        assert r.history == full.history[:stop + 1]
+        np.testing.assert_array_equal(r.t, np.array(full.t_history)[np.argmax(r.history)])
     with pytest.raises(ValueError, match="stop_patience"):
         RefineConfig(stop_patience=0)
 
@@ -302,6 +311,28 @@ def test_window_resolution_follows_car_size(car) -> None:
     pb = projected_box(car[0], R_TRUE, T_TRUE + [1.0, 0, 0], K)
     w2 = make_window([pb], K, 128)
     assert w2.u0 <= pb[0] and w2.u1 >= pb[2] and w2.v0 <= pb[1] and w2.v1 >= pb[3]
+
+
+def test_targets_cache_follows_windows(car) -> None:
+    """targets with a cache (the steps of one image) give what targets without one gives,
+    when one car's window moves and the other's stays (its arrays then come from the cache)."""
+    m2 = builtin_corpus()[50]
+    car2 = (m2.pose_vertices(), m2.faces)
+    t1, t2 = np.array([-1.0, 1.6, 15.0]), np.array([0.5, 1.8, 18.0])
+    masks = render_masks([car, car2], [R_TRUE, R_TRUE], [t1, t2])
+    cars = [CarInput(*car, R_TRUE, t1, masks[0]), CarInput(*car2, R_TRUE, t2, masks[1])]
+    mboxes = [mask_box(m) for m in masks]
+    z = np.array([t1[2], t2[2]])
+    cache: dict = {}
+    for shift in (0.0, 0.0, 7.0):
+        wins = [make_window([mboxes[0]], K, 64),
+                make_window([(mboxes[1][0] + shift, mboxes[1][1], mboxes[1][2] + shift,
+                              mboxes[1][3])], K, 64)]
+        got = targets(cars, wins, z, True, mboxes, cache=cache)
+        want = targets(cars, wins, z, True, mboxes)
+        for a, b in zip(got[0] + got[1], want[0] + want[1], strict=True):
+            np.testing.assert_array_equal(a, b)
+        assert got[1][1].min() < 1.0  # the nearer car hides part of the farther one
 
 
 def test_resample_exact_crop_and_area(mask) -> None:

@@ -130,7 +130,8 @@ class _Track:
                 self.active[i], self.reason[i] = False, R_STOP_IOU
             elif it == cfg.iterations:
                 self.active[i], self.reason[i] = False, R_MAX_ITER
-            elif cfg.stop_patience is not None and it - self.best_it[i] >= cfg.stop_patience:
+            elif (cfg.stop_patience is not None
+                  and it - max(self.best_it[i], cfg.anneal_end()) >= cfg.stop_patience):
                 self.active[i], self.reason[i] = False, R_CONVERGED
 
 
@@ -178,6 +179,8 @@ def _steps(im: _Image, t: np.ndarray, track: _Track, optimizer: SGD | Rprop | Ad
     rast = SoftRasterizer(im.mesh, cfg.raster)
     inst_view = np.arange(B)
     dummy = make_window([], K, 1)
+    blank = (np.zeros((dummy.out_h, dummy.out_w), np.float32),) * 2
+    cache: dict = {}  # per car its last window's targets (windows often stay put)
     for it in range(cfg.iterations + 1):
         if not active.any():
             break
@@ -188,11 +191,9 @@ def _steps(im: _Image, t: np.ndarray, track: _Track, optimizer: SGD | Rprop | Ad
                 if active[i] else dummy for i in range(B)]
         views = ViewSet([w.K for w in wins])
         masks, weights = targets(cars, wins, im.t0[:, 2], cfg.occlusion, im.mboxes,
-                                 im.groups)
-        for i in range(B):
-            if not active[i]:
-                masks[i][:] = 0.0
-                weights[i][:] = 0.0
+                                 im.groups, cache)
+        for i in np.flatnonzero(~active):  # a stopped car adds nothing to the IoU sums
+            masks[i], weights[i] = blank
         # soft silhouettes of all windows (one view per car); the same forward gives each
         # car's hard mask (its coverage), i.e. the hard IoU of the pose the gradient is taken at
         rast.set_sigma(cfg.sigma_at(it))

@@ -163,8 +163,9 @@ class RefineConfig:
       ``IoU - prior_weight / 2 * sum(((q - q0) / prior_sigma)^2)``, q the image-aligned
       coordinates (u_c / S, v_c / S, ln z), q0 the given translation's.
     * stop_patience: when set, a car stops (reason "converged") once its keep-best objective
-      has not improved for that many steps; stop_step: when set (rprop), a car stops once
-      every one of its step sizes is below ``stop_step`` times its initial step.
+      has not improved for that many steps, counted from the end of the sigma annealing at
+      the earliest (:meth:`anneal_end`); stop_step: when set (rprop), a car stops once every
+      one of its step sizes is below ``stop_step`` times its initial step.
     """
 
     optimizer: str = "sgd"
@@ -235,6 +236,16 @@ class RefineConfig:
         v = self.sigma_final
         if v is not None and not (math.isfinite(v) and v > 0):
             raise ValueError(f"sigma_final must be positive and finite (window px^2), got {v!r}")
+
+    def anneal_end(self) -> int:
+        """The step (0-based) at which sigma reaches ``sigma_final`` (0 without annealing):
+        stop_patience counts from there at the earliest, since the steps' landscape changes
+        while sigma shrinks."""
+        if self.sigma_final is None:
+            return 0
+        n = self.iterations if self.sigma_steps is None else min(self.sigma_steps,
+                                                                  self.iterations)
+        return max(n - 1, 0)
 
     def sigma_at(self, step: int) -> float:
         """sigma (window px^2) of gradient step ``step`` (0-based): constant, or geometric

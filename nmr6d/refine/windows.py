@@ -136,14 +136,22 @@ def group_leaders(groups: np.ndarray | None, B: int) -> tuple[np.ndarray, np.nda
 
 
 def targets(cars: list[CarInput], wins: list[Window], z: np.ndarray, occlusion: bool,
-            mboxes: list, groups: np.ndarray | None = None
-            ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+            mboxes: list, groups: np.ndarray | None = None,
+            cache: dict | None = None) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Per car: the target mask (its given mask resampled into its window) and the weight
     (with ``occlusion``: 1 - the coverage of the given masks of the cars nearer by ``z``, each
-    other car counted once however many candidate entries it has: ``groups``)."""
+    other car counted once however many candidate entries it has: ``groups``). ``cache``: a
+    dict kept by the caller between calls with the same cars, z and settings (the steps of one
+    image): a car whose window did not change gets the arrays it got last time (the same
+    objects: do not write into them)."""
     g, lead = group_leaders(groups, len(cars))
     masks, weights = [], []
     for i, (car, win) in enumerate(zip(cars, wins, strict=True)):
+        hit = None if cache is None else cache.get(i)
+        if hit is not None and hit[0] == win:
+            masks.append(hit[1])
+            weights.append(hit[2])
+            continue
         masks.append(resample_to_window(car.mask, win, car.mask_origin))
         wgt = np.ones((win.out_h, win.out_w), np.float32)
         if occlusion:
@@ -154,6 +162,8 @@ def targets(cars: list[CarInput], wins: list[Window], z: np.ndarray, occlusion: 
                     cover += resample_to_window(other.mask, win, other.mask_origin)
             wgt = 1.0 - np.minimum(cover, 1.0)
         weights.append(wgt)
+        if cache is not None:
+            cache[i] = (win, masks[-1], wgt)
     return masks, weights
 
 
