@@ -253,7 +253,12 @@ def test_stop_step_stops_when_rprop_steps_shrink(car, mask) -> None:
     if full.best_iteration < r.iterations:
         np.testing.assert_array_equal(r.t, full.t)
     with pytest.raises(ValueError, match="stop_step"):
-        RefineConfig(optimizer="sgd", stop_step=0.1)
+        RefineConfig(optimizer="rprop", stop_step=1.5)
+    # sgd has no step sizes of its own: the rule does not apply
+    sgd = dict(stop_iou=1.0, iterations=6)
+    a = refine_car(start, K, RefineConfig(**sgd))
+    b = refine_car(start, K, RefineConfig(**sgd, stop_step=0.9))
+    assert a.history == b.history and b.reason != R_CONVERGED
 
 
 # ------------------------------------------------------------------------------------------

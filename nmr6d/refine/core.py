@@ -208,7 +208,8 @@ def _steps(im: _Image, t: np.ndarray, track: _Track, optimizer: SGD | Rprop | Ad
         gt = gt.numpy().astype(np.float64)
         go = go.numpy().astype(np.float64) if cfg.rotation else np.zeros((B, 3))
         t_new, omega_new = optimizer.step(t, omega, gt, go, active)
-        small = (optimizer.converged(cfg.stop_step) if cfg.stop_step is not None
+        small = (optimizer.converged(cfg.stop_step)
+                 if cfg.stop_step is not None and isinstance(optimizer, Rprop)
                  else np.zeros(B, bool))
         for i in np.flatnonzero(active):
             track.steps[i] += 1

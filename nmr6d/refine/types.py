@@ -164,8 +164,9 @@ class RefineConfig:
       coordinates (u_c / S, v_c / S, ln z), q0 the given translation's.
     * stop_patience: when set, a car stops (reason "converged") once its keep-best objective
       has not improved for that many steps, counted from the end of the sigma annealing at
-      the earliest (:meth:`anneal_end`); stop_step: when set (rprop), a car stops once every
-      one of its step sizes is below ``stop_step`` times its initial step.
+      the earliest (:meth:`anneal_end`); stop_step: when set, an rprop car stops once every
+      one of its step sizes is below ``stop_step`` times its initial step (sgd and adam have
+      no step sizes of their own: ignored).
     """
 
     optimizer: str = "sgd"
@@ -230,9 +231,6 @@ class RefineConfig:
         v = self.stop_step
         if v is not None and not (math.isfinite(v) and 0 < v < 1):
             raise ValueError(f"stop_step must lie in (0, 1) or be None, got {v!r}")
-        if v is not None and self.optimizer != "rprop":
-            raise ValueError("stop_step applies to rprop's step sizes, not to "
-                             f"{self.optimizer!r}")
         v = self.sigma_final
         if v is not None and not (math.isfinite(v) and v > 0):
             raise ValueError(f"sigma_final must be positive and finite (window px^2), got {v!r}")
