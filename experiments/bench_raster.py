@@ -49,6 +49,7 @@ import sys
 import time
 from pathlib import Path
 
+import mitsuba_baseline as mb  # experiments/mitsuba_baseline.py (mitsuba itself is optional)
 import numpy as np
 import torch
 import warp as wp
@@ -206,6 +207,25 @@ def bench_case(name: str, v, f, K: Intrinsics, reps: int, baselines: bool) -> li
 # --- report ----------------------------------------------------------------------------------
 
 
+def mitsuba_section(external: dict | None, ours_ms: float) -> list[str]:
+    """The external renderer's lines: its row beside the default Warp path, or why none."""
+    out = ["", "## External CPU differentiable renderer (optional extra)", ""]
+    if external is None:
+        return out + [f"Mitsuba 3 not run: not installed ({mb.VERSION_HINT}), or --no-mitsuba."]
+    e = external
+    return out + [
+        "| renderer | case | fwd+bwd ms | nmr6d default (1 thread) | silhouette IoU vs hard "
+        "mask | gradient cosine vs nmr6d / vs hard-IoU central difference |",
+        "|---|---|---|---|---|---|",
+        f"| Mitsuba {e['version']} (Dr.Jit LLVM, direct_projective, {e['spp']} spp, one "
+        f"thread) | car 256^2 | {e['fwd_bwd_ms']:.1f} | {ours_ms:.2f} ms "
+        f"(Mitsuba / nmr6d: {e['fwd_bwd_ms'] / ours_ms:.0f}x) | {e['iou_vs_hard']:.3f} | "
+        f"{e['grad_cosine_vs_warp']:.2f} / {e['grad_cosine_vs_hard_fd']:.2f} |",
+        "", "Mitsuba differentiates the anti-aliased hard silhouette's IoU (median of "
+        f"{e['reps']} calls after a warm-up), nmr6d the soft IoU at sigma {SIGMA} px^2: "
+        "different functions of the pose, so their gradients need not point the same way."]
+
+
 def markdown(rows: list[dict], meta: dict, checks: list[tuple[str, bool, str]]) -> str:
     out = ["# Soft silhouette benchmark", "",
            f"Machine: {meta['machine']}; Warp {meta['warp']}, torch {meta['torch']}; "
@@ -259,6 +279,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--passes", type=int, default=3,
                     help="timing passes over all cases; each Warp time is the lowest pass median")
     ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument("--no-mitsuba", action="store_true",
+                    help="skip the optional Mitsuba 3 row (skipped anyway when not installed)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
@@ -307,11 +329,16 @@ def main(argv: list[str] | None = None) -> int:
     need4 = pairs("20k faces 256^2", "pairs_needed") / pairs("car 256^2", "pairs_needed")
     checks.append(("4x the faces at equal coverage <= 1.5x the time", r4 <= 1.5,
                    f"{r4:.2f}x; pairs kept {kept4:.2f}x, needed {need4:.2f}x"))
-    md = markdown(rows, _meta(args), checks)
+    external = None
+    if not args.no_mitsuba and (version := mb.available()) is not None:
+        v256 = framed_view(v5, f5, 256)
+        external = {"version": version, **mb.compare(v5, f5, v256, reps=5)}
+        print(f"mitsuba {version}: {external['fwd_bwd_ms']:.1f} ms", flush=True)
+    md = markdown(rows, _meta(args), checks) + "\n".join(mitsuba_section(external, c256)) + "\n"
     print(md)
     atomic_write_text(args.out / "bench_raster.md", md)
     atomic_write_text(args.out / "bench_raster.json",
-                 json.dumps({"meta": _meta(args), "rows": rows,
+                 json.dumps({"meta": _meta(args), "rows": rows, "external": external,
                              "targets": [dict(what=w, ok=o, detail=d) for w, o, d in checks]},
                             indent=1))
     return 0

@@ -166,6 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--res", type=int, default=256)
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--spp", type=int, default=1)
+    ap.add_argument("--out", default=None, help="also save the result (JSON) here")
     args = ap.parse_args(argv)
     version = available()
     if version is None:
@@ -176,8 +177,15 @@ def main(argv: list[str] | None = None) -> int:
 
     m = generate_model(20)
     v, f = m.pose_vertices(), m.faces
+    import os
+
+    load0 = os.getloadavg()
     r = compare(v, f, br.framed_view(v, f, args.res), args.reps, args.spp)
-    print(json.dumps({"mitsuba": version, "res": args.res, **r}, indent=1))
+    text = json.dumps({"mitsuba": version, "res": args.res, "load_before": load0,
+                       "load_after": os.getloadavg(), **r}, indent=1)
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
     return 0
 
 
