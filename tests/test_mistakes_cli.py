@@ -386,6 +386,24 @@ def test_no_occlusion_turns_the_default_presets_occlusion_off():
     assert config_from_args(p.parse_args([*base, "--no-rotation"])).refine["rotation"] is False
 
 
+def test_early_stop_is_off_by_default_and_adds_the_stop_rules():
+    """The default stays the ablated one (its fusion calibration was measured without the
+    stop rules); --early-stop adds them, also on top of --paper."""
+    from nmr6d.refine.cli import config_from_args
+    from nmr6d.refine.settings import STOP_RULES
+
+    p = _subparsers()["refine"]
+    base = ["--data", "d", "--detections", "x", "--out", "o"]
+    default = config_from_args(p.parse_args(base)).refine
+    assert not set(STOP_RULES) & set(default)
+    for extra in ([], ["--paper"]):
+        kw = config_from_args(p.parse_args([*base, *extra, "--early-stop"])).refine
+        assert {k: kw[k] for k in STOP_RULES} == STOP_RULES == {"stop_patience": 3,
+                                                                "stop_step": 0.25}
+    kw = config_from_args(p.parse_args([*base, "--early-stop", "--no-early-stop"])).refine
+    assert not set(STOP_RULES) & set(kw)
+
+
 @pytest.fixture
 def eval_files(tmp_path) -> dict[str, Path]:
     cars = {"ID_a": [formats.CarPose(2, [0.1, 0.2, 3.0, 1.0, 1.5, 20.0], 1.0, 5000.0)],

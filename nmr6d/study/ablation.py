@@ -35,13 +35,13 @@ from nmr6d.pipeline import Scorer
 from nmr6d.predict import predict
 from nmr6d.refine import ours_settings
 from nmr6d.refine.fusion import FusionCalibration
-from nmr6d.refine.settings import DEFAULT_PRESET, PRESET_MESH, PRESETS, STOP_RULES, StageConfig
+from nmr6d.refine.settings import DEFAULT_PRESET, PRESET_MESH, PRESETS, StageConfig
 from nmr6d.refine.stage import load_models, refine
 from nmr6d.study.fusion import calibrate, cross_fitted, fuse
 from nmr6d.study.plots import cdf_plot
 
 VAL_SEED, HELD_OUT_SEED = 18017, 18018
-OURS = {**ours_settings("rprop"), **STOP_RULES}  # (the default's stop rules on every rprop row)
+OURS = ours_settings("rprop")
 
 SETTINGS: dict[str, dict[str, Any]] = {
     "paper SGD": {},
