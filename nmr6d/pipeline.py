@@ -118,10 +118,13 @@ def run(data: str | os.PathLike, ckpts: Sequence[str | os.PathLike], out: str | 
         *, part: str = "train", refine_config: Any = None, workers: int = 1,
         ray: str | None = None, from_stage: str | None = None, score_threshold: float | None
         = None, votes: int | None = None, progress: bool = True,
-        image_ids: Sequence[str] | None = None) -> tuple[list[StageRun], dict[str, Any] | None]:
+        image_ids: Sequence[str] | None = None, input_scale: float | None = None
+        ) -> tuple[list[StageRun], dict[str, Any] | None]:
     """The whole pipeline (see the module docs). ``refine_config``: a
     :class:`nmr6d.refine.settings.StageConfig` (its GSI and NMR run as two stages); ``from_stage``:
-    a stage kind (or a stage folder name) to rerun from. Returns the stages and the metrics
+    a stage kind (or a stage folder name) to rerun from; ``input_scale``: the detector's
+    network px per image px (default: the checkpoint's resolution, :mod:`nmr6d.resolution`).
+    Returns the stages and the metrics
     (None when the folder has no labels)."""
     from nmr6d.predict import predict
     from nmr6d.refine.settings import default_config
@@ -155,7 +158,7 @@ def run(data: str | os.PathLike, ckpts: Sequence[str | os.PathLike], out: str | 
         names = {s: f"{s}_{k}" for s in ("predict", "gsi", "refine")}
         s = _run_stage(names["predict"], "predict", o, predict, dict(
             data=data, ckpt=os.fspath(ck), part=part, image_ids=image_ids,
-            score_threshold=score_threshold, **par), n)
+            score_threshold=score_threshold, input_scale=input_scale, **par), n)
         stages.append(s)
         s = _run_stage(names["gsi"], "gsi", o, refine, dict(
             data=data, detections=s.folder, config=g_cfg, image_ids=image_ids, **par),
@@ -281,7 +284,7 @@ def _run(args: argparse.Namespace) -> int:
                           refine_config=config_from_args(args), workers=args.workers,
                           ray=args.ray, from_stage=args.from_stage,
                           score_threshold=args.score_threshold, votes=args.votes,
-                          progress=args.progress)
+                          progress=args.progress, input_scale=args.input_scale)
     print(timing_table(stages))
     if metrics is not None:
         print()
@@ -303,7 +306,7 @@ def _run(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``run`` sub-command (sets ``func``)."""
-    from nmr6d.cliargs import add_progress, positive_int, probability
+    from nmr6d.cliargs import add_progress, positive_float, positive_int, probability
     from nmr6d.refine.cli import add_refine_arguments
 
     p = subparsers.add_parser(
@@ -320,6 +323,9 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help=f"rerun from this stage ({', '.join(STAGE_KINDS)})")
     p.add_argument("--score-threshold", type=probability, default=None,
                    help="minimum detection score, 0 to 1 (default: the checkpoint's)")
+    p.add_argument("--input-scale", type=positive_float, default=None,
+                   help="the detector's network px per image px (default: what brings the "
+                        "folder's images to the resolution each checkpoint was trained at)")
     p.add_argument("--votes", type=positive_int, default=None,
                    help="GWME: distinct models a cluster needs (default: a majority, N // 2 + 1 "
                         "of N checkpoints; the paper used all N)")

@@ -17,7 +17,7 @@ import argparse
 import functools
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -38,6 +38,7 @@ from nmr6d.detections import (
 )
 from nmr6d.geometry import Intrinsics
 from nmr6d.provenance import data_record
+from nmr6d.resolution import InputResolution, checkpoint_resolution, image_intrinsics
 from nmr6d.runner import add_parallel_arguments, file_digest, map_images, report_failures
 
 if TYPE_CHECKING:  # torch and the detector load when there is work (--help stays light)
@@ -130,14 +131,20 @@ def detections_to_warp(batch: DetectionBatch) -> dict[str, Any]:
 
 
 def predict_image(model: DualHeadsDetector, image: np.ndarray, K: Intrinsics,
-                  score_threshold: float | None = None) -> ImageDetections:
+                  score_threshold: float | None = None,
+                  input_scale: float | None = None) -> ImageDetections:
     """Detect the cars of one RGB uint8 (H, W, 3) image with intrinsics ``K`` (its own frame).
-    Boxes and masks in that frame (px); poses in the camera frame (radians, metres)."""
+    ``input_scale``: network px per image px (default the model config's; ``predict`` passes
+    what brings the image to the checkpoint's resolution, :mod:`nmr6d.resolution`). Boxes and
+    masks in the image's frame (px), areas in full-resolution px; poses in the camera frame
+    (radians, metres)."""
     import torch
 
     from nmr6d.detector import net_intrinsics, paste_mask, prepare_image
 
     cfg = model.cfg
+    if input_scale is not None and float(input_scale) != cfg.input_scale:
+        cfg = replace(cfg, input_scale=float(input_scale))
     x, tf = prepare_image(image, cfg)
     Kn = net_intrinsics(K, tf)
     Kt = torch.tensor([[Kn.fx, Kn.fy, Kn.cx, Kn.cy]], dtype=torch.float32)
@@ -166,9 +173,12 @@ def predict_image(model: DualHeadsDetector, image: np.ndarray, K: Intrinsics,
 
 def predict_dataset(model: DualHeadsDetector, ds: KaggleDataset,
                     image_ids: Sequence[str] | None = None, score_threshold: float | None = None,
-                    progress: bool = True) -> dict[str, ImageDetections]:
+                    progress: bool = True, resolution: InputResolution | None = None
+                    ) -> dict[str, ImageDetections]:
     """:func:`predict_image` over the images of ``ds`` (default all), in data-set order, in
-    this process (``predict`` runs the same per image, in processes or on Ray)."""
+    this process (``predict`` runs the same per image, in processes or on Ray). With
+    ``resolution`` (the checkpoint's, :func:`nmr6d.resolution.checkpoint_resolution`) each
+    image is brought to it; without, the model config's input scale is used as it is."""
     ids = list(ds.image_ids if image_ids is None else image_ids)
     out = {}
     model.eval()
@@ -177,8 +187,9 @@ def predict_dataset(model: DualHeadsDetector, ds: KaggleDataset,
     with progress_bar(len(ids), "predict", enabled=progress) as bar:
         for iid in ids:
             img = ds.load_image(iid)
-            out[iid] = predict_image(model, img, ds.intrinsics((img.shape[1], img.shape[0])),
-                                     score_threshold)
+            K = image_intrinsics(ds, (img.shape[1], img.shape[0]), ds.image_path(iid))
+            scale = None if resolution is None else resolution.input_scale(K)
+            out[iid] = predict_image(model, img, K, score_threshold, scale)
             bar.update(1)
     return out
 
@@ -194,18 +205,30 @@ def _cached_detector(ckpt: str, digest: str = "") -> DualHeadsDetector:
 
 
 @functools.lru_cache(maxsize=4)
+def _cached_resolution(ckpt: str, digest: str = "") -> InputResolution:
+    from nmr6d.checkpoint import checkpoint_file, load_checkpoint
+
+    return checkpoint_resolution(load_checkpoint(ckpt), checkpoint_file(ckpt))
+
+
+@functools.lru_cache(maxsize=4)
 def _cached_dataset(data: str, part: str) -> KaggleDataset:
     return load_kaggle(data, part=part)
 
 
 def predict_task(context: Mapping[str, Any], image_id: str) -> dict:
     """One image of ``predict`` (a :mod:`nmr6d.runner` task): context keys ``data``, ``part``,
-    ``ckpt``, ``score_threshold`` -> ``{"image": <detections.json image entry>}``."""
+    ``ckpt``, ``score_threshold``, ``camera_scale`` (network px per full-resolution px) and
+    ``input_scale`` (network px per image px; None: from camera_scale) -> ``{"image":
+    <detections.json image entry>}``."""
     model = _cached_detector(context["ckpt"], context["ckpt_digest"])
     ds = _cached_dataset(context["data"], context["part"])
     img = ds.load_image(image_id)
-    r = predict_image(model, img, ds.intrinsics((img.shape[1], img.shape[0])),
-                      context["score_threshold"])
+    K = image_intrinsics(ds, (img.shape[1], img.shape[0]), ds.image_path(image_id))
+    scale = context.get("input_scale")
+    if scale is None and context.get("camera_scale") is not None:
+        scale = InputResolution(context["camera_scale"], 0.0).input_scale(K)
+    r = predict_image(model, img, K, context["score_threshold"], scale)
     return {"image": image_to_json(r)}
 
 
@@ -257,15 +280,19 @@ def _ckpt_input(ckpt: Any) -> dict[str, Any]:
 def predict(data: str | os.PathLike, ckpt: str | os.PathLike, out: str | os.PathLike, *,
             part: str = "train", split: str | None = None,
             image_ids: Sequence[str] | None = None, score_threshold: float | None = None,
-            progress: bool = True, workers: int = 1, ray: str | None = None
-            ) -> dict[str, ImageDetections]:
+            progress: bool = True, workers: int = 1, ray: str | None = None,
+            input_scale: float | None = None) -> dict[str, ImageDetections]:
     """Load ``ckpt``, detect on ``data`` (per image, resumable, in ``workers`` processes or on
     Ray, :func:`nmr6d.runner.map_images`) and write the stage's outputs into ``out``
-    (:func:`nmr6d.detections.write_stage_outputs`); returns the detections. The input scale
-    and crop are the checkpoint's (what training used). ``split`` ("val" / "train", train part
-    only): the training run's held-out / trained-on images (:func:`split_ids`). An image that
-    fails (e.g. an unreadable or truncated file) is reported and gets an empty prediction.
-    ``out`` is claimed first (:func:`nmr6d.outdir.stage`)."""
+    (:func:`nmr6d.detections.write_stage_outputs`); returns the detections. Each image is
+    brought to the resolution the checkpoint records (:mod:`nmr6d.resolution`: network px per
+    full-resolution camera px, so full-resolution and quarter-scale frames give the same
+    answer); ``input_scale`` (network px per image px) overrides it. A folder whose image size
+    or intrinsics cannot be resolved is refused (UsageError naming the file). ``split``
+    ("val" / "train", train part only): the training run's held-out / trained-on images
+    (:func:`split_ids`). An image that fails (e.g. an unreadable or truncated file) is
+    reported and gets an empty prediction. ``out`` is claimed first
+    (:func:`nmr6d.outdir.stage`)."""
     from nmr6d.checkpoint import checkpoint_file
 
     ck_file = checkpoint_file(ckpt)
@@ -280,8 +307,10 @@ def predict(data: str | os.PathLike, ckpt: str | os.PathLike, out: str | os.Path
         image_ids = split_ids(ds, ckpt, split)
     thr = model.cfg.score_threshold if score_threshold is None else float(score_threshold)
     ids = list(ds.image_ids if image_ids is None else image_ids)
+    res_in, scale = _folder_resolution(ds, ids, ckpt, digest, input_scale)
     context = {"data": os.fspath(data), "part": part, "ckpt": os.fspath(ckpt),
-               "ckpt_digest": digest, "score_threshold": thr}
+               "ckpt_digest": digest, "score_threshold": thr,
+               "camera_scale": res_in.camera_scale, "input_scale": input_scale}
     raw = map_images(predict_task, context, ids, stage_dir=out, workers=workers, ray=ray,
                      desc="predict", progress=progress)
     res, failed, secs = {}, {}, []
@@ -297,6 +326,8 @@ def predict(data: str | os.PathLike, ckpt: str | os.PathLike, out: str | os.Path
     write_stage_outputs(out, res, {"stage": "predict", "checkpoint": os.fspath(ckpt),
                                    "data": data_record(data, part),
                                    "score_threshold": thr, "failed": failed,
+                                   "input_scale": scale, "camera_scale": res_in.camera_scale,
+                                   "resolution_source": res_in.source,
                                    "seconds_per_image": float(np.mean(secs)) if secs else 0.0})
     return res
 
@@ -310,6 +341,30 @@ def _blank(ds: KaggleDataset, like: ImageDetections | None, image_id: str) -> Im
     return ImageDetections(K.width, K.height, K, [], Frame(frame_scale(K)))
 
 
+def _folder_resolution(ds: KaggleDataset, ids: Sequence[str], ckpt: str | os.PathLike,
+                       digest: str, input_scale: float | None
+                       ) -> tuple[InputResolution, float | None]:
+    """The checkpoint's resolution and the input scale of the folder's first image (checked
+    before any work: an unresolvable size or camera is one line naming the file)."""
+    import cv2
+
+    from nmr6d.errors import UsageError
+
+    if input_scale is not None and not float(input_scale) > 0:
+        raise UsageError(f"--input-scale must be > 0, got {input_scale!r}")
+    res = _cached_resolution(os.fspath(ckpt), digest)
+    if input_scale is not None:
+        res = InputResolution(res.camera_scale, res.crop_top_frac, "--input-scale")
+    if not ids:
+        return res, input_scale
+    first = ds.image_path(ids[0])
+    im = cv2.imread(str(first), cv2.IMREAD_UNCHANGED) if first.is_file() else None
+    if im is None:  # an unreadable image is that image's failure, reported per image
+        return res, input_scale
+    K = image_intrinsics(ds, (im.shape[1], im.shape[0]), first)
+    return res, (float(input_scale) if input_scale is not None else res.input_scale(K))
+
+
 def _run(args: argparse.Namespace) -> int:
     if args.threads:
         import torch
@@ -317,21 +372,23 @@ def _run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     res = predict(args.data, args.ckpt, args.out, part=args.part, split=args.split,
                   score_threshold=args.score_threshold, progress=args.progress,
-                  workers=args.workers, ray=args.ray)
+                  workers=args.workers, ray=args.ray, input_scale=args.input_scale)
     print(outputs_line(res, args.out))
     return 0
 
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``predict`` sub-command (sets ``func``)."""
-    from nmr6d.cliargs import add_progress, positive_int, probability
+    from nmr6d.cliargs import add_progress, positive_float, positive_int, probability
     from nmr6d.errors import DefaultsHelpFormatter
 
     p = subparsers.add_parser(
         "predict", help="detect cars with a trained detector",
         description="Run the dual-heads detector on a Kaggle-format folder; write a Kaggle "
                     "submission CSV and detections.json (boxes, scores, RLE masks, model ids, "
-                    "poses) for the refiner. Input scale and crop come from the checkpoint.",
+                    "poses) for the refiner. Images at any scale of the camera frame are "
+                    "resized to the resolution the checkpoint was trained at (and cropped as "
+                    "it was); outputs are in the folder's own frame.",
         formatter_class=DefaultsHelpFormatter)
     p.add_argument("--data", required=True, help="Kaggle-format folder")
     p.add_argument("--ckpt", required=True, help="checkpoint file or folder (its last.pt)")
@@ -343,6 +400,10 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                         "folder it was trained on (another folder is refused; default: all)")
     p.add_argument("--score-threshold", type=probability, default=None,
                    help="minimum detection score, 0 to 1 (default: the checkpoint's, 0.3)")
+    p.add_argument("--input-scale", type=positive_float, default=None,
+                   help="network px per image px (default: what brings the folder's images to "
+                        "the resolution the checkpoint was trained at, e.g. 0.25 for "
+                        "full-resolution frames with the shipped detector)")
     p.add_argument("--threads", type=positive_int, default=None, help="torch threads")
     add_parallel_arguments(p)
     add_progress(p)

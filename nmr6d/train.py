@@ -447,12 +447,16 @@ def _train_loop(rank: int, cfg: TrainConfig, device: torch.device) -> dict[str, 
             module, device_ids=[device.index] if device.type == "cuda" else None)
     module.train()
 
+    from nmr6d.resolution import INPUT_KEY, input_record
+
+    resolution = input_record(dcfg, ds.intrinsics())  # what the network sees per full-res px
+
     def save(epoch_: int, it_: int) -> None:
         if rank != 0:
             return
         atomic_torch_save({
             "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
-            "config": dcfg.to_dict(), "train_config": _cfg_dict(cfg),
+            "config": dcfg.to_dict(), "train_config": _cfg_dict(cfg), INPUT_KEY: resolution,
             "data_ids": image_ids_record(ds.image_ids),  # predict --split checks the folder
             "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
             "loss": {k: v.detach().cpu() for k, v in loss.state_dict().items()},
