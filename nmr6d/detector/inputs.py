@@ -73,9 +73,26 @@ def _resize(a: np.ndarray, w: int, h: int, nearest: bool) -> np.ndarray:
     return cv2.resize(a, (w, h), interpolation=interp)
 
 
+def _whole_factor(scale: float) -> int | None:
+    """k when ``scale`` is 1 / k for a whole k > 1 (to 1e-9), else None."""
+    k = round(1.0 / scale)
+    return k if k > 1 and abs(k * scale - 1.0) < 1e-9 else None
+
+
 def prepare_array(a: np.ndarray, tf: InputTransform, nearest: bool = False) -> np.ndarray:
-    """Crop / resize / zero-pad a data-resolution array (H, W[, C]) to the network input."""
+    """Crop / resize / zero-pad a data-resolution array (H, W[, C]) to the network input.
+
+    A shrink by a whole factor k (e.g. full-resolution frames for a quarter-scale detector)
+    averages exact k x k blocks: the crop is first padded (its last row / column repeated) or
+    cut to k times the network size, so network px = data px * scale holds exactly, as for an
+    image downscaled by k beforehand."""
     a = np.asarray(a)[tf.top:]
+    k = _whole_factor(tf.scale)
+    if k is not None:
+        a = a[:k * tf.height, :k * tf.width]
+        ph, pw = k * tf.height - a.shape[0], k * tf.width - a.shape[1]
+        if ph or pw:
+            a = np.pad(a, [(0, ph), (0, pw)] + [(0, 0)] * (a.ndim - 2), mode="edge")
     a = _resize(a, tf.width, tf.height, nearest)
     pad = [(0, tf.pad_height - tf.height), (0, tf.pad_width - tf.width)] + [(0, 0)] * (a.ndim - 2)
     return np.pad(a, pad)

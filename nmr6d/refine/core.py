@@ -44,6 +44,7 @@ from .windows import (
     hard_ious,
     image_sizes,
     make_window,
+    max_window_scale,
     native_ious,
     projected_box,
     targets,
@@ -151,7 +152,7 @@ def refine_image(cars: list[CarInput], K: Intrinsics, config: RefineConfig | Non
     for i, c in enumerate(im.cars):
         if im.t0[i, 2] <= cfg.raster.znear:
             status[i], reason[i], active[i] = SKIPPED, R_BEHIND, False
-        elif int((c.mask > 0.5).sum()) < cfg.min_mask_pixels:
+        elif int((c.mask > 0.5).sum()) * max_window_scale(K) ** 2 < cfg.min_mask_pixels:
             status[i], reason[i], active[i] = SKIPPED, R_SMALL_MASK, False
     ran = active.copy()
     if prior_sigma is not None and np.shape(prior_sigma) != (B, 3):

@@ -150,8 +150,9 @@ class RefineConfig:
       rotation: also refine the so(3) increment omega (the paper's "NMR w. R").
     * roi_max_px: a window's long side cap (window px); roi_margin: margin as a fraction of
       the union box's long side, at least roi_margin_px (image px); min_mask_pixels: masks with
-      fewer pixels (> 0.5) are skipped; occlusion: leave out target pixels that nearer cars'
-      given masks cover.
+      fewer pixels (> 0.5; counted at the refiner's resolution, quarter scale for finer
+      frames, :func:`nmr6d.refine.windows.max_window_scale`) are skipped; occlusion: leave
+      out target pixels that nearer cars' given masks cover.
     * raster: the rasterisers' :class:`~nmr6d.render.RasterSettings` (sigma in window px^2 at
       the first step, eps, znear in metres, threads, dtype, device).
     * sigma_final: when set, sigma anneals geometrically from ``raster.sigma`` to it over the

@@ -4,9 +4,13 @@ GSI's and the depth search's criterion).
 
 A window is whole image pixels (px, corner origin) around the union of a car's mask box, its
 given box and its projected mesh, grown by a margin, clipped to the image and rendered at
-``s = min(1, max_px / long side)`` window pixels per image pixel (never upsampled). Targets are
-area-resampled (``cv2.INTER_AREA``: each window pixel holds the fraction of its footprint the
-mask covers). Poses: ``v_cam = R @ v + t``, t metres, OpenCV camera frame.
+``s = min(s_max, max_px / long side)`` window pixels per image pixel. ``s_max`` =
+:func:`max_window_scale`: 1 (never upsampled) for frames up to quarter scale, and the
+quarter-scale equivalent for finer ones (0.25 for full-resolution 3384 x 2710 frames), so a
+car costs the same and is judged on the same pixels whatever the frame's resolution; the
+"native" checks run at that resolution too. Targets are area-resampled (``cv2.INTER_AREA``:
+each window pixel holds the fraction of its footprint the mask covers). Poses:
+``v_cam = R @ v + t``, t metres, OpenCV camera frame.
 """
 
 from __future__ import annotations
@@ -17,10 +21,22 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from nmr6d.geometry import Intrinsics, project
+from nmr6d.geometry import KAGGLE_FX, Intrinsics, project
 from nmr6d.render import MeshBatch, ViewSet, hard_rasterize
 
 from .types import CarInput
+
+#: The finest the refiner looks, in window px per full-resolution camera px (the camera's
+#: focal length over the Kaggle camera's, :func:`nmr6d.data.frame_scale`): quarter scale,
+#: the resolution of nmr6d synth's frames and the shipped detector's.
+MAX_CAMERA_SCALE = 0.25
+
+
+def max_window_scale(K: Intrinsics) -> float:
+    """Window px per image px at most for images of intrinsics ``K``: 1 up to quarter scale
+    (never upsampled), ``MAX_CAMERA_SCALE / frame_scale`` above (0.25 at full resolution)."""
+    s = MAX_CAMERA_SCALE * KAGGLE_FX / float(K.fx)
+    return 1.0 if s >= 1.0 - 1e-9 else s
 
 
 @dataclass(frozen=True)
@@ -75,8 +91,9 @@ def make_window(boxes: list[tuple[float, float, float, float] | None], K: Intrin
                 max_px: int | None, margin: float = 0.1, margin_px: float = 4.0) -> Window:
     """Window around the union of ``boxes`` (image px; None entries ignored), grown by
     ``max(margin_px, margin * long side)``, rounded out to whole pixels, clipped to the image,
-    at ``s = min(1, max_px / long side)`` (``max_px=None``: s = 1). With no box at all (or an
-    empty clip) a 1 x 1 window at the image's top-left pixel is returned."""
+    at ``s = min(s_max, max_px / long side)`` (``max_px=None``: s = s_max; s_max =
+    :func:`max_window_scale`, 1 up to quarter-scale frames). With no box at all (or an empty
+    clip) a 1 x 1 window at the image's top-left pixel is returned."""
     bs = [b for b in boxes if b is not None]
     if bs:
         a = np.array(bs, dtype=np.float64)
@@ -94,7 +111,8 @@ def make_window(boxes: list[tuple[float, float, float, float] | None], K: Intrin
         u0, v0 = min(u0, K.width - 1), min(v0, K.height - 1)
         u1, v1 = u0 + 1, v0 + 1
     bw, bh = u1 - u0, v1 - v0
-    s = 1.0 if max_px is None else min(1.0, max_px / max(bw, bh))
+    s_max = max_window_scale(K)
+    s = s_max if max_px is None else min(s_max, max_px / max(bw, bh))
     out_w, out_h = max(1, int(round(bw * s))), max(1, int(round(bh * s)))
     return Window(u0, v0, u1, v1, out_w, out_h, K.roi((u0, v0, u1, v1), out_w, out_h))
 
@@ -172,7 +190,9 @@ def native_ious(cars: list[CarInput], K: Intrinsics, R: np.ndarray, t: np.ndarra
                 device: str = "cpu", mboxes: list | None = None,
                 groups: np.ndarray | None = None) -> np.ndarray:
     """Hard mesh-mask IoU of every car at pose (R (B, 3, 3), t (B, 3) m) at the masks' native
-    resolution, in windows holding each mask and projection (equal to the full-frame IoU).
+    resolution (up to quarter scale; finer frames at their quarter-scale equivalent,
+    :func:`max_window_scale`), in windows holding each mask and projection (then equal to the
+    full-frame IoU).
     ``t`` may also be (S, B, 3) (and ``R`` (S, B, 3, 3) or shared), S candidate poses per car:
     the result is then (S, B), with one window and one target per car for all S (as the depth
     search and the final check need).
