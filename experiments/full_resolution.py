@@ -41,7 +41,7 @@ sys.path.insert(0, str(ROOT))
 
 from nmr6d import formats  # noqa: E402
 from nmr6d.data import CAMERA_FILE, load_kaggle, write_camera_file  # noqa: E402
-from nmr6d.geometry import KAGGLE_HEIGHT, KAGGLE_WIDTH, Intrinsics  # noqa: E402
+from nmr6d.geometry import Intrinsics  # noqa: E402
 
 SHIPPED = ROOT / "nmr6d" / "assets" / "detector_demo.pt"
 RESULTS = ROOT / "experiments" / "results"
@@ -81,9 +81,10 @@ def _shrink(a: np.ndarray, factor: int, majority: bool = False) -> np.ndarray:
 
 
 def downscale_folder(src: Path, dst: Path, factor: int = FACTOR) -> None:
-    """The Kaggle-format folder ``src`` (full-resolution synthetic) at 1 / ``factor`` scale in
-    ``dst`` (made; must not exist): images, ignore masks, instance PNGs, camera file; labels,
-    car models and meta (poses, full-resolution areas) as they are."""
+    """The Kaggle-format folder ``src`` (synthetic, images of one size) at 1 / ``factor`` of
+    its scale in ``dst`` (made; must not exist): images, ignore masks, instance PNGs, camera
+    file (intrinsics / factor exactly, size rounded up); labels, car models and meta (poses,
+    full-resolution areas) as they are."""
     dst.mkdir(parents=True)
     ds = load_kaggle(src)
     for sub in ("train_images", "train_masks", "train_instances"):
@@ -102,16 +103,18 @@ def downscale_folder(src: Path, dst: Path, factor: int = FACTOR) -> None:
         if inst is not None:
             cv2.imwrite(str(dst / "train_instances" / f"{iid}.png"),
                         _shrink(inst, factor, majority=True))
-    h, w = -(-KAGGLE_HEIGHT // factor), KAGGLE_WIDTH // factor
-    K = Intrinsics.kaggle(1.0 / factor)
-    write_camera_file(dst / CAMERA_FILE, Intrinsics(K.fx, K.fy, K.cx, K.cy, w, h))
+    K0 = ds.intrinsics()
+    K = K0.scaled(1.0 / factor)
+    K = Intrinsics(K.fx, K.fy, K.cx, K.cy, -(-K0.width // factor), -(-K0.height // factor))
+    write_camera_file(dst / CAMERA_FILE, K)
     shutil.copytree(src / "car_models_json", dst / "car_models_json")
     shutil.copy2(src / "train.csv", dst / "train.csv")
     if (src / "train_meta").is_dir():
         (dst / "train_meta").mkdir()
         for p in sorted((src / "train_meta").glob("*.json")):
             meta = formats.load_json(p)
-            meta.update(scale=1.0 / factor, width=w, height=h,
+            meta.update(scale=float(meta.get("scale", 1.0)) / factor, width=K.width,
+                        height=K.height,
                         intrinsics={"fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy},
                         derived_from=f"{src.name} downscaled by {factor}")
             (dst / "train_meta" / p.name).write_text(json.dumps(meta) + "\n")
