@@ -169,13 +169,28 @@ def _screen(cars: list[list[Any]], K: Any, rc: Any, timing: dict[str, float]) ->
     return best
 
 
+def _soft_target(d: Any, car: Any, k: int) -> np.ndarray:
+    """The mask head's probabilities of detection ``d`` at the pixels of ``car``'s mask (the
+    detection's mask in the image shrunk by ``k``), sampled at those pixels' centres as the
+    detector pastes them (``k == 1``: ``d.soft_window()``)."""
+    from nmr6d.detections import paste_probs
+
+    if k == 1:
+        return d.soft_window()
+    return paste_probs(d.mask_probs, tuple(b / k for b in d.box), car.mask_origin,
+                       car.mask.shape)
+
+
 def refine_detections(im: ImageDetections, models: Mapping[int, Any],
                       config: StageConfig | None = None) -> tuple[ImageDetections,
                                                                    dict[str, float]]:
     """GSI + NMR on one image's detections (see the module docs); ``models``: id ->
     :class:`nmr6d.corpus.CarModel`. Returns the refined detections (same order) and the
-    seconds spent in GSI and NMR."""
+    seconds spent in GSI and NMR. Frames finer than quarter scale are refined in the image
+    shrunk by a whole factor (:func:`nmr6d.refine.windows.working_factor`, 4 at full
+    resolution): the same pixels, and the same cost per car, as at quarter scale."""
     from nmr6d.geometry import matrix_to_quat
+    from nmr6d.refine.windows import shrink_car, working_factor, working_intrinsics
 
     cfg = config or default_config()
     rc = cfg.refine_config()
@@ -199,8 +214,11 @@ def refine_detections(im: ImageDetections, models: Mapping[int, Any],
     for j, d in enumerate(dets):
         if why[j]:
             out[j] = d.kept(S_UNCHANGED if why[j] == K_LOW_SCORE else S_SKIPPED, why[j])
+    k = working_factor(im.intrinsics)
+    K = working_intrinsics(im.intrinsics, k)
+    cars = [[shrink_car(c, k) for c in cands] for cands in cars]
     if cars and cfg.mesh_choice == "screened" and max(len(c) for c in cars) > 1:
-        cars = [[c] for c in _screen(cars, im.intrinsics, rc, timing)]
+        cars = [[c] for c in _screen(cars, K, rc, timing)]
     if cars:
         # every candidate mesh of every car in one batch (one render per step for all); each
         # car keeps its candidate of the best refined IoU (the first on a tie)
@@ -208,18 +226,17 @@ def refine_detections(im: ImageDetections, models: Mapping[int, Any],
         groups = np.repeat(np.arange(len(cars)), [len(c) for c in cars])
         probs = None
         if cfg.nmr and cfg.mask_target != "binary":
-            windows = [None if dets[j].mask_probs is None else dets[j].soft_window()
-                       for j in idx]
+            windows = [None if dets[j].mask_probs is None else _soft_target(dets[j], cars[i][0], k)
+                       for i, j in enumerate(idx)]
             probs = [windows[i] for i in groups]
         best: list[tuple[_Outcome, Any] | None] = [None] * len(cars)
-        outcomes = _refine_cars(flat, im.intrinsics, cfg, rc, timing, groups, probs)
+        outcomes = _refine_cars(flat, K, cfg, rc, timing, groups, probs)
         for i, o, car in zip(groups, outcomes, flat, strict=True):
             if best[i] is None or o.iou_after > best[i][0].iou_after:
                 best[i] = (o, car)
         if probs is not None:  # fitted to probabilities: record the binarised mask's IoUs
             tic = time.perf_counter()
-            _binary_ious([b for i, b in enumerate(best) if windows[i] is not None],
-                         im.intrinsics)
+            _binary_ious([b for i, b in enumerate(best) if windows[i] is not None], K)
             timing["nmr"] += time.perf_counter() - tic
         for i, j in enumerate(idx):
             o, car = best[i]

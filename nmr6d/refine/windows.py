@@ -8,7 +8,10 @@ given box and its projected mesh, grown by a margin, clipped to the image and re
 :func:`max_window_scale`: 1 (never upsampled) for frames up to quarter scale, and the
 quarter-scale equivalent for finer ones (0.25 for full-resolution 3384 x 2710 frames), so a
 car costs the same and is judged on the same pixels whatever the frame's resolution; the
-"native" checks run at that resolution too. Targets are area-resampled (``cv2.INTER_AREA``:
+"native" checks run at that resolution too. The refine stage goes further and moves a finer
+image's cars into the image shrunk by a whole factor (:func:`working_factor`,
+:func:`shrink_car`: 4 x 4 blocks of a full-resolution frame averaged once), so per step nothing
+is resampled from full-resolution masks. Targets are area-resampled (``cv2.INTER_AREA``:
 each window pixel holds the fraction of its footprint the mask covers). Poses:
 ``v_cam = R @ v + t``, t metres, OpenCV camera frame.
 """
@@ -37,6 +40,48 @@ def max_window_scale(K: Intrinsics) -> float:
     (never upsampled), ``MAX_CAMERA_SCALE / frame_scale`` above (0.25 at full resolution)."""
     s = MAX_CAMERA_SCALE * KAGGLE_FX / float(K.fx)
     return 1.0 if s >= 1.0 - 1e-9 else s
+
+
+def working_factor(K: Intrinsics) -> int:
+    """Image px per refiner px, a whole number: 1 up to quarter scale, the largest k with
+    1 / k >= :func:`max_window_scale` above (4 for full-resolution frames)."""
+    return max(1, int(math.floor(1.0 / max_window_scale(K) + 1e-9)))
+
+
+def working_intrinsics(K: Intrinsics, k: int) -> Intrinsics:
+    """``K`` (px) of the image shrunk by the whole factor ``k``: fx, fy, cx, cy / k exactly
+    (corner-origin pixels), size rounded up (a partial block at the edge is a pixel)."""
+    if k == 1:
+        return K
+    return Intrinsics(K.fx / k, K.fy / k, K.cx / k, K.cy / k, -(-int(K.width) // k),
+                      -(-int(K.height) // k))
+
+
+def shrink_mask(mask: np.ndarray, origin: tuple[int, int],
+                k: int) -> tuple[np.ndarray, tuple[int, int]]:
+    """A mask (h, w) at ``origin`` (u, v) image px in the image shrunk by ``k``: each k x k
+    block of image pixels becomes the mean of its values (float32 in [0, 1]; pixels beyond the
+    mask count 0), blocks aligned to the image's, i.e. its new origin is (u // k, v // k)."""
+    m = np.asarray(mask, np.float32)
+    if k == 1:
+        return m, (int(origin[0]), int(origin[1]))
+    u, v = int(origin[0]), int(origin[1])
+    lu, lv = u % k, v % k
+    h, w = m.shape
+    H, W = -(-(h + lv) // k), -(-(w + lu) // k)
+    pad = np.zeros((H * k, W * k), np.float32)
+    pad[lv:lv + h, lu:lu + w] = m
+    return pad.reshape(H, k, W, k).mean(axis=(1, 3)), (u // k, v // k)
+
+
+def shrink_car(car: CarInput, k: int) -> CarInput:
+    """``car`` (mask, origin and box in image px) in the image shrunk by ``k``
+    (:func:`shrink_mask`); the pose is the camera frame's and stays."""
+    if k == 1:
+        return car
+    m, origin = shrink_mask(car.mask, car.mask_origin, k)
+    box = None if car.box is None else tuple(b / k for b in car.box)
+    return CarInput(car.vertices, car.faces, car.R, car.t, m, box, car.model_id, origin)
 
 
 @dataclass(frozen=True)
