@@ -211,3 +211,47 @@ def test_native_iou_at_full_resolution_matches_quarter():
     cf = CarInput(V, F, R[0], t[0], mf, None, 2)
     iq, i_f = native_ious([cq], Kq, R, t)[0], native_ious([cf], Kf, R, t)[0]
     assert 0.5 < iq < 0.98 and abs(iq - i_f) < 0.02, (iq, i_f)
+
+
+def test_shrink_mask_averages_blocks_aligned_to_the_image():
+    from nmr6d.refine.windows import shrink_mask, working_factor, working_intrinsics
+
+    m, origin = shrink_mask(np.ones((3, 6), bool), (5, 2), 4)  # image px [5, 11) x [2, 5)
+    assert origin == (1, 0) and m.shape == (2, 2)
+    # blocks: columns 4-7 hold 3 of its columns, 8-11 the other 3; rows 0-3 hold 2, 4-7 one
+    np.testing.assert_allclose(m, [[6 / 16, 6 / 16], [3 / 16, 3 / 16]])
+    assert working_factor(Intrinsics.kaggle()) == 4 and working_factor(Intrinsics.kaggle(0.5)) == 2
+    assert working_factor(Intrinsics.kaggle(0.25)) == 1
+    Kw = working_intrinsics(Intrinsics.kaggle(), 4)
+    assert (Kw.fx, Kw.cx, Kw.width, Kw.height) == (pytest.approx(576.136975),
+                                                    pytest.approx(421.559475), 846, 678)
+
+
+def test_refine_at_full_resolution_equals_quarter_scale(predicted):
+    """The quarter-scale detections, and the same detections at 4x (boxes x 4, every mask
+    pixel a 4 x 4 block, full-resolution intrinsics): the refine stage moves each car to the
+    same pose."""
+    import dataclasses
+
+    from nmr6d.detections import Frame
+    from nmr6d.refine.settings import default_config
+    from nmr6d.refine.stage import refine_detections
+
+    _, quarter, _ = predicted
+    (iid,) = quarter
+    im = quarter[iid].replace_detections(quarter[iid].detections[:3])
+    big = [dataclasses.replace(d, box=tuple(4 * b for b in d.box),
+                               mask_window=np.kron(d.mask_window, np.ones((4, 4), bool)),
+                               mask_origin=(4 * d.mask_origin[0], 4 * d.mask_origin[1]))
+           for d in im.detections]
+    K4 = im.intrinsics.scaled(4.0)
+    im4 = dataclasses.replace(im, width=K4.width, height=K4.height, intrinsics=K4,
+                              detections=big, frame=Frame(1.0))
+    models = builtin_corpus()  # the synthetic folders' meshes
+    a, _ = refine_detections(im, models, default_config())
+    b, _ = refine_detections(im4, models, default_config())
+    for x, y in zip(a.detections, b.detections, strict=True):
+        assert x.refine.status == y.refine.status
+        np.testing.assert_allclose(y.pose, x.pose, atol=1e-6)
+        assert y.refine.iou_after == pytest.approx(x.refine.iou_after, abs=1e-6)
+    assert any(x.refine.status == "refined" for x in a.detections)
