@@ -8,14 +8,17 @@ refine stage cost at each?
 2. Its quarter-scale twin is that set downscaled by exactly 4 (:func:`downscale_folder`: the
    frame padded to 3384 x 2712 by repeating its last row, then area-averaged, so u -> u / 4
    exactly; ignore masks the same, instance PNGs by the majority of each 4 x 4 block; labels,
-   meta and the full-resolution visible areas unchanged). ``nmr6d synth --scale 0.25`` with the
+   meta and the full-resolution visible areas unchanged), written as JPEG at quality 100 (the
+   least the format changes), and once more at quality 90 (as ``synth`` writes) to show what
+   the encoder alone moves. ``nmr6d synth --scale 0.25`` with the
    same seed does not give the same scenes: a distant car visible at one scale and not at the
    other changes the scene's random stream; the script counts how many images it changes
    (``synth_scale_same_labels``).
 3. ``nmr6d run --data <set> --ckpt nmr6d/assets/detector_demo.pt`` on each (the CLI, as a user
    runs it), then the table: A3DP-Rel and A3DP-Abs mAP per stage at both scales and their
    relative difference, each stage's seconds per image (its per-image work, as ``nmr6d run``
-   reports it) and the ratio, the CPU and its load (``os.getloadavg``) before and after.
+   reports it; the refine stage's the mean of two runs per scale, in the order full, quarter,
+   quarter, full) and the ratio, the CPU and its load (``os.getloadavg``) before and after.
 
 Writes ``experiments/results/full_resolution.md`` and ``.json``. The times are from whatever
 else shares the machine; the load is recorded beside them.
@@ -80,7 +83,7 @@ def _shrink(a: np.ndarray, factor: int, majority: bool = False) -> np.ndarray:
     return out
 
 
-def downscale_folder(src: Path, dst: Path, factor: int = FACTOR) -> None:
+def downscale_folder(src: Path, dst: Path, factor: int = FACTOR, quality: int = 90) -> None:
     """The Kaggle-format folder ``src`` (synthetic, images of one size) at 1 / ``factor`` of
     its scale in ``dst`` (made; must not exist): images, ignore masks, instance PNGs, camera
     file (intrinsics / factor exactly, size rounded up); labels, car models and meta (poses,
@@ -93,7 +96,7 @@ def downscale_folder(src: Path, dst: Path, factor: int = FACTOR) -> None:
         rgb = ds.load_image(iid)
         out = _shrink(rgb, factor)
         cv2.imwrite(str(dst / "train_images" / f"{iid}.jpg"),
-                    cv2.cvtColor(out, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
+                    cv2.cvtColor(out, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
         ign = ds.ignore_mask(iid)
         if ign is not None:
             m = _shrink(ign.astype(np.uint8) * 255, factor)
@@ -154,6 +157,11 @@ def _rel_diff(a: float, b: float) -> float:
     return abs(a - b) / max(abs(a), abs(b), 1e-12)
 
 
+def _refine_seconds(run_dir: Path) -> float:
+    sec = json.loads((run_dir / "refine_0" / "stage.json").read_text())["seconds"]
+    return float(sec.get("total", sec.get("wall", 0.0)))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--images", type=int, default=24)
@@ -165,40 +173,56 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     work = Path(a.work)
     work.mkdir(parents=True, exist_ok=True)
-    full, quarter, direct = work / "full", work / "quarter", work / "synth_quarter"
+    full, direct = work / "full", work / "synth_quarter"
+    twins = {"quarter": (work / "quarter_q100", 100), "quarter_q90": (work / "quarter_q90", 90)}
     load0 = os.getloadavg()
     t_synth = _cli("synth", "--out", str(full), "--images", str(a.images), "--seed",
                    str(a.seed), "--scale", "1")
-    if not quarter.exists():
-        downscale_folder(full, quarter)
+    for folder, quality in twins.values():
+        if not folder.exists():
+            downscale_folder(full, folder, quality=quality)
     _cli("synth", "--out", str(direct), "--images", str(a.images), "--seed", str(a.seed),
          "--scale", "0.25")
     same = _same_labels(full, direct)
+    arms = {"full": full, **{k: v[0] for k, v in twins.items()}}
     res, walls = {}, {}
-    for name, folder in (("full", full), ("quarter", quarter)):
+    for name, folder in arms.items():
         walls[name] = _cli("run", "--data", str(folder), "--ckpt", a.ckpt, "--out",
                            str(work / f"run_{name}"), "--no-progress")
         res[name] = _stages(work / f"run_{name}")
+    # the refine stage again, quarter then full (A B B A with the runs above), so a drift in
+    # the machine's load does not favour one scale: its seconds are the mean of both runs
+    refine_s = {k: [_refine_seconds(work / f"run_{k}")] for k in ("full", "quarter")}
+    for name in ("quarter", "full"):
+        _cli("run", "--data", str(arms[name]), "--ckpt", a.ckpt, "--out",
+             str(work / f"run_{name}"), "--from", "refine", "--no-progress")
+        refine_s[name].append(_refine_seconds(work / f"run_{name}"))
+    for name in ("full", "quarter"):
+        res[name]["refine_0"]["seconds"] = float(np.mean(refine_s[name]))
     load1 = os.getloadavg()
     rows = []
     for stage in res["quarter"]:
-        f, q = res["full"][stage], res["quarter"][stage]
+        f, q, q9 = res["full"][stage], res["quarter"][stage], res["quarter_q90"][stage]
         rows.append({"stage": stage, "rel_full": f["rel"], "rel_quarter": q["rel"],
                      "rel_diff": _rel_diff(f["rel"], q["rel"]), "abs_full": f["abs"],
                      "abs_quarter": q["abs"], "abs_diff": _rel_diff(f["abs"], q["abs"]),
                      "s_full": f["seconds"], "s_quarter": q["seconds"],
-                     "ratio": f["seconds"] / max(q["seconds"], 1e-9)})
+                     "ratio": f["seconds"] / max(q["seconds"], 1e-9),
+                     "rel_quarter_q90": q9["rel"], "abs_quarter_q90": q9["abs"]})
     doc = {"images": a.images, "seed": a.seed, "ckpt": os.path.relpath(a.ckpt, ROOT),
            "cpu": _cpu(), "cpus": os.cpu_count(), "loadavg_before": load0,
            "loadavg_after": load1, "synth_full_seconds": t_synth,
-           "run_wall_seconds": walls, "synth_scale_same_labels": same, "stages": rows}
+           "run_wall_seconds": walls, "refine_seconds_runs": refine_s,
+           "synth_scale_same_labels": same, "stages": rows}
     lines = [
         f"# Full resolution against quarter scale: the same {a.images} scenes",
         "",
         f"`python experiments/full_resolution.py --images {a.images} --seed {a.seed}`: "
-        f"`nmr6d synth --scale 1` (3384 x 2710), its quarter-scale twin (the same images "
-        f"downscaled by 4), `nmr6d run` with `{doc['ckpt']}` on each. Seconds per image: each "
-        "stage's per-image work as `nmr6d run` reports it.",
+        "`nmr6d synth --scale 1` (3384 x 2710 frames), their quarter-scale twins (the same "
+        "images downscaled by exactly 4, written as JPEG at quality 100, and at 90 as `synth` "
+        f"writes), `nmr6d run` with `{doc['ckpt']}` on each. Seconds per image: each stage's "
+        "per-image work as `nmr6d run` reports it; the refine stage's the mean of two runs per "
+        "scale in the order full, quarter, quarter, full.",
         "",
         "| stage | A3DP-Rel full | quarter | rel. diff | A3DP-Abs full | quarter | rel. diff "
         "| s / image full | quarter | ratio |",
@@ -212,15 +236,23 @@ def main(argv: list[str] | None = None) -> int:
                      f"{r['ratio']:.2f} |")
     lines += [
         "",
+        "The quarter-scale twin at JPEG quality 90 instead of 100 (the same pixels before the "
+        "encoder):",
+        "",
+        "| stage | A3DP-Rel q90 | A3DP-Abs q90 |",
+        "|---|---|---|",
+        *[f"| {r['stage']} | {r['rel_quarter_q90']:.4f} | {r['abs_quarter_q90']:.4f} |"
+          for r in rows],
+        "",
         f"CPU: {doc['cpu']} ({doc['cpus']} logical); load average (1, 5, 15 min) "
         f"{', '.join(f'{x:.2f}' for x in load0)} before, "
-        f"{', '.join(f'{x:.2f}' for x in load1)} after. `nmr6d run` wall: full "
-        f"{walls['full']:.0f} s, quarter {walls['quarter']:.0f} s; full-resolution synthesis "
-        f"{t_synth:.0f} s.",
+        f"{', '.join(f'{x:.2f}' for x in load1)} after. `nmr6d run` wall: "
+        + ", ".join(f"{k} {v:.0f} s" for k, v in walls.items())
+        + f"; full-resolution synthesis {t_synth:.0f} s (0 when the folder was already there).",
         "",
         f"`nmr6d synth --scale 0.25 --seed {a.seed}` gives the same labels as `--scale 1` on "
         f"{same} of {a.images} images: a scale changes which distant cars are visible, and so "
-        "the rest of a scene's random draws; hence the downscaled twin.",
+        "the rest of a scene's random draws; hence the downscaled twins.",
     ]
     text = "\n".join(lines) + "\n"
     print(text)
