@@ -22,6 +22,7 @@ from nmr6d.cli import main
 from nmr6d.corpus import builtin_corpus
 from nmr6d.data import CAMERA_FILE
 from nmr6d.detections import read_detections_meta
+from nmr6d.errors import UsageError
 from nmr6d.geometry import Intrinsics, quat_to_matrix, rotation_angle_deg
 from nmr6d.predict import predict
 from nmr6d.resolution import INPUT_KEY, checkpoint_resolution
@@ -161,10 +162,13 @@ def test_intrinsics_of_another_frame_size_are_refused(scales, tmp_path, capsys):
 
 def test_a_bad_input_scale_is_refused(scales, tmp_path, capsys):
     _, quarter = scales
-    rc = main(["predict", "--data", str(quarter), "--ckpt", str(SHIPPED), "--out",
-               str(tmp_path / "p"), "--no-progress", "--input-scale", "0"])
-    assert rc == 2
-    _one_error(capsys, "--input-scale")
+    with pytest.raises(SystemExit) as e:  # argparse's own error path: exit 2, one line
+        main(["predict", "--data", str(quarter), "--ckpt", str(SHIPPED), "--out",
+              str(tmp_path / "p"), "--no-progress", "--input-scale", "0"])
+    assert e.value.code == 2
+    _one_error(capsys, "--input-scale", "> 0")
+    with pytest.raises(UsageError, match="--input-scale must be > 0"):  # the library's check
+        predict(quarter, SHIPPED, tmp_path / "q", progress=False, input_scale=-1.0)
 
 
 def test_training_records_the_resolution(tmp_path):
