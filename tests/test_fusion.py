@@ -168,3 +168,18 @@ def test_stage_fusion_equals_fusion_afterwards(scene, tmp_path: Path) -> None:
     assert n > 0 and n_iou_moved > 0  # (fusion moved cars, and their IoUs with them)
     with pytest.raises(UsageError, match="fusion.json was measured"):
         StageConfig(gsi="off", refine={"optimizer": "rprop"}, fusion=str(tmp_path / "fusion.json"))
+
+
+def test_the_size_that_picks_the_bin_is_the_box_long_side() -> None:
+    from nmr6d.detections import DetectionRecord
+    from nmr6d.refine.fusion import box_size
+
+    def det(box):
+        return DetectionRecord(box, 0.9, 2, 0.9, np.array([1.0, 0, 0, 0]), np.zeros(6),
+                               np.ones((1, 1), bool))
+
+    assert box_size(det((10.0, 20.0, 90.0, 50.0))) == 80.0  # wide
+    assert box_size(det((10.0, 20.0, 40.0, 120.5))) == 100.5  # tall
+    cal = FusionCalibration((50.0,), ((0.0, 0.0, 0.0), (1.0, 1.0, 1.0)), (1, 1))
+    np.testing.assert_array_equal(cal.weight_for(np.array([box_size(det((0, 0, 80, 30)))])),
+                                  [[1.0, 1.0, 1.0]])

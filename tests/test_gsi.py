@@ -100,3 +100,32 @@ def test_gsi_skips(car, mask) -> None:
     for r, t in zip(res, ([1.0, 1.6, -2.0], T_TRUE), strict=True):
         assert not r.replaced
         np.testing.assert_array_equal(r.t, t)
+
+
+def test_skipped_cars_report_their_own_state_as_the_candidate(car, mask) -> None:
+    """A skipped car's candidate is its old state and its IoUs are the old one's (no
+    box-centre candidate of a missing box)."""
+    res = geometric_state_init([CarInput(*car, R_TRUE, [1.0, 1.6, -2.0], mask),
+                                CarInput(*car, R_TRUE, T_TRUE, np.zeros_like(mask))], K)
+    for r, t in zip(res, ([1.0, 1.6, -2.0], T_TRUE), strict=True):
+        np.testing.assert_array_equal(r.t_candidate, t)
+        assert r.iou_new == r.iou_old
+
+
+def test_a_mask_window_without_a_box_centres_on_its_image_box(car, mask) -> None:
+    """Without a detector box the candidate centres on the mask's box in the image frame: a
+    mask given as a window at an origin gives exactly what the whole-image mask gives."""
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    v0, u0 = int(rows[0]) - 3, int(cols[0]) - 5
+    window = mask[v0:int(rows[-1]) + 4, u0:int(cols[-1]) + 6]
+    t0 = T_TRUE + [0.6, -0.3, 0.0]
+    whole, win = geometric_state_init(
+        [CarInput(*car, R_TRUE, t0, mask), CarInput(*car, R_TRUE, t0, window,
+                                                    mask_origin=(u0, v0))], K)
+    box = (cols[0], rows[0], cols[-1] + 1, rows[-1] + 1)  # the mask's pixels, u1/v1 exclusive
+    uc, vc = 0.5 * (box[0] + box[2]), 0.5 * (box[1] + box[3])
+    np.testing.assert_allclose(whole.t_candidate, [15 * (uc - K.cx) / K.fx,
+                                                   15 * (vc - K.cy) / K.fy, 15.0], rtol=1e-12)
+    np.testing.assert_array_equal(win.t_candidate, whole.t_candidate)
+    assert (win.replaced, win.iou_new, win.iou_old) == (whole.replaced, whole.iou_new,
+                                                        whole.iou_old)

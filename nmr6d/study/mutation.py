@@ -18,7 +18,6 @@ checked.
 from __future__ import annotations
 
 import fnmatch
-import json
 import os
 import queue
 import re
@@ -209,20 +208,23 @@ def _env(copy: Path) -> dict[str, str]:
     return env
 
 
-def check_imports(copy: Path) -> None:
-    """MutationError unless ``nmr6d`` and ``kernels`` import from the copy (not from an
-    installed or other checkout)."""
-    code = "import kernels, nmr6d; print(nmr6d.__file__); print(kernels.__file__)"
+PACKAGES = ("nmr6d", "kernels")
+
+
+def check_imports(copy: Path, packages: Sequence[str] = PACKAGES) -> None:
+    """MutationError unless ``packages`` import from the copy (not from an installed or
+    another checkout)."""
+    code = "; ".join(f"import {p}; print({p}.__file__)" for p in packages)
     r = subprocess.run([sys.executable, "-c", code], cwd=copy, env=_env(copy),
                        capture_output=True, text=True, timeout=300)
     paths = r.stdout.split()
-    if r.returncode != 0 or len(paths) != 2 or not all(
+    if r.returncode != 0 or len(paths) != len(packages) or not all(
             Path(p).resolve().is_relative_to(copy.resolve()) for p in paths):
         raise MutationError(f"the copy's packages do not import from the copy {copy} "
                             f"(got {paths or r.stderr.strip()[-300:]})")
 
 
-_FAILED = re.compile(r"^(FAILED|ERROR) (\S+)", re.M)
+_FAILED = re.compile(r"^(?:FAILED|ERROR) (.+?)(?: - .*)?$", re.M)
 
 
 def run_pytest(copy: Path, tests: Sequence[str], timeout: float) -> tuple[str, str, float]:
@@ -250,7 +252,7 @@ def run_pytest(copy: Path, tests: Sequence[str], timeout: float) -> tuple[str, s
         raise MutationError(f"pytest {' '.join(tests)}: no such tests ({' | '.join(tail)})")
     hit = _FAILED.search(out)
     if hit:
-        return CAUGHT, hit.group(2), secs
+        return CAUGHT, hit.group(1), secs
     if rc < 0:
         return CAUGHT, f"crashed ({signal.Signals(-rc).name})", secs
     last = out.strip().splitlines()[-1:] or [f"exit {rc}"]
@@ -314,7 +316,8 @@ class Report:
                   "|---|---|---|---|---|---|"]
         for o in self.outcomes:
             star = " (issue 28)" if o.issue else ""
-            ff = f"`{o.first_failure}`" if o.first_failure else "-"
+            f = o.first_failure if len(o.first_failure) <= 90 else o.first_failure[:87] + "..."
+            ff = f"`{f}`" if f else "-"
             lines.append(f"| {o.id} | {o.area} | {o.bug}{star} | {o.status} | {ff} | "
                          f"{o.seconds:.1f} |")
         surv = [o for o in self.outcomes if o.status == SURVIVED]
@@ -325,11 +328,12 @@ class Report:
 
 
 def run_check(mutations: Sequence[Mutation], root: str | os.PathLike, *, jobs: int = 1,
-              timeout: float = 300.0, log: Callable[[str], None] = print) -> Report:
+              timeout: float = 300.0, log: Callable[[str], None] = print,
+              packages: Sequence[str] = PACKAGES) -> Report:
     """Run every mutation of ``mutations`` against the tree at ``root`` (see the module docs)
     in ``jobs`` parallel copies. MutationError when the list does not fit the tree, when the
-    copy does not import its own packages, or when the selected tests fail unmutated (naming
-    the first failing test)."""
+    copy does not import its ``packages`` from itself, or when the selected tests fail
+    unmutated (naming the first failing test)."""
     root = Path(root).resolve()
     check_mutations(mutations, root)
     before = tree_state(root)
@@ -337,10 +341,10 @@ def run_check(mutations: Sequence[Mutation], root: str | os.PathLike, *, jobs: i
     tic = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="nmr6d_mutation_") as tmp:
         copies = [copy_tree(root, files, Path(tmp) / f"copy{k}") for k in range(max(1, jobs))]
-        check_imports(copies[0])
+        check_imports(copies[0], packages)
         selected = list(dict.fromkeys(t for m in mutations for t in test_files(root, m)))
         log(f"baseline: the {len(selected)} selected test entries on the unmutated tree ...")
-        status, first, base_s = run_pytest(copies[0], selected, 3 * timeout)
+        status, first, base_s = run_pytest(copies[0], selected, max(120.0, 3 * timeout))
         if status != SURVIVED:
             raise MutationError(f"the selected tests do not pass on the unmutated tree "
                                 f"({status}: {first or 'see pytest'}); a mutation check of "
