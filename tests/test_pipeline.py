@@ -176,6 +176,36 @@ def test_refine_detections_improves_iou_and_keeps_bad_ones(data, gt_dets):
     assert timing["nmr"] > 0 and timing["gsi"] > 0
 
 
+def test_iou_before_is_kept_from_the_first_refining_stage(data, gt_dets):
+    """``refine.iou_before`` is the IoU before the first refining stage: a stage keeps the one
+    its input carries and fills an empty one with its own start IoU (the detector's pose here,
+    GSI off), so a chain of stages reports its whole gain."""
+    import dataclasses
+
+    from nmr6d.refine.records import car_input
+    from nmr6d.refine.stage import load_models
+    from nmr6d.refine.windows import native_ious
+
+    res = read_detections(gt_dets)
+    im = res[max(res, key=lambda i: len(res[i].detections))]
+    models = load_models(str(data))
+    marked = [dataclasses.replace(d, refine=dataclasses.replace(d.refine, iou_before=0.25))
+              if k % 2 else d for k, d in enumerate(im.detections)]
+    out, _ = refine_detections(im.replace_detections(marked), models,
+                               StageConfig(gsi="off", refine={"optimizer": "rprop",
+                                                              "iterations": 4}))
+    cars = [car_input(d, models[d.model_id]) for d in im.detections]
+    start = native_ious(cars, im.intrinsics, np.stack([c.R for c in cars]),
+                        np.stack([c.t for c in cars]))
+    assert len(out.detections) >= 2
+    for k, d in enumerate(out.detections):
+        assert d.refine.status in (S_REFINED, S_UNCHANGED)
+        if k % 2:
+            assert d.refine.iou_before == 0.25
+        else:
+            assert d.refine.iou_before == pytest.approx(float(start[k]), abs=1e-12)
+
+
 def test_refine_stage_cli_resume_and_workers(data, gt_dets, tmp_path, capsys):
     args = ["refine", "--data", str(data), "--detections", str(gt_dets), "--iterations", "4",
             "--no-progress"]

@@ -224,6 +224,7 @@ def check_imports(copy: Path, packages: Sequence[str] = PACKAGES) -> None:
                             f"(got {paths or r.stderr.strip()[-300:]})")
 
 
+_IN_TEST = re.compile(r'File ".*?/(tests/[\w/]+\.py)", line \d+ in (test_\w+)')
 _FAILED = re.compile(r"^(?:FAILED|ERROR) (.+?)(?: - .*)?$", re.M)
 
 
@@ -253,8 +254,10 @@ def run_pytest(copy: Path, tests: Sequence[str], timeout: float) -> tuple[str, s
     hit = _FAILED.search(out)
     if hit:
         return CAUGHT, hit.group(1), secs
-    if rc < 0:
-        return CAUGHT, f"crashed ({signal.Signals(-rc).name})", secs
+    if rc < 0:  # faulthandler's traceback names the test that was running
+        where = _IN_TEST.findall(out)
+        at = f" in {where[-1][0]}::{where[-1][1]}" if where else ""
+        return CAUGHT, f"crashed ({signal.Signals(-rc).name}){at}", secs
     last = out.strip().splitlines()[-1:] or [f"exit {rc}"]
     return CAUGHT, f"exit {rc}: {last[0][:120]}", secs
 
