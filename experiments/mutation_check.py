@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from pathlib import Path
 
@@ -45,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="folder for mutation_check.md / .json (default: experiments/results "
                          "for a full run; nothing written for a partial one)")
     args = ap.parse_args(argv)
+    # a kill ends the check like Ctrl-C: the running tests are stopped, the copies removed
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         chosen = select(MUTATIONS, args.only, args.area)
         if args.list:

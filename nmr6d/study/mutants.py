@@ -42,11 +42,15 @@ SOFT_IOU = (
 )
 GSI = ("tests/test_gsi.py", "tests/test_pipeline.py::test_refine_gsi_only_and_paper")
 NMR = ("tests/test_refine.py",
+       "tests/test_guarantees.py::test_final_check_keeps_the_start_unless_the_chosen_pose_beats_it",
        "tests/test_pipeline.py::test_refine_detections_improves_iou_and_keeps_bad_ones")
 GWME = ("tests/test_ensemble.py",)
 FUSION = ("tests/test_fusion.py", "tests/test_refine.py::test_measured_prior",
+          "tests/test_guarantees.py::test_a_size_on_a_bin_edge_belongs_to_the_lower_bin",
+          "tests/test_guarantees.py::test_cross_fit_scores_each_half_with_the_other_halfs_weights",
           "tests/test_pipeline.py::test_stage_prior_calibration")
 _P = "tests/test_pipeline.py::"
+_G = "tests/test_guarantees.py::"
 RESUME = (
     _P + "test_runner_isolates_errors_resumes_and_matches_processes",
     _P + "test_refine_stage_cli_resume_and_workers",
@@ -57,7 +61,9 @@ RESUME = (
     "tests/test_cli_errors.py::test_resume_mismatch",
     "tests/test_outdir*.py",
 )
-STAGE = (_P + "test_refine_detections_improves_iou_and_keeps_bad_ones",
+STAGE = (_G + "test_top_k_keeps_the_candidate_of_the_best_refined_iou",
+         _G + "test_refine_stage_keeps_a_failed_image_in_its_record",
+         _P + "test_refine_detections_improves_iou_and_keeps_bad_ones",
          _P + "test_iou_before_is_kept_from_the_first_refining_stage",
          _P + "test_refine_stage_cli_resume_and_workers", _P + "test_refine_gsi_only_and_paper",
          _P + "test_run_gsi_stage_keeps_the_predicted_mesh_with_top_k",
@@ -70,8 +76,9 @@ DETECTIONS = ("tests/test_detections.py", _P + "test_detections_round_trip",
               "tests/test_detector.py::test_label_euler_branch", "tests/test_formats.py",
               "tests/test_data.py::test_writers_read_back_equal")
 METRICS = ("tests/test_metrics.py",)
-ABLATION = ("tests/test_ablation*.py",)
-SAFETY = ("tests/test_raster_safety.py",
+ABLATION = (_G + "test_ablation_choose_takes_the_best_eligible_setting",)
+SAFETY = (_G + "test_record_reservation_never_writes_past_the_buffer",
+          "tests/test_raster_safety.py",
           _K + "test_pair_records_grow_when_they_do_not_fit")
 
 _SOFT, _PROJ, _IOU = "kernels/soft.py", "kernels/project.py", "kernels/iou.py"
@@ -272,30 +279,30 @@ MUTATIONS: tuple[Mutation, ...] = (
              "float(v).is_integer() and 0 <= v <= N_CAR_MODELS)",
              "model id 79 (one past the last) is accepted in a pose file", DETECTIONS),
     # -- metrics matching and accumulation -----------------------------------------------------
-    Mutation("abs-carryover-always", "metrics", "nmr6d/metrics.py",
+    Mutation("abs-carryover-always", "metrics", "nmr6d/metrics/a3dp_abs.py",
              "        if not carryover:\n            bs[...], bt[...], br[...] = cs_b, ct_b, "
              "cr_b\n", "",
              "A3DP-Abs: the best-so-far distances carry over from one prediction to the next",
              METRICS),
-    Mutation("abs-ignored-walk", "metrics", "nmr6d/metrics.py",
+    Mutation("abs-ignored-walk", "metrics", "nmr6d/metrics/a3dp_abs.py",
              "            ok &= ~tmp\n", "",
              "A3DP-Abs: the walk does not stop at the first ignored GT after an unignored match",
              METRICS),
-    Mutation("abs-precision-envelope", "metrics", "nmr6d/metrics.py",
+    Mutation("abs-precision-envelope", "metrics", "nmr6d/metrics/a3dp_abs.py",
              "pr = np.maximum.accumulate(pr[:, ::-1], axis=1)[:, ::-1]", "pr = pr",
              "A3DP-Abs: precision is not made monotone (COCO's envelope) before sampling",
              METRICS),
-    Mutation("abs-padding-counted", "metrics", "nmr6d/metrics.py",
+    Mutation("abs-padding-counted", "metrics", "nmr6d/metrics/a3dp_abs.py",
              "npig += np.sum(~g_ig & gvalid[:, None, :], axis=(0, 2))",
              "npig += np.sum(~g_ig, axis=(0, 2))",
              "A3DP-Abs: the padding of a batch of images counts as ground truth", METRICS),
-    Mutation("rel-gt-reused", "metrics", "nmr6d/metrics.py",
+    Mutation("rel-gt-reused", "metrics", "nmr6d/metrics/a3dp_rel.py",
              "        removed[ii[tp], kk[tp], j[tp]] = True\n", "",
              "A3DP-Rel: a matched GT is not removed (two predictions match one car)", METRICS),
-    Mutation("rel-ap-ties", "metrics", "nmr6d/metrics.py",
+    Mutation("rel-ap-ties", "metrics", "nmr6d/metrics/a3dp_rel.py",
              "last = np.r_[np.nonzero(np.diff(s))[0], s.size - 1]", "last = np.arange(s.size)",
              "A3DP-Rel: equal confidences are not one threshold of the precision curve", METRICS),
-    Mutation("rel-ap-scale", "metrics", "nmr6d/metrics.py",
+    Mutation("rel-ap-scale", "metrics", "nmr6d/metrics/a3dp_rel.py",
              "average_precision(flags[t], scores) * n_tp / n_gt_total",
              "average_precision(flags[t], scores)",
              "A3DP-Rel: the AP is not scaled by the recall n_TP / n_GT", METRICS),

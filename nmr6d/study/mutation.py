@@ -244,6 +244,10 @@ def run_pytest(copy: Path, tests: Sequence[str], timeout: float) -> tuple[str, s
         os.killpg(p.pid, signal.SIGKILL)
         p.communicate()
         return TIMEOUT, f"no result within {timeout:g} s", time.perf_counter() - t0
+    except BaseException:  # interrupted: the tests' own session goes too
+        os.killpg(p.pid, signal.SIGKILL)
+        p.wait()
+        raise
     secs = time.perf_counter() - t0
     rc = p.returncode
     if rc == 0:
