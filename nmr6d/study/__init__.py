@@ -30,6 +30,8 @@ The other experiments:
 | ``identity_report`` | the identity diagnosis's report (``identity_diagnosis.py``) |
 | ``metrics_bench`` | a seeded A3DP workload and the metrics' timings (``bench_metrics.py``) |
 | ``pipeline_bench`` | one timed pass of the pipeline, the CLI's start-up (``bench_pipeline.py``) |
+| ``mutation`` | the mutation check: bugs injected into copies of the tree (``mutation_check.py``) |
+| ``mutants`` | the mutation check's fixed list of bugs and the tests of each |
 
 Protocols: ``docs/experiments.md``.
 """
