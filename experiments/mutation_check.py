@@ -62,8 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     except MutationError as e:
         print(f"mutation_check: error: {e}", file=sys.stderr)
         return 2
-    rep.command = "python experiments/mutation_check.py " + " ".join(
-        argv if argv is not None else sys.argv[1:])
+    rep.command = " ".join(["python experiments/mutation_check.py",
+                            *(argv if argv is not None else sys.argv[1:])])
     print()
     print(rep.table())
     partial = bool(args.only or args.area)
