@@ -80,6 +80,19 @@ def test_final_check_keeps_the_start_unless_the_chosen_pose_beats_it(car, monkey
     assert kept.iou_best == kept.iou_start == pytest.approx(moved.iou_start, abs=1e-12)
     assert kept.best_iteration == 0
 
+    # a moved pose that only ties the start at native resolution is not "better": the start
+    def tie_when_moved(self, R, t):
+        ious = np.array(real(self, R, t))
+        if ious.ndim == 2:  # (start, chosen) in one call: the chosen pose scores the start's
+            ious[1] = ious[0]
+        return ious
+
+    monkeypatch.setattr(core._Image, "native_ious", tie_when_moved)
+    tied = refine_car(start, K, cfg)
+    assert tied.status == UNCHANGED and tied.reason == R_NO_GAIN
+    np.testing.assert_array_equal(tied.t, start.t)
+    assert tied.iou_best == tied.iou_start
+
 
 # --- the soft kernel's record reservation -----------------------------------------------------
 

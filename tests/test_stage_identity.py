@@ -293,3 +293,34 @@ def test_folder_digest_follows_content_not_modification_times(tmp_path):
     csv = copy / "train.csv"
     csv.write_text(csv.read_text().replace("2 ", "3 ", 1))
     assert outdir.folder_digest(copy) != outdir.folder_digest(root)
+
+
+def test_refine_reads_a_detections_file_rewritten_in_the_same_process(data, dets, tmp_path):
+    """The refine stage caches its parsed input per process; a file rewritten in place (same
+    path) is read again, not served stale from that cache."""
+    from nmr6d.detections import read_detections_doc, write_detections
+
+    src = tmp_path / "in.json"
+    shutil.copyfile(dets / "detections.json", src)
+    first = refine(data, src, tmp_path / "a", StageConfig(refine=KW), progress=False)
+    res, meta = read_detections_doc(src)
+    iid = next(i for i, r in res.items() if r.detections)
+    res[iid] = dataclasses.replace(res[iid], detections=[])
+    write_detections(src, res, meta)
+    second = refine(data, src, tmp_path / "b", StageConfig(refine=KW), progress=False)
+    assert first[iid].detections and not second[iid].detections
+    assert [len(r.detections) for i, r in second.items() if i != iid] == \
+        [len(r.detections) for i, r in first.items() if i != iid]
+
+
+def test_run_from_a_stage_folder_reruns_that_stage_and_the_later_ones():
+    """``--from refine_0`` reruns refine_0 itself, nothing of another checkpoint but the
+    ensemble, nothing before it; a kind reruns every stage of it and the kinds after it."""
+    d = pipeline._downstream
+    assert d("refine_0", "refine", "refine_0") and d("ensemble", "ensemble", "refine_0")
+    assert not d("gsi_0", "gsi", "refine_0") and not d("predict_0", "predict", "refine_0")
+    assert not d("refine_1", "refine", "refine_0")
+    assert d("gsi_1", "gsi", "gsi_1") and d("refine_1", "refine", "gsi_1")
+    assert not d("gsi_0", "gsi", "gsi_1")
+    assert d("gsi_0", "gsi", "gsi") and d("refine_1", "refine", "gsi")
+    assert not d("predict_0", "predict", "gsi") and not d("refine_0", "refine", None)
