@@ -43,7 +43,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from nmr6d import formats
@@ -274,6 +273,8 @@ class KaggleDataset:
         if is_truncated_jpeg(raw):  # libjpeg would only warn, and fill the rest with grey
             raise ValueError(f"{p}: truncated JPEG (no end-of-image marker after its last "
                              "scan)")
+        import cv2  # here, not at import: `nmr6d predict --help` stays light
+
         im = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR) if raw else None
         if im is None:
             raise ValueError(f"{p}: cannot decode the image")
@@ -284,6 +285,8 @@ class KaggleDataset:
         p = self.mask_path(image_id)
         if not p.is_file():
             return None
+        import cv2
+
         m = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
         if m is None:
             raise ValueError(f"{p}: cannot decode the mask")
@@ -295,6 +298,8 @@ class KaggleDataset:
         p = self.instance_path(image_id)
         if not p.is_file():
             return None
+        import cv2
+
         m = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
         if m is None or m.ndim != 2:
             raise ValueError(f"{p}: not a single-channel PNG")
