@@ -42,12 +42,12 @@ from nmr6d.predict import register as register_predict
 from nmr6d.train import (
     CheckpointError,
     TrainConfig,
-    _lr_at,
     load_checkpoint,
     load_detector,
     train,
 )
 from nmr6d.train import register as register_train
+from nmr6d.train.loop import _lr_at
 
 torch.set_num_threads(1)
 TINY = DetectorConfig.tiny(crop_top_frac=0.0)

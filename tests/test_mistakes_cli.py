@@ -359,6 +359,20 @@ def test_help_imports_neither_torch_nor_warp():
     assert "HEAVY []" in r.stdout
 
 
+@pytest.mark.parametrize("command", ["train", "predict", "synth"])
+def test_help_imports_no_opencv(command):
+    """``--help`` of the commands whose options need no image code loads no OpenCV either
+    (cv2 is imported where an image is read or drawn)."""
+    code = ("import sys\nfrom nmr6d.cli import main\n"
+            f"try:\n    main([{command!r}, '--help'])\nexcept SystemExit:\n    pass\n"
+            "print('HEAVY', sorted(m for m in ('cv2', 'torch', 'warp') if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=ENV,
+                       timeout=120, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert f"usage: nmr6d {command}" in r.stdout
+    assert "HEAVY []" in r.stdout
+
+
 def test_every_on_by_default_switch_has_its_no_form():
     for name, p in _subparsers().items():
         opts = {s for a in p._actions for s in a.option_strings}
