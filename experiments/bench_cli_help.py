@@ -4,7 +4,7 @@ Run: ``python experiments/bench_cli_help.py [--repeats 5]`` (about a minute). Ea
 ``--help`` runs in a fresh interpreter (``python -m nmr6d <command> --help``), ``--repeats``
 times; the table gives the best and the median wall time, the interpreter's own start-up
 (``python -c pass``) and ``import numpy`` for comparison, and which of torch / Warp / trimesh /
-cv2 the help loaded. Target: synth, predict and train <= 0.3 s. Written to
+cv2 / numpy the help loaded. Target: synth, predict and train <= 0.3 s. Written to
 ``experiments/results/cli_help.md``. Times on a loaded machine are an upper bound.
 """
 
@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-HEAVY = ("torch", "warp", "trimesh", "cv2")
+HEAVY = ("torch", "warp", "trimesh", "cv2", "numpy")
 PROBE = ("import runpy, sys\nsys.argv = ['nmr6d', {cmd!r}, '--help']\n"
          "try:\n    runpy.run_module('nmr6d', run_name='__main__')\nexcept SystemExit:\n    pass\n"
          "print('LOADED', ','.join(m for m in {heavy!r} if m in sys.modules), file=sys.stderr)")

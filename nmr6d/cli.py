@@ -31,7 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("nmr6d.synth.cli", "write a synthetic Kaggle-format data set"),
     "prepare": ("nmr6d.prepare", "render instance masks of a real Kaggle / ApolloScape set"),
     "train": ("nmr6d.train.cli", "train the dual-heads detector on a Kaggle-format folder"),
-    "predict": ("nmr6d.predict", "detect cars with a trained detector"),
+    "predict": ("nmr6d.predict_cli", "detect cars with a trained detector"),
     "refine": ("nmr6d.refine.cli", "GSI + NMR: refine detections' translations against "
                "their masks"),
     "ensemble": ("nmr6d.ensemble", "merge several models' detections (Geometric Weighted "

@@ -137,6 +137,16 @@ def stderr_is_terminal() -> bool:
         return False
 
 
-__all__ = ["Parser", "add_common", "add_progress", "finite_float", "float_in", "int_in",
-           "nonneg_float", "nonneg_int", "open_fraction", "plain_text", "positive_float",
-           "positive_int", "probability", "stderr_is_terminal"]
+__all__ = ["Parser", "add_common", "add_parallel_arguments", "add_progress", "finite_float",
+           "float_in", "int_in", "nonneg_float", "nonneg_int", "open_fraction", "plain_text",
+           "positive_float", "positive_int", "probability", "stderr_is_terminal"]
+
+
+def add_parallel_arguments(p: argparse.ArgumentParser) -> None:
+    """``--workers N`` and ``--ray [ADDRESS]`` on an argparse parser (the data-set stages)."""
+    p.add_argument("--workers", type=positive_int, default=1,
+                   help="images in this many processes (default 1; results are identical)")
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="run the per-image work as Ray tasks on the cluster at ADDRESS "
+                        "('auto': the running one; no address: start a local instance); "
+                        "needs pip install -e '.[ray]'")

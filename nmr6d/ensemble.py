@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from nmr6d import outdir, provenance
+from nmr6d.cliargs import add_parallel_arguments
 from nmr6d.detections import (
     DETECTIONS_NAME,
     S_ENSEMBLED,
@@ -58,7 +59,7 @@ from nmr6d.detections import (
     write_stage_outputs,
 )
 from nmr6d.errors import UsageError
-from nmr6d.runner import add_parallel_arguments, file_digest, map_images, report_failures
+from nmr6d.runner import file_digest, map_images, report_failures
 
 
 def majority_votes(n_models: int) -> int:

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from nmr6d import fsutil, outdir
+from nmr6d.cliargs import add_parallel_arguments
 from nmr6d.detections import (
     DETECTIONS_NAME,
     ImageDetections,
@@ -34,7 +35,6 @@ from nmr6d.detections import (
     read_detections_meta,
 )
 from nmr6d.errors import DefaultsHelpFormatter, UsageError
-from nmr6d.runner import add_parallel_arguments
 
 STAGE_KINDS = ("predict", "gsi", "refine", "ensemble")
 STAGE_FILE = "stage.json"

@@ -259,17 +259,5 @@ def report_failures(stage: str, failed: Mapping[str, str], shown: int = 3,
           f"detections.json): {first}{more}", file=sys.stderr)
 
 
-def add_parallel_arguments(p: Any) -> None:
-    """``--workers N`` and ``--ray [ADDRESS]`` on an argparse parser."""
-    from nmr6d.cliargs import positive_int
-
-    p.add_argument("--workers", type=positive_int, default=1,
-                   help="images in this many processes (default 1; results are identical)")
-    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
-                   help="run the per-image work as Ray tasks on the cluster at ADDRESS "
-                        "('auto': the running one; no address: start a local instance); "
-                        "needs pip install -e '.[ray]'")
-
-
-__all__ = ["IMAGES_DIR", "Task", "add_parallel_arguments", "context_key", "file_digest",
+__all__ = ["IMAGES_DIR", "Task", "context_key", "file_digest",
            "map_images", "ray_init", "report_failures", "run_task", "shutdown_pools"]

@@ -362,10 +362,12 @@ def test_help_imports_neither_torch_nor_warp():
 @pytest.mark.parametrize("command", ["train", "predict", "synth"])
 def test_help_imports_no_opencv(command):
     """``--help`` of the commands whose options need no image code loads no OpenCV either
-    (cv2 is imported where an image is read or drawn)."""
+    (cv2 is imported where an image is read or drawn), nor numpy: these three answer in about
+    0.1 s (experiments/bench_cli_help.py), their options live in light modules."""
     code = ("import sys\nfrom nmr6d.cli import main\n"
             f"try:\n    main([{command!r}, '--help'])\nexcept SystemExit:\n    pass\n"
-            "print('HEAVY', sorted(m for m in ('cv2', 'torch', 'warp') if m in sys.modules))")
+            "print('HEAVY', sorted(m for m in ('cv2', 'torch', 'warp', 'numpy')\n"
+            "                      if m in sys.modules))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=ENV,
                        timeout=120, cwd=ROOT)
     assert r.returncode == 0, r.stderr

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import argparse
 
-from nmr6d.cliargs import add_progress, int_in, nonneg_int, probability
+from nmr6d.cliargs import add_parallel_arguments, add_progress, int_in, nonneg_int, probability
 from nmr6d.detections import S_REFINED, TOP_MODELS, outputs_line
 from nmr6d.errors import DefaultsHelpFormatter
 from nmr6d.refine import stage
@@ -21,7 +21,6 @@ from nmr6d.refine.settings import (
     STOP_RULES,
     StageConfig,
 )
-from nmr6d.runner import add_parallel_arguments
 
 
 def config_from_args(args: argparse.Namespace) -> StageConfig:
