@@ -49,3 +49,25 @@ def test_unknown_command_is_argparse_usage_error(capsys):
     with pytest.raises(SystemExit) as e:
         main(["frobnicate"])
     assert e.value.code == 2
+
+
+def test_lazy_package_exports_load_on_first_use():
+    """nmr6d.refine / .synth / .train export their names lazily (nmr6d.lazy): a name loads its
+    module on first use and is cached, a submodule is an attribute, an unknown name is an
+    AttributeError naming the package; importing the packages loads neither torch nor Warp."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nimport nmr6d.refine as r, nmr6d.synth as s, nmr6d.train as t\n"
+            "print('HEAVY', sorted(m for m in ('torch', 'warp') if m in sys.modules))\n"
+            "from nmr6d.refine.types import RefineConfig\n"
+            "from nmr6d.checkpoint import load_checkpoint\n"
+            "assert r.RefineConfig is RefineConfig and 'RefineConfig' in vars(r)\n"
+            "assert t.load_checkpoint is load_checkpoint\n"
+            "assert t.loop.__name__ == 'nmr6d.train.loop'\n"
+            "assert s.render.__name__ == 'nmr6d.synth.render' and 'render' in dir(s)\n"
+            "try:\n    s.nope\nexcept AttributeError as e:\n    print('ERR', e)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120).stdout
+    assert "HEAVY []" in out
+    assert "ERR module 'nmr6d.synth' has no attribute 'nope'" in out

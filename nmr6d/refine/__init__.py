@@ -19,8 +19,7 @@ does not import Warp).
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from nmr6d.lazy import lazy_exports
 
 _EXPORTS = {
     "types": ("CarInput", "RefineConfig", "RefineResult", "as_mask", "ours_settings",
@@ -34,18 +33,8 @@ _EXPORTS = {
             "gsi_accept"),
     "core": ("refine_image", "refine_car"),
 }
-_WHERE = {name: mod for mod, names in _EXPORTS.items() for name in names}
+_WHERE = {name: f".{mod}" for mod, names in _EXPORTS.items() for name in names}
 __all__ = sorted(_WHERE)
 
 
-def __getattr__(name: str) -> Any:
-    mod = _WHERE.get(name)
-    if mod is None:
-        raise AttributeError(f"module 'nmr6d.refine' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{mod}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _WHERE)

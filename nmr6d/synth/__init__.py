@@ -81,29 +81,18 @@ below load their module on first use (``nmr6d synth --help`` imports no renderer
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from nmr6d.lazy import lazy_exports
 
-# name -> the submodule that defines it
+# name -> the submodule that defines it (relative to this package)
 _WHERE = {
-    "canonical_euler": "common", "JPEG_QUALITY": "dataset", "TEST_OFFSET": "dataset",
-    "generate_dataset": "dataset", "main": "cli", "register": "cli", "SynthImage": "image",
-    "generate_image": "image", "image_id_for": "image", "SceneRender": "render",
-    "render_alone": "render", "render_instances": "render", "render_scene": "render",
+    "canonical_euler": ".common", "JPEG_QUALITY": ".dataset", "TEST_OFFSET": ".dataset",
+    "generate_dataset": ".dataset", "main": ".cli", "register": ".cli", "SynthImage": ".image",
+    "generate_image": ".image", "image_id_for": ".image", "SceneRender": ".render",
+    "render_alone": ".render", "render_instances": ".render", "render_scene": ".render",
 }
 _SUBMODULES = ("appearance", "cli", "common", "dataset", "image", "layout", "render")
 
 
-def __getattr__(name: str) -> Any:
-    if name in _WHERE:
-        return getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
-    if name in _SUBMODULES:
-        return importlib.import_module(f".{name}", __name__)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted([*globals(), *_WHERE, *_SUBMODULES])
-
+__getattr__, __dir__ = lazy_exports(__name__, _WHERE, _SUBMODULES)
 
 __all__ = sorted(_WHERE)

@@ -18,8 +18,7 @@ the training loop, checkpoints and resuming, DistributedDataParallel), :mod:`.cl
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from nmr6d.lazy import lazy_exports
 
 _CHECKPOINT_NAMES = ("CHECKPOINT_NAME", "CheckpointError", "atomic_torch_save",
                      "export_checkpoint", "load_checkpoint", "load_detector")
@@ -39,16 +38,6 @@ _WHERE = {
 _SUBMODULES = ("cli", "config", "logs", "loop", "samples", "validation")
 
 
-def __getattr__(name: str) -> Any:
-    if name in _WHERE:
-        return getattr(importlib.import_module(_WHERE[name], __name__), name)
-    if name in _SUBMODULES:
-        return importlib.import_module(f".{name}", __name__)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted([*globals(), *_WHERE, *_SUBMODULES])
-
+__getattr__, __dir__ = lazy_exports(__name__, _WHERE, _SUBMODULES)
 
 __all__ = sorted(_WHERE)
