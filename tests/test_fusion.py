@@ -183,3 +183,33 @@ def test_the_size_that_picks_the_bin_is_the_box_long_side() -> None:
     cal = FusionCalibration((50.0,), ((0.0, 0.0, 0.0), (1.0, 1.0, 1.0)), (1, 1))
     np.testing.assert_array_equal(cal.weight_for(np.array([box_size(det((0, 0, 80, 30)))])),
                                   [[1.0, 1.0, 1.0]])
+
+
+def test_the_bin_follows_the_car_not_the_frame_resolution(monkeypatch) -> None:
+    """A calibration measured on quarter-scale frames picks the same bin for the same car in
+    a full-resolution frame (its box 4x longer): fusion bins by the refiner's working px."""
+    from nmr6d.detections import S_REFINED, DetectionRecord, ImageDetections, RefineInfo
+    from nmr6d.geometry import Intrinsics
+    from nmr6d.refine import fusion as fz
+
+    def det(scale):
+        box = tuple(float(v) * scale * 4 for v in (100, 200, 180, 240))  # 80 px at 0.25
+        return DetectionRecord(box, 0.9, 2, 0.9, np.array([1.0, 0, 0, 0]),
+                               np.array([0.1, 0.2, 3.0, 1.0, 1.5, 20.0]),
+                               np.ones((1, 1), bool), refine=RefineInfo(0.5, 0.6, 3, S_REFINED))
+
+    cal = FusionCalibration((100.0,), ((0.0, 0.0, 0.0), (1.0, 1.0, 1.0)), (1, 1))
+    asked = []
+    real = FusionCalibration.weight_for
+    monkeypatch.setattr(FusionCalibration, "weight_for",
+                        lambda self, s: asked.append(np.asarray(s).tolist()) or real(self, s))
+    monkeypatch.setattr(fz, "native_ious", lambda cars, K, R, t: np.zeros(len(cars)))
+    models = {2: type("M", (), {"pose_vertices": lambda self: np.eye(3), "faces":
+                                np.array([[0, 1, 2]])})()}
+    monkeypatch.setattr(fz, "car_input", lambda d, m: type("C", (), {"R": np.eye(3)})())
+    for scale in (0.25, 1.0):
+        K = Intrinsics.kaggle(scale)
+        im = ImageDetections(int(K.width), int(K.height), K, [det(scale)])
+        fz.fuse_detections(im, [np.array([1.0, 1.5, 22.0])], cal, models)
+    assert asked == [[80.0], [80.0]]
+    assert fz.bin_size(det(1.0), Intrinsics.kaggle(1.0)) == fz.box_size(det(0.25)) == 80.0

@@ -38,7 +38,7 @@ from .optim import ImageCoords
 from .prior import check_bins, quantile_edges, read_calibration, size_bin
 from .records import car_input
 from .types import RefineConfig, refine_from_json, refine_to_json
-from .windows import native_ious
+from .windows import native_ious, working_factor
 
 FORMAT = "nmr6d-fusion-calibration"
 
@@ -127,9 +127,16 @@ def fuse_translation(K: Intrinsics, sizes: np.ndarray, t_start: np.ndarray, t_fi
 
 
 def box_size(d: DetectionRecord) -> float:
-    """The long side (px) of a detection's box: the size fusion bins by."""
+    """The long side (px, data-image frame) of a detection's box."""
     u0, v0, u1, v1 = d.box
     return float(max(u1 - u0, v1 - v0))
+
+
+def bin_size(d: DetectionRecord, K: Intrinsics) -> float:
+    """The size fusion bins by: the box's long side in the refiner's working px (the image
+    shrunk by :func:`.windows.working_factor`: quarter-scale px for full-resolution frames), so
+    a calibration measured at one frame resolution picks the same bin at another."""
+    return box_size(d) / working_factor(K)
 
 
 def fuse_detections(im: ImageDetections, t_start: Sequence[np.ndarray | None],
@@ -145,8 +152,9 @@ def fuse_detections(im: ImageDetections, t_start: Sequence[np.ndarray | None],
     if not idx:
         return im
     sizes = np.array([box_size(dets[j]) for j in idx])
+    bins = np.array([bin_size(dets[j], im.intrinsics) for j in idx])
     t = fuse_translation(im.intrinsics, sizes, np.stack([t_start[j] for j in idx]),
-                         np.stack([dets[j].t for j in idx]), cal.weight_for(sizes))
+                         np.stack([dets[j].t for j in idx]), cal.weight_for(bins))
     moved = [dets[j].with_t(t[k]) for k, j in enumerate(idx)]
     cars = [car_input(d, models[int(d.model_id)]) for d in moved]
     iou = native_ious(cars, im.intrinsics, np.stack([c.R for c in cars]), t)

@@ -15,7 +15,13 @@ import numpy as np
 
 from nmr6d.detections import ImageDetections
 from nmr6d.gt_detections import match_ground_truth
-from nmr6d.refine.fusion import FusionCalibration, box_size, fit_fusion, fuse_detections
+from nmr6d.refine.fusion import (
+    FusionCalibration,
+    bin_size,
+    box_size,
+    fit_fusion,
+    fuse_detections,
+)
 from nmr6d.refine.prior import q_residuals
 
 
@@ -24,8 +30,9 @@ def residuals(ds: Any, start: Mapping[str, ImageDetections],
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For the detections of images ``ids`` matched to a labelled car by mask
     (:func:`match_ground_truth`), the q residuals (N, 3) of the start and of the refined
-    translation, and their box sizes (N,) px. ``refined`` holds the same detections as
-    ``start``, in the same order (a refine stage's output of that input)."""
+    translation, and their bin sizes (N,) px (:func:`nmr6d.refine.fusion.bin_size`).
+    ``refined`` holds the same detections as ``start``, in the same order (a refine stage's
+    output of that input)."""
     r0, rf, sizes = [], [], []
     for iid in ids:
         a, b = start[iid], refined[iid]
@@ -42,7 +49,7 @@ def residuals(ds: Any, start: Mapping[str, ImageDetections],
         t_true = np.stack([t for _, _, t in pairs])
         r0.append(q_residuals(a.intrinsics, s, np.stack([d0.t for d0, _, _ in pairs]), t_true))
         rf.append(q_residuals(a.intrinsics, s, np.stack([d.t for _, d, _ in pairs]), t_true))
-        sizes.append(s)
+        sizes.append(np.array([bin_size(d0, a.intrinsics) for d0, _, _ in pairs]))
     if not r0:
         raise ValueError("no detection matched a labelled car")
     return np.concatenate(r0), np.concatenate(rf), np.concatenate(sizes)
