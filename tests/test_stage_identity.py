@@ -133,6 +133,10 @@ def test_refine_key_changes_with_each_setting_and_input(data, dets, tmp_path):
                          ("mesh_choice", "screened"), ("mask_target", "binary"),
                          ("fusion", None), ("prior_calibration", None)]:
         keys[field] = key(cfg=dataclasses.replace(base, **{field: value}))
+    # the mesh choices of the same candidates
+    for choice in ("refined", "screened", "expected"):
+        keys[f"top_k 3 {choice}"] = key(cfg=dataclasses.replace(base, top_k=3,
+                                                                mesh_choice=choice))
     # the refiner's own settings (without the fusion file, which holds for one setting only)
     no_fusion = dataclasses.replace(base, fusion=None)
     assert key(cfg=dataclasses.replace(no_fusion, refine={**refine_kw, "iterations": 3})

@@ -75,7 +75,10 @@ def add_refine_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mesh-choice", choices=MESH_CHOICES, default=None,
                    help="with --top-k > 1: 'refined' (default) refines every candidate and "
                         "keeps the best refined IoU (k times the work), 'screened' refines the "
-                        "candidate of the best hard IoU at the start pose")
+                        "candidate of the best hard IoU at the start pose, 'expected' refines "
+                        "every candidate and takes the mean of their translations weighted by "
+                        "the sub-class probabilities (k times the work; needs --top-k 2 or "
+                        "more)")
     p.add_argument("--mask-target", choices=MASK_TARGETS, default="auto",
                    help="what NMR fits: the mask head's probabilities where a detection has "
                         "them (mask_probs, written by nmr6d predict), else the binarised mask "

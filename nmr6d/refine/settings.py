@@ -17,10 +17,11 @@ from typing import Any
 from nmr6d.errors import UsageError
 from nmr6d.runner import file_digest
 
-GSI_MODES = ("paper", "code", "off")
+GSI_MODES = ("paper", "code", "off")  # "code": the released code's rule (refine.gsi "release")
 # With top_k > 1: refine every candidate mesh and keep the best refined IoU ("refined", k times
-# the work), or refine only the candidate of the best IoU at the given pose ("screened").
-MESH_CHOICES = ("refined", "screened")  # "code": the released code's rule (refine.gsi "release")
+# the work), or refine only the candidate of the best IoU at the given pose ("screened"), or
+# refine every candidate and average their translations ("expected": nmr6d.refine.expected).
+MESH_CHOICES = ("refined", "screened", "expected")
 
 # The refiner's target: the mask head's probabilities where a detection has them, else the
 # binarised mask ("auto"); always the binarised mask; always the probabilities ("soft": a
@@ -33,7 +34,8 @@ class StageConfig:
     """What ``nmr6d refine`` does: gsi "paper" | "code" | "off"; nmr: run the refiner (off:
     GSI alone); refine: the refiner's settings as :class:`nmr6d.refine.RefineConfig` keywords
     (its defaults: the paper's); min_score: detections below it are kept as they are; top_k:
-    sub-class meshes tried per car (1: the predicted one); mesh_choice: how (``MESH_CHOICES``);
+    sub-class meshes tried per car (1: the predicted one); mesh_choice: how (``MESH_CHOICES``;
+    "expected" needs top_k >= 2);
     mask_target: what NMR fits, the binarised mask or the mask head's probabilities
     (``MASK_TARGETS``; GSI and the checks use the binarised mask); prior_calibration: a
     :class:`nmr6d.refine.prior.PriorCalibration` file whose per-size sigmas replace the
@@ -59,6 +61,9 @@ class StageConfig:
         if self.mesh_choice not in MESH_CHOICES:
             raise UsageError(f"--mesh-choice must be one of {', '.join(MESH_CHOICES)}, got "
                              f"{self.mesh_choice!r}")
+        if self.mesh_choice == "expected" and self.top_k < 2:
+            raise UsageError(f"--mesh-choice expected averages over the candidate meshes: it "
+                             f"needs --top-k 2 or more, got --top-k {self.top_k}")
         if self.mask_target not in MASK_TARGETS:
             raise UsageError(f"--mask-target must be one of {', '.join(MASK_TARGETS)}, got "
                              f"{self.mask_target!r}")
@@ -95,14 +100,20 @@ class StageConfig:
         for name in _FILES:  # their content, so a changed file is not resumed
             if d[name] is not None:
                 d[f"{name}_digest"] = file_digest(d[name])
+        if self.mesh_choice == "expected":  # the rule is code: a changed rule is not resumed
+            from nmr6d.refine.expected import CHOSEN
+
+            d["expected_rule"] = CHOSEN.name
         return d
 
     @staticmethod
     def from_json(d: Mapping[str, Any]) -> StageConfig:
-        """Inverse of :meth:`to_json` (the calibrations' digests are resume keys only)."""
+        """Inverse of :meth:`to_json` (the calibrations' digests and the expected rule's name
+        are resume keys only)."""
         from nmr6d.refine.types import refine_from_json
 
-        c = {k: v for k, v in d.items() if k not in {f"{n}_digest" for n in _FILES}}
+        c = {k: v for k, v in d.items()
+             if k not in {f"{n}_digest" for n in _FILES} | {"expected_rule"}}
         c["refine"] = refine_from_json(c["refine"])
         return StageConfig(**c)
 

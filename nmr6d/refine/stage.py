@@ -10,7 +10,9 @@ set, keep best, stop at IoU 0.95), and records per detection the hard mesh-mask 
 after, the iterations and a status / reason. With ``top_k > 1`` each car is refined with each
 of its k most probable sub-class meshes, all candidates of the image in one batch, and keeps
 the one whose refined silhouette matches the mask best (the paper's geometric criterion,
-applied to the model choice). NMR fits the mask head's probabilities where the detections
+applied to the model choice); with ``mesh_choice="expected"`` the car's translation is the mean of
+its candidates' refined translations weighted by their sub-class probabilities
+(:mod:`nmr6d.refine.expected`). NMR fits the mask head's probabilities where the detections
 carry them (``mask_target="auto"``, the default), else the binarised mask. With ``fusion`` (a
 :class:`nmr6d.refine.fusion.FusionCalibration` file) each moved translation is then fused with
 its start by the weights measured on a validation split.
@@ -46,6 +48,7 @@ from nmr6d.detections import (
     read_detections_meta,
     write_stage_outputs,
 )
+from nmr6d.refine.expected import CHOSEN, ExpectedRule, expected_translation
 from nmr6d.refine.records import (
     K_BAD_MASK,
     K_LOW_SCORE,
@@ -181,6 +184,56 @@ def _soft_target(d: Any, car: Any, k: int) -> np.ndarray:
                        car.mask.shape)
 
 
+def _cand_prob(d: Any, model_id: int) -> float:
+    """The detector's probability of sub-class ``model_id`` for detection ``d`` (0: none)."""
+    return float(dict(d.top_models).get(int(model_id),
+                                        d.class_prob if int(model_id) == d.model_id else 0.0))
+
+
+def _pick_refined(cands: list[tuple[_Outcome, Any]]) -> int:
+    """The candidate of the best refined IoU (the one NMR fitted; the first on a tie)."""
+    best = 0
+    for k, (o, _) in enumerate(cands):
+        if o.iou_after > cands[best][0].iou_after:
+            best = k
+    return best
+
+
+def _pick_expected(cands: list[tuple[_Outcome, Any]], d: Any, ious: np.ndarray,
+                   rule: ExpectedRule) -> tuple[_Outcome, Any]:
+    """``rule``'s outcome for one car from its refined candidates (``ious``: their hard IoUs
+    against the binarised mask at the refined poses): the chosen candidate's with the expected
+    translation (:mod:`nmr6d.refine.expected`); its IoUs are measured afterwards."""
+    b = _pick_refined(cands) if rule.pose == "best" else 0
+    o, car = cands[b]
+    t = expected_translation(np.stack([c[0].t for c in cands]),
+                             [_cand_prob(d, c[1].model_id) for c in cands], ious, rule, b)
+    changed = bool(np.any(t != car.t) or np.any(o.R != car.R))
+    return dataclasses.replace(o, t=t, changed=changed), car
+
+
+def _assemble(choice: str | ExpectedRule, per_car: list[list[tuple[_Outcome, Any]]],
+              cand_ious: list[tuple[Any, np.ndarray]] | None, fitted_probs: list[bool],
+              K: Any, timing: dict[str, float]) -> list[tuple[_Outcome, Any]]:
+    """Per car its (outcome, car input) under ``choice``: "refined" (the candidate of the best
+    refined IoU) or an :class:`ExpectedRule` (``cand_ious``: per car its detection and its
+    candidates' hard IoUs at their refined poses); the IoUs recorded are against the binarised mask
+    wherever NMR fitted probabilities (``fitted_probs``) and, for an expected translation,
+    always (at the fused pose). Outcomes are copies: the candidates stay as refined."""
+    if isinstance(choice, ExpectedRule):
+        chosen = [_pick_expected(c, d, ious, choice)
+                  for c, (d, ious) in zip(per_car, cand_ious, strict=True)]
+        measure = list(range(len(chosen)))
+    else:
+        chosen = [c[_pick_refined(c)] for c in per_car]
+        chosen = [(dataclasses.replace(o, t=o.t.copy()), car) for o, car in chosen]
+        measure = [i for i, f in enumerate(fitted_probs) if f]
+    tic = time.perf_counter()
+    _binary_ious([chosen[i] for i in measure], K)
+    timing["nmr"] += time.perf_counter() - tic
+    return chosen
+
+
 def refine_detections(im: ImageDetections, models: Mapping[int, Any],
                       config: StageConfig | None = None) -> tuple[ImageDetections,
                                                                    dict[str, float]]:
@@ -188,18 +241,31 @@ def refine_detections(im: ImageDetections, models: Mapping[int, Any],
     :class:`nmr6d.corpus.CarModel`. Returns the refined detections (same order) and the
     seconds spent in GSI and NMR. Frames finer than quarter scale are refined in the image
     shrunk by a whole factor (:func:`nmr6d.refine.windows.working_factor`, 4 at full
-    resolution): the same pixels, and the same cost per car, as at quarter scale."""
-    from nmr6d.geometry import matrix_to_quat
-    from nmr6d.refine.windows import shrink_car, working_factor, working_intrinsics
-
+    resolution): the same pixels, and the same cost per car, as at quarter scale. With
+    ``mesh_choice="expected"`` the translation is :data:`nmr6d.refine.expected.CHOSEN`'s."""
     cfg = config or default_config()
+    choice = CHOSEN if cfg.mesh_choice == "expected" else "refined"
+    res, timing = refine_detections_choices(im, models, cfg, [choice])
+    return res[0], timing
+
+
+def refine_detections_choices(im: ImageDetections, models: Mapping[int, Any],
+                              config: StageConfig, choices: Sequence[str | ExpectedRule]
+                              ) -> tuple[list[ImageDetections], dict[str, float]]:
+    """:func:`refine_detections` with the candidates refined once and each of ``choices``
+    ("refined": the candidate of the best refined IoU, or an :class:`ExpectedRule`) made from
+    them: one result per choice (how experiments/mesh_expected.py compares the rules on one
+    refiner run). A screened configuration refines one candidate per car."""
+    from nmr6d.geometry import matrix_to_quat
+    from nmr6d.refine.windows import native_ious, shrink_car, working_factor, working_intrinsics
+
+    cfg = config
     rc = cfg.refine_config()
     timing = {"gsi": 0.0, "nmr": 0.0}
     dets = list(im.detections)
     soft = cfg.nmr and cfg.mask_target == "soft"
     why = [check_detection(d, im, models, cfg.min_score)
            or (K_NO_PROBS if soft and d.mask_probs is None else "") for d in dets]
-    starts: list[np.ndarray | None] = [None] * len(dets)
     cars, idx = [], []
     for j, d in enumerate(dets):
         if why[j]:
@@ -210,18 +276,20 @@ def refine_detections(im: ImageDetections, models: Mapping[int, Any],
             idx.append(j)
         except ValueError as e:  # e.g. a mask with values outside {0, 1}
             why[j] = f"{K_BAD_MASK}: {e}"
-    out = list(dets)
+    kept = list(dets)
     for j, d in enumerate(dets):
         if why[j]:
-            out[j] = d.kept(S_UNCHANGED if why[j] == K_LOW_SCORE else S_SKIPPED, why[j])
+            kept[j] = d.kept(S_UNCHANGED if why[j] == K_LOW_SCORE else S_SKIPPED, why[j])
     k = working_factor(im.intrinsics)
     K = working_intrinsics(im.intrinsics, k)
     cars = [[shrink_car(c, k) for c in cands] for cands in cars]
     if cars and cfg.mesh_choice == "screened" and max(len(c) for c in cars) > 1:
         cars = [[c] for c in _screen(cars, K, rc, timing)]
+    per_car: list[list[tuple[_Outcome, Any]]] = [[] for _ in cars]
+    windows: list[np.ndarray | None] = [None] * len(cars)
+    cand_ious: list[np.ndarray] | None = None
     if cars:
-        # every candidate mesh of every car in one batch (one render per step for all); each
-        # car keeps its candidate of the best refined IoU (the first on a tie)
+        # every candidate mesh of every car in one batch (one render per step for all)
         flat = [c for cands in cars for c in cands]
         groups = np.repeat(np.arange(len(cars)), [len(c) for c in cars])
         probs = None
@@ -229,17 +297,26 @@ def refine_detections(im: ImageDetections, models: Mapping[int, Any],
             windows = [None if dets[j].mask_probs is None else _soft_target(dets[j], cars[i][0], k)
                        for i, j in enumerate(idx)]
             probs = [windows[i] for i in groups]
-        best: list[tuple[_Outcome, Any] | None] = [None] * len(cars)
         outcomes = _refine_cars(flat, K, cfg, rc, timing, groups, probs)
         for i, o, car in zip(groups, outcomes, flat, strict=True):
-            if best[i] is None or o.iou_after > best[i][0].iou_after:
-                best[i] = (o, car)
-        if probs is not None:  # fitted to probabilities: record the binarised mask's IoUs
+            per_car[i].append((o, car))
+        if any(isinstance(c, ExpectedRule) for c in choices):
+            # the candidates' hard IoUs against the binarised mask at their refined poses
             tic = time.perf_counter()
-            _binary_ious([b for i, b in enumerate(best) if windows[i] is not None], K)
+            iou = native_ious(flat, K, np.stack([o.R for o in outcomes]),
+                              np.stack([o.t for o in outcomes]))
+            cand_ious = [iou[groups == i] for i in range(len(cars))]
             timing["nmr"] += time.perf_counter() - tic
+    results = []
+    for choice in choices:
+        out = list(kept)
+        starts: list[np.ndarray | None] = [None] * len(dets)
+        chosen = _assemble(choice, per_car,
+                           None if cand_ious is None else
+                           [(dets[j], cand_ious[i]) for i, j in enumerate(idx)],
+                           [w is not None for w in windows], K, timing) if cars else []
         for i, j in enumerate(idx):
-            o, car = best[i]
+            o, car = chosen[i]
             d = dets[j]
             before = d.refine.iou_before
             before = o.iou_start if before is None else before
@@ -253,14 +330,15 @@ def refine_detections(im: ImageDetections, models: Mapping[int, Any],
             out[j] = dataclasses.replace(d, pose=pose, quat=q, model_id=int(car.model_id),
                                          class_prob=float(prob), refine=info)
             starts[j] = o.t_start
-    res = im.replace_detections(out)
-    if cfg.fusion is not None and cfg.nmr:
-        from nmr6d.refine.fusion import fuse_detections
+        res = im.replace_detections(out)
+        if cfg.fusion is not None and cfg.nmr:
+            from nmr6d.refine.fusion import fuse_detections
 
-        tic = time.perf_counter()
-        res = fuse_detections(res, starts, fusion_calibration(cfg.fusion), models)
-        timing["nmr"] += time.perf_counter() - tic
-    return res, timing
+            tic = time.perf_counter()
+            res = fuse_detections(res, starts, fusion_calibration(cfg.fusion), models)
+            timing["nmr"] += time.perf_counter() - tic
+        results.append(res)
+    return results, timing
 
 
 # --------------------------------------------------------------------------------------------
@@ -361,4 +439,5 @@ def refine(data: str | os.PathLike, detections: str | os.PathLike, out: str | os
     return res
 
 
-__all__ = ["load_models", "refine", "refine_detections", "refine_task"]
+__all__ = ["load_models", "refine", "refine_detections", "refine_detections_choices",
+           "refine_task"]

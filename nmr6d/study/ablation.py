@@ -265,15 +265,23 @@ def dataset(work: Path, name: str, n: int, seed: int) -> tuple[Path, Any, Scorer
     return d, load_kaggle(d), Scorer(d)
 
 
+def split_start(work: Path, name: str, n: int, seed: int, checkpoint: Path, W: int
+                ) -> tuple[Path, Any, Scorer, dict[str, ImageDetections]]:
+    """The ``n``-image quarter-scale synthetic set of ``seed`` under ``work/name``, the
+    detector ``checkpoint``'s predictions on it (``predict_dhbm``) and their GSI output
+    (``gsi``): what the refiner's rows start from."""
+    data, ds, sc = dataset(work, name, n, seed)
+    pred = work / name / "predict_dhbm"
+    predict(data, checkpoint, pred, workers=W, progress=False)
+    gsi, _ = run_refine(data, pred, work / name / "gsi", {}, "paper", False, W)
+    return data, ds, sc, gsi
+
+
 def validation_start(work: Path, n: int, checkpoint: Path,
                      W: int) -> tuple[Path, Any, Scorer, dict[str, ImageDetections]]:
-    """The validation set (seed :data:`VAL_SEED`), the detector ``checkpoint``'s predictions
-    on it and their GSI output (what sections 1 and 2 start from)."""
-    vdata, vds, vsc = dataset(work, "val", n, VAL_SEED)
-    vpred = work / "val" / "predict_dhbm"
-    predict(vdata, checkpoint, vpred, workers=W, progress=False)
-    vgsi, _ = run_refine(vdata, vpred, work / "val" / "gsi", {}, "paper", False, W)
-    return vdata, vds, vsc, vgsi
+    """The validation set (seed :data:`VAL_SEED`, ``work/val``), the detector ``checkpoint``'s
+    predictions on it and their GSI output (what sections 1 and 2 start from)."""
+    return split_start(work, "val", n, VAL_SEED, checkpoint, W)
 
 
 def settings_section(vdata: Path, vds: Any, vsc: Scorer, vgsi: dict[str, ImageDetections],
