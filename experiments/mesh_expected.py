@@ -25,60 +25,9 @@ from typing import Any
 from nmr6d.demo import DEMO_CHECKPOINT
 from nmr6d.refine.settings import DEFAULT_PRESET, PRESETS
 from nmr6d.study.ablation import HELD_OUT_SEED, VAL_SEED, save, split_start
-from nmr6d.study.mesh_expected import agrees, choose, gains, held_out_rows, validation_rows
+from nmr6d.study.mesh_expected import choose, held_out_rows, markdown, validation_rows
 
 RESULTS = Path(__file__).resolve().parent / "results"
-
-
-def _table(rows: dict[str, Any], base: str = "top-1") -> list[str]:
-    g = gains(rows, base)
-    out = ["| mesh (the default settings) | A3DP-Rel | A3DP-Abs | vs top-1: Rel | Abs | "
-           "median rel. t error | mean mesh-mask IoU | s / image |", "|---|" + "---|" * 7]
-    for n, r in rows.items():
-        s = "-" if r["seconds"] is None else f"{r['seconds']:.2f}"
-        d = g[n]
-        vs = ("-", "-") if n == base else (f"{d['rel']:+.4f} ({d['rel_pct']:+.1f} %)",
-                                           f"{d['abs']:+.4f} ({d['abs_pct']:+.1f} %)")
-        out.append(f"| {n} | {r['rel']:.4f} | {r['abs']['AP']:.4f} | {vs[0]} | {vs[1]} | "
-                   f"{r['median_rel_t_error']:.4f} | {r['iou']:.3f} | {s} |")
-    return out
-
-
-def markdown(rep: dict[str, Any]) -> str:
-    lines = ["# `--mesh-choice expected`: chosen on validation, reported on held-out", "",
-             "Commands: " + "; ".join(f"`{c}`" for c in rep["commands"]), "",
-             "The shipped detector (`nmr6d/assets/detector_demo.pt`), its GSI output, the "
-             "default refiner settings, NMR alone (the ablation's section 2). `expected t`: "
-             "the car's translation is the weighted mean of its K candidates' refined "
-             "translations (weights p: the detector's sub-class probabilities, iou: each "
-             "candidate's refined hard IoU against the binarised mask, p*iou; the mean in "
-             "metres or in image-aligned (x/z, y/z, ln z)); its rotation, model id and class "
-             "probability from the candidate of the best refined IoU (`pose of best`) or the "
-             "first (`pose of top-1`); the IoU recorded is the fused pose's. `every candidate "
-             "refined`: `--mesh-choice refined`. Seconds: per image of the refiner run "
-             "behind the row (one run gives all rows of a K), measured while other jobs "
-             "shared the two cores.", ""]
-    v = rep.get("validation")
-    if v:
-        lines += [f"## Validation (seed {v['seed']}, {v['images']} images)", "",
-                  *_table(v["rows"]), "",
-                  f"Chosen ({v['chosen']['how']}): **{v['chosen']['row']}**.", ""]
-    h = rep.get("held_out")
-    if h and v:
-        gv, gh = gains(v["rows"]), gains(h["rows"])
-        row = v["chosen"]["row"]
-        ok = agrees(gv[row], gh[row])
-        lines += [f"## Held-out (seed {h['seed']}, the first {h['images']} images)", "",
-                  *_table(h["rows"]), "",
-                  f"Over top-1, the chosen row gains A3DP-Rel {gv[row]['rel']:+.4f} "
-                  f"({gv[row]['rel_pct']:+.1f} %) / A3DP-Abs {gv[row]['abs']:+.4f} "
-                  f"({gv[row]['abs_pct']:+.1f} %) on validation and {gh[row]['rel']:+.4f} "
-                  f"({gh[row]['rel_pct']:+.1f} %) / {gh[row]['abs']:+.4f} "
-                  f"({gh[row]['abs_pct']:+.1f} %) on held-out: the held-out set "
-                  + ("agrees" if ok else "does not agree") + " (same sign on both metrics), "
-                  f"at {h['rows'][row]['seconds'] / max(h['rows']['top-1']['seconds'], 1e-9):.1f}"
-                  "x top-1's refiner time.", ""]
-    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -220,3 +220,22 @@ def test_the_mesh_choice_and_the_rule_are_in_the_stage_key(monkeypatch):
     before = e.to_json()
     monkeypatch.setattr(ex, "CHOSEN", ex.ExpectedRule("iou", "metres", "top-1"))
     assert e.to_json() != before  # a changed rule is not resumed
+
+
+# --- the choice on validation -----------------------------------------------------------------
+
+
+def test_the_choice_is_the_best_a3dp_rel_among_the_expected_rows():
+    from nmr6d.study.mesh_expected import agrees, choice_name, choose
+
+    def row(rel):
+        return {"rel": rel, "abs": {"AP": 0.1}}
+
+    a, b = ex.RULES[0], ex.RULES[3]
+    rows = {"top-1": row(0.9), choice_name(5, "refined"): row(0.8),
+            choice_name(3, a): row(0.2), choice_name(5, b): row(0.3), choice_name(5, a): row(0.1)}
+    c = choose(rows)
+    assert c["row"] == choice_name(5, b) and c["K"] == 5
+    assert ex.ExpectedRule(**c["rule"]) == b
+    assert agrees({"rel": 0.01, "abs": 0.002}, {"rel": 0.003, "abs": 0.0001})
+    assert not agrees({"rel": 0.01, "abs": 0.002}, {"rel": 0.003, "abs": -0.0001})

@@ -161,5 +161,58 @@ def agrees(val: Mapping[str, float], held: Mapping[str, float]) -> bool:
                 and np.sign(val["abs"]) == np.sign(held["abs"]))
 
 
+def _table(rows: Mapping[str, Any], base: str = "top-1") -> list[str]:
+    g = gains(rows, base)
+    out = ["| mesh (the default settings) | A3DP-Rel | A3DP-Abs | vs top-1: Rel | Abs | "
+           "median rel. t error | mean mesh-mask IoU | s / image |", "|---|" + "---|" * 7]
+    for n, r in rows.items():
+        s = "-" if r["seconds"] is None else f"{r['seconds']:.2f}"
+        d = g[n]
+        vs = ("-", "-") if n == base else (f"{d['rel']:+.4f} ({d['rel_pct']:+.1f} %)",
+                                           f"{d['abs']:+.4f} ({d['abs_pct']:+.1f} %)")
+        out.append(f"| {n} | {r['rel']:.4f} | {r['abs']['AP']:.4f} | {vs[0]} | {vs[1]} | "
+                   f"{r['median_rel_t_error']:.4f} | {r['iou']:.3f} | {s} |")
+    return out
+
+
+def markdown(rep: Mapping[str, Any]) -> str:
+    """The report (:data:`experiments/results/mesh_expected.md`) of ``rep`` (the JSON the
+    script writes: commands, validation rows and choice, held-out rows)."""
+    lines = ["# `--mesh-choice expected`: chosen on validation, reported on held-out", "",
+             "Commands: " + "; ".join(f"`{c}`" for c in rep["commands"]), "",
+             "The shipped detector (`nmr6d/assets/detector_demo.pt`), its GSI output, the "
+             "default refiner settings, NMR alone (the ablation's section 2). `expected t`: "
+             "the car's translation is the weighted mean of its K candidates' refined "
+             "translations (weights p: the detector's sub-class probabilities, iou: each "
+             "candidate's refined hard IoU against the binarised mask, p*iou; the mean in "
+             "metres or in image-aligned (x/z, y/z, ln z)); its rotation, model id and class "
+             "probability from the candidate of the best refined IoU (`pose of best`) or the "
+             "first (`pose of top-1`); the IoU recorded is the fused pose's. `every candidate "
+             "refined`: `--mesh-choice refined`. Seconds: per image of the refiner run "
+             "behind the row (one run gives all rows of a K), measured while other jobs "
+             "shared the two cores.", ""]
+    v = rep.get("validation")
+    if v:
+        lines += [f"## Validation (seed {v['seed']}, {v['images']} images)", "",
+                  *_table(v["rows"]), "",
+                  f"Chosen ({v['chosen']['how']}): **{v['chosen']['row']}**.", ""]
+    h = rep.get("held_out")
+    if h and v:
+        gv, gh = gains(v["rows"]), gains(h["rows"])
+        row = v["chosen"]["row"]
+        ok = agrees(gv[row], gh[row])
+        lines += [f"## Held-out (seed {h['seed']}, the first {h['images']} images)", "",
+                  *_table(h["rows"]), "",
+                  f"Over top-1, the chosen row gains A3DP-Rel {gv[row]['rel']:+.4f} "
+                  f"({gv[row]['rel_pct']:+.1f} %) / A3DP-Abs {gv[row]['abs']:+.4f} "
+                  f"({gv[row]['abs_pct']:+.1f} %) on validation and {gh[row]['rel']:+.4f} "
+                  f"({gh[row]['rel_pct']:+.1f} %) / {gh[row]['abs']:+.4f} "
+                  f"({gh[row]['abs_pct']:+.1f} %) on held-out: the held-out set "
+                  + ("agrees" if ok else "does not agree") + " (same sign on both metrics), "
+                  f"at {h['rows'][row]['seconds'] / max(h['rows']['top-1']['seconds'], 1e-9):.1f}"
+                  "x top-1's refiner time.", ""]
+    return "\n".join(lines)
+
+
 __all__ = ["KS", "agrees", "choices_task", "choice_name", "choose", "expected_rows", "gains",
-           "held_out_rows", "refine_choices", "validation_rows"]
+           "held_out_rows", "markdown", "refine_choices", "validation_rows"]
