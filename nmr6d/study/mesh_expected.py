@@ -171,7 +171,7 @@ def _table(rows: Mapping[str, Any], base: str = "top-1") -> list[str]:
         vs = ("-", "-") if n == base else (f"{d['rel']:+.4f} ({d['rel_pct']:+.1f} %)",
                                            f"{d['abs']:+.4f} ({d['abs_pct']:+.1f} %)")
         out.append(f"| {n} | {r['rel']:.4f} | {r['abs']['AP']:.4f} | {vs[0]} | {vs[1]} | "
-                   f"{r['median_rel_t_error']:.4f} | {r['iou']:.3f} | {s} |")
+                   f"{r['median_rel_t_error']:.4f} | {r['iou']['mean_after']:.3f} | {s} |")
     return out
 
 
