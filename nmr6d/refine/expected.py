@@ -59,9 +59,11 @@ class ExpectedRule:
 RULES: tuple[ExpectedRule, ...] = tuple(
     ExpectedRule(w, s, p) for w, s, p in itertools.product(WEIGHTINGS, SPACES, POSES))
 
-#: The rule ``--mesh-choice expected`` uses (chosen on the validation split:
-#: experiments/results/mesh_expected.md).
-CHOSEN = ExpectedRule("p", "image", "best")
+#: The rule ``--mesh-choice expected`` uses: the best A3DP-Rel on the validation split among
+#: :data:`RULES` (experiments/results/mesh_expected.md: top-5 0.1392 against top-1's 0.1327;
+#: the pose of the best refined IoU gave 0.1387 with a better A3DP-Abs, 0.1162 against 0.1130,
+#: but the settings are chosen by A3DP-Rel).
+CHOSEN = ExpectedRule("p", "image", "top-1")
 
 
 def candidate_weights(probs: Sequence[float], ious: Sequence[float], weights: str

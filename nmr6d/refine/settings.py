@@ -138,9 +138,11 @@ DEFAULT_PRESET = "default"
 
 
 # The mesh each preset refines: the predicted sub-class. On the validation set, with the
-# default settings, only top-3 screened beat it on both metrics, by +0.0001 A3DP-Rel (+0.1 %)
-# and +3.9 % A3DP-Abs, a difference 100 images do not resolve (ablation section 2,
-# docs/pipeline.md): --top-k is the option.
+# default settings, top-3 screened beat it on both metrics by +0.0001 A3DP-Rel (+0.1 %) and
+# +3.9 % A3DP-Abs, a difference 100 images do not resolve (ablation section 2), and top-5
+# expected by +4.9 % / +1.8 % (+4.1 % / +0.2 % on held-out), at 5-6x the refiner's time, over
+# the pipeline's time budget (experiments/results/mesh_expected.md, docs/pipeline.md):
+# --top-k / --mesh-choice are the options.
 PRESET_MESH: dict[str, dict[str, Any]] = {
     "paper": {"top_k": 1, "mesh_choice": "refined"},
     "default": {"top_k": 1, "mesh_choice": "refined"},
