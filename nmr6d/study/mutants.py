@@ -256,7 +256,8 @@ MUTATIONS: tuple[Mutation, ...] = (
              issue=True),
     # -- the refine stage ----------------------------------------------------------------------
     Mutation("stage-top-k-worst", "refine-stage", "nmr6d/refine/stage.py",
-             "o.iou_after > best[i][0].iou_after", "o.iou_after < best[i][0].iou_after",
+             "if o.iou_after > cands[best][0].iou_after:",
+             "if o.iou_after < cands[best][0].iou_after:",
              "--top-k keeps the candidate mesh of the worst refined IoU", STAGE, issue=True),
     Mutation("stage-drops-failed-image", "refine-stage", "nmr6d/refine/stage.py",
              "            res[iid] = im.replace_detections([d.kept(S_SKIPPED, "
@@ -265,6 +266,14 @@ MUTATIONS: tuple[Mutation, ...] = (
              "",
              "an image that failed is dropped from the stage's outputs instead of kept with "
              "its reason", STAGE, issue=True),
+    Mutation("stage-expected-iou-unfused", "refine-stage", "nmr6d/refine/stage.py",
+             "        measure = list(range(len(chosen)))\n", "        measure = []\n",
+             "--mesh-choice expected records the fitted IoU of a candidate, not the "
+             "binarised mask's at the averaged pose", ("tests/test_mesh_expected.py",)),
+    Mutation("expected-weights-unnormalised", "refine-stage", "nmr6d/refine/expected.py",
+             "    w = w / w.sum()\n", "",
+             "the expected translation's weights are not normalised (the mean shrinks "
+             "towards the camera)", ("tests/test_mesh_expected.py",)),
     Mutation("stage-iou-before-overwritten", "refine-stage", "nmr6d/refine/stage.py",
              "before = o.iou_start if before is None else before",
              "before = o.iou_start",
