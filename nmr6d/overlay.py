@@ -82,11 +82,41 @@ def outline(mask: np.ndarray, width: int = 1) -> np.ndarray:
     return (cv2.dilate(m, k) > 0) & ~(cv2.erode(m, np.ones((3, 3), np.uint8)) > 0)
 
 
+def legend_items(labelled: bool) -> list[tuple[tuple[int, int, int], str]]:
+    """The legend's (BGR colour, label) rows: what :func:`draw_overlay` paints."""
+    after = ([(NO_CRITERION_BGR, "after: no criterion met"),
+              (criterion_colour(0), "after: c0 (loosest) met"),
+              (criterion_colour(9), "after: c9 (strictest) met")] if labelled else
+             [(NO_GT_BGR, "after refinement (no labels)")])
+    return [(MASK_BGR, "detector's mask"), (BEFORE_BGR, "mesh before refinement"), *after]
+
+
+def draw_legend(img: np.ndarray, labelled: bool) -> np.ndarray:
+    """Draw the legend in the image's top-left corner (BGR uint8, in place; the top rows of a
+    road frame hold sky, no car): a swatch and a label per colour, sized with the image
+    (a quarter-scale Kaggle frame, 846 px wide, at scale 1)."""
+    H, W = img.shape[:2]
+    s = max(W / 846.0, 0.4)
+    font, fs, th = cv2.FONT_HERSHEY_SIMPLEX, 0.4 * s, max(1, round(s))
+    row, pad, sw = max(int(15 * s), 8), max(int(5 * s), 2), max(int(12 * s), 5)
+    items = legend_items(labelled)
+    tw = max(cv2.getTextSize(t, font, fs, th)[0][0] for _, t in items)
+    x1, y1 = min(W, 2 * pad + sw + pad + tw), min(H, pad + row * len(items) + pad)
+    img[:y1, :x1] = (0.3 * img[:y1, :x1]).astype(np.uint8)
+    for k, (colour, text) in enumerate(items):
+        y = pad + k * row
+        cv2.rectangle(img, (pad, y + 2), (pad + sw, y + row - 3), colour, -1)
+        cv2.putText(img, text, (2 * pad + sw, y + row - 4), font, fs, (255, 255, 255), th,
+                    cv2.LINE_AA)
+    return img
+
+
 def draw_overlay(image_rgb: np.ndarray, before: ImageDetections, after: ImageDetections,
-                 models: Mapping[int, object], gt: Sequence[CarPose] | None = None
-                 ) -> np.ndarray:
+                 models: Mapping[int, object], gt: Sequence[CarPose] | None = None,
+                 with_legend: bool = True) -> np.ndarray:
     """The overlay (BGR uint8, the image's size) of one image: ``before`` / ``after`` are the
-    same detections before and after refinement (same order), ``models`` id -> CarModel."""
+    same detections before and after refinement (same order), ``models`` id -> CarModel;
+    ``with_legend``: the colours explained in the top-left corner (:func:`draw_legend`)."""
     img = (0.55 * np.asarray(image_rgb, np.float32)[:, :, ::-1]).astype(np.uint8)
     H, W = img.shape[:2]
     for d in after.detections:  # the detector's masks, translucent
@@ -100,7 +130,7 @@ def draw_overlay(image_rgb: np.ndarray, before: ImageDetections, after: ImageDet
     for m, c in zip(_silhouettes(after, models), crit, strict=True):
         if m is not None:
             img[outline(m, 1)] = NO_GT_BGR if c is None else criterion_colour(c)
-    return img
+    return draw_legend(img, gt is not None) if with_legend else img
 
 
 def write_overlays(folder: str | os.PathLike, images: Mapping[str, np.ndarray],
@@ -123,7 +153,8 @@ def write_stage_overlays(data: str | os.PathLike, before: str | os.PathLike,
     """The overlays of a run: the detections of stage folder (or file) ``before`` (e.g. the
     run's predict_0) and ``after`` (refine_0) on the images of ``data`` (its labels, when it has
     them, colour the refined outlines), one image at a time, into ``folder/<ImageId>.png`` with
-    the colours explained in ``folder/legend.txt``; returns the image paths."""
+    the colours drawn in each image's corner and explained in ``folder/legend.txt``; returns
+    the image paths."""
     from nmr6d.data import load_kaggle
     from nmr6d.detections import read_detections
     from nmr6d.fsutil import atomic_write_text
@@ -147,5 +178,5 @@ def legend() -> str:
             "orange -> green = criterion c0 -> c9 met; blue fill: the detector's mask")
 
 
-__all__ = ["criterion_colour", "draw_overlay", "legend", "outline", "strictest_criteria",
-           "write_overlays", "write_stage_overlays"]
+__all__ = ["criterion_colour", "draw_legend", "draw_overlay", "legend", "legend_items",
+           "outline", "strictest_criteria", "write_overlays", "write_stage_overlays"]
