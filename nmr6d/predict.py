@@ -147,8 +147,9 @@ def predict_image(model: DualHeadsDetector, image: np.ndarray, K: Intrinsics,
     x, tf = prepare_image(image, cfg)
     Kn = net_intrinsics(K, tf)
     Kt = torch.tensor([[Kn.fx, Kn.fy, Kn.cx, Kn.cy]], dtype=torch.float32)
-    det = model.detect(x[None], Kt, valid_size=[(tf.width, tf.height)],
-                       score_threshold=score_threshold)[0]
+    with torch.inference_mode():
+        det = model.detect(x[None], Kt, valid_size=[(tf.width, tf.height)],
+                           score_threshold=score_threshold)[0]
     H, W = image.shape[:2]
     frame = Frame(frame_scale(K))
     boxes = tf.boxes_to_image(det.boxes.double()).numpy()
@@ -195,12 +196,12 @@ def predict_dataset(model: DualHeadsDetector, ds: KaggleDataset,
 
 @functools.lru_cache(maxsize=4)
 def _cached_detector(ckpt: str, digest: str = "") -> DualHeadsDetector:
-    # keyed by the checkpoint's content digest too: a retrained file is loaded again
+    # keyed by the checkpoint's content digest too: a retrained file is loaded again; prepared
+    # for inference once per process (batch norms folded, channels-last: float rounding only)
     from nmr6d.checkpoint import load_detector
+    from nmr6d.detector.inference import inference_model
 
-    model = load_detector(ckpt)
-    model.eval()
-    return model
+    return inference_model(load_detector(ckpt))
 
 
 @functools.lru_cache(maxsize=4)

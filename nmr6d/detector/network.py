@@ -83,8 +83,21 @@ class Backbone(nn.Module):
         c5 = self.layer4(c4)
         p = self.lat[3](c5)
         for lat, c in ((self.lat[2], c4), (self.lat[1], c3), (self.lat[0], c2)):
-            p = lat(c) + F.interpolate(p, size=c.shape[-2:], mode="nearest")
+            p = _add_upsampled(lat(c), p)
         return c1, self.smooth(p)
+
+
+def _add_upsampled(fine: torch.Tensor, coarse: torch.Tensor) -> torch.Tensor:
+    """``fine + F.interpolate(coarse, size=fine.shape[-2:], mode="nearest")``; when ``fine`` is
+    exactly twice ``coarse`` (the padded input's usual case) added in place into ``fine``
+    without building the upsampled map (nearest at 2x repeats each cell 2 x 2: the same sums).
+    In place only without autograd (``fine`` is a fresh conv output, needed by no backward)."""
+    B, C, h, w = coarse.shape
+    if (fine.shape[-2:] == (2 * h, 2 * w) and not torch.is_grad_enabled()
+            and fine.dtype == coarse.dtype):
+        fine.view(B, C, h, 2, w, 2).add_(coarse[:, :, :, None, :, None])
+        return fine
+    return fine + F.interpolate(coarse, size=fine.shape[-2:], mode="nearest")
 
 
 @dataclass
@@ -142,13 +155,21 @@ class RoIHeads(nn.Module):
         nn.init.normal_(self.trans[-1].weight, std=0.01)
         nn.init.zeros_(self.trans[-1].bias)
 
-    def forward(self, dense: DenseOutput, rois: torch.Tensor, K: torch.Tensor) -> RoIOutput:
-        """rois (K, 5) (batch, u0, v0, u1, v1) network px; K (K, 4) per-RoI (fx, fy, cx, cy)."""
+    def features(self, dense: DenseOutput, rois: torch.Tensor) -> torch.Tensor:
+        """The RoI features (K, fpn_channels + widths[0], roi_size, roi_size) of ``rois``."""
         cfg = self.cfg
         st = dense.stride
-        f = torch.cat([
+        return torch.cat([
             roi_align(dense.p2, rois, cfg.roi_size, 1.0 / st, cfg.sampling_ratio),
             roi_align(dense.c1, rois, cfg.roi_size, 2.0 / st, cfg.sampling_ratio)], 1)
+
+    def mask_logits(self, dense: DenseOutput, rois: torch.Tensor) -> torch.Tensor:
+        """The mask head alone: logits (K, M, M) of ``rois``, equal to ``forward``'s."""
+        return self.mask(self.features(dense, rois))[:, 0]
+
+    def forward(self, dense: DenseOutput, rois: torch.Tensor, K: torch.Tensor) -> RoIOutput:
+        """rois (K, 5) (batch, u0, v0, u1, v1) network px; K (K, 4) per-RoI (fx, fy, cx, cy)."""
+        f = self.features(dense, rois)
         mask = self.mask(f)[:, 0]
         h = self.pose_fc(self.pose_conv(f).flatten(1))
         bw = box_world(rois[:, 1:].to(f.dtype), K.to(f.dtype))
@@ -164,6 +185,10 @@ class DualHeadsDetector(nn.Module):
     :class:`RoIOutput`; :meth:`detect` does both and decodes.
     """
 
+    # the memory format the normalised input is put in (channels-last for a model whose weights
+    # are, :func:`nmr6d.detector.inference.inference_model`)
+    input_memory_format: torch.memory_format = torch.contiguous_format
+
     def __init__(self, cfg: DetectorConfig | None = None) -> None:
         super().__init__()
         self.cfg = cfg or DetectorConfig()
@@ -177,7 +202,7 @@ class DualHeadsDetector(nn.Module):
         self.roi_heads = RoIHeads(c)
 
     def forward(self, images: torch.Tensor) -> DenseOutput:
-        x = (images.float() - _MEAN) / _STD
+        x = ((images.float() - _MEAN) / _STD).contiguous(memory_format=self.input_memory_format)
         c1, p2 = self.backbone(x)
         o = self.center(p2)
         return DenseOutput(o[:, :1], o[:, 1:3], o[:, 3:5], c1, p2, 4)
@@ -226,7 +251,8 @@ class DualHeadsDetector(nn.Module):
                       sizes: Sequence[tuple[int, int]]) -> list[torch.Tensor]:
         """One mask-box pass (see ``DetectorConfig.box_refine``); boxes per image, network px."""
         grown = [grow_boxes(b, self.cfg.box_refine_grow, sizes[i]) for i, b in enumerate(boxes)]
-        masks = self.roi_heads(dense, rois_from_boxes(grown), K).mask_logits > 0.0
+        # only the masks are used: the pose heads' work on the grown boxes would be thrown away
+        masks = self.roi_heads.mask_logits(dense, rois_from_boxes(grown)) > 0.0
         tight = mask_boxes(masks, torch.cat(grown) if grown else torch.zeros((0, 4)))
         keep = masks.flatten(1).any(1)
         out, start = [], 0
@@ -301,7 +327,7 @@ def decode_centers(dense: DenseOutput, sizes: Sequence[tuple[int, int]], thresho
                    max_detections: int) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
     """Heatmap peaks -> per-image boxes (n, 4) network px and scores (n,), best first."""
     st = dense.stride
-    hm = dense.heatmap.sigmoid()
+    hm = dense.heatmap.contiguous().sigmoid()  # a channel slice: max_pool2d is slow on it
     peak = (F.max_pool2d(hm, 3, 1, 1) == hm) & (hm >= threshold)
     B, _, h, w = hm.shape
     boxes, scores = [], []
