@@ -55,7 +55,9 @@ def test_inference_model_keeps_the_detections(images):
             assert a.box == b.box and a.score == b.score and np.array_equal(a.pose, b.pose)
             assert np.array_equal(a.mask_probs, b.mask_probs)
             # folded and channels-last: float rounding only
-            assert np.array_equal(a.mask_window, c.mask_window) and a.mask_origin == c.mask_origin
+            W, H = r.width, r.height
+            flips = np.count_nonzero(a.full_mask(W, H) != c.full_mask(W, H))
+            assert flips <= tol["mask_pixels"]
             assert a.model_id == c.model_id
             assert [m for m, _ in a.top_models] == [m for m, _ in c.top_models]
             assert np.abs(np.subtract(a.box, c.box)).max() <= tol["box"]

@@ -20,12 +20,15 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval
 from .network import BasicBlock, DualHeadsDetector
 
 # The largest change of predict's outputs (data-image px, [0, 1] scores and probabilities,
-# quaternion components, radians / metres, u8 mask-probability steps) that inference_model may
-# bring, held by tests/test_detector_inference.py on the shipped detector (measured: boxes
-# 2e-4 px, scores 3e-7, poses 4e-5, masks equal, mask probabilities 1 step in 255); a few
-# times the measured values, far below anything the refiner or the metrics resolve.
+# quaternion components, radians / metres, u8 mask-probability steps, pasted mask pixels per
+# car) that inference_model may bring, held by tests/test_detector_inference.py on the shipped
+# detector. Measured on 40 synthetic images (experiments/results/bench_predict.md): boxes
+# 2e-4 px, scores 3e-7, poses 8e-5, mask probabilities 1 step in 255, every pasted mask the
+# same pixels (one of 248 in a window one pixel wider: its box edge moved 2e-4 px across a
+# pixel boundary). The bounds are a few times those, far below what the refiner or the
+# metrics resolve.
 INFERENCE_TOLERANCES = {"box": 2e-3, "score": 5e-6, "class_prob": 5e-6, "quat": 1e-4,
-                        "pose": 5e-4, "mask_probs_u8": 1}
+                        "pose": 5e-4, "mask_probs_u8": 1, "mask_pixels": 2}
 
 
 def _fold_sequential(seq: nn.Sequential) -> None:
