@@ -44,7 +44,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -294,6 +293,7 @@ def main(argv: list[str] | None = None) -> int:
     cases.append(("Kaggle crop 846x308", v5, f5, crop, False))
     for name, (v, f) in (("1k faces", (v1, f1)), ("20k faces", (v20, f20))):
         cases.append((f"{name} 256^2", v, f, framed_view(v, f, 256), False))
+    load0 = os.getloadavg()
     passes: list[list[dict]] = []
     for k in range(args.passes):
         rows_k: list[dict] = []
@@ -334,6 +334,7 @@ def main(argv: list[str] | None = None) -> int:
         v256 = framed_view(v5, f5, 256)
         external = {"version": version, **mb.compare(v5, f5, v256, reps=5)}
         print(f"mitsuba {version}: {external['fwd_bwd_ms']:.1f} ms", flush=True)
+    args.load = (load0, os.getloadavg())
     md = markdown(rows, _meta(args), checks) + "\n".join(mitsuba_section(external, c256)) + "\n"
     print(md)
     atomic_write_text(args.out / "bench_raster.md", md)
@@ -345,9 +346,16 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _meta(args) -> dict:
-    return {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
-            "warp": wp.config.version, "torch": torch.__version__, "reps": args.reps,
-            "passes": args.passes}
+    from nmr6d.study.pipeline_bench import cpu_model
+
+    load = getattr(args, "load", None)
+    where = f"{cpu_model()}, {os.cpu_count()} cores"
+    if load is not None:
+        where += f", load average before {load[0][0]:.2f}, after {load[1][0]:.2f} (1 min)"
+    return {"machine": where, "warp": wp.config.version, "torch": torch.__version__,
+            "reps": args.reps, "passes": args.passes,
+            "load_before": None if load is None else load[0],
+            "load_after": None if load is None else load[1]}
 
 
 if __name__ == "__main__":
