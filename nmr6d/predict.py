@@ -17,9 +17,10 @@ import functools
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
+import torch
 
 from nmr6d import outdir
 from nmr6d.data import KaggleDataset, frame_scale, load_kaggle
@@ -34,16 +35,12 @@ from nmr6d.detections import (
     with_failed,
     write_stage_outputs,
 )
+from nmr6d.detector import DualHeadsDetector, net_intrinsics, paste_mask, prepare_image
 from nmr6d.geometry import Intrinsics
 from nmr6d.predict_cli import register  # the command line, kept light (re-exported)
 from nmr6d.provenance import data_record
 from nmr6d.resolution import InputResolution, checkpoint_resolution, image_intrinsics
 from nmr6d.runner import file_digest, map_images, report_failures
-
-if TYPE_CHECKING:  # torch and the detector load when there is work (--help stays light)
-    import torch
-
-    from nmr6d.detector import DualHeadsDetector
 
 # --------------------------------------------------------------------------------------------
 # Zero-copy hand-over to Warp
@@ -68,8 +65,6 @@ class DetectionBatch:
     masks: torch.Tensor
 
     def __post_init__(self) -> None:
-        import torch
-
         want = {"image_index": torch.int32, "boxes": torch.float32, "scores": torch.float32,
                 "model_ids": torch.int32, "quats": torch.float32, "t": torch.float32,
                 "masks": torch.uint8}
@@ -84,8 +79,6 @@ class DetectionBatch:
     @staticmethod
     def from_records(images: Sequence[ImageDetections]) -> DetectionBatch:
         """Stack the detections of images of one size (masks decoded to full frames)."""
-        import torch
-
         sizes = {(r.width, r.height) for r in images}
         if len(sizes) > 1:
             raise ValueError(f"a DetectionBatch needs images of one size, got {sorted(sizes)}")
@@ -137,9 +130,6 @@ def predict_image(model: DualHeadsDetector, image: np.ndarray, K: Intrinsics,
     what brings the image to the checkpoint's resolution, :mod:`nmr6d.resolution`). Boxes and
     masks in the image's frame (px), areas in full-resolution px; poses in the camera frame
     (radians, metres)."""
-    import torch
-
-    from nmr6d.detector import net_intrinsics, paste_mask, prepare_image
 
     cfg = model.cfg
     if input_scale is not None and float(input_scale) != cfg.input_scale:
