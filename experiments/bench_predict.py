@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -65,27 +64,6 @@ def serve(args: argparse.Namespace) -> int:
         print(json.dumps({"image": iid, "seconds": secs, "cpu": cpu, "result": r["image"]}),
               flush=True)
     return 0
-
-
-class Worker:
-    def __init__(self, code: Path, settings: dict[str, Any], data: Path):
-        env = dict(os.environ, PYTHONPATH=str(code))
-        self.proc = subprocess.Popen(
-            [sys.executable, str(Path(__file__).resolve()), "--serve", "--data", str(data),
-             "--settings", json.dumps(settings)],
-            env=env, cwd=str(code), stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-
-    def predict(self, iid: str) -> dict[str, Any]:
-        self.proc.stdin.write(iid + "\n")
-        self.proc.stdin.flush()
-        line = self.proc.stdout.readline()
-        if not line:
-            raise RuntimeError(f"worker ended on image {iid} (exit {self.proc.wait()})")
-        return json.loads(line)
-
-    def close(self) -> None:
-        self.proc.stdin.close()
-        self.proc.wait()
 
 
 def compare(a: dict[str, dict], b: dict[str, dict]) -> dict[str, Any]:
@@ -151,32 +129,15 @@ def main(argv: list[str] | None = None) -> int:
     if not (data / "train.csv").is_file():
         synth.generate_dataset(data, args.images, args.data_seed, 0.25, progress=False)
     ids = list(load_kaggle(data).image_ids)
-    variants: dict[str, tuple[Path, dict[str, Any]]] = {}
-    if args.baseline:
-        variants["baseline"] = (Path(args.baseline).resolve(), {})
-    variants["this"] = (HERE, {})
-    for t in args.tries:
-        name, js = t.split("=", 1)
-        variants[name] = (HERE, json.loads(js))
+    from nmr6d.study.abtest import ServeWorker, interleaved
+    from nmr6d.study.abtest import variants as make_variants
+
+    variants = make_variants(args.baseline, HERE, args.tries)
     names = list(variants)
-    workers = {n: Worker(c, s, data) for n, (c, s) in variants.items()}
-    for w in workers.values():  # warm-up: the model loaded, first-call allocations made
-        w.predict(ids[0])
-    load0 = os.getloadavg()
-    secs = {n: {i: [] for i in ids} for n in names}
-    cpus = {n: {i: [] for i in ids} for n in names}
-    results: dict[str, dict[str, dict]] = {n: {} for n in names}
-    for p in range(args.passes):
-        for k, iid in enumerate(ids):
-            for j in range(len(names)):
-                n = names[(j + k + p) % len(names)]
-                r = workers[n].predict(iid)
-                secs[n][iid].append(r["seconds"])
-                cpus[n][iid].append(r["cpu"])
-                results[n][iid] = r["result"]
-    load1 = os.getloadavg()
-    for w in workers.values():
-        w.close()
+    workers = {n: ServeWorker(__file__, c, ["--data", str(data), "--settings", json.dumps(s)])
+               for n, (c, s) in variants.items()}
+    vals, results, (load0, load1) = interleaved(workers, ids, args.passes, ("seconds", "cpu"))
+    secs, cpus = vals["seconds"], vals["cpu"]
     ref = names[0]
     wall = {n: np.array([min(secs[n][i]) for i in ids]) for n in names}
     cpu = {n: np.array([min(cpus[n][i]) for i in ids]) for n in names}

@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -60,27 +59,6 @@ def serve(args: argparse.Namespace) -> int:
         secs = time.perf_counter() - t0
         print(json.dumps({"image": iid, "seconds": secs, "result": r["image"]}), flush=True)
     return 0
-
-
-class Worker:
-    def __init__(self, code: Path, settings: dict[str, Any], args: argparse.Namespace):
-        env = dict(os.environ, PYTHONPATH=str(code))
-        self.proc = subprocess.Popen(
-            [sys.executable, str(Path(__file__).resolve()), "--serve", "--work", args.work,
-             "--settings", json.dumps(settings)],
-            env=env, cwd=str(code), stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-
-    def refine(self, iid: str) -> dict[str, Any]:
-        self.proc.stdin.write(iid + "\n")
-        self.proc.stdin.flush()
-        line = self.proc.stdout.readline()
-        if not line:
-            raise RuntimeError(f"worker ended on image {iid} (exit {self.proc.wait()})")
-        return json.loads(line)
-
-    def close(self) -> None:
-        self.proc.stdin.close()
-        self.proc.wait()
 
 
 def score(vdata: Path, results: dict[str, dict]) -> dict[str, Any]:
@@ -134,34 +112,15 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(args.work)
     vdata = validation_start(work, args.images, DEMO_CHECKPOINT, 1)[0]
     ids = sorted(read_detections(work / "val" / "gsi"))
-    variants: dict[str, tuple[Path, dict[str, Any]]] = {}
-    if args.baseline:
-        variants["baseline"] = (Path(args.baseline).resolve(), {})
-    if not args.no_this:
-        variants["this"] = (HERE, {})
-    for t in args.tries:
-        name, js = t.split("=", 1)
-        variants[name] = (HERE, json.loads(js))
+    from nmr6d.study.abtest import ServeWorker, interleaved
+    from nmr6d.study.abtest import variants as make_variants
+
+    variants = make_variants(args.baseline, HERE, args.tries, this=not args.no_this)
     names = list(variants)
-    workers = {n: Worker(c, s, args) for n, (c, s) in variants.items()}
-    for w in workers.values():  # warm-up: kernels compiled or loaded, meshes read
-        w.refine(ids[0])
-    load0 = os.getloadavg()
-    secs: dict[str, dict[str, list[float]]] = {n: {i: [] for i in ids} for n in names}
-    results: dict[str, dict[str, dict]] = {n: {} for n in names}
-    t0 = time.perf_counter()
-    for p in range(args.passes):
-        for k, iid in enumerate(ids):
-            for j in range(len(names)):
-                n = names[(j + k + p) % len(names)]
-                r = workers[n].refine(iid)
-                secs[n][iid].append(r["seconds"])
-                results[n][iid] = r["result"]
-        print(f"pass {p + 1} of {args.passes} done ({time.perf_counter() - t0:.0f} s)",
-              flush=True)
-    load1 = os.getloadavg()
-    for w in workers.values():
-        w.close()
+    workers = {n: ServeWorker(__file__, c, ["--work", args.work, "--settings", json.dumps(s)])
+               for n, (c, s) in variants.items()}
+    vals, results, (load0, load1) = interleaved(workers, ids, args.passes, progress=True)
+    secs = vals["seconds"]
     scores = {n: score(vdata, results[n]) for n in names}
     ref = names[0]
     base = scores[ref]
