@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import subprocess
 import sys
@@ -45,6 +44,7 @@ sys.path.insert(0, str(ROOT))
 from nmr6d import formats  # noqa: E402
 from nmr6d.data import CAMERA_FILE, load_kaggle, write_camera_file  # noqa: E402
 from nmr6d.geometry import Intrinsics  # noqa: E402
+from nmr6d.study.pipeline_bench import cpu_model  # noqa: E402
 
 SHIPPED = ROOT / "nmr6d" / "assets" / "detector_demo.pt"
 RESULTS = ROOT / "experiments" / "results"
@@ -143,16 +143,6 @@ def _stages(run_dir: Path) -> dict:
     return out
 
 
-def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def _rel_diff(a: float, b: float) -> float:
     return abs(a - b) / max(abs(a), abs(b), 1e-12)
 
@@ -210,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
                      "ratio": f["seconds"] / max(q["seconds"], 1e-9),
                      "rel_quarter_q90": q9["rel"], "abs_quarter_q90": q9["abs"]})
     doc = {"images": a.images, "seed": a.seed, "ckpt": os.path.relpath(a.ckpt, ROOT),
-           "cpu": _cpu(), "cpus": os.cpu_count(), "loadavg_before": load0,
+           "cpu": cpu_model(), "cpus": os.cpu_count(), "loadavg_before": load0,
            "loadavg_after": load1, "synth_full_seconds": t_synth,
            "run_wall_seconds": walls, "refine_seconds_runs": refine_s,
            "synth_scale_same_labels": same, "stages": rows}
