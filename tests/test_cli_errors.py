@@ -12,6 +12,7 @@ import warnings
 from pathlib import Path
 
 import pytest
+from cli_checks import one_error
 
 from nmr6d import formats, synth
 from nmr6d.cli import main
@@ -37,27 +38,18 @@ def ckpt(folder, tmp_path_factory) -> Path:
     return out
 
 
-def _one_error(capsys, command: str, *culprits: str) -> str:
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1, err
-    assert err[0].startswith(f"nmr6d {command}: error: ") and "Traceback" not in err[0]
-    for c in culprits:
-        assert c in err[0], (c, err[0])
-    return err[0]
-
-
 def test_synth_seed_differs_from_the_folder(folder, capsys):
     rc = main(["synth", "--out", str(folder), "--images", "1", "--seed", "2", "--scale",
                str(SCALE), "--models", "2,20", "--no-progress"])
     assert rc == 2
-    _one_error(capsys, "synth", str(folder), "seed")
+    one_error(capsys, "synth", str(folder), "seed")
 
 
 def test_missing_checkpoint(folder, tmp_path, capsys):
     nope = tmp_path / "nope"
     assert main(["predict", "--data", str(folder), "--ckpt", str(nope), "--out",
                  str(tmp_path / "p"), "--no-progress"]) == 2
-    _one_error(capsys, "predict", str(nope), "checkpoint not found")
+    one_error(capsys, "predict", str(nope), "checkpoint not found")
 
 
 def test_missing_test_images(folder, ckpt, tmp_path, capsys):
@@ -65,7 +57,7 @@ def test_missing_test_images(folder, ckpt, tmp_path, capsys):
     shutil.copytree(folder, d, ignore=shutil.ignore_patterns("test_images"))
     assert main(["predict", "--data", str(d), "--ckpt", str(ckpt), "--out", str(tmp_path / "p"),
                  "--part", "test", "--no-progress"]) == 2
-    _one_error(capsys, "predict", "test_images")
+    one_error(capsys, "predict", "test_images")
 
 
 def test_synth_test_part_predicts(folder, ckpt, tmp_path):
@@ -81,13 +73,13 @@ def test_missing_instance_masks(folder, tmp_path, capsys):
     d = tmp_path / "noinst"
     shutil.copytree(folder, d, ignore=shutil.ignore_patterns("train_instances"))
     assert main(["train", "--data", str(d), "--out", str(tmp_path / "c"), *TRAIN]) == 2
-    _one_error(capsys, "train", "train_instances", "nmr6d prepare")
+    one_error(capsys, "train", "train_instances", "nmr6d prepare")
 
 
 def test_resume_mismatch(folder, ckpt, capsys):
     assert main(["train", "--data", str(folder), "--out", str(ckpt), "--max-steps", "1",
                  "--seed", "9", *TRAIN]) == 2
-    _one_error(capsys, "train", "last.pt", "cannot resume", "seed 0 -> 9")
+    one_error(capsys, "train", "last.pt", "cannot resume", "seed 0 -> 9")
 
 
 def test_deeply_nested_json_in_eval(folder, tmp_path, capsys):
@@ -96,7 +88,7 @@ def test_deeply_nested_json_in_eval(folder, tmp_path, capsys):
     (res / "ID_x.json").write_text("[" * 100_000 + "]" * 100_000)
     assert main(["eval", "--gt", str(folder / "train.csv"), "--pred", str(res), "--metric",
                  "rel"]) == 2
-    _one_error(capsys, "eval", "ID_x.json", "nested too deeply")
+    one_error(capsys, "eval", "ID_x.json", "nested too deeply")
 
 
 def test_invalid_utf8_names_the_file(folder, tmp_path, capsys):
@@ -104,7 +96,7 @@ def test_invalid_utf8_names_the_file(folder, tmp_path, capsys):
     bad.write_bytes(b"ImageId,PredictionString\nID_\xff\xfe,\n")
     assert main(["eval", "--gt", str(bad), "--pred", str(folder / "train.csv"), "--metric",
                  "rel"]) == 2
-    _one_error(capsys, "eval", str(bad), "UTF-8")
+    one_error(capsys, "eval", str(bad), "UTF-8")
 
 
 def test_empty_predictions_warn_and_overflow_stays_quiet(folder, tmp_path, capsys):

@@ -18,6 +18,7 @@ from urllib.parse import urlparse
 
 import numpy as np
 import pytest
+from cli_checks import one_error
 
 from nmr6d import __version__, formats, fsutil
 from nmr6d.cli import COMMANDS, build_parser, main
@@ -28,22 +29,11 @@ ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 SYNTH = ["--images", "1", "--scale", "0.02", "--models", "2", "--no-progress"]
 
 
-def _one_line(capsys, command: str, *culprits: str) -> str:
-    """The single stderr line of a refused command (and nothing else on stderr)."""
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1, err
-    line = err[0]
-    assert line.startswith(f"nmr6d {command}: error: ") and "Traceback" not in line, line
-    for c in culprits:
-        assert c in line, (c, line)
-    return line
-
-
 def _refused_at_parse(capsys, argv: list[str], *culprits: str) -> str:
     with pytest.raises(SystemExit) as e:
         main(argv)
     assert e.value.code == 2
-    return _one_line(capsys, argv[0], *culprits)
+    return one_error(capsys, argv[0], *culprits)
 
 
 def _subparsers() -> dict[str, argparse.ArgumentParser]:
@@ -129,7 +119,7 @@ def test_train_device_cuda_without_cuda(tmp_path, monkeypatch, capsys):
     out = tmp_path / "ck"
     assert main(["train", "--data", str(tmp_path / "nodata"), "--out", str(out), "--device",
                  "cuda", "--model", "tiny", "--no-progress"]) == 2
-    _one_line(capsys, "train", "--device cuda", "no CUDA device", "--device cpu")
+    one_error(capsys, "train", "--device cuda", "no CUDA device", "--device cpu")
     assert not out.exists()  # refused before any work
 
 
@@ -140,7 +130,7 @@ def test_train_world_size_beyond_the_gpus(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
     assert main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "ck"), "--device",
                  "cuda", "--world-size", "2", "--model", "tiny", "--no-progress"]) == 2
-    _one_line(capsys, "train", "--world-size 2", "needs 2 GPUs", "sees 1")
+    one_error(capsys, "train", "--world-size 2", "needs 2 GPUs", "sees 1")
 
 
 # --------------------------------------------------------------------------------------------
@@ -174,7 +164,7 @@ def test_read_only_out(tmp_path, monkeypatch, capsys):
     out = tmp_path / "ro"
     _fail_under(out, errno.EROFS, monkeypatch)
     assert main(["synth", "--out", str(out), *SYNTH]) == 2
-    _one_line(capsys, "synth", str(out), "Read-only file system", "choose another --out")
+    one_error(capsys, "synth", str(out), "Read-only file system", "choose another --out")
     assert not out.exists()
 
 
@@ -183,7 +173,7 @@ def test_read_only_file_in_out(tmp_path, monkeypatch, capsys):
     out.mkdir()
     _fail_under(out, errno.EROFS, monkeypatch)
     assert main(["synth", "--out", str(out), *SYNTH]) == 2
-    _one_line(capsys, "synth", str(out), "Read-only file system")
+    one_error(capsys, "synth", str(out), "Read-only file system")
     assert list(out.iterdir()) == []
 
 
@@ -218,7 +208,7 @@ def test_full_disk_names_the_file(tmp_path, monkeypatch, capsys):
     out = tmp_path / "full"
     monkeypatch.setattr(fsutil, "os", _FullDisk())
     assert main(["synth", "--out", str(out), *SYNTH]) == 2
-    line = _one_line(capsys, "synth", str(out), "No space left on device", "disk is full")
+    line = one_error(capsys, "synth", str(out), "No space left on device", "disk is full")
     assert re.search(r": No space left on device", line)
     assert not [p for p in out.rglob("*") if p.name.endswith(".tmp")]  # no temporary left
 
@@ -227,7 +217,7 @@ def test_out_through_a_file_is_not_a_directory(tmp_path, capsys):
     f = tmp_path / "file.txt"
     f.write_text("mine\n")
     assert main(["synth", "--out", str(f / "sub"), *SYNTH]) == 2
-    _one_line(capsys, "synth", str(f), "Not a directory")
+    one_error(capsys, "synth", str(f), "Not a directory")
     assert f.read_text() == "mine\n"
 
 
@@ -236,7 +226,7 @@ def test_train_out_through_a_file(tmp_path, capsys):
     f.write_text("mine\n")
     assert main(["train", "--data", str(tmp_path), "--out", str(f / "ck"), "--model", "tiny",
                  "--no-progress"]) == 2
-    _one_line(capsys, "train", str(f), "Not a directory")
+    one_error(capsys, "train", str(f), "Not a directory")
 
 
 def test_user_message_of_file_system_errors():

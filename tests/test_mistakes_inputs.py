@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_checks import one_error
 
 from nmr6d import synth
 from nmr6d.cli import main
@@ -99,15 +100,6 @@ def _bytes(*paths: Path) -> dict[str, bytes]:
     return out
 
 
-def _one_line(capsys, command: str, *culprits: str) -> str:
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1, err
-    assert err[0].startswith(f"nmr6d {command}: error: ") and "Traceback" not in err[0]
-    for c in culprits:
-        assert c in err[0], (c, err[0])
-    return err[0]
-
-
 # --------------------------------------------------------------------------- eval: which is which
 
 
@@ -115,7 +107,7 @@ def test_eval_swapped_gt_and_pred_is_refused_saying_which_is_which(a, files, cap
     before = _bytes(files / "res", a / "train.csv")
     assert main(["eval", "--gt", str(files / "res"), "--pred", str(a / "train.csv"),
                  "--metric", "rel"]) == 2
-    line = _one_line(capsys, "eval", "swapped", f"--gt {files / 'res'} is predictions",
+    line = one_error(capsys, "eval", "swapped", f"--gt {files / 'res'} is predictions",
                      f"--pred {a / 'train.csv'} is ground truth",
                      f"pass --gt {a / 'train.csv'} --pred {files / 'res'}")
     assert "ApolloScape results folder" in line and "Kaggle train.csv" in line
@@ -125,20 +117,20 @@ def test_eval_swapped_gt_and_pred_is_refused_saying_which_is_which(a, files, cap
 def test_eval_submission_as_ground_truth_is_refused(files, capsys):
     assert main(["eval", "--gt", str(files / "sub.csv"), "--pred", str(files / "res"),
                  "--metric", "rel"]) == 2
-    _one_line(capsys, "eval", f"--gt {files / 'sub.csv'} is predictions",
+    one_error(capsys, "eval", f"--gt {files / 'sub.csv'} is predictions",
               "Kaggle submission")
 
 
 def test_eval_train_csv_as_predictions_is_refused(a, capsys):
     assert main(["eval", "--gt", str(a / "train.csv"), "--pred", str(a / "train.csv"),
                  "--metric", "rel"]) == 2
-    _one_line(capsys, "eval", f"--pred {a / 'train.csv'} is ground truth", "train.csv")
+    one_error(capsys, "eval", f"--pred {a / 'train.csv'} is ground truth", "train.csv")
 
 
 def test_eval_apollo_ground_truth_as_predictions_is_refused(a, files, capsys):
     assert main(["eval", "--gt", str(a / "train.csv"), "--pred", str(files / "gt_dir"),
                  "--metric", "rel"]) == 2
-    _one_line(capsys, "eval", f"--pred {files / 'gt_dir'} is ground truth", "visible_rate")
+    one_error(capsys, "eval", f"--pred {files / 'gt_dir'} is ground truth", "visible_rate")
 
 
 def test_eval_takes_official_style_results_with_visible_rate(a, files, tmp_path, capsys):
@@ -170,7 +162,7 @@ def test_refine_detections_of_another_folder_is_refused(a, b_dets, tmp_path, cap
     first = next(iter(read_detections(b_dets)))
     assert main(["refine", "--data", str(a), "--detections", str(b_dets), "--out",
                  str(tmp_path / "o"), "--iterations", "1", "--no-progress"]) == 2
-    _one_line(capsys, "refine", str(b_dets / "detections.json"), f"image {first}",
+    one_error(capsys, "refine", str(b_dets / "detections.json"), f"image {first}",
               "another data folder")
     assert _bytes(b_dets) == before and not (tmp_path / "o" / "detections.json").exists()
 
@@ -184,7 +176,7 @@ def test_refine_detections_at_another_image_size_is_refused(a, a_dets, tmp_path,
     bad.write_text(json.dumps(doc))
     assert main(["refine", "--data", str(a), "--detections", str(bad), "--out",
                  str(tmp_path / "o"), "--iterations", "1", "--no-progress"]) == 2
-    _one_line(capsys, "refine", str(bad), f"image {iid} is {2 * w} x {h} px there but "
+    one_error(capsys, "refine", str(bad), f"image {iid} is {2 * w} x {h} px there but "
               f"{w} x {h} px in {a / 'train_images' / (iid + '.jpg')}")
 
 
@@ -193,13 +185,13 @@ def test_ensemble_with_an_input_of_another_folder_is_refused(a, a_dets, b_dets, 
     before = _bytes(a_dets, b_dets)
     assert main(["ensemble", "--detections", str(a_dets), str(b_dets), "--data", str(a),
                  "--out", str(tmp_path / "o"), "--no-progress"]) == 2
-    _one_line(capsys, "ensemble", str(b_dets / "detections.json"), "not in the data folder")
+    one_error(capsys, "ensemble", str(b_dets / "detections.json"), "not in the data folder")
     assert _bytes(a_dets, b_dets) == before
 
 
 def test_eval_pred_detections_of_another_folder_is_refused(a, b_dets, capsys):
     assert main(["eval", "--data", str(a), "--pred", str(b_dets), "--metric", "rel"]) == 2
-    _one_line(capsys, "eval", str(b_dets / "detections.json"), "not in the data folder")
+    one_error(capsys, "eval", str(b_dets / "detections.json"), "not in the data folder")
 
 
 def test_eval_reads_a_stage_folder_as_its_results(a, a_dets, tmp_path, capsys):
@@ -270,7 +262,7 @@ def test_predict_split_val_with_the_shipped_checkpoint_on_another_folder(a, tmp_
     before = _bytes(a)
     assert main(["predict", "--data", str(a), "--ckpt", str(SHIPPED), "--out",
                  str(tmp_path / "o"), "--split", "val", "--no-progress"]) == 2
-    _one_line(capsys, "predict", "--split val", str(SHIPPED), "another folder",
+    one_error(capsys, "predict", "--split val", str(SHIPPED), "another folder",
               f"would pick {n_val} of the 3 images", "drop --split to predict on all 3")
     assert _bytes(a) == before and not (tmp_path / "o" / "detections.json").exists()
 
@@ -365,12 +357,12 @@ def test_a_bad_sim_mat_txt_names_the_file_and_line(with_sim, files, capsys, how,
     before = _bytes(with_sim)
     assert main(["eval", "--data", str(with_sim), "--pred", str(files / "res"), "--metric",
                  "abs"]) == 2
-    _one_line(capsys, "eval", f"{with_sim / 'sim_mat.txt'} {where}")
+    one_error(capsys, "eval", f"{with_sim / 'sim_mat.txt'} {where}")
     assert _bytes(with_sim) == before
     # the same file given as --sim-mat is checked the same way
     assert main(["eval", "--data", str(with_sim), "--pred", str(files / "res"), "--metric",
                  "abs", "--sim-mat", str(with_sim / "sim_mat.txt")]) == 2
-    _one_line(capsys, "eval", f"{with_sim / 'sim_mat.txt'} {where}")
+    one_error(capsys, "eval", f"{with_sim / 'sim_mat.txt'} {where}")
 
 
 def test_eval_says_when_the_matrix_comes_from_sim_mat_option(a, files, tmp_path, capsys):

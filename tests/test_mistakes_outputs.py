@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_checks import one_error
 
 from nmr6d import formats, fsutil, outdir, synth
 from nmr6d.cli import main
@@ -32,15 +33,6 @@ def tree_hash(root: Path) -> str:
     for p in paths:
         h.update(str(p.relative_to(root.parent)).encode() + b"\0" + p.read_bytes())
     return h.hexdigest()
-
-
-def one_error(capsys, command: str, *culprits: str) -> str:
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1, err
-    assert err[0].startswith(f"nmr6d {command}: error: ") and "Traceback" not in err[0]
-    for c in culprits:
-        assert c in err[0], (c, err[0])
-    return err[0]
 
 
 @pytest.fixture(scope="module")

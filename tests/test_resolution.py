@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from cli_checks import one_error
 
 from nmr6d import synth
 from nmr6d.checkpoint import export_checkpoint, load_checkpoint
@@ -125,15 +126,6 @@ def test_input_scale_override_and_the_record_survives_export(scales, tmp_path):
     assert load_checkpoint(exported)[INPUT_KEY] == load_checkpoint(SHIPPED)[INPUT_KEY]
 
 
-def _one_error(capsys, *culprits: str) -> str:
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1, err
-    assert err[0].startswith("nmr6d predict: error: ") and "Traceback" not in err[0]
-    for c in culprits:
-        assert c in err[0], (c, err[0])
-    return err[0]
-
-
 def test_an_image_of_no_scale_of_the_camera_is_refused(scales, tmp_path, capsys):
     _, quarter = scales
     bad = tmp_path / "bad"
@@ -144,7 +136,7 @@ def test_an_image_of_no_scale_of_the_camera_is_refused(scales, tmp_path, capsys)
     rc = main(["predict", "--data", str(bad), "--ckpt", str(SHIPPED), "--out",
                str(tmp_path / "p"), "--no-progress"])
     assert rc == 2
-    _one_error(capsys, str(img), "846x500", "at any one scale")
+    one_error(capsys, "predict", str(img), "846x500", "at any one scale")
     assert img.read_bytes() == before and not (tmp_path / "p" / "detections.json").exists()
 
 
@@ -157,7 +149,7 @@ def test_intrinsics_of_another_frame_size_are_refused(scales, tmp_path, capsys):
     rc = main(["predict", "--data", str(bad), "--ckpt", str(SHIPPED), "--out",
                str(tmp_path / "p"), "--no-progress"])
     assert rc == 2
-    _one_error(capsys, str(cam), "principal point", "another frame size")
+    one_error(capsys, "predict", str(cam), "principal point", "another frame size")
 
 
 def test_a_bad_input_scale_is_refused(scales, tmp_path, capsys):
@@ -166,7 +158,7 @@ def test_a_bad_input_scale_is_refused(scales, tmp_path, capsys):
         main(["predict", "--data", str(quarter), "--ckpt", str(SHIPPED), "--out",
               str(tmp_path / "p"), "--no-progress", "--input-scale", "0"])
     assert e.value.code == 2
-    _one_error(capsys, "--input-scale", "> 0")
+    one_error(capsys, "predict", "--input-scale", "> 0")
     with pytest.raises(UsageError, match="--input-scale must be > 0"):  # the library's check
         predict(quarter, SHIPPED, tmp_path / "q", progress=False, input_scale=-1.0)
 
