@@ -47,6 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--val-fraction", type=float, default=0.1)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--fixed-weights", action="store_true")
+    ap.add_argument("--dims-head", action=argparse.BooleanOptionalAction, default=True)
+    ap.add_argument("--shape-weight", type=float, default=None)
     ap.add_argument("--score-threshold", type=float, default=0.3)
     ap.add_argument("--min-visible", type=int, default=200)
     ap.add_argument("--eval-only", action="store_true")
@@ -68,7 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg = TrainConfig(data=str(data), out=args.out, epochs=args.epochs, seed=args.seed,
                       batch_size=args.batch_size, lr=args.lr, val_fraction=args.val_fraction,
                       bayesian=not args.fixed_weights, max_steps=args.max_steps,
-                      threads=args.threads)
+                      threads=args.threads, dims_head=args.dims_head,
+                      shape_weight=args.shape_weight)
     if not args.eval_only:
         train(cfg)
     info = assess(ds, data, args.out, data_seed=args.data_seed, val_fraction=args.val_fraction,

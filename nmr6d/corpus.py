@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -151,6 +151,21 @@ class CarModel:
     def dimensions(self) -> np.ndarray:
         """Bounding-box extent (width along x, height along y, length along z) in metres."""
         return np.ptp(self.vertices, axis=0)
+
+    def scaled_to(self, dims: Sequence[float] | np.ndarray, model_id: int | None = None,
+                  ) -> CarModel:
+        """This mesh scaled per axis about its bounding box's centre so that its extents are
+        ``dims`` (width x, height y, length z; metres, stored frame), as a model of id
+        ``model_id`` (default: this one's). ValueError unless dims are 3 positive finite
+        numbers."""
+        d = np.asarray(dims, np.float64).reshape(-1)
+        if d.shape != (3,) or not np.all(np.isfinite(d)) or not np.all(d > 0):
+            raise ValueError(f"car dimensions must be 3 positive finite numbers (width, height, "
+                             f"length in metres), got {list(np.asarray(dims).ravel())}")
+        lo, hi = self.vertices.min(0), self.vertices.max(0)
+        v = (lo + hi) / 2 + (self.vertices - (lo + hi) / 2) * (d / np.maximum(hi - lo, 1e-9))
+        mid = self.model_id if model_id is None else int(model_id)
+        return CarModel(mid, f"{self.name}~dims", self.category, v, self.faces)
 
 
 # --------------------------------------------------------------------------------------------

@@ -122,7 +122,10 @@ class DetectionRecord:
     mask_window bool (h, w) at ``mask_origin`` (u, v) px; area: the mask's pixels at full
     resolution (None: unknown); refine: what the last refining stage did; source: for an
     ensembled detection, the index of the input model that supplied it; mask_probs: the mask
-    head's (M, M) probabilities over the box (None: not recorded), see :meth:`soft_window`.
+    head's (M, M) probabilities over the box (None: not recorded), see :meth:`soft_window`;
+    dims (3,) the car's size as the detector's dimensions head reads it (width x, height y,
+    length z of its bounding box in the car's own frame, metres; None: not predicted), which
+    the refine stage scales the car's mesh to (``mesh_size="dims"``).
     """
 
     box: tuple[float, float, float, float]
@@ -138,6 +141,7 @@ class DetectionRecord:
     refine: RefineInfo = field(default_factory=RefineInfo)
     source: int | None = None
     mask_probs: np.ndarray | None = field(default=None, repr=False)
+    dims: np.ndarray | None = None
 
     @property
     def t(self) -> np.ndarray:
@@ -198,6 +202,8 @@ class DetectionRecord:
              "refine": self.refine.to_json()}
         if self.source is not None:
             d["source"] = int(self.source)
+        if self.dims is not None:
+            d["dims"] = [float(x) for x in self.dims]
         if self.mask_probs is not None:
             q = np.clip(np.rint(np.asarray(self.mask_probs, np.float64) * 255), 0, 255)
             d["mask_probs"] = {"size": int(q.shape[0]), "u8": q.astype(int).ravel().tolist()}
@@ -310,12 +316,18 @@ def _record_from_json(d: Any, where: str) -> DetectionRecord:
         probs = _mask_probs(d.get("mask_probs"))
     except (TypeError, ValueError) as e:
         raise ValueError(f"{where}: malformed field ({e})") from None
+    dims = None
+    if d.get("dims") is not None:
+        dims = _floats(d["dims"], 3, where, "dims")
+        if not np.all(np.isfinite(dims)) or not np.all(dims > 0):
+            raise ValueError(f"{where}, field dims: expected 3 positive sizes in metres (width, "
+                             f"height, length), got {d['dims']!r}")
     if info.status not in STATUSES:
         raise ValueError(f"{where}, field refine.status: {info.status!r} is not one of "
                          f"{', '.join(STATUSES)}")
     return DetectionRecord(tuple(float(x) for x in box), score, model_id,
                            float(d.get("class_prob", 1.0)), quat, pose, win, origin, top,
-                           area, info, None if source is None else int(source), probs)
+                           area, info, None if source is None else int(source), probs, dims)
 
 
 def _mask_probs(m: Any) -> np.ndarray | None:

@@ -157,7 +157,9 @@ def predict_image(model: DualHeadsDetector, image: np.ndarray, K: Intrinsics,
                                     np.concatenate([quat_to_label_euler(q), t]),
                                     win, origin, top,
                                     float(win.sum()) * frame.area_factor(),
-                                    mask_probs=det.masks[i].float().numpy()))
+                                    mask_probs=det.masks[i].float().numpy(),
+                                    dims=(None if det.dims is None
+                                          else det.dims[i].double().numpy())))
     return ImageDetections(W, H, K.with_size(W, H), recs, frame)
 
 

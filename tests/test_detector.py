@@ -16,6 +16,7 @@ import torch
 
 from nmr6d import formats
 from nmr6d.cli import main as cli_main
+from nmr6d.corpus import builtin_corpus, write_corpus
 from nmr6d.data import load_kaggle, write_camera_file
 from nmr6d.detections import quat_to_label_euler, read_detections, rle_decode, rle_encode
 from nmr6d.detector import (
@@ -157,6 +158,10 @@ def _make_folder(root: Path, n: int = 4, seed: int = 0) -> Path:
         cv2.imwrite(str(root / "train_instances" / f"{iid}.png"), inst)
         rows[iid] = cars
     formats.write_train_csv(root / "train.csv", rows)
+    # the labelled models' meshes: the dimensions head's targets
+    corpus = builtin_corpus()
+    write_corpus(root / "car_models_json",
+                 [corpus[m] for m in sorted({c.model_id for cs in rows.values() for c in cs})])
     return root
 
 

@@ -10,6 +10,9 @@ from typing import Any
 from nmr6d.geometry import KAGGLE_HEIGHT, KAGGLE_TOP_CROP
 
 NUM_CLASSES = 79
+#: The dimensions head's reference size (width x, height y, length z; metres, the car's stored
+#: frame): about the mean bounding box of the 79 models; the head regresses log(dims / this).
+DIMS_PRIOR = (1.95, 1.55, 4.6)
 
 
 @dataclass(frozen=True)
@@ -37,6 +40,8 @@ class DetectorConfig:
             are); each pass runs the mask head on the box grown by ``box_refine_grow`` (about
             its centre) and replaces the box by the tight box of that mask (> 0.5), so a box
             regressed too small or too large (occluded cars) snaps to the car's visible pixels.
+        dims_head: the car-dimensions head (the car's width, height and length in metres,
+            regressed as log ratios to :data:`DIMS_PRIOR`); off in checkpoints made before it.
     """
 
     widths: tuple[int, ...] = (16, 32, 64, 96, 128)
@@ -59,6 +64,7 @@ class DetectorConfig:
     score_threshold: float = 0.3
     box_refine: int = 1
     box_refine_grow: float = 1.25
+    dims_head: bool = False
 
     def __post_init__(self) -> None:
         if len(self.widths) != 5 or len(self.blocks) != 4:

@@ -27,6 +27,7 @@ from .pose import (
     canonical_quat,
     decode_rotation,
     decode_translation,
+    encode_dims,
     encode_rotation,
     encode_translation,
     quat_conj,
@@ -48,7 +49,8 @@ class Targets:
     (w, x, y, z), camera frame; t (n, 3) metres, camera frame; masks (n, Hp, Wp) bool visible
     instance masks; ignore (Hp, Wp) bool: pixels whose detections are neither rewarded nor
     penalised (ignore regions, unlabelled or too small cars, padding); K (4,) network
-    intrinsics (fx, fy, cx, cy) px.
+    intrinsics (fx, fy, cx, cy) px; dims (n, 3) the cars' model sizes (width x, height y,
+    length z of the mesh's bounding box, metres; None: not known, no dimensions loss).
     """
 
     boxes: torch.Tensor
@@ -58,6 +60,7 @@ class Targets:
     masks: torch.Tensor
     ignore: torch.Tensor
     K: torch.Tensor
+    dims: torch.Tensor | None = None
 
 
 def heatmap_targets(targets: Sequence[Targets], shape: tuple[int, int], stride: int,
@@ -130,9 +133,12 @@ class UncertaintyWeights(nn.Module):
     initialised to ``-log(init)`` so the weights ``exp(-s_k) = 1 / sigma_k^2`` start at ``init``
     (1, 8, 2). s is clamped to :data:`LOG_VAR_RANGE` in the forward, so the weights always lie in
     [4.5e-5, 2.2e4] (positive, finite). ``learn=False``: ``L = sum_k init_k L_k`` (fixed).
+    ``fixed``: per task, keep its weight at ``init_k`` while the others are learned (the
+    sub-class loss, which stays high, is otherwise weighted down: ``TrainConfig.shape_weight``).
     """
 
-    def __init__(self, init: Sequence[float] = PAPER_INIT_WEIGHTS, learn: bool = True) -> None:
+    def __init__(self, init: Sequence[float] = PAPER_INIT_WEIGHTS, learn: bool = True,
+                 fixed: Sequence[bool] | None = None) -> None:
         super().__init__()
         s0 = -torch.log(torch.tensor([float(x) for x in init]))
         if not torch.all(torch.isfinite(s0)):
@@ -142,9 +148,16 @@ class UncertaintyWeights(nn.Module):
             self.log_var = nn.Parameter(s0)
         else:
             self.register_buffer("log_var", s0)
+        fx = torch.zeros(len(s0), dtype=torch.bool) if fixed is None else torch.tensor(
+            [bool(x) for x in fixed])
+        if fx.shape != s0.shape:
+            raise ValueError(f"fixed needs one flag per task ({len(s0)}), got {fixed!r}")
+        self.register_buffer("fixed", fx, persistent=False)
+        self.register_buffer("init_log_var", s0.clone(), persistent=False)
 
     def clamped(self) -> torch.Tensor:
-        return self.log_var.clamp(*LOG_VAR_RANGE)
+        s = self.log_var.clamp(*LOG_VAR_RANGE)
+        return torch.where(self.fixed, self.init_log_var, s)
 
     def weights(self) -> torch.Tensor:
         """Current weights exp(-s) = 1 / sigma^2, (3,), detached."""
@@ -152,8 +165,9 @@ class UncertaintyWeights(nn.Module):
 
     def forward(self, losses: torch.Tensor) -> torch.Tensor:
         s = self.clamped()
-        if self.learn:
-            return (torch.exp(-s) * losses + s).sum()
+        if self.learn:  # a fixed task adds no s_k (0 * log_var keeps it in the graph for DDP)
+            reg = torch.where(self.fixed, 0.0 * self.log_var, s)
+            return (torch.exp(-s) * losses + reg).sum()
         return (torch.exp(-s) * losses).sum()
 
 
@@ -171,12 +185,18 @@ class DetectorLoss(nn.Module):
     def __init__(self, cfg: DetectorConfig, bayesian: bool = True,
                  init_weights: Sequence[float] = PAPER_INIT_WEIGHTS, size_weight: float = 1.0,
                  offset_weight: float = 1.0, mask_weight: float = 1.0,
-                 shape_targets: torch.Tensor | None = None) -> None:
+                 shape_targets: torch.Tensor | None = None, dims_weight: float = 1.0,
+                 shape_weight: float | None = None) -> None:
         super().__init__()
         self.cfg = cfg
         # (num_classes, num_classes) soft sub-class labels, row = true class (None: one-hot)
         self.register_buffer("shape_targets", shape_targets, persistent=False)
-        self.inst = UncertaintyWeights(init_weights, learn=bayesian)
+        init = list(init_weights)
+        if shape_weight is not None:  # the sub-class loss at a fixed weight, the others learned
+            init[0] = float(shape_weight)
+        self.inst = UncertaintyWeights(init, learn=bayesian,
+                                       fixed=(shape_weight is not None, False, False))
+        self.dims_weight = float(dims_weight)
         self.size_weight, self.offset_weight, self.mask_weight = (size_weight, offset_weight,
                                                                   mask_weight)
 
@@ -226,23 +246,38 @@ class DetectorLoss(nn.Module):
             tr_t = encode_translation(torch.cat([t.t for t in targets]).float(), out.box_world,
                                       cfg)
             l_trans = F.smooth_l1_loss(out.trans, tr_t, beta=0.05, reduction="none").sum(-1).mean()
+            l_dims = _dims_loss(out.log_dims, targets, l_trans)
         else:  # keep every parameter in the graph (DistributedDataParallel needs it)
             zero = (out.mask_logits.sum() + out.cls_logits.sum() + out.quat.sum()
-                    + out.trans.sum()) * 0.0
-            l_mask = l_shape = l_rot = l_trans = zero
+                    + out.trans.sum()
+                    + (0.0 if out.log_dims is None else out.log_dims.sum())) * 0.0
+            l_mask = l_shape = l_rot = l_trans = l_dims = zero
         inst = torch.stack([l_shape, l_rot, l_trans])
         l_inst = self.inst(inst)
         l_det = (l_hm + self.size_weight * l_size + self.offset_weight * l_off
-                 + self.mask_weight * l_mask)
+                 + self.mask_weight * l_mask + self.dims_weight * l_dims)
         total = l_det + l_inst
         wts = self.inst.weights()
         parts = {"loss": float(total.detach()), "heatmap": float(l_hm.detach()),
                  "size": float(l_size.detach()), "offset": float(l_off.detach()),
-                 "mask": float(l_mask.detach()), "shape": float(l_shape.detach()),
+                 "mask": float(l_mask.detach()), "dims": float(l_dims.detach()),
+                 "shape": float(l_shape.detach()),
                  "rot": float(l_rot.detach()), "trans": float(l_trans.detach()),
                  "w_shape": float(wts[0]), "w_rot": float(wts[1]), "w_trans": float(wts[2]),
                  "n_rois": float(n)}
         return LossOutput(total, parts)
+
+
+def _dims_loss(log_dims: torch.Tensor | None, targets: Sequence[Targets],
+               ref: torch.Tensor) -> torch.Tensor:
+    """L1 between the dimensions head's log(dims / prior) and the true models' (mean over
+    cars and axes); 0 (in the graph) without the head, or when no target knows its sizes."""
+    if log_dims is None:
+        return ref.new_zeros(())
+    if any(t.dims is None for t in targets):
+        return log_dims.sum() * 0.0
+    dims_t = torch.cat([t.dims for t in targets]).to(log_dims)
+    return F.l1_loss(log_dims, encode_dims(dims_t))
 
 
 class TrainModule(nn.Module):

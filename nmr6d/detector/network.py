@@ -16,7 +16,7 @@ from torch import nn
 from nmr6d.detections import TOP_MODELS
 
 from .config import DetectorConfig
-from .pose import box_features, box_world, decode_rotation, decode_translation
+from .pose import box_features, box_world, decode_dims, decode_rotation, decode_translation
 from .roi import roi_align, rois_from_boxes
 
 TOP_K_CLASSES = TOP_MODELS  # sub-class candidates kept per detection (detections.json top_models)
@@ -116,13 +116,15 @@ class DenseOutput:
 @dataclass
 class RoIOutput:
     """RoI-head outputs for K boxes: class logits (K, 79), raw quaternions (K, 4) in the head's
-    frame, translation parameters (K, 3), mask logits (K, M, M), world-unit boxes (K, 4)."""
+    frame, translation parameters (K, 3), mask logits (K, M, M), world-unit boxes (K, 4), and
+    the dimensions head's log(dims / DIMS_PRIOR) (K, 3) (None without the head)."""
 
     cls_logits: torch.Tensor
     quat: torch.Tensor
     trans: torch.Tensor
     mask_logits: torch.Tensor
     box_world: torch.Tensor
+    log_dims: torch.Tensor | None = None
 
 
 class RoIHeads(nn.Module):
@@ -154,6 +156,12 @@ class RoIHeads(nn.Module):
         nn.init.normal_(self.rot.weight, std=0.01)
         nn.init.normal_(self.trans[-1].weight, std=0.01)
         nn.init.zeros_(self.trans[-1].bias)
+        self.dims: nn.Module | None = None
+        if cfg.dims_head:  # sees what the translation head sees: the size is tied to the depth
+            self.dims = nn.Sequential(nn.Linear(cfg.pose_fc + 6, cfg.pose_fc // 2),
+                                      nn.ReLU(inplace=True), nn.Linear(cfg.pose_fc // 2, 3))
+            nn.init.normal_(self.dims[-1].weight, std=0.01)
+            nn.init.zeros_(self.dims[-1].bias)
 
     def features(self, dense: DenseOutput, rois: torch.Tensor) -> torch.Tensor:
         """The RoI features (K, fpn_channels + widths[0], roi_size, roi_size) of ``rois``."""
@@ -173,8 +181,9 @@ class RoIHeads(nn.Module):
         mask = self.mask(f)[:, 0]
         h = self.pose_fc(self.pose_conv(f).flatten(1))
         bw = box_world(rois[:, 1:].to(f.dtype), K.to(f.dtype))
-        trans = self.trans(torch.cat([h, box_features(bw)], 1))
-        return RoIOutput(self.cls(h), self.rot(h), trans, mask, bw)
+        hb = torch.cat([h, box_features(bw)], 1)
+        log_dims = None if self.dims is None else self.dims(hb)
+        return RoIOutput(self.cls(h), self.rot(h), self.trans(hb), mask, bw, log_dims)
 
 
 class DualHeadsDetector(nn.Module):
@@ -236,6 +245,7 @@ class DualHeadsDetector(nn.Module):
         q = decode_rotation(out.quat, out.box_world, cfg)
         t = decode_translation(out.trans, out.box_world, cfg)
         prob = out.cls_logits.softmax(-1)
+        dims = None if out.log_dims is None else decode_dims(out.log_dims)
         res = []
         start = 0
         for i in range(B):
@@ -244,7 +254,8 @@ class DualHeadsDetector(nn.Module):
             start += n
             top_p, top_i = prob[sl].topk(min(TOP_K_CLASSES, prob.shape[-1]), -1)
             res.append(Detections(boxes[i], scores[i], top_i[:, 0], top_p[:, 0],
-                                  q[sl], t[sl], out.mask_logits[sl].sigmoid(), top_i, top_p))
+                                  q[sl], t[sl], out.mask_logits[sl].sigmoid(), top_i, top_p,
+                                  None if dims is None else dims[sl]))
         return res
 
     def _refine_boxes(self, dense: DenseOutput, boxes: list[torch.Tensor], K: torch.Tensor,
@@ -306,7 +317,9 @@ class Detections:
     w >= 0, camera frame; t (n, 3) metres, camera frame; masks (n, M, M) probabilities in the
     box's frame (M = 28 by default: mask pixel (i, j) covers the box's (j, i)-th 1/M x 1/M cell);
     top_ids / top_probs (n, k): the k = ``TOP_K_CLASSES`` most probable sub-classes, best first
-    (the first column is model_ids / class_probs).
+    (the first column is model_ids / class_probs); dims (n, 3) the dimensions head's car size
+    (width x, height y, length z of the car's bounding box in its own frame, metres; None
+    without the head).
     """
 
     boxes: torch.Tensor
@@ -318,6 +331,7 @@ class Detections:
     masks: torch.Tensor
     top_ids: torch.Tensor | None = None
     top_probs: torch.Tensor | None = None
+    dims: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return int(self.boxes.shape[0])

@@ -8,7 +8,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from .config import DetectorConfig
+from .config import DIMS_PRIOR, DetectorConfig
 
 
 def quat_mul(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
@@ -56,6 +56,20 @@ def box_features(bw: torch.Tensor) -> torch.Tensor:
     """The box input of the translation head: (n, 6) = world-unit box (n, 4) and the logs of its
     width and height (shifted to about unit range)."""
     return torch.cat([bw, 0.25 * torch.log(bw[:, 2:4]) + 1.0], -1)
+
+
+def encode_dims(dims: torch.Tensor) -> torch.Tensor:
+    """Car size (n, 3) metres (width x, height y, length z) -> the dimensions head's target
+    log(dims / DIMS_PRIOR) (n, 3)."""
+    prior = torch.tensor(DIMS_PRIOR, dtype=dims.dtype, device=dims.device)
+    return torch.log(dims.clamp_min(1e-3) / prior)
+
+
+def decode_dims(log_dims: torch.Tensor) -> torch.Tensor:
+    """The dimensions head's output (n, 3) -> car size (n, 3) metres (the inverse of
+    :func:`encode_dims`; the log ratio clamped to +- 1.5, sizes within e^1.5 of the prior)."""
+    prior = torch.tensor(DIMS_PRIOR, dtype=log_dims.dtype, device=log_dims.device)
+    return prior * torch.exp(log_dims.clamp(-1.5, 1.5))
 
 
 def encode_translation(t: torch.Tensor, bw: torch.Tensor, cfg: DetectorConfig) -> torch.Tensor:

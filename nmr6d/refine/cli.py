@@ -16,6 +16,7 @@ from nmr6d.refine.settings import (
     GSI_MODES,
     MASK_TARGETS,
     MESH_CHOICES,
+    MESH_SIZES,
     PRESET_MESH,
     PRESETS,
     STOP_RULES,
@@ -44,6 +45,8 @@ def config_from_args(args: argparse.Namespace) -> StageConfig:
         mesh["top_k"] = args.top_k
     if args.mesh_choice is not None:
         mesh["mesh_choice"] = args.mesh_choice
+    if args.mesh_size is not None:
+        mesh["mesh_size"] = args.mesh_size
     return StageConfig(gsi=args.gsi or "paper", nmr=kw.get("iterations", 1) != 0, refine=kw,
                        min_score=args.min_score, mask_target=args.mask_target,
                        prior_calibration=args.prior_calibration, fusion=args.fusion, **mesh)
@@ -79,6 +82,11 @@ def add_refine_arguments(p: argparse.ArgumentParser) -> None:
                         "every candidate and takes the mean of their translations weighted by "
                         "the sub-class probabilities (k times the work; needs --top-k 2 or "
                         "more)")
+    p.add_argument("--mesh-size", choices=MESH_SIZES, default=None,
+                   help="each car's mesh at its model's size ('model'), or scaled per axis to "
+                        "the width, height and length the detector's dimensions head predicts "
+                        "('dims'; detections without them keep the model's size; default: the "
+                        "preset's)")
     p.add_argument("--mask-target", choices=MASK_TARGETS, default="auto",
                    help="what NMR fits: the mask head's probabilities where a detection has "
                         "them (mask_probs, written by nmr6d predict), else the binarised mask "

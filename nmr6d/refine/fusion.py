@@ -140,11 +140,13 @@ def bin_size(d: DetectionRecord, K: Intrinsics) -> float:
 
 
 def fuse_detections(im: ImageDetections, t_start: Sequence[np.ndarray | None],
-                    cal: FusionCalibration, models: Mapping[int, Any]) -> ImageDetections:
+                    cal: FusionCalibration, models: Mapping[int, Any],
+                    sized: bool = False) -> ImageDetections:
     """An image's refined detections with each moved translation fused with its start
     (``t_start`` per detection, metres, camera frame; None: not refined); each fused
     detection's ``refine.iou_after`` is its hard mesh-mask IoU against the binarised mask at
-    the fused pose (``models``: id -> :class:`nmr6d.corpus.CarModel`). Detections the refiner
+    the fused pose (``models``: id -> :class:`nmr6d.corpus.CarModel`; ``sized``: each mesh
+    scaled to the detection's ``dims``, as the stage refined it). Detections the refiner
     left, or that did not move, come back as they were."""
     dets = list(im.detections)
     idx = [j for j, (d, t0) in enumerate(zip(dets, t_start, strict=True))
@@ -156,7 +158,7 @@ def fuse_detections(im: ImageDetections, t_start: Sequence[np.ndarray | None],
     t = fuse_translation(im.intrinsics, sizes, np.stack([t_start[j] for j in idx]),
                          np.stack([dets[j].t for j in idx]), cal.weight_for(bins))
     moved = [dets[j].with_t(t[k]) for k, j in enumerate(idx)]
-    cars = [car_input(d, models[int(d.model_id)]) for d in moved]
+    cars = [car_input(d, models[int(d.model_id)], sized) for d in moved]
     iou = native_ious(cars, im.intrinsics, np.stack([c.R for c in cars]), t)
     for k, j in enumerate(idx):
         dets[j] = dataclasses.replace(

@@ -42,26 +42,30 @@ def check_detection(d: DetectionRecord, im: ImageDetections, models: Mapping[int
 
 
 def refinable_cars(im: ImageDetections, models: Mapping[int, Any],
-                   min_score: float = 0.0) -> tuple[list[int], list[Any]]:
+                   min_score: float = 0.0, sized: bool = False) -> tuple[list[int], list[Any]]:
     """The detections of ``im`` that the stage would refine (:func:`check_detection` passes
-    and the mask is valid) with their predicted model's mesh: (their indices, their
-    :class:`CarInput`)."""
+    and the mask is valid) with their predicted model's mesh (``sized``: scaled to their
+    predicted size, :func:`car_input`): (their indices, their :class:`CarInput`)."""
     idx, cars = [], []
     for j, d in enumerate(im.detections):
         if check_detection(d, im, models, min_score):
             continue
         try:
-            cars.append(car_input(d, models[d.model_id]))
+            cars.append(car_input(d, models[d.model_id], sized))
         except ValueError:  # the stage keeps it with the reason K_BAD_MASK
             continue
         idx.append(j)
     return idx, cars
 
 
-def car_input(d: DetectionRecord, model: Any) -> Any:
-    """The refiner's input for detection ``d`` with ``model``'s mesh and its binarised mask."""
+def car_input(d: DetectionRecord, model: Any, sized: bool = False) -> Any:
+    """The refiner's input for detection ``d`` with ``model``'s mesh and its binarised mask;
+    ``sized``: the mesh scaled per axis to the detection's predicted size ``d.dims`` when it
+    has one (:meth:`nmr6d.corpus.CarModel.scaled_to`; the stage's ``mesh_size="dims"``)."""
     from nmr6d.geometry import quat_to_matrix
     from nmr6d.refine.types import CarInput
 
+    if sized and d.dims is not None:
+        model = model.scaled_to(d.dims)
     return CarInput(model.pose_vertices(), model.faces, quat_to_matrix(d.quat), d.t,
                     d.mask_window, d.box, int(model.model_id), d.mask_origin)

@@ -28,6 +28,10 @@ MESH_CHOICES = ("refined", "screened", "expected")
 # detection without them is skipped, K_NO_PROBS).
 MASK_TARGETS = ("auto", "binary", "soft")
 
+# The mesh's size: the model's own ("model"), or scaled per axis to the size the detector's
+# dimensions head predicts for the car ("dims"; a detection without one keeps the model's).
+MESH_SIZES = ("model", "dims")
+
 
 @dataclass(frozen=True)
 class StageConfig:
@@ -41,7 +45,8 @@ class StageConfig:
     :class:`nmr6d.refine.prior.PriorCalibration` file whose per-size sigmas replace the
     translation prior's ``prior_sigma`` (None: the config's for every car); fusion: a
     :class:`nmr6d.refine.fusion.FusionCalibration` file measured with these refiner settings
-    (None: the refined translations as they are)."""
+    (None: the refined translations as they are); mesh_size: the candidate meshes at their
+    model's size or scaled to the detection's predicted ``dims`` (``MESH_SIZES``)."""
 
     gsi: str = "paper"
     nmr: bool = True
@@ -52,6 +57,7 @@ class StageConfig:
     mask_target: str = "auto"
     prior_calibration: str | None = None
     fusion: str | None = None
+    mesh_size: str = "model"
 
     def __post_init__(self) -> None:
         if self.gsi not in GSI_MODES:
@@ -64,6 +70,9 @@ class StageConfig:
         if self.mesh_choice == "expected" and self.top_k < 2:
             raise UsageError(f"--mesh-choice expected averages over the candidate meshes: it "
                              f"needs --top-k 2 or more, got --top-k {self.top_k}")
+        if self.mesh_size not in MESH_SIZES:
+            raise UsageError(f"--mesh-size must be one of {', '.join(MESH_SIZES)}, got "
+                             f"{self.mesh_size!r}")
         if self.mask_target not in MASK_TARGETS:
             raise UsageError(f"--mask-target must be one of {', '.join(MASK_TARGETS)}, got "
                              f"{self.mask_target!r}")
@@ -97,6 +106,8 @@ class StageConfig:
 
         d = dataclasses.asdict(self)
         d["refine"] = refine_to_json(self.refine)
+        if self.mesh_size == "model":  # stages run before the setting existed keep their key
+            del d["mesh_size"]
         for name in _FILES:  # their content, so a changed file is not resumed
             if d[name] is not None:
                 d[f"{name}_digest"] = file_digest(d[name])

@@ -264,6 +264,7 @@ def refine_detections_choices(im: ImageDetections, models: Mapping[int, Any],
     timing = {"gsi": 0.0, "nmr": 0.0}
     dets = list(im.detections)
     soft = cfg.nmr and cfg.mask_target == "soft"
+    sized = cfg.mesh_size == "dims"
     why = [check_detection(d, im, models, cfg.min_score)
            or (K_NO_PROBS if soft and d.mask_probs is None else "") for d in dets]
     cars, idx = [], []
@@ -271,7 +272,7 @@ def refine_detections_choices(im: ImageDetections, models: Mapping[int, Any],
         if why[j]:
             continue
         try:
-            cars.append([car_input(d, models[m]) for m in d.candidate_models(cfg.top_k)
+            cars.append([car_input(d, models[m], sized) for m in d.candidate_models(cfg.top_k)
                          if m in models])
             idx.append(j)
         except ValueError as e:  # e.g. a mask with values outside {0, 1}
@@ -335,7 +336,7 @@ def refine_detections_choices(im: ImageDetections, models: Mapping[int, Any],
             from nmr6d.refine.fusion import fuse_detections
 
             tic = time.perf_counter()
-            res = fuse_detections(res, starts, fusion_calibration(cfg.fusion), models)
+            res = fuse_detections(res, starts, fusion_calibration(cfg.fusion), models, sized)
             timing["nmr"] += time.perf_counter() - tic
         results.append(res)
     return results, timing

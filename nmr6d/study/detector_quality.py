@@ -50,6 +50,8 @@ def evaluate(ds: KaggleDataset, results: dict[str, ImageDetections], score_thres
     """The metrics of the module docs over the images of ``results``."""
     n_elig = n_elig_hit = n_det = n_det_hit = 0
     mask_iou, rot_err, rel_t, abs_t, cls_ok, depth_rel = [], [], [], [], [], []
+    size: dict[str, list] = {"top5": [], "head": [], "mesh": []}
+    dims_of = _model_dims(ds)
     per_car: list[tuple[int, float, bool]] = []  # eligible cars: (pixels, visible frac, hit)
     for iid, res in results.items():
         inst = ds.instance_mask(iid)
@@ -75,17 +77,32 @@ def evaluate(ds: KaggleDataset, results: dict[str, ImageDetections], score_thres
         hit = np.zeros(len(cars), bool)
         if dets and len(cars):
             _match(dets, cars, gt_boxes, elig, inst, res, hit, mask_iou, rot_err, rel_t, abs_t,
-                   depth_rel, cls_ok)
+                   depth_rel, cls_ok, size, dims_of)
         n_det_hit += int(hit.sum())
         n_elig_hit += int((hit & elig).sum())
         per_car += [(int(gt_px[j]), float(vis_frac[j]), bool(hit[j]))
                     for j in range(len(cars)) if elig[j]]
-    return _summary(n_elig, n_elig_hit, n_det, n_det_hit, mask_iou, rot_err, rel_t, abs_t,
-                    depth_rel, cls_ok, per_car)
+    out = _summary(n_elig, n_elig_hit, n_det, n_det_hit, mask_iou, rot_err, rel_t, abs_t,
+                   depth_rel, cls_ok, per_car)
+    out["subclass_top5"] = float(np.mean(size["top5"])) if size["top5"] else float("nan")
+    for name in ("head", "mesh"):  # median |size / true size - 1| per axis (width, height, length)
+        e = np.array(size[name], np.float64).reshape(-1, 3)
+        out[f"dims_err_{name}"] = ([float(x) for x in np.median(e, 0)] if len(e) else None)
+    return out
+
+
+def _model_dims(ds: KaggleDataset) -> dict[int, np.ndarray]:
+    """The data folder's models' sizes (width, height, length; metres), {} without meshes."""
+    from nmr6d.corpus import load_corpus
+
+    folder = Path(ds.root) / "car_models_json"
+    if not folder.is_dir():
+        return {}
+    return {k: m.dimensions() for k, m in load_corpus(folder).items()}
 
 
 def _match(dets, cars, gt_boxes, elig, inst, res, hit, mask_iou, rot_err, rel_t, abs_t,
-           depth_rel, cls_ok) -> None:
+           depth_rel, cls_ok, size, dims_of) -> None:
     """Greedy matching by score (box IoU >= 0.5) and the pose / mask errors of the matched
     eligible cars (appended to the lists); ``hit`` marks the matched ground truths."""
     iou = box_iou(np.array([d.box for d in dets]), gt_boxes)
@@ -108,6 +125,13 @@ def _match(dets, cars, gt_boxes, elig, inst, res, hit, mask_iou, rot_err, rel_t,
         abs_t.append(float(np.linalg.norm(tp - tg)))
         depth_rel.append(float(abs(tp[2] - tg[2]) / tg[2]))
         cls_ok.append(float(d.model_id == g.model_id))
+        size["top5"].append(float(int(g.model_id) in d.candidate_models(5)))
+        true = dims_of.get(int(g.model_id))
+        if true is not None:  # the size error of the head, and of the predicted model's mesh
+            if d.dims is not None:
+                size["head"].append(np.abs(np.asarray(d.dims) / true - 1.0))
+            if int(d.model_id) in dims_of:
+                size["mesh"].append(np.abs(dims_of[int(d.model_id)] / true - 1.0))
 
 
 def _summary(n_elig, n_elig_hit, n_det, n_det_hit, mask_iou, rot_err, rel_t, abs_t, depth_rel,

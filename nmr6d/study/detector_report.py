@@ -18,6 +18,17 @@ def _fmt(v: float, pct: bool = False) -> str:
     return f"{100 * v:.1f} %" if pct else f"{v:.3g}"
 
 
+def _size_line(m: dict) -> str:
+    """The car-size errors (median |size / true size - 1| per axis) of the dimensions head and
+    of the predicted model's mesh."""
+    def axes(e: list[float] | None) -> str:
+        return "n/a" if not e else " / ".join(_fmt(x, True) for x in e)
+
+    return (f"* Car size, median relative error width / height / length: the dimensions head "
+            f"{axes(m.get('dims_err_head'))}; the predicted model's mesh "
+            f"{axes(m.get('dims_err_mesh'))}.")
+
+
 def _refine_table(rows: list[dict]) -> list[str]:
     out = ["| mask-box passes | grow | eligible cars | box recall | precision | median mask IoU "
            "| median rot err (deg) | median rel trans err | A3DP-Rel |",
@@ -106,8 +117,10 @@ def _quality(info: dict) -> list[str]:
         f"* Translation: relative error 75th percentile {_fmt(m['rel_trans_err_q75'])}; median "
         f"absolute error {_fmt(m['median_abs_trans_err_m'])} m; median relative depth error "
         f"{_fmt(m['median_rel_depth_err'])}.",
-        f"* Sub-class (model id) accuracy: {_fmt(m['subclass_accuracy'], True)} "
+        f"* Sub-class (model id) accuracy: {_fmt(m['subclass_accuracy'], True)}, the true "
+        f"model among the 5 most probable: {_fmt(m.get('subclass_top5'), True)} "
         f"({info['data']['n_models']} model ids in the data).",
+        _size_line(m),
         f"* A3DP-Rel mAP of the detector's output (score >= {info['score_threshold']}, no "
         f"refiner): {_fmt(info['a3dp_rel'])}.",
     ]

@@ -70,10 +70,7 @@ def fit_box(src: CarModel, box_of: CarModel, model_id: int) -> CarModel:
 def fit_dims(src: CarModel, dims: np.ndarray, model_id: int) -> CarModel:
     """``src``'s mesh scaled per axis about its bounding box's centre to the extents ``dims``
     (width x, height y, length z; metres, stored frame), as a model of id ``model_id``."""
-    lo, hi = src.vertices.min(0), src.vertices.max(0)
-    scale = np.asarray(dims, np.float64) / np.maximum(hi - lo, 1e-9)
-    v = (lo + hi) / 2 + (src.vertices - (lo + hi) / 2) * scale
-    return CarModel(int(model_id), f"{src.name}~dims", src.category, v, src.faces)
+    return src.scaled_to(dims, model_id)
 
 
 class _WithExtra(Mapping[int, CarModel]):

@@ -60,6 +60,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--soft-labels", type=positive_float, default=None, metavar="TAU",
                    help="sub-class soft labels from the data's similarity matrix at "
                         "temperature TAU (e.g. 0.02; default: one-hot labels)")
+    p.add_argument("--dims-head", action=argparse.BooleanOptionalAction, default=True,
+                   help="train the car-dimensions head (width, height, length; the refine "
+                        "stage scales each car's mesh to it)")
+    p.add_argument("--shape-weight", type=positive_float, default=None, metavar="W",
+                   help="hold the sub-class loss's weight at W while rotation and translation "
+                        "keep the Bayesian weighting (default: all three learned)")
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
@@ -70,7 +76,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                        threads=args.threads, model=args.model, device=args.device,
                        restart=args.restart, progress=args.progress,
                        input_scale=args.input_scale, crop_top=args.crop_top,
-                       soft_labels=args.soft_labels)
+                       soft_labels=args.soft_labels, dims_head=args.dims_head,
+                       shape_weight=args.shape_weight)
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -16,8 +16,8 @@ if TYPE_CHECKING:  # the detector (torch) loads where a config is built
 
 VAL_IDS_NAME = "val_ids.json"
 VAL_METRICS_NAME = "val_metrics.json"
-LOG_FIELDS = ("step", "epoch", "lr", "loss", "heatmap", "size", "offset", "mask", "shape", "rot",
-              "trans", "w_shape", "w_rot", "w_trans", "n_rois", "step_s")
+LOG_FIELDS = ("step", "epoch", "lr", "loss", "heatmap", "size", "offset", "mask", "dims", "shape",
+              "rot", "trans", "w_shape", "w_rot", "w_trans", "n_rois", "step_s")
 
 
 @dataclass
@@ -39,7 +39,10 @@ class TrainConfig:
     ``crop_top_frac`` (None: keep); stop_after: stop (and save) after this many steps in
     total without changing the schedule (a run in parts; not a resume key); soft_labels: when
     set, the sub-class loss takes soft labels from the data folder's similarity matrix at this
-    temperature (:func:`nmr6d.similarity.soft_labels`; None: one-hot labels).
+    temperature (:func:`nmr6d.similarity.soft_labels`; None: one-hot labels); dims_head: train
+    the car-dimensions head (targets: each labelled model's mesh extents from the data folder's
+    ``car_models_json``); shape_weight: the sub-class loss's weight held fixed at this value
+    while rotation and translation keep the Bayesian weighting (None: all three learned).
     """
 
     data: str
@@ -69,11 +72,13 @@ class TrainConfig:
     crop_top: float | None = None
     stop_after: int | None = None
     soft_labels: float | None = None
+    dims_head: bool = True
+    shape_weight: float | None = None
 
     #: fields that must match when resuming (the schedule included)
     RESUME_KEYS = ("seed", "batch_size", "world_size", "epochs", "lr", "max_steps",
                    "weight_decay", "warmup", "bayesian", "val_fraction", "min_pixels",
-                   "grad_clip", "soft_labels")
+                   "grad_clip", "soft_labels", "dims_head", "shape_weight")
 
     def detector_config(self) -> DetectorConfig:
         """The preset with this run's input scale / crop."""
@@ -82,7 +87,7 @@ class TrainConfig:
             cfg = replace(cfg, input_scale=float(self.input_scale))
         if self.crop_top is not None:
             cfg = replace(cfg, crop_top_frac=float(self.crop_top))
-        return cfg
+        return replace(cfg, dims_head=bool(self.dims_head))
 
 
 def detector_config_for(name: str) -> DetectorConfig:

@@ -44,7 +44,7 @@ from nmr6d.devices import check_torch_device
 
 from .config import VAL_IDS_NAME, VAL_METRICS_NAME, TrainConfig
 from .logs import write_logs
-from .samples import _targets_to, collate, load_sample
+from .samples import _targets_to, collate, load_sample, model_dims
 from .validation import score_validation
 
 # torch, the detector and the checkpoints load where there is work
@@ -88,6 +88,20 @@ def _shape_targets(cfg: TrainConfig, ds: Any, ids: list[str]) -> torch.Tensor | 
     used = {int(c.model_id) for i in ids for c in ds.labels[i]}
     return torch.from_numpy(soft_labels(folder_similarity(cfg.data), sorted(used),
                                         float(cfg.soft_labels))).float()
+
+
+def _dims_targets(cfg: TrainConfig) -> dict[int, Any] | None:
+    """The dimensions head's targets (model id -> size, metres) from the data folder's meshes
+    (None without the head)."""
+    if not cfg.dims_head:
+        return None
+    from nmr6d.corpus import load_corpus
+
+    folder = Path(cfg.data) / "car_models_json"
+    if not folder.is_dir():
+        raise FileNotFoundError(2, "no car_models_json folder (the dimensions head's targets; "
+                                "train with --no-dims-head to do without)", str(folder))
+    return model_dims(load_corpus(folder))
 
 
 def _check_resume(ck: dict[str, Any], cfg: TrainConfig, dcfg: DetectorConfig, path: Path) -> None:
@@ -155,7 +169,8 @@ def _train_loop(rank: int, cfg: TrainConfig, device: torch.device) -> dict[str, 
     torch.manual_seed(cfg.seed)
     model = DualHeadsDetector(dcfg)
     loss = DetectorLoss(dcfg, bayesian=cfg.bayesian, init_weights=PAPER_INIT_WEIGHTS,
-                        shape_targets=_shape_targets(cfg, ds, ids))
+                        shape_targets=_shape_targets(cfg, ds, ids), shape_weight=cfg.shape_weight)
+    dims_of = _dims_targets(cfg)
     module = TrainModule(model, loss).to(device)
     if cfg.channels_last:
         module = module.to(memory_format=torch.channels_last)
@@ -204,7 +219,7 @@ def _train_loop(rank: int, cfg: TrainConfig, device: torch.device) -> dict[str, 
 
     def load_batch(perm: np.ndarray, it: int) -> tuple[torch.Tensor, list[Targets]]:
         sel = perm[it * gb + rank * cfg.batch_size: it * gb + (rank + 1) * cfg.batch_size]
-        return collate([load_sample(ds, ids[j], dcfg, cfg.min_pixels) for j in sel])
+        return collate([load_sample(ds, ids[j], dcfg, cfg.min_pixels, dims_of) for j in sel])
 
     pool = ThreadPoolExecutor(max_workers=1)  # loads the next batch while this one trains
     try:

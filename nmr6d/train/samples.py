@@ -8,9 +8,9 @@ and the ignore masks are "don't care" for the heatmap.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -35,9 +35,18 @@ class Sample:
     visible_pixels: np.ndarray
 
 
+def model_dims(models: Mapping[int, Any]) -> dict[int, np.ndarray]:
+    """Each model's size (width x, height y, length z of its mesh's bounding box; metres): the
+    dimensions head's targets."""
+    return {int(k): np.asarray(m.dimensions(), np.float64) for k, m in models.items()}
+
+
 def load_sample(ds: KaggleDataset, image_id: str, cfg: DetectorConfig,
-                min_pixels: int = 20) -> Sample:
-    """Image, instance masks and labels of ``image_id`` -> a :class:`Sample`.
+                min_pixels: int = 20, dims_of: Mapping[int, np.ndarray] | None = None,
+                ) -> Sample:
+    """Image, instance masks and labels of ``image_id`` -> a :class:`Sample`. ``dims_of``
+    (model id -> size, :func:`model_dims`): the targets carry the cars' sizes (ValueError
+    naming the image and the model when one has no mesh).
 
     Raises FileNotFoundError naming the instance PNG when the folder has none (training needs
     the per-car masks of a synthetic set).
@@ -82,6 +91,13 @@ def load_sample(ds: KaggleDataset, image_id: str, cfg: DetectorConfig,
         vis.append(int(counts[k]))
     n = len(boxes)
     hp, wp = inst_n.shape
+    dims = None
+    if dims_of is not None:
+        missing = sorted({m for m in ids if m not in dims_of})
+        if missing:
+            raise ValueError(f"{ds.root}: image {image_id} labels model id(s) {missing} that "
+                             "car_models_json has no mesh for (the dimensions head's targets)")
+        dims = torch.tensor(np.array([dims_of[m] for m in ids], np.float32).reshape(n, 3))
     tg = Targets(
         boxes=torch.tensor(np.array(boxes, dtype=np.float32).reshape(n, 4)),
         model_ids=torch.tensor(ids, dtype=torch.long),
@@ -89,7 +105,7 @@ def load_sample(ds: KaggleDataset, image_id: str, cfg: DetectorConfig,
         t=torch.tensor(np.array(ts, dtype=np.float32).reshape(n, 3)),
         masks=torch.from_numpy(np.array(masks, dtype=bool).reshape(n, hp, wp)),
         ignore=torch.from_numpy(ign_n),
-        K=torch.tensor([K.fx, K.fy, K.cx, K.cy], dtype=torch.float32))
+        K=torch.tensor([K.fx, K.fy, K.cx, K.cy], dtype=torch.float32), dims=dims)
     return Sample(image_id, x, tg, tf, np.array(vis, dtype=np.int64))
 
 
@@ -106,4 +122,5 @@ def collate(samples: Sequence[Sample]) -> tuple[torch.Tensor, list[Targets]]:
 def _targets_to(t: Targets, device: torch.device) -> Targets:
     from nmr6d.detector import Targets
 
-    return Targets(*(getattr(t, f.name).to(device) for f in fields(Targets)))
+    return Targets(*(None if getattr(t, f.name) is None else getattr(t, f.name).to(device)
+                     for f in fields(Targets)))
