@@ -92,12 +92,13 @@ def test_rotation_order_is_called_reversed_only_when_it_is() -> None:
 def test_mesh_lines_name_the_choices_above_top1_on_both_metrics() -> None:
     sec2 = {"top-1": _row(0.1327, 0.1110), "top-3, every candidate refined": _row(0.1323, 0.1138),
             "top-3, screened at the start pose": _row(0.1328, 0.1153),
+            "top-1 scaled to the true size (an oracle)": _row(0.16, 0.13),
             "oracle (ground-truth model)": _row(0.17, 0.14)}
     (line,) = mesh_lines(sec2)
     assert "top-3, screened at the start pose: A3DP-Rel +0.0001" in line
     assert "every candidate" not in line and "oracle" not in line
     sec2["top-3, screened at the start pose"] = _row(0.1320, 0.1153)
-    assert mesh_lines(sec2)[0].startswith("No top-k choice")
+    assert mesh_lines(sec2)[0].startswith("No choice")
 
 
 def test_committed_report_is_rendered_from_the_committed_json() -> None:

@@ -97,12 +97,25 @@ def stage_seconds(out: Path) -> float:
 
 
 def run_refine(data: Path, src: Path, out: Path, settings: dict[str, Any], gsi: str, nmr: bool,
-               workers: int, top_k: int = 1, mesh_choice: str = "refined"
-               ) -> tuple[dict[str, ImageDetections], float]:
+               workers: int, top_k: int = 1, mesh_choice: str = "refined",
+               mesh_size: str = "model") -> tuple[dict[str, ImageDetections], float]:
     res = refine(data, src, out, StageConfig(gsi=gsi, nmr=nmr, refine=settings, top_k=top_k,
-                                             mesh_choice=mesh_choice),
+                                             mesh_choice=mesh_choice, mesh_size=mesh_size),
                  workers=workers, progress=False)
     return res, stage_seconds(out)
+
+
+def true_sizes(ds, res: dict[str, ImageDetections], models) -> dict[str, ImageDetections]:
+    """The detections with each matched car's size (``dims``) replaced by its ground-truth
+    model's mesh extents (the predicted model kept): the ceiling of a dimensions head."""
+    out = {}
+    for iid, im in res.items():
+        cars = ds.labels[iid]
+        dets = [d if k is None else dataclasses.replace(
+                    d, dims=models[int(cars[k].model_id)].dimensions())
+                for d, k in zip(im.detections, match_ground_truth(ds, iid, im), strict=True)]
+        out[iid] = im.replace_detections(dets)
+    return out
 
 
 def oracle_models(ds, res: dict[str, ImageDetections]) -> dict[str, ImageDetections]:
@@ -340,7 +353,20 @@ def mesh_section(vdata: Path, vds: Any, vsc: Scorer, work: Path, base: dict[str,
         r, s = run_refine(vdata, work / "val" / "gsi", work / "val" / f"mesh_screen{k}",
                           base, "off", True, W, top_k=k, mesh_choice="screened")
         sec2[f"top-{k}, screened at the start pose"] = summary(vsc, vds, r, s)
-    orc = oracle_models(vds, read_detections(work / "val" / "gsi"))
+    gsi = read_detections(work / "val" / "gsi")
+    if any(d.dims is not None for im in gsi.values() for d in im.detections):
+        # the dimensions head's size: the predicted mesh scaled to it, alone and screened
+        for k, choice, name in ((1, "refined", "top-1, scaled to the predicted size"),
+                                (3, "screened", "top-3, screened, scaled to the predicted size")):
+            r, s = run_refine(vdata, work / "val" / "gsi", work / "val" / f"mesh_dims{k}", base,
+                              "off", True, W, top_k=k, mesh_choice=choice, mesh_size="dims")
+            sec2[name] = summary(vsc, vds, r, s)
+    sizes = true_sizes(vds, gsi, load_models(str(vdata)))
+    write_stage_outputs(work / "val" / "gsi_true_size", sizes, {"stage": "oracle size"})
+    r, s = run_refine(vdata, work / "val" / "gsi_true_size", work / "val" / "mesh_true_size",
+                      base, "off", True, W, mesh_size="dims")
+    sec2["top-1 scaled to the true size (an oracle)"] = summary(vsc, vds, r, s)
+    orc = oracle_models(vds, gsi)
     write_stage_outputs(work / "val" / "gsi_oracle", orc, {"stage": "oracle"})
     r, s = run_refine(vdata, work / "val" / "gsi_oracle", work / "val" / "mesh_oracle", base,
                       "off", True, W)

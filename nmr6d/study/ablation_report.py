@@ -140,10 +140,10 @@ def mesh_lines(sec2: dict[str, Any]) -> list[str]:
     if "top-1" not in sec2:
         return []
     b = sec2["top-1"]
-    both = [n for n, r in sec2.items() if n != "top-1" and not n.startswith("oracle")
+    both = [n for n, r in sec2.items() if n != "top-1" and "oracle" not in n
             and r["rel"] > b["rel"] and r["abs"]["AP"] > b["abs"]["AP"]]
     if not both:
-        return ["No top-k choice is above the predicted mesh (top-1) on both metrics."]
+        return ["No choice is above the predicted mesh (top-1) on both metrics."]
     parts = []
     for n in both:
         dr, da = sec2[n]["rel"] - b["rel"], sec2[n]["abs"]["AP"] - b["abs"]["AP"]
