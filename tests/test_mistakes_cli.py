@@ -392,22 +392,26 @@ def test_no_occlusion_turns_the_default_presets_occlusion_off():
     assert config_from_args(p.parse_args([*base, "--no-rotation"])).refine["rotation"] is False
 
 
-def test_early_stop_is_off_by_default_and_adds_the_stop_rules():
-    """The default stays the ablated one (its fusion calibration was measured without the
-    stop rules); --early-stop adds them, also on top of --paper."""
+def test_early_stop_is_the_defaults_and_the_flags_add_or_remove_it():
+    """The default preset stops converged cars early (its ablation rows are measured so);
+    --no-early-stop runs every step, --early-stop adds the rules, also on top of --paper."""
     from nmr6d.refine.cli import config_from_args
     from nmr6d.refine.settings import STOP_RULES
 
     p = _subparsers()["refine"]
     base = ["--data", "d", "--detections", "x", "--out", "o"]
     default = config_from_args(p.parse_args(base)).refine
-    assert not set(STOP_RULES) & set(default)
+    assert {k: default[k] for k in STOP_RULES} == STOP_RULES == {"stop_patience": 3,
+                                                                 "stop_step": 0.25}
+    assert not set(STOP_RULES) & set(config_from_args(p.parse_args([*base, "--paper"])).refine)
+    kw = config_from_args(p.parse_args([*base, "--paper", "--early-stop"])).refine
+    assert {k: kw[k] for k in STOP_RULES} == STOP_RULES
     for extra in ([], ["--paper"]):
-        kw = config_from_args(p.parse_args([*base, *extra, "--early-stop"])).refine
-        assert {k: kw[k] for k in STOP_RULES} == STOP_RULES == {"stop_patience": 3,
-                                                                "stop_step": 0.25}
-    kw = config_from_args(p.parse_args([*base, "--early-stop", "--no-early-stop"])).refine
-    assert not set(STOP_RULES) & set(kw)
+        kw = config_from_args(p.parse_args([*base, *extra, "--early-stop",
+                                            "--no-early-stop"])).refine
+        assert not set(STOP_RULES) & set(kw)
+    kw = config_from_args(p.parse_args([*base, "--no-early-stop"])).refine
+    assert kw == {k: v for k, v in default.items() if k not in STOP_RULES}
 
 
 @pytest.fixture

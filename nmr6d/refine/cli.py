@@ -40,6 +40,8 @@ def config_from_args(args: argparse.Namespace) -> StageConfig:
         kw["occlusion"] = args.occlusion
     if args.early_stop:
         kw.update(STOP_RULES)
+    elif args.early_stop is False:  # --no-early-stop: every step, also for the default
+        kw = {k: v for k, v in kw.items() if k not in STOP_RULES}
     mesh = dict(PRESET_MESH[preset])
     if args.top_k is not None:
         mesh["top_k"] = args.top_k
@@ -67,11 +69,11 @@ def add_refine_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--occlusion", action=argparse.BooleanOptionalAction, default=None,
                    help="leave out target pixels that nearer cars' masks cover (default on, "
                         "--paper: off)")
-    p.add_argument("--early-stop", action=argparse.BooleanOptionalAction, default=False,
+    p.add_argument("--early-stop", action=argparse.BooleanOptionalAction, default=None,
                    help="stop a car once it has converged (no keep-best gain for 3 steps after "
                         "the annealing, or rprop's steps below a quarter of the first): about "
                         "a quarter fewer steps per car at answers within 1 %% on the validation "
-                        "split; off by default until the ablation is rerun with it")
+                        "split (default: the preset's, on for the default, off for --paper)")
     p.add_argument("--top-k", type=int_in(1, TOP_MODELS), default=None,
                    help=f"sub-class meshes tried per car: its k most probable, 1 to "
                         f"{TOP_MODELS} (the sub-classes a detection records; default 1)")

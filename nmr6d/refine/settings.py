@@ -133,17 +133,17 @@ class StageConfig:
 # 0.95, keep best, rotation fixed). "default": what won on detector output on the validation set
 # (experiments/ablation.py, docs/pipeline.md "Which settings"): rprop with sigma annealing,
 # occlusion weights, the translation prior and the depth search, refining the rotation too.
-# STOP_RULES: the early stop of --early-stop (a car stops 3 steps after its last keep-best
-# gain, counted from the end of the annealing, or once rprop's steps all shrank below a quarter
-# of the first), chosen on the validation split for speed at unchanged answers
-# (experiments/results/bench_refine.md, docs/refiner.md "Speed"). Not in the default yet: the
-# ablation and fusion_default.json that justify the default were measured without it.
+# STOP_RULES: the early stop (a car stops 3 steps after its last keep-best gain, counted from
+# the end of the annealing, or once rprop's steps all shrank below a quarter of the first),
+# chosen on the validation split for speed at unchanged answers
+# (experiments/results/bench_refine.md, docs/refiner.md "Speed"); part of the default, whose
+# ablation rows are measured with it (the ablation's reference row runs every step).
 STOP_RULES: dict[str, Any] = {"stop_patience": 3, "stop_step": 0.25}
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "default": {"optimizer": "rprop", "sigma_final": 0.05, "sigma_steps": 10,
                 "occlusion": True, "prior_weight": 0.04, "depth_search": 0.12,
-                "rotation": True},
+                "rotation": True, **STOP_RULES},
 }
 DEFAULT_PRESET = "default"
 

@@ -35,13 +35,13 @@ from nmr6d.pipeline import Scorer
 from nmr6d.predict import predict
 from nmr6d.refine import ours_settings
 from nmr6d.refine.fusion import FusionCalibration
-from nmr6d.refine.settings import DEFAULT_PRESET, PRESET_MESH, PRESETS, StageConfig
+from nmr6d.refine.settings import DEFAULT_PRESET, PRESET_MESH, PRESETS, STOP_RULES, StageConfig
 from nmr6d.refine.stage import load_models, refine
 from nmr6d.study.fusion import calibrate, cross_fitted, fuse
 from nmr6d.study.plots import cdf_plot
 
 VAL_SEED, HELD_OUT_SEED = 18017, 18018
-OURS = ours_settings("rprop")
+OURS = {**ours_settings("rprop"), **STOP_RULES}  # the rprop rows stop a converged car early
 
 SETTINGS: dict[str, dict[str, Any]] = {
     "paper SGD": {},
@@ -53,6 +53,12 @@ SETTINGS: dict[str, dict[str, Any]] = {
                        "depth_search": 0.12},
     "+ depth search, w. R": {"optimizer": "rprop", **OURS, "occlusion": True,
                              "prior_weight": 0.04, "depth_search": 0.12, "rotation": True},
+}
+#: Rows for reference only (on detector masks; never chosen): the last setting with every step
+#: run, to show what the early stop costs.
+REFERENCE_SETTINGS: dict[str, dict[str, Any]] = {
+    "+ depth search, w. R, every step": {
+        k: v for k, v in SETTINGS["+ depth search, w. R"].items() if k not in STOP_RULES},
 }
 
 
@@ -320,6 +326,10 @@ def settings_section(vdata: Path, vds: Any, vsc: Scorer, vgsi: dict[str, ImageDe
         r, s = run_refine(vdata, work / "val" / "gt_masks", work / "val" / f"gt_{tag}", st,
                           "off", True, W)
         sec1["ground-truth masks"][name] = summary(vsc, vds, r, s)
+    for name, st in REFERENCE_SETTINGS.items():
+        r, s = run_refine(vdata, work / "val" / "gsi", work / "val" / f"nmr_{setting_tag(name)}",
+                          st, "off", True, W)
+        sec1["reference"] = {**sec1.get("reference", {}), name: summary(vsc, vds, r, s)}
     sec1["chosen"] = choose(sec1)
     start = sec1["detector masks"]["start (DHBM + GSI)"]
     plain = {n: r for n, r in sec1["detector masks"].items() if n in SETTINGS}

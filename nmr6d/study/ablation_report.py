@@ -153,6 +153,25 @@ def mesh_lines(sec2: dict[str, Any]) -> list[str]:
     return [f"Above the predicted mesh (top-1) on both metrics: {txt}."]
 
 
+def early_stop_lines(s1: dict[str, Any]) -> list[str]:
+    """The reference rows (the early stop's setting with every step run) beside the setting
+    they differ from: A3DP-Rel / -Abs apart (relative) and the time ratio."""
+    L: list[str] = []
+    for name, r in s1.get("reference", {}).items():
+        base = name.removesuffix(", every step")
+        b = s1["detector masks"].get(base)
+        if b is None:
+            continue
+        dr, da = b["rel"] - r["rel"], b["abs"]["AP"] - r["abs"]["AP"]
+        t = (f"{r['seconds'] / b['seconds']:.2f}x the time" if r.get("seconds")
+             and b.get("seconds") else "time n/a")
+        L += [f"**The early stop** (`settings.STOP_RULES`, in every rprop row): {base} against "
+              f"the same with every step run (A3DP-Rel {_fmt(r['rel'])}, A3DP-Abs "
+              f"{_fmt(r['abs']['AP'])}, {t}): A3DP-Rel {dr:+.4f} ({_pct(dr, r['rel'])}), "
+              f"A3DP-Abs {da:+.4f} ({_pct(da, r['abs']['AP'])}).", ""]
+    return L
+
+
 def _fmt(v: float | None) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.4f}"
 
@@ -217,6 +236,7 @@ def ablation_markdown(report: dict[str, Any]) -> str:
             L += ["Settings that end below the start (DHBM + GSI) on A3DP-Rel or A3DP-Abs: "
                   f"without fusion {', '.join(bs.get('plain', [])) or 'none'}; with fusion "
                   f"{', '.join(bs.get('fused', [])) or 'none'}.", ""]
+        L += early_stop_lines(s1)
         ch = s1["chosen"]
         fus = "" if "fusion" not in ch else (", with fusion" if ch["fusion"] else
                                              ", without fusion")
