@@ -1,13 +1,16 @@
 """Remake the small pretrained detector that ships in the package (``nmr6d/assets/``).
 
-    python experiments/make_demo_detector.py            # about 20-30 minutes on 2 cores
+    python experiments/make_demo_detector.py            # about 45-50 minutes on 2 quiet cores
 
-Generates the 1,500-image quarter-scale synthetic training set (data seed 7; the demo's own
-held-out set uses ``nmr6d.demo.DEMO_SEED``, which nothing else uses), trains the Dual Heads
-Base Model (Bayesian weighting, 4 epochs, lr 1.5e-3, seed 0, 2 threads) through
-``experiments/train_detector.py`` (which also scores the held-out 10 %), then exports the
-weights in fp16 (:func:`nmr6d.train.export_checkpoint`) to ``nmr6d/assets/detector_demo.pt``
-and copies the training log (``weights.csv`` / ``.png``) and the quality report beside it.
+Generates the 3,000-image quarter-scale synthetic training set (data seed 7; the demo's own
+held-out set uses ``nmr6d.demo.DEMO_SEED``, which nothing else uses) and the ablation's
+300-image held-out set (seed ``HELD_OUT_SEED``, never used to choose anything: the report's
+independent test set), trains the Dual Heads Base Model with the dimensions head (Bayesian
+weighting, 7 epochs, lr 1.5e-3, seed 0, 2 threads; the recipe's choices:
+``docs/detector.md`` "Training recipe") through ``experiments/train_detector.py`` (which also
+scores the held-out 10 % of the training set and the test set), then exports the weights in
+fp16 (:func:`nmr6d.train.export_checkpoint`) to ``nmr6d/assets/detector_demo.pt`` and copies
+the training log (``weights.csv`` / ``.png``) and the quality report beside it.
 """
 
 from __future__ import annotations
@@ -19,9 +22,12 @@ import sys
 from pathlib import Path
 
 from nmr6d.demo import ASSETS, DEMO_CHECKPOINT
+from nmr6d.study.ablation import HELD_OUT_SEED
+from nmr6d.synth import generate_dataset
 from nmr6d.train import export_checkpoint
 
-TRAIN_ARGS = ["--images", "1500", "--data-seed", "7", "--epochs", "4", "--lr", "1.5e-3",
+IMAGES = 3000
+TRAIN_ARGS = ["--images", str(IMAGES), "--data-seed", "7", "--epochs", "7", "--lr", "1.5e-3",
               "--seed", "0", "--threads", "2"]
 
 
@@ -34,9 +40,11 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(args.work)
     ckpt, report = work / "ckpt_demo", work / "quality_demo.md"
     if not args.skip_training:
+        test = generate_dataset(work / f"test{HELD_OUT_SEED}", 300, HELD_OUT_SEED, 0.25,
+                                progress=False)
         cmd = [sys.executable, str(Path(__file__).with_name("train_detector.py")),
-               "--data", str(work / "synth1500"), "--out", str(ckpt), "--report", str(report),
-               *TRAIN_ARGS]
+               "--data", str(work / f"synth{IMAGES}"), "--out", str(ckpt), "--report",
+               str(report), "--test-data", str(test), *TRAIN_ARGS]
         subprocess.run(cmd, check=True)
     ASSETS.mkdir(parents=True, exist_ok=True)
     export_checkpoint(ckpt, DEMO_CHECKPOINT, half=True)

@@ -53,8 +53,11 @@ def strictest_criteria(pred: Sequence[CarPose], gt: Sequence[CarPose]) -> list[i
     return out
 
 
-def _silhouettes(im: ImageDetections, models: Mapping[int, object]) -> list[np.ndarray | None]:
-    """Each detection's hard mesh silhouette alone in the image, bool (H, W) (None: no mesh)."""
+def _silhouettes(im: ImageDetections, models: Mapping[int, object],
+                 sized: bool = False) -> list[np.ndarray | None]:
+    """Each detection's hard mesh silhouette alone in the image, bool (H, W) (None: no mesh);
+    ``sized``: each mesh scaled to the detection's predicted size (``dims``) where it has one,
+    as a refine stage with ``mesh_size="dims"`` used it."""
     from nmr6d.geometry import quat_to_matrix
     from nmr6d.render import MeshBatch, ViewSet, hard_rasterize
 
@@ -64,8 +67,12 @@ def _silhouettes(im: ImageDetections, models: Mapping[int, object]) -> list[np.n
     if not keep:
         return out
     views = ViewSet([im.intrinsics] * len(keep))
-    mesh = MeshBatch.pack([(models[im.detections[j].model_id].pose_vertices(),
-                            models[im.detections[j].model_id].faces) for j in keep])
+    meshes = []
+    for j in keep:
+        d, m = im.detections[j], models[im.detections[j].model_id]
+        m = m.scaled_to(d.dims) if sized and d.dims is not None else m
+        meshes.append((m.pose_vertices(), m.faces))
+    mesh = MeshBatch.pack(meshes)
     R = [quat_to_matrix(im.detections[j].quat) for j in keep]
     t = [im.detections[j].t for j in keep]
     hr = hard_rasterize(mesh, R, t, views, np.arange(len(keep)))
@@ -113,7 +120,7 @@ def draw_legend(img: np.ndarray, labelled: bool) -> np.ndarray:
 
 def draw_overlay(image_rgb: np.ndarray, before: ImageDetections, after: ImageDetections,
                  models: Mapping[int, object], gt: Sequence[CarPose] | None = None,
-                 with_legend: bool = True) -> np.ndarray:
+                 with_legend: bool = True, sized: bool = False) -> np.ndarray:
     """The overlay (BGR uint8, the image's size) of one image: ``before`` / ``after`` are the
     same detections before and after refinement (same order), ``models`` id -> CarModel;
     ``with_legend``: the colours explained in the top-left corner (:func:`draw_legend`)."""
@@ -124,10 +131,10 @@ def draw_overlay(image_rgb: np.ndarray, before: ImageDetections, after: ImageDet
         img[m] = (0.6 * img[m] + 0.4 * np.array(MASK_BGR)).astype(np.uint8)
     crit = (strictest_criteria([d.car_pose() for d in after.detections], gt)
             if gt is not None else [None] * len(after.detections))
-    for m in _silhouettes(before, models):
+    for m in _silhouettes(before, models, sized):
         if m is not None:
             img[outline(m, 0)] = BEFORE_BGR
-    for m, c in zip(_silhouettes(after, models), crit, strict=True):
+    for m, c in zip(_silhouettes(after, models, sized), crit, strict=True):
         if m is not None:
             img[outline(m, 1)] = NO_GT_BGR if c is None else criterion_colour(c)
     return draw_legend(img, gt is not None) if with_legend else img
@@ -136,13 +143,14 @@ def draw_overlay(image_rgb: np.ndarray, before: ImageDetections, after: ImageDet
 def write_overlays(folder: str | os.PathLike, images: Mapping[str, np.ndarray],
                    before: Mapping[str, ImageDetections], after: Mapping[str, ImageDetections],
                    models: Mapping[int, object],
-                   gt: Mapping[str, Sequence[CarPose]] | None = None) -> list[Path]:
+                   gt: Mapping[str, Sequence[CarPose]] | None = None,
+                   sized: bool = False) -> list[Path]:
     """:func:`draw_overlay` for every image id of ``images``, written atomically as
     ``folder/<id>.png``; returns the paths."""
     out = []
     for iid, rgb in images.items():
         ov = draw_overlay(rgb, before[iid], after[iid], models,
-                          None if gt is None else gt.get(iid, []))
+                          None if gt is None else gt.get(iid, []), sized=sized)
         out.append(atomic_write_image(Path(folder) / f"{iid}.png", ov, fsync=False))
     return out
 
@@ -156,18 +164,20 @@ def write_stage_overlays(data: str | os.PathLike, before: str | os.PathLike,
     the colours drawn in each image's corner and explained in ``folder/legend.txt``; returns
     the image paths."""
     from nmr6d.data import load_kaggle
-    from nmr6d.detections import read_detections
+    from nmr6d.detections import read_detections, read_detections_meta
     from nmr6d.fsutil import atomic_write_text
     from nmr6d.refine.stage import load_models
 
     ds = load_kaggle(data, part=part)
     b, a = read_detections(before), read_detections(after)
+    # the meshes at the size the refine stage used (its config in the file's header)
+    sized = (read_detections_meta(after).get("config") or {}).get("mesh_size") == "dims"
     labelled = part == "train" and any(ds.labels.values())
     models = load_models(os.fspath(data))
     paths = []
     for iid in (i for i in ds.image_ids if i in a and i in b):
         gt = {iid: ds.cars(iid)} if labelled else None
-        paths += write_overlays(folder, {iid: ds.load_image(iid)}, b, a, models, gt)
+        paths += write_overlays(folder, {iid: ds.load_image(iid)}, b, a, models, gt, sized)
     atomic_write_text(Path(folder) / "legend.txt", legend() + "\n")
     return paths
 

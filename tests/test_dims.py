@@ -162,3 +162,16 @@ def test_the_stage_puts_a_mesh_scaled_by_s_at_about_s_times_the_depth():
         assert res.detections[0].dims is not None  # the size travels with the detection
     assert z["model"] == pytest.approx(T_TRUE[2], rel=0.03)
     assert z["dims"] / z["model"] == pytest.approx(1.15, rel=0.03)
+
+
+def test_overlays_draw_the_mesh_at_the_size_the_stage_used():
+    from nmr6d.overlay import _silhouettes
+
+    m = builtin_corpus()[20]
+    mask = np.zeros((K.height, K.width), bool)
+    mask[200:230, 300:340] = True
+    d = _detection(m.dimensions() * 1.3, T_TRUE, mask, (300, 200, 340, 230))
+    im = ImageDetections(K.width, K.height, K, [d])
+    plain = _silhouettes(im, builtin_corpus())[0].sum()
+    sized = _silhouettes(im, builtin_corpus(), sized=True)[0].sum()
+    assert sized / plain == pytest.approx(1.3 ** 2, rel=0.1)

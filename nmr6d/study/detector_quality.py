@@ -349,7 +349,11 @@ def assess(ds: KaggleDataset, data: Path, ckpt: str | Path, *, data_seed: int,
     info["box_refine"] = refine_sweep(model, ds, va.image_ids, score_threshold, min_visible)
     if test_data:
         tds = load_kaggle(test_data)
+        tres = predict_dataset(model, tds, tds.image_ids, score_threshold=score_threshold,
+                               progress=False)
         info["test"] = {"path": test_data, "images": len(tds), "rows": refine_sweep(
             model, tds, tds.image_ids, score_threshold, min_visible,
-            settings=((0, 1.0), (model.cfg.box_refine, model.cfg.box_refine_grow)))}
+            settings=((0, 1.0), (model.cfg.box_refine, model.cfg.box_refine_grow))),
+            "metrics": evaluate(tds, tres, score_threshold, min_visible),
+            "a3dp_rel": a3dp_rel(tds, tres)}
     return info

@@ -86,10 +86,32 @@ def _budget(info: dict) -> list[str]:
     return lines
 
 
+def targets_table(m: dict) -> list[str]:
+    """The quality targets (issue 29's for the shipped detector) against the metrics ``m`` of
+    :func:`nmr6d.study.detector_quality.evaluate`."""
+    ok = lambda c: "yes" if c else "**no**"  # noqa: E731
+    nan = float("nan")
+    top1, top5 = m.get("subclass_accuracy", nan), m.get("subclass_top5", nan)
+    return [
+        "| metric | value | target | met |",
+        "|---|---|---|---|",
+        f"| box recall @ IoU 0.5 (eligible cars: {m['eligible_cars']}) | "
+        f"{_fmt(m['box_recall_iou50'], True)} | >= 90 % | {ok(m['box_recall_iou50'] >= 0.9)} |",
+        f"| median mask IoU (matched eligible cars) | {_fmt(m['median_mask_iou'])} | >= 0.8 | "
+        f"{ok(m['median_mask_iou'] >= 0.8)} |",
+        f"| median rotation error | {_fmt(m['median_rot_err_deg'])} deg | <= 7 deg | "
+        f"{ok(m['median_rot_err_deg'] <= 7)} |",
+        f"| sub-class top-1 (matched eligible cars) | {_fmt(top1, True)} | >= 20 % | "
+        f"{ok(top1 >= 0.2)} |",
+        f"| true model among the 5 most probable | {_fmt(top5, True)} | >= 60 % | "
+        f"{ok(top5 >= 0.6)} |",
+        f"| median relative translation error | {_fmt(m['median_rel_trans_err'])} | (report) | |",
+    ]
+
+
 def _quality(info: dict) -> list[str]:
     """The held-out quality against the targets and the further numbers."""
     m = info["metrics"]
-    ok = lambda c: "yes" if c else "**no**"  # noqa: E731
     lines: list[str] = []
     lines += [
         "## Quality (held-out split)",
@@ -97,15 +119,7 @@ def _quality(info: dict) -> list[str]:
         f"Detections with score >= {info['score_threshold']}; cars with > {info['min_visible']} "
         "visible pixels are the 'eligible' ones.",
         "",
-        "| metric | value | target | met |",
-        "|---|---|---|---|",
-        f"| box recall @ IoU 0.5 (eligible cars: {m['eligible_cars']}) | "
-        f"{_fmt(m['box_recall_iou50'], True)} | >= 90 % | {ok(m['box_recall_iou50'] >= 0.9)} |",
-        f"| median mask IoU (matched eligible cars) | {_fmt(m['median_mask_iou'])} | >= 0.8 | "
-        f"{ok(m['median_mask_iou'] >= 0.8)} |",
-        f"| median rotation error | {_fmt(m['median_rot_err_deg'])} deg | <= 10 deg | "
-        f"{ok(m['median_rot_err_deg'] <= 10)} |",
-        f"| median relative translation error | {_fmt(m['median_rel_trans_err'])} | (report) | |",
+        *targets_table(m),
         "",
         "Further numbers:",
         "",
@@ -181,6 +195,10 @@ def _sweeps(info: dict) -> list[str]:
         lines += [f"Independent test set: `{te['path']}`, {te['images']} images generated with "
                   "another seed, never used to choose a setting (all its images; score >= "
                   f"{info['score_threshold']}):", ""]
+        if te.get("metrics"):
+            lines += [f"At the shipped settings, against the targets (A3DP-Rel of the raw "
+                      f"output {_fmt(te.get('a3dp_rel'))}):", "", *targets_table(te["metrics"]),
+                      "", _size_line(te["metrics"]), ""]
         lines += _refine_table(te["rows"]) + [""]
     if info.get("notes"):
         lines += ["## Notes", ""] + [f"* {n}" for n in info["notes"]] + [""]
