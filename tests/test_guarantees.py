@@ -158,7 +158,7 @@ def test_top_k_keeps_the_candidate_of_the_best_refined_iou(monkeypatch, ious, wa
     top = [(20, 0.5), (5, 0.3), (60, 0.2)]
     im = ImageDetections(K.width, K.height, K, [_detection(20, top)])
 
-    def fake(cars, K_, cfg, rc, timing, groups, soft=None):
+    def fake(cars, K_, cfg, rc, timing, groups, soft=None, renders=None):
         return [stage._Outcome(c.t, c.t + [0.01 * c.model_id, 0.0, 0.0], c.R, 0.4,
                                ious[c.model_id], 3, True, "stop_iou") for c in cars]
 

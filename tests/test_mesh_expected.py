@@ -114,7 +114,7 @@ SHIFT = {20: [0.0, 0.0, 0.0], 5: [0.3, -0.1, 2.0], 60: [-0.2, 0.1, -1.5]}
 
 
 def _fake_refiner(monkeypatch):
-    def fake(cars, K_, cfg, rc, timing, groups, soft=None):
+    def fake(cars, K_, cfg, rc, timing, groups, soft=None, renders=None):
         return [stage._Outcome(c.t, c.t + SHIFT[c.model_id], c.R, 0.4, FITTED[c.model_id], 3,
                                True, "stop_iou") for c in cars]
 

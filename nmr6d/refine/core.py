@@ -41,6 +41,7 @@ from .types import (
     RefineResult,
 )
 from .windows import (
+    CoverCache,
     compact,
     hard_ious,
     image_sizes,
@@ -74,24 +75,25 @@ class _Image:
     mboxes: list
     sizes: np.ndarray
     groups: np.ndarray | None
+    renders: CoverCache | None = None
 
     @staticmethod
     def of(cars: list[CarInput], K: Intrinsics, cfg: RefineConfig,
-           groups: np.ndarray | None) -> _Image:
+           groups: np.ndarray | None, renders: CoverCache | None = None) -> _Image:
         cars = [compact(c) for c in cars]
         mboxes = [union_mask_box(c) for c in cars]
         sizes = image_sizes(cars, K, mboxes, cfg.raster.znear)
         return _Image(cars, K, cfg, np.stack([c.R for c in cars]), np.stack([c.t for c in cars]),
                       MeshBatch.pack([(c.vertices, c.faces) for c in cars]), mboxes, sizes,
-                      groups)
+                      groups, renders)
 
     def native_ious(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
         """Native hard IoUs at poses R, t (as :func:`.windows.native_ious`), occlusion weights
-        by the start depths."""
+        by the start depths, coverages through the image's :class:`CoverCache` (if any)."""
         r = self.cfg.raster
         return native_ious(self.cars, self.K, R, t, self.mesh, self.cfg.occlusion,
                            self.t0[:, 2], r.znear, r.threads, r.device, self.mboxes,
-                           self.groups)
+                           self.groups, self.renders)
 
 
 @dataclass
@@ -138,19 +140,23 @@ class _Track:
 
 def refine_image(cars: list[CarInput], K: Intrinsics, config: RefineConfig | None = None,
                  groups: np.ndarray | None = None,
-                 prior_sigma: np.ndarray | None = None) -> list[RefineResult]:
+                 prior_sigma: np.ndarray | None = None,
+                 renders: CoverCache | None = None) -> list[RefineResult]:
     """Refine all cars of one image together (one batched soft render per step). K: the
     image's intrinsics (the masks' frame). ``groups`` (B,): entries with the same value are
     candidate meshes of one car (one mask), refined side by side and independently: for the
     occlusion weights each other car counts once (default: every entry is its own car).
     ``prior_sigma`` (B, 3): each car's translation prior scale in the image-aligned
     coordinates (e.g. :func:`nmr6d.refine.prior.measured_sigma`; default
-    ``config.prior_sigma`` for all). Returns one :class:`RefineResult` per entry, in order."""
+    ``config.prior_sigma`` for all). ``renders``: a :class:`.windows.CoverCache` the native
+    IoUs' hard coverages (depth search, final check) go into and come from, for the caller's
+    later native IoUs of the same poses (the refine stage's binarised-mask IoUs). Returns one
+    :class:`RefineResult` per entry, in order."""
     cfg = config or RefineConfig()
     B = len(cars)
     if B == 0:
         return []
-    im = _Image.of(cars, K, cfg, groups)
+    im = _Image.of(cars, K, cfg, groups, renders)
     status, reason = [""] * B, [""] * B
     active = np.ones(B, bool)
     for i, c in enumerate(im.cars):

@@ -89,11 +89,13 @@ class _Outcome:
 
 def _refine_cars(cars: list[Any], K: Any, cfg: StageConfig, rc: Any,
                  timing: dict[str, float], groups: np.ndarray,
-                 soft: list[np.ndarray | None] | None = None) -> list[_Outcome]:
+                 soft: list[np.ndarray | None] | None = None,
+                 renders: Any = None) -> list[_Outcome]:
     """GSI then NMR for the cars of one image, all candidate meshes side by side (``groups``:
     the car of each entry, as :func:`nmr6d.refine.core.refine_image` takes it); ``soft``: per
     entry the mask probabilities NMR fits instead of the binarised mask (None: the binarised
-    mask)."""
+    mask); ``renders``: the image's :class:`nmr6d.refine.windows.CoverCache` (NMR's final
+    check fills it)."""
     from nmr6d.refine.core import refine_image
     from nmr6d.refine.gsi import geometric_state_init
     from nmr6d.refine.windows import image_sizes, native_ious
@@ -122,7 +124,7 @@ def _refine_cars(cars: list[Any], K: Any, cfg: StageConfig, rc: Any,
         if cfg.prior_calibration is not None:
             sizes = image_sizes(starts, K, znear=rc.raster.znear)
             sigma = prior_calibration(cfg.prior_calibration).sigma_for(sizes)
-        res = refine_image(starts, K, rc, groups, sigma)
+        res = refine_image(starts, K, rc, groups, sigma, renders)
         for i, r in enumerate(res):
             start = r.iou_start if np.isnan(iou_start[i]) else float(iou_start[i])
             out.append(_Outcome(t_start[i], r.t, r.R, start, float(r.iou_best), r.iterations,
@@ -137,10 +139,12 @@ def _refine_cars(cars: list[Any], K: Any, cfg: StageConfig, rc: Any,
     return out
 
 
-def _binary_ious(chosen: list[Any], K: Any) -> None:
+def _binary_ious(chosen: list[Any], K: Any, renders: Any = None) -> None:
     """Set each (outcome, car) pair's ``iou_start`` / ``iou_after`` to the hard mesh-mask IoU
     against the car's binarised mask (``car.mask``) at the start and the refined pose, in
-    place: what ``refine.iou_before`` / ``iou_after`` hold whatever NMR fitted."""
+    place: what ``refine.iou_before`` / ``iou_after`` hold whatever NMR fitted. ``renders``:
+    the image's :class:`nmr6d.refine.windows.CoverCache`: the coverages NMR's final check
+    rendered of the same poses into the same windows are reused (the same IoUs)."""
     from nmr6d.refine.windows import native_ious
 
     if not chosen:
@@ -148,7 +152,7 @@ def _binary_ious(chosen: list[Any], K: Any) -> None:
     cars = [c for _, c in chosen]
     R = np.stack([np.stack([c.R for c in cars]), np.stack([o.R for o, _ in chosen])])
     t = np.stack([np.stack([o.t_start for o, _ in chosen]), np.stack([o.t for o, _ in chosen])])
-    iou = native_ious(cars, K, R, t)
+    iou = native_ious(cars, K, R, t, renders=renders)
     for k, (o, _) in enumerate(chosen):
         o.iou_start, o.iou_after = float(iou[0, k]), float(iou[1, k])
 
@@ -214,7 +218,8 @@ def _pick_expected(cands: list[tuple[_Outcome, Any]], d: Any, ious: np.ndarray,
 
 def _assemble(choice: str | ExpectedRule, per_car: list[list[tuple[_Outcome, Any]]],
               cand_ious: list[tuple[Any, np.ndarray]] | None, fitted_probs: list[bool],
-              K: Any, timing: dict[str, float]) -> list[tuple[_Outcome, Any]]:
+              K: Any, timing: dict[str, float],
+              renders: Any = None) -> list[tuple[_Outcome, Any]]:
     """Per car its (outcome, car input) under ``choice``: "refined" (the candidate of the best
     refined IoU) or an :class:`ExpectedRule` (``cand_ious``: per car its detection and its
     candidates' hard IoUs at their refined poses); the IoUs recorded are against the binarised mask
@@ -229,7 +234,7 @@ def _assemble(choice: str | ExpectedRule, per_car: list[list[tuple[_Outcome, Any
         chosen = [(dataclasses.replace(o, t=o.t.copy()), car) for o, car in chosen]
         measure = [i for i, f in enumerate(fitted_probs) if f]
     tic = time.perf_counter()
-    _binary_ious([chosen[i] for i in measure], K)
+    _binary_ious([chosen[i] for i in measure], K, renders)
     timing["nmr"] += time.perf_counter() - tic
     return chosen
 
@@ -257,7 +262,13 @@ def refine_detections_choices(im: ImageDetections, models: Mapping[int, Any],
     them: one result per choice (how experiments/mesh_expected.py compares the rules on one
     refiner run). A screened configuration refines one candidate per car."""
     from nmr6d.geometry import matrix_to_quat
-    from nmr6d.refine.windows import native_ious, shrink_car, working_factor, working_intrinsics
+    from nmr6d.refine.windows import (
+        CoverCache,
+        native_ious,
+        shrink_car,
+        working_factor,
+        working_intrinsics,
+    )
 
     cfg = config
     rc = cfg.refine_config()
@@ -287,6 +298,7 @@ def refine_detections_choices(im: ImageDetections, models: Mapping[int, Any],
     if cars and cfg.mesh_choice == "screened" and max(len(c) for c in cars) > 1:
         cars = [[c] for c in _screen(cars, K, rc, timing)]
     per_car: list[list[tuple[_Outcome, Any]]] = [[] for _ in cars]
+    renders = CoverCache()  # this image's hard coverages: the final check's, reused
     windows: list[np.ndarray | None] = [None] * len(cars)
     cand_ious: list[np.ndarray] | None = None
     if cars:
@@ -298,7 +310,7 @@ def refine_detections_choices(im: ImageDetections, models: Mapping[int, Any],
             windows = [None if dets[j].mask_probs is None else _soft_target(dets[j], cars[i][0], k)
                        for i, j in enumerate(idx)]
             probs = [windows[i] for i in groups]
-        outcomes = _refine_cars(flat, K, cfg, rc, timing, groups, probs)
+        outcomes = _refine_cars(flat, K, cfg, rc, timing, groups, probs, renders)
         for i, o, car in zip(groups, outcomes, flat, strict=True):
             per_car[i].append((o, car))
         if any(isinstance(c, ExpectedRule) for c in choices):
@@ -315,7 +327,8 @@ def refine_detections_choices(im: ImageDetections, models: Mapping[int, Any],
         chosen = _assemble(choice, per_car,
                            None if cand_ious is None else
                            [(dets[j], cand_ious[i]) for i, j in enumerate(idx)],
-                           [w is not None for w in windows], K, timing) if cars else []
+                           [w is not None for w in windows], K, timing,
+                           renders) if cars else []
         for i, j in enumerate(idx):
             o, car = chosen[i]
             d = dets[j]

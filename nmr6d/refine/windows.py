@@ -239,11 +239,58 @@ def hard_ious(h: np.ndarray, m: np.ndarray, w: np.ndarray, off: np.ndarray) -> n
     return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
 
 
+class CoverCache:
+    """Hard coverages already rendered, per car: the final check and the stage's
+    binarised-mask IoUs render the same poses of the same meshes, often into the same windows.
+    A car's coverage in its view is a function of its mesh (vertices and faces), pose (R, t
+    float64, bit for bit), window (:class:`Window`, its intrinsics included) and znear alone:
+    each car renders alone into its own view, the coverage rule writes the same 1 whatever the
+    face order or thread bands, and the mask or weights only enter the IoU after it. So a
+    reused coverage gives the same IoU bits as a new render. Meshes are matched by identity
+    (the cache holds them, so their ids stay theirs): keep one cache for one image's calls and
+    do not write into the arrays it has seen. ``hits`` / ``renders``: coverages reused / made
+    (per car)."""
+
+    def __init__(self) -> None:
+        self._d: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self.hits = 0
+        self.renders = 0
+
+    @staticmethod
+    def _key(car: CarInput, R: np.ndarray, t: np.ndarray, win: Window, znear: float) -> tuple:
+        return (id(car.vertices), id(car.faces), np.asarray(R, np.float64).tobytes(),
+                np.asarray(t, np.float64).tobytes(), win, float(znear))
+
+    def get(self, cars: list[CarInput], R: np.ndarray, t: np.ndarray, wins: list[Window],
+            znear: float) -> np.ndarray | None:
+        """The flat coverage of every car i at (R[i], t[i]) in window wins[i] (views packed in
+        order, as :class:`ViewSet` packs them) when all were rendered before, else None."""
+        parts = []
+        for i, c in enumerate(cars):
+            hit = self._d.get(self._key(c, R[i], t[i], wins[i], znear))
+            if hit is None or hit[0] is not c.vertices or hit[1] is not c.faces:
+                return None
+            parts.append(hit[2])
+        self.hits += len(cars)
+        return np.concatenate(parts) if parts else np.zeros(0, np.int32)
+
+    def put(self, cars: list[CarInput], R: np.ndarray, t: np.ndarray, wins: list[Window],
+            znear: float, cover: np.ndarray, off: np.ndarray) -> None:
+        """Keep the flat coverage ``cover`` of one render (view i from ``off[i]``; views of
+        it are kept: do not write into it)."""
+        ends = list(off[1:]) + [len(cover)]
+        for i, c in enumerate(cars):
+            self._d[self._key(c, R[i], t[i], wins[i], znear)] = (
+                c.vertices, c.faces, cover[off[i]:ends[i]])
+        self.renders += len(cars)
+
+
 def native_ious(cars: list[CarInput], K: Intrinsics, R: np.ndarray, t: np.ndarray,
                 mesh: MeshBatch | None = None, occlusion: bool = False,
                 z_order: np.ndarray | None = None, znear: float = 0.1, threads: int = 1,
                 device: str = "cpu", mboxes: list | None = None,
-                groups: np.ndarray | None = None) -> np.ndarray:
+                groups: np.ndarray | None = None,
+                renders: CoverCache | None = None) -> np.ndarray:
     """Hard mesh-mask IoU of every car at pose (R (B, 3, 3), t (B, 3) m) at the masks' native
     resolution (up to quarter scale; finer frames at their quarter-scale equivalent,
     :func:`max_window_scale`), in windows holding each mask and projection (then equal to the
@@ -255,6 +302,8 @@ def native_ious(cars: list[CarInput], K: Intrinsics, R: np.ndarray, t: np.ndarra
     covered by the given masks of cars nearer by ``z_order`` (default the (first) t_z) are left
     out. ``mboxes``: the cars' union mask boxes when the caller has them (default: computed);
     ``groups``: which entries are candidates of one car (:func:`group_leaders`).
+    ``renders``: a :class:`CoverCache` of this image's calls: a pose whose coverage of every
+    car (same mesh, pose and window) is there is not rendered again (the same IoUs).
     """
     B = len(cars)
     t = np.asarray(t, np.float64)
@@ -272,10 +321,17 @@ def native_ious(cars: list[CarInput], K: Intrinsics, R: np.ndarray, t: np.ndarra
     views = ViewSet([w.K for w in wins])
     M, W = views.pack(masks, "masks"), views.pack(weights, "weights")
     out = []
-    cover = HardCover(mesh, znear=znear, threads=threads, device=device)
+    cover = None
     for Rs, ts in zip(RS, T, strict=True):
-        # car i renders alone into view i: its hard mask is view i's coverage (no z-buffer)
-        out.append(hard_ious(cover(Rs, ts, views, np.arange(B)), M, W, views.off))
+        cov = None if renders is None else renders.get(cars, Rs, ts, wins, znear)
+        if cov is None:
+            if cover is None:
+                cover = HardCover(mesh, znear=znear, threads=threads, device=device)
+            # car i renders alone into view i: its hard mask is view i's coverage (no z-buffer)
+            cov = cover(Rs, ts, views, np.arange(B))
+            if renders is not None:
+                renders.put(cars, Rs, ts, wins, znear, cov, views.off)
+        out.append(hard_ious(cov, M, W, views.off))
     return np.stack(out) if t.ndim == 3 else out[0]
 
 
