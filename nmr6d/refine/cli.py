@@ -42,6 +42,8 @@ def config_from_args(args: argparse.Namespace) -> StageConfig:
         kw.update(STOP_RULES)
     elif args.early_stop is False:  # --no-early-stop: every step, also for the default
         kw = {k: v for k, v in kw.items() if k not in STOP_RULES}
+    if args.coarse_steps:  # 0 / unset: the preset's (off), the settings' key unchanged
+        kw["coarse_steps"] = args.coarse_steps
     mesh = dict(PRESET_MESH[preset])
     if args.top_k is not None:
         mesh["top_k"] = args.top_k
@@ -74,6 +76,10 @@ def add_refine_arguments(p: argparse.ArgumentParser) -> None:
                         "the annealing, or rprop's steps below a quarter of the first): about "
                         "a quarter fewer steps per car at answers within 1 %% on the validation "
                         "split (default: the preset's, on for the default, off for --paper)")
+    p.add_argument("--coarse-steps", type=nonneg_int, default=0, metavar="N",
+                   help="coarse to fine: NMR's first N steps render their windows at half the "
+                        "window scale, the rest at the normal one (0: off, the default; at "
+                        "most --iterations)")
     p.add_argument("--top-k", type=int_in(1, TOP_MODELS), default=None,
                    help=f"sub-class meshes tried per car: its k most probable, 1 to "
                         f"{TOP_MODELS} (the sub-classes a detection records; default 1)")

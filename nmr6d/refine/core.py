@@ -26,6 +26,7 @@ from nmr6d.render import MeshBatch, SoftRasterizer, ViewSet
 
 from .optim import SGD, Adam, Rprop, TranslationPrior, make_optimizer
 from .types import (
+    COARSE_SCALE,
     R_BEHIND,
     R_CONVERGED,
     R_INVALID,
@@ -122,10 +123,14 @@ class _Track:
 
     def see(self, it: int, t: np.ndarray, omega: np.ndarray, ious: np.ndarray,
             obj: np.ndarray, cfg: RefineConfig) -> None:
-        """Record step ``it``'s pose and hard IoUs; stop the cars past stop_iou or the budget."""
+        """Record step ``it``'s pose and hard IoUs; stop the cars past stop_iou or the budget.
+        A coarse step's (``cfg.coarse_steps``) IoUs are recorded only: measured at another
+        resolution, they are not compared with the others."""
         for i in np.flatnonzero(self.active):
             self.history[i].append(float(ious[i]))
             self.t_hist[i].append(t[i].copy())
+            if it < cfg.coarse_steps:
+                continue
             if obj[i] > self.best_obj[i]:
                 self.best_obj[i], self.best_it[i] = obj[i], it
                 self.best_t[i], self.best_omega[i] = t[i], omega[i]
@@ -192,9 +197,10 @@ def _steps(im: _Image, t: np.ndarray, track: _Track, optimizer: SGD | Rprop | Ad
         if not active.any():
             break
         R = _rotations(im.R0, omega)
+        scale = COARSE_SCALE if it < cfg.coarse_steps else 1.0
         wins = [make_window([im.mboxes[i], projected_box(cars[i].vertices, R[i], t[i], K,
                                                           cfg.raster.znear)],
-                            K, cfg.roi_max_px, cfg.roi_margin, cfg.roi_margin_px)
+                            K, cfg.roi_max_px, cfg.roi_margin, cfg.roi_margin_px, scale)
                 if active[i] else dummy for i in range(B)]
         views = ViewSet([w.K for w in wins])
         masks, weights = targets(cars, wins, im.t0[:, 2], cfg.occlusion, im.mboxes,

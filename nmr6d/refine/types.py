@@ -107,6 +107,10 @@ class CarInput:
         self.mask_origin = (int(self.mask_origin[0]), int(self.mask_origin[1]))
 
 
+COARSE_SCALE = 0.5
+"""The window scale of a coarse step, as a fraction of the normal one
+(``RefineConfig(coarse_steps=...)``)."""
+
 RECOMMENDED_SIGMA_FINAL = 0.05
 """Window px^2: where our optimisers' (rprop, adam) sigma annealing ends
 (``RefineConfig(sigma_final=...)``; docs/refiner.md, "Soft edge and depth bias")."""
@@ -168,6 +172,12 @@ class RefineConfig:
       the earliest (:meth:`anneal_end`); stop_step: when set, an rprop car stops once every
       one of its step sizes is below ``stop_step`` times its initial step (sgd and adam have
       no step sizes of their own: ignored).
+    * coarse_steps: the first that many gradient steps render their windows at
+      :data:`COARSE_SCALE` (half) the window scale, the rest at the normal one (0: off; at
+      most ``iterations``). sigma stays in window px^2 (so a coarse step's soft edge is wider
+      in image px); a coarse step's hard IoU, measured at half the resolution, is recorded in
+      ``history`` but neither competes for keep-best nor stops a car (stop_iou,
+      stop_patience): those compare IoUs at one resolution.
     """
 
     optimizer: str = "sgd"
@@ -191,6 +201,7 @@ class RefineConfig:
     prior_sigma: tuple[float, float, float] = (0.1, 0.1, 0.07)
     stop_patience: int | None = None
     stop_step: float | None = None
+    coarse_steps: int = 0
     raster: RasterSettings = RasterSettings()
 
     def __post_init__(self) -> None:
@@ -229,6 +240,10 @@ class RefineConfig:
                                                or self.stop_patience < 1):
             raise ValueError(f"stop_patience must be an integer >= 1 or None, got "
                              f"{self.stop_patience!r}")
+        v = self.coarse_steps
+        if isinstance(v, bool) or int(v) != v or not 0 <= v <= self.iterations:
+            raise ValueError(f"coarse_steps must be an integer in [0, iterations = "
+                             f"{self.iterations}], got {v!r}")
         v = self.stop_step
         if v is not None and not (math.isfinite(v) and 0 < v < 1):
             raise ValueError(f"stop_step must lie in (0, 1) or be None, got {v!r}")

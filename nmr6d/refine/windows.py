@@ -133,11 +133,13 @@ def projected_box(vertices: np.ndarray, R: np.ndarray, t: np.ndarray, K: Intrins
 
 
 def make_window(boxes: list[tuple[float, float, float, float] | None], K: Intrinsics,
-                max_px: int | None, margin: float = 0.1, margin_px: float = 4.0) -> Window:
+                max_px: int | None, margin: float = 0.1, margin_px: float = 4.0,
+                scale: float = 1.0) -> Window:
     """Window around the union of ``boxes`` (image px; None entries ignored), grown by
     ``max(margin_px, margin * long side)``, rounded out to whole pixels, clipped to the image,
-    at ``s = min(s_max, max_px / long side)`` (``max_px=None``: s = s_max; s_max =
-    :func:`max_window_scale`, 1 up to quarter-scale frames). With no box at all (or an empty
+    at ``s = scale * min(s_max, max_px / long side)`` (``max_px=None``: s = scale * s_max;
+    s_max = :func:`max_window_scale`, 1 up to quarter-scale frames; ``scale`` < 1: a coarse
+    step's window, the same image pixels at fewer window pixels). With no box at all (or an empty
     clip) a 1 x 1 window at the image's top-left pixel is returned."""
     bs = [b for b in boxes if b is not None]
     if bs:
@@ -158,6 +160,8 @@ def make_window(boxes: list[tuple[float, float, float, float] | None], K: Intrin
     bw, bh = u1 - u0, v1 - v0
     s_max = max_window_scale(K)
     s = s_max if max_px is None else min(s_max, max_px / max(bw, bh))
+    if scale != 1.0:
+        s *= scale
     out_w, out_h = max(1, int(round(bw * s))), max(1, int(round(bh * s)))
     return Window(u0, v0, u1, v1, out_w, out_h, K.roi((u0, v0, u1, v1), out_w, out_h))
 
