@@ -16,7 +16,7 @@ from nmr6d.cli import main
 from nmr6d.corpus import builtin_corpus
 from nmr6d.geometry import Intrinsics, euler_to_matrix
 from nmr6d.refine import CarInput, RefineConfig, core, refine_car
-from nmr6d.refine.types import COARSE_SCALE, R_STOP_IOU
+from nmr6d.refine.types import COARSE_SCALE, R_CONVERGED, R_STOP_IOU
 from nmr6d.render import MeshBatch, ViewSet, hard_rasterize
 
 K = Intrinsics.kaggle(0.25)
@@ -96,6 +96,11 @@ def test_a_coarse_step_neither_stops_a_car_nor_is_kept(car, mask) -> None:
                        RefineConfig(optimizer="rprop", iterations=6, coarse_steps=5,
                                     stop_iou=1.0))
     assert moved.best_iteration in (0, 5, 6)
+    # rprop's step-size stop waits for the first fine step too (stop_step 0.99: at once)
+    quick = refine_car(CarInput(*car, R_TRUE, T_TRUE + DELTA, mask), K,
+                       RefineConfig(optimizer="rprop", iterations=6, coarse_steps=3,
+                                    stop_step=0.99, stop_iou=1.0))
+    assert quick.iterations >= 4 and quick.reason == R_CONVERGED
 
 
 def test_coarse_steps_validation_and_cli(capsys) -> None:

@@ -221,9 +221,10 @@ def _steps(im: _Image, t: np.ndarray, track: _Track, optimizer: SGD | Rprop | Ad
         gt = gt.numpy().astype(np.float64)
         go = go.numpy().astype(np.float64) if cfg.rotation else np.zeros((B, 3))
         t_new, omega_new = optimizer.step(t, omega, gt, go, active)
+        # (not before a car's first fine step: a coarse step's pose is never kept)
         small = (optimizer.converged(cfg.stop_step)
                  if cfg.stop_step is not None and isinstance(optimizer, Rprop)
-                 else np.zeros(B, bool))
+                 and it >= cfg.coarse_steps else np.zeros(B, bool))
         for i in np.flatnonzero(active):
             track.steps[i] += 1
             if not (np.all(np.isfinite(t_new[i])) and np.all(np.isfinite(omega_new[i]))
