@@ -3,8 +3,11 @@
 Section 1 (:func:`settings_section`): the refiner's settings (:data:`SETTINGS`) on the
 validation set, on detector masks (DHBM + GSI) and on ground-truth masks, and the default
 chosen by :func:`choose`. Section 2 (:func:`mesh_section`): which mesh (predicted, best of the
-top-k, oracle). Section 3 (:func:`held_out`): the Table 4 / Table 3 rows on the held-out set
-with the chosen settings, the confidence thresholds and the figures. Every row is a
+top-k, oracle). Section 2b (:func:`gwme_section`): GWME's members (DHBM and the partners) and
+its variants on the validation set, and the one chosen there
+(:func:`nmr6d.study.gwme_choice.choose_gwme`). Section 3 (:func:`held_out`): the Table 4 /
+Table 3 rows on the held-out set with the chosen settings, every member's single-model rows,
+the chosen GWME variant, the confidence thresholds and the figures. Every row is a
 :func:`summary` of a stage's detections (A3DP-Rel / -Abs, mesh-mask IoU, share moved, median
 relative translation error, seconds per image). The protocol: ``docs/experiments.md``.
 """
@@ -28,7 +31,7 @@ from nmr6d.detections import (
     read_detections_meta,
     write_stage_outputs,
 )
-from nmr6d.ensemble import ensemble
+from nmr6d.ensemble import ensemble, majority_votes
 from nmr6d.gt_detections import gt_image_detections, match_ground_truth
 from nmr6d.overlay import write_overlays
 from nmr6d.pipeline import Scorer
@@ -38,6 +41,14 @@ from nmr6d.refine.fusion import FusionCalibration
 from nmr6d.refine.settings import DEFAULT_PRESET, PRESET_MESH, PRESETS, STOP_RULES, StageConfig
 from nmr6d.refine.stage import load_models, refine
 from nmr6d.study.fusion import calibrate, cross_fitted, fuse
+from nmr6d.study.gwme_choice import (
+    MAIN,
+    choose_gwme,
+    member_tag,
+    merged_seconds,
+    variant_name,
+    variants,
+)
 from nmr6d.study.plots import cdf_plot
 
 VAL_SEED, HELD_OUT_SEED = 18017, 18018
@@ -171,9 +182,90 @@ def below_start(rows: dict[str, Any], start: dict[str, Any]) -> list[str]:
             if r["rel"] < start["rel"] or r["abs"]["AP"] < start["abs"]["AP"]]
 
 
+_OWN_TAGS = {MAIN: "dhbm", "DHBM w/o BWL": "fixed"}  # the ablation's own detectors' folders
+
+
 def _tag(name: str) -> str:
-    return {"DHBM": "dhbm", "DHBM w/o BWL": "fixed", "DHBM seed 1": "s1",
-            "DHBM seed 2": "s2"}[name]
+    """The folder tag of a detector: the ablation's own, else a partner's :func:`member_tag`."""
+    return _OWN_TAGS.get(name) or member_tag(name)
+
+
+def default_label(settings: dict[str, Any]) -> str:
+    """The held-out row name of the default NMR (it refines the rotation when ``settings``
+    say so)."""
+    return "+ GSI + NMR (w. R)" if settings.get("rotation") else "+ GSI + NMR"
+
+
+def run_member(data: Path, root: Path, tag: str, checkpoint: Path, settings: dict[str, Any],
+               mesh: dict[str, Any], W: int, *, pred: Path | None = None,
+               gsi: Path | None = None, nmr: Path | None = None) -> dict[str, Any]:
+    """One ensemble member's stages on ``data``: predictions (``root/predict_<tag>``), GSI
+    (``root/gsi_<tag>``) and the NMR of ``settings`` and ``mesh`` (``root/nmr_default_<tag>``),
+    each resumed when already run; ``pred`` / ``gsi`` / ``nmr`` name other folders. -> the
+    folders and each stage's seconds per image."""
+    pred = pred or root / f"predict_{tag}"
+    gsi = gsi or root / f"gsi_{tag}"
+    nmr = nmr or root / f"nmr_default_{tag}"
+    predict(data, checkpoint, pred, workers=W, progress=False)
+    run_refine(data, pred, gsi, {}, "paper", False, W)
+    run_refine(data, gsi, nmr, settings, "off", True, W, **mesh)
+    return {"predict": pred, "gsi": gsi, "nmr": nmr,
+            "seconds": {"predict": stage_seconds(pred), "gsi": stage_seconds(gsi),
+                        "nmr": stage_seconds(nmr)}}
+
+
+def _lean(row: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in row.items() if k != "errors"}  # (only the held-out rows plot them)
+
+
+def gwme_section(vdata: Path, vds: Any, vsc: Scorer, work: Path, members: dict[str, Path],
+                 W: int) -> dict[str, Any]:
+    """Section 2b, on the validation set: every member's (``members``: name -> checkpoint,
+    :data:`MAIN` first) predictions, + GSI and + the default NMR (``PRESETS[DEFAULT_PRESET]``,
+    ``PRESET_MESH[DEFAULT_PRESET]``, as the DHBM row); then every variant of
+    :func:`variants` (each member alone; over all members N_v = 1..N_m with GWME's weights and
+    with the mean), each with the seconds per image of all the stages it needs
+    (:func:`merged_seconds`), and the one :func:`choose_gwme` picks. Outputs under
+    ``work/val`` (DHBM's predictions and GSI are sections 1 and 2's)."""
+    root = work / "val"
+    dflt, mesh = dict(PRESETS[DEFAULT_PRESET]), dict(PRESET_MESH[DEFAULT_PRESET])
+    names = list(members)
+    if not names or names[0] != MAIN:
+        raise ValueError(f"the members must start with {MAIN!r}, got {names}")
+    done, per_member = {}, {}
+    for name, ck in members.items():
+        tag = _tag(name)
+        own = {"pred": root / "predict_dhbm", "gsi": root / "gsi"} if name == MAIN else {}
+        m = run_member(vdata, root, tag, ck, dflt, mesh, W, nmr=root / "gwme" / f"nmr_{tag}",
+                       **own)
+        done[name] = m
+        s = m["seconds"]
+        per_member[name] = {
+            "checkpoint": str(ck), "tag": tag, "seconds": s,
+            "rows": {"predict": _lean(summary(vsc, vds, read_detections(m["predict"]),
+                                              s["predict"])),
+                     "+ GSI": _lean(summary(vsc, vds, read_detections(m["gsi"]), s["gsi"])),
+                     "+ GSI + NMR": _lean(summary(vsc, vds, read_detections(m["nmr"]),
+                                                  s["nmr"]))}}
+    rows: dict[str, Any] = {}
+    for v in variants(names):
+        if v["kind"] == "single":
+            res, own_s = read_detections(done[v["members"][0]]["nmr"]), None
+        else:
+            out = root / "gwme" / f"ens_{v['kind']}_v{v['votes']}"
+            res = ensemble([done[n]["nmr"] for n in v["members"]], vdata, out,
+                           votes=v["votes"], mean=v["kind"] == "mean", workers=W,
+                           progress=False)
+            own_s = stage_seconds(out)
+        t = merged_seconds({n: done[n]["seconds"] for n in v["members"]}, own_s)
+        rows[v["name"]] = {**v, **_lean(summary(vsc, vds, res, t["total"])), "time": t}
+    n_m = len(names)
+    return {"images": len(vds.image_ids), "seed": VAL_SEED,
+            "settings": {"NMR": dflt, "mesh": mesh}, "members": per_member,
+            "variants": rows, "chosen": choose_gwme(rows),
+            "paper": variant_name("gwme", n_m, names) if n_m >= 2 else None,
+            "stage default": (variant_name("gwme", majority_votes(n_m), names)
+                              if n_m >= 2 else None)}
 
 
 def _single_model_rows(hdata: Path, hds: Any, hsc: Scorer, held: Path, have: dict[str, Path],
@@ -202,26 +294,52 @@ def _single_model_rows(hdata: Path, hds: Any, hsc: Scorer, held: Path, have: dic
     return rows
 
 
-def _ensemble_rows(hdata: Path, hds: Any, hsc: Scorer, held: Path, have: dict[str, Path],
-                   dflt: dict, dtag: str, mesh: dict, W: int) -> dict[str, Any]:
-    """GWME and the mean ensemble over the default NMR's outputs of every DHBM seed (rows
-    only when at least two detectors were trained)."""
+def _partner_rows(hdata: Path, hds: Any, hsc: Scorer, held: Path, partners: dict[str, Path],
+                  dflt: dict, dtag: str, mesh: dict, W: int
+                  ) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
+    """Each partner's single-model rows on the held-out set (its predictions, + GSI, + the
+    default NMR), and every member's (DHBM's too: its stages are
+    :func:`_single_model_rows`') stage folders and seconds."""
     rows: dict[str, Any] = {}
-    nmr_rows = {"DHBM": held / f"{dtag}_dhbm"}
-    for name in ("DHBM seed 1", "DHBM seed 2"):
-        if name in have:
-            t = _tag(name)
-            run_refine(hdata, held / f"predict_{t}", held / f"gsi_{t}", {}, "paper", False, W)
-            run_refine(hdata, held / f"gsi_{t}", held / f"{dtag}_{t}", dflt, "off", True, W,
-                       **mesh)
-            nmr_rows[name] = held / f"{dtag}_{t}"
-    if len(nmr_rows) >= 2:
-        for label, mean in (("+ GSI + NMR + GWME", False), ("mean ensemble", True)):
-            out = held / f"ens_{int(mean)}"
-            res = ensemble(list(nmr_rows.values()), hdata, out, mean=mean, workers=W,
-                           progress=False)
-            rows[label] = summary(hsc, hds, res, stage_seconds(out))
-    return rows
+    label = default_label(dflt)
+    done = {MAIN: {"predict": held / "predict_dhbm", "gsi": held / "gsi_dhbm",
+                   "nmr": held / f"{dtag}_dhbm"}}
+    done[MAIN]["seconds"] = {k: stage_seconds(done[MAIN][k]) for k in ("predict", "gsi", "nmr")}
+    for name, ck in partners.items():
+        t = _tag(name)
+        m = run_member(hdata, held, t, ck, dflt, mesh, W, nmr=held / f"{dtag}_{t}")
+        done[name] = m
+        s = m["seconds"]
+        rows[name] = summary(hsc, hds, read_detections(m["predict"]))
+        rows[f"{name} + GSI"] = summary(hsc, hds, read_detections(m["gsi"]), s["gsi"])
+        rows[f"{name} {label}"] = summary(hsc, hds, read_detections(m["nmr"]), s["nmr"])
+    return rows, done
+
+
+def _chosen_rows(hdata: Path, hds: Any, hsc: Scorer, held: Path, chosen: dict[str, Any],
+                 done: dict[str, dict[str, Any]], dflt: dict, W: int
+                 ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The row of the variant section 2b chose (``chosen``; nothing is chosen here): GWME
+    (``+ GSI + NMR + GWME``) or the mean ensemble (``mean ensemble``) over its members' default
+    NMR outputs, its seconds per image the sum of every member's predict, GSI and NMR and the
+    ensemble's own; a single member adds no row (its default NMR row is the final one).
+    -> (rows, what the report says about it)."""
+    mem = list(chosen["members"])
+    info: dict[str, Any] = {"chosen": chosen}
+    if chosen["kind"] == "single":
+        (m,) = mem
+        info["row"] = None
+        info["final"] = default_label(dflt) if m == MAIN else f"{m} {default_label(dflt)}"
+        info["final_dir"] = str(done[m]["nmr"])
+        info["seconds"] = merged_seconds({m: done[m]["seconds"]}, None)
+        return {}, info
+    label = "+ GSI + NMR + GWME" if chosen["kind"] == "gwme" else "mean ensemble"
+    out = held / f"ens_{chosen['kind']}_v{chosen['votes']}"
+    res = ensemble([done[n]["nmr"] for n in mem], hdata, out, votes=chosen["votes"],
+                   mean=chosen["kind"] == "mean", workers=W, progress=False)
+    t = merged_seconds({n: done[n]["seconds"] for n in mem}, stage_seconds(out))
+    info.update(row=label, final=label, final_dir=str(out), seconds=t)
+    return {label: summary(hsc, hds, res, t["total"])}, info
 
 
 def score_thresholds(hsc: Scorer, src: Path) -> dict[str, Any]:
@@ -237,11 +355,19 @@ def score_thresholds(hsc: Scorer, src: Path) -> dict[str, Any]:
     return thr
 
 
-def held_out(images: int, figs: Path, work: Path, ckpts: dict[str, Path],
-             W: int) -> dict[str, Any]:
+def held_out(images: int, figs: Path, work: Path, ckpts: dict[str, Path], W: int,
+             partners: dict[str, Path], chosen_gwme: dict[str, Any]) -> dict[str, Any]:
     """Section 3: Table 4 / Table 3 rows on a held-out set of ``images`` images with the
-    chosen settings; writes the figures ``ablation_errors.png`` and ``ablation_overlays/``
-    into ``figs``."""
+    chosen settings: the ablation's own detectors (``ckpts``, those that exist), every
+    ``partners`` member's single-model rows, and the GWME variant section 2b chose on the
+    validation set (``chosen_gwme``, :func:`choose_gwme`'s; its members must be DHBM and the
+    partners); writes the figures ``ablation_errors.png`` and ``ablation_overlays/`` into
+    ``figs``."""
+    want = [MAIN, *partners]
+    mem = chosen_gwme["members"]
+    if (mem != want) if chosen_gwme["kind"] != "single" else (mem[0] not in want):
+        raise ValueError(f"section 2b chose over {chosen_gwme['members']}, this run's members "
+                         f"are {want}")
     held = work / "held"
     hdata = synth.generate_dataset(held / "data", images, HELD_OUT_SEED, 0.25, progress=False)
     hds, hsc = load_kaggle(hdata), Scorer(hdata)
@@ -258,9 +384,13 @@ def held_out(images: int, figs: Path, work: Path, ckpts: dict[str, Path],
     rows = _single_model_rows(hdata, hds, hsc, held, have, rot, fixed, mesh, W)
     # GWME merges the default NMR's outputs (the default refines the rotation too: section 1)
     dflt, dtag = (rot, "nmr_r") if chosen.get("rotation") else (fixed, "nmr")
-    rows.update(_ensemble_rows(hdata, hds, hsc, held, have, dflt, dtag, mesh, W))
-    final = "+ GSI + NMR + GWME" if "+ GSI + NMR + GWME" in rows else "+ GSI + NMR (w. R)"
-    thr = score_thresholds(hsc, held / ("ens_0" if final.endswith("GWME") else f"{dtag}_dhbm"))
+    prow, done = _partner_rows(hdata, hds, hsc, held, partners, dflt, dtag, mesh, W)
+    rows.update(prow)
+    secs.update({f"predict {n}": done[n]["seconds"]["predict"] for n in partners})
+    erow, gw = _chosen_rows(hdata, hds, hsc, held, chosen_gwme, done, dflt, W)
+    rows.update(erow)
+    final = gw.pop("final")
+    thr = score_thresholds(hsc, Path(gw.pop("final_dir")))
     # figures: error distributions, overlays of a few images
     fig = cdf_plot({n: np.array(r["errors"]) for n, r in rows.items()},
                    f"held-out set ({images} images): relative translation error CDF")
@@ -271,8 +401,9 @@ def held_out(images: int, figs: Path, work: Path, ckpts: dict[str, Path],
                    read_detections(held / "predict_dhbm"),
                    read_detections(held / f"{dtag}_dhbm"),
                    load_models(str(hdata)), {i: hds.cars(i) for i in ids})
-    return {"images": images, "seed": HELD_OUT_SEED, "detectors": list(have),
+    return {"images": images, "seed": HELD_OUT_SEED, "detectors": [*have, *partners],
             "settings": {"NMR": fixed, "NMR (w. R)": rot, "mesh": mesh}, "rows": rows,
+            "gwme": {**gw, "final": final, "partners": {n: str(p) for n, p in partners.items()}},
             "score_thresholds": {"rows_of": final, "by_threshold": thr},
             "seconds_predict": secs}
 

@@ -14,6 +14,7 @@ import math
 from typing import Any
 
 from nmr6d.study.ablation import HELD_OUT_SEED, VAL_SEED, shrink
+from nmr6d.study.gwme_choice import MAIN
 
 # the paper's Table 4 (A3DP-Rel, private LB) and Table 3 (A3DP-Abs mAP, ApolloScape test)
 PAPER_TABLE4 = {"DHBM w/o BWL": 0.108, "DHBM": 0.112, "+ GSI": 0.122,
@@ -172,6 +173,100 @@ def early_stop_lines(s1: dict[str, Any]) -> list[str]:
     return L
 
 
+def _partners(report: dict[str, Any]) -> dict[str, str] | None:
+    """GWME's partners as the report records them (section 2b's members but DHBM, else
+    section 3's), or None for a report from before they were recorded."""
+    sec = report["sections"]
+    if "2b" in sec:
+        return {n: m["checkpoint"] for n, m in sec["2b"]["members"].items() if n != MAIN}
+    if "gwme" in sec.get("3", {}):
+        return dict(sec["3"]["gwme"]["partners"])
+    return None
+
+
+def _trained_line(report: dict[str, Any]) -> str:
+    """How the ablation's detectors were made: the old seeds' recipe, or the partners given."""
+    p = _partners(report)
+    if p is None or set(p) == {"DHBM seed 1", "DHBM seed 2"}:
+        return ("`--seed 0 --fixed-weights` (DHBM w/o BWL, `ckpt_fixed`), `--seed 1` "
+                "(`ckpt_s1`) and `--seed 2` (`ckpt_s2`); about 20 minutes each on 2 cores.")
+    named = ", ".join(f"{n} (`{c}`)" for n, c in p.items()) or "none"
+    return ("`--seed 0 --fixed-weights` (DHBM w/o BWL, `ckpt_fixed`). GWME's partners "
+            f"(`--partner NAME=PATH`, their own recipes): {named}.")
+
+
+def _variant_cells(r: dict[str, Any]) -> str:
+    w = {"single": "-", "gwme": "GWME (IoU)", "mean": "mean"}[r["kind"]]
+    return (f"| {r['name']} | {len(r['members'])} | {r['votes'] if r['kind'] != 'single' else '-'}"
+            f" | {w} | {_fmt(r['rel'])} | {_fmt(r['abs']['AP'])} | "
+            f"{_fmt(r.get('median_rel_t_error'))} | {_fmt(r.get('seconds'))} |")
+
+
+def gwme_validation_lines(s2b: dict[str, Any]) -> list[str]:
+    """Section 2b: each member's rows, every GWME variant, the rule and its choice, and how
+    the choice stands against the paper's N_v = N_m and the stage's majority default."""
+    L = [f"## 2b. GWME: which ensemble (validation set, {s2b['images']} images, seed "
+         f"{s2b['seed']})", "",
+         "Each member's predictions, + GSI and + the default NMR (the DHBM row's settings and "
+         "mesh choice); s / image of each stage.", "",
+         "| member | checkpoint | predict Rel / Abs | + GSI Rel / Abs | + GSI + NMR Rel / Abs "
+         "| s / image (predict + GSI + NMR) |", "|---|---|---|---|---|---|"]
+    for n, m in s2b["members"].items():
+        cells = " | ".join(f"{_fmt(r['rel'])} / {_fmt(r['abs']['AP'])}"
+                           for r in m["rows"].values())
+        t = sum(v or 0.0 for v in m["seconds"].values())
+        L.append(f"| {n} | `{m['checkpoint']}` | {cells} | {t:.3f} |")
+    L += ["", "Every variant over the members' default NMR outputs; s / image is every stage "
+          "the variant needs (each member's predict + GSI + NMR, and the ensemble's own).", "",
+          "| variant | models | N_v | weights | A3DP-Rel | A3DP-Abs mAP | median rel. t error "
+          "| s / image |", "|---|---|---|---|---|---|---|---|"]
+    L += [_variant_cells(r) for r in s2b["variants"].values()] + [""]
+    ch = s2b["chosen"]
+    L += [f"**Chosen: {ch['name']}** (A3DP-Rel {_fmt(ch['rel'])}, A3DP-Abs {_fmt(ch['abs'])}; "
+          f"rule: {ch['rule']}). Section 3 reports this variant only.", ""]
+    paper = s2b.get("paper")
+    if paper and paper in s2b["variants"]:
+        p = s2b["variants"][paper]
+        if ch["name"] == paper:
+            L += ["The choice is the paper's GWME (N_v = N_m: every model must see the car).",
+                  ""]
+        else:
+            dr, da = ch["rel"] - p["rel"], ch["abs"] - p["abs"]["AP"]
+            L += [f"This differs from the paper, which merges with GWME and N_v = N_m "
+                  f"(`{paper}`: A3DP-Rel {_fmt(p['rel'])}, A3DP-Abs {_fmt(p['abs']['AP'])}); "
+                  f"the choice is A3DP-Rel {dr:+.4f} ({_pct(dr, p['rel'])}), A3DP-Abs "
+                  f"{da:+.4f} ({_pct(da, p['abs']['AP'])}) against it on validation.", ""]
+        d = s2b.get("stage default")
+        if d and d in s2b["variants"] and d != ch["name"]:
+            r = s2b["variants"][d]
+            L += [f"The `ensemble` stage's default (a majority, `{d}`): A3DP-Rel "
+                  f"{_fmt(r['rel'])}, A3DP-Abs {_fmt(r['abs']['AP'])}.", ""]
+    return L
+
+
+def gwme_held_out_lines(gw: dict[str, Any]) -> list[str]:
+    """Section 3's GWME note: the variant section 2b chose (nothing chosen on held-out), what
+    its seconds per image sum, and where it differs from the paper."""
+    ch, t = gw["chosen"], gw["seconds"]
+    parts = ", ".join(f"{n} {v:.3f}" for n, v in t["members"].items())
+    if ch["kind"] == "single":
+        L = [f"GWME: section 2b chose `{ch['name']}` on the validation set (no ensemble beat "
+             f"it), so no ensemble row; the final system is `{gw['final']}` ({t['total']:.3f} "
+             f"s / image: predict + GSI + NMR). Nothing is chosen on the held-out set.", ""]
+    else:
+        L = [f"`{gw['row']}` is the variant section 2b chose on the validation set, "
+             f"`{ch['name']}` over {', '.join(ch['members'])}; nothing is chosen on the "
+             f"held-out set, and each model it merges has its single-model rows above. Its "
+             f"s / image ({t['total']:.3f}) is the sum over the models it merges of their "
+             f"predict + GSI + NMR stage seconds per image ({parts}) plus the ensemble's own "
+             f"({_fmt(t['ensemble'])}).", ""]
+    n_m = len(ch["members"])
+    if ch["kind"] != "gwme" or ch["votes"] != n_m:
+        L += [f"The paper merges with GWME and N_v = N_m (every model must see the car); the "
+              f"variant used here is {ch['name']} (chosen on validation).", ""]
+    return L
+
+
 def _fmt(v: float | None) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.4f}"
 
@@ -198,8 +293,7 @@ def ablation_markdown(report: dict[str, Any]) -> str:
          "experiments/make_demo_detector.py`); the others are trained the same way, "
          "`python experiments/train_detector.py --data /tmp/nmr6d_det/synth1500 --images 1500 "
          "--data-seed 7 --epochs 4 --lr 1.5e-3 --threads 2 --out /tmp/nmr6d_det/ckpt_X` with "
-         "`--seed 0 --fixed-weights` (DHBM w/o BWL, `ckpt_fixed`), `--seed 1` (`ckpt_s1`) and "
-         "`--seed 2` (`ckpt_s2`); about 20 minutes each on 2 cores.", "",
+         + _trained_line(report), "",
          "Quarter-scale synthetic data; every choice made on the validation set (seed "
          f"{VAL_SEED}), the held-out set (seed {HELD_OUT_SEED}) only reported. A3DP-Abs with "
          "the data folder's own similarity matrix, ground-truth areas from its meta; median "
@@ -246,12 +340,16 @@ def ablation_markdown(report: dict[str, Any]) -> str:
         L += ["## 2. Which mesh (validation set, the chosen settings)", "", head, sep]
         L += [_row_line(n, r, {}) for n, r in sec["2"].items()] + [""]
         L += mesh_lines(sec["2"]) + [""]
+    if "2b" in sec:
+        L += gwme_validation_lines(sec["2b"])
     if "3" in sec:
         s3 = sec["3"]
         L += [f"## 3. Table 4 / Table 3 rows (held-out set, {s3['images']} images)", "",
               f"Detectors: {', '.join(s3['detectors'])}. Paper column: its Table 4 A3DP-Rel "
               "(private LB; Table 3's A3DP-Abs mAP in the notes).", "", head, sep]
         L += [_row_line(n, r, PAPER_TABLE4) for n, r in s3["rows"].items()] + [""]
+        if "gwme" in s3:
+            L += gwme_held_out_lines(s3["gwme"])
         L += ["Paper, Table 3 (A3DP-Abs mAP, ApolloScape test set): " + ", ".join(
             f"{k} {v:.3f}" for k, v in PAPER_TABLE3.items()) + "; ours are on synthetic data "
             "with a small CPU-trained detector, so compare the ordering, not the values.", ""]
