@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import shutil
 import sys
 from pathlib import Path
@@ -96,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(str(e))
     members = {MAIN: Path(DEMO_CHECKPOINT).resolve(), **partners}
     ckpts = {MAIN: DEMO_CHECKPOINT, "DHBM w/o BWL": ck / "ckpt_fixed"}
-    report: dict[str, Any] = {"commands": " ".join(["python", *sys.argv]), "sections": {}}
+    report: dict[str, Any] = {"commands": shlex.join(["python", *sys.argv]), "sections": {}}
     out_json = Path(args.out).with_suffix(".json")
     if out_json.is_file():  # sections run separately accumulate in one report
         report["sections"] = json.loads(out_json.read_text()).get("sections", {})

@@ -250,9 +250,10 @@ def gwme_held_out_lines(gw: dict[str, Any]) -> list[str]:
     ch, t = gw["chosen"], gw["seconds"]
     parts = ", ".join(f"{n} {v:.3f}" for n, v in t["members"].items())
     if ch["kind"] == "single":
-        L = [f"GWME: section 2b chose `{ch['name']}` on the validation set (no ensemble beat "
-             f"it), so no ensemble row; the final system is `{gw['final']}` ({t['total']:.3f} "
-             f"s / image: predict + GSI + NMR). Nothing is chosen on the held-out set.", ""]
+        L = [f"GWME: section 2b chose `{ch['name']}` on the validation set (no ensemble ranks "
+             f"above it by the rule), so no ensemble row; the final system is "
+             f"`{gw['final']}` ({t['total']:.3f} s / image: predict + GSI + NMR). Nothing is "
+             f"chosen on the held-out set.", ""]
     else:
         L = [f"`{gw['row']}` is the variant section 2b chose on the validation set, "
              f"`{ch['name']}` over {', '.join(ch['members'])}; nothing is chosen on the "
