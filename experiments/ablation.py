@@ -75,8 +75,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--val-images", type=int, default=100, help="validation images")
     ap.add_argument("--work", default="/tmp/nmr6d_ablation")
     ap.add_argument("--ckpts", default="/tmp/nmr6d_det",
-                    help="folder of ckpt_fixed/, ckpt_s1/, ckpt_s2/ (DHBM seed 0: the shipped "
-                         "demo detector)")
+                    help="folder of ckpt_fixed/ (DHBM w/o BWL) and of the default partners "
+                         "ckpt_s1/, ckpt_s2/ (DHBM seed 0: the shipped demo detector)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default=str(RESULTS / "ablation"))
     ap.add_argument("--partner", action="append", metavar="NAME=PATH",
