@@ -1,13 +1,12 @@
 """Remake the small pretrained detector that ships in the package (``nmr6d/assets/``).
 
-    python experiments/make_demo_detector.py            # about 45-50 minutes on 2 quiet cores
+    python experiments/make_demo_detector.py            # about 40 minutes on 2 quiet cores
 
 Generates the 3,000-image quarter-scale synthetic training set (data seed 7; the demo's own
 held-out set uses ``nmr6d.demo.DEMO_SEED``, which nothing else uses) and the ablation's
 300-image held-out set (seed ``HELD_OUT_SEED``, never used to choose anything: the report's
-independent test set), trains the Dual Heads Base Model with the dimensions head (the
-sub-class loss at a fixed weight 2, rotation and translation with the Bayesian weighting,
-7 epochs, lr 1.5e-3, seed 0, 2 threads; the recipe's choices:
+independent test set), trains the Dual Heads Base Model with the dimensions head (Bayesian
+weighting, 6 epochs, lr 1.5e-3, seed 0, 2 threads; the recipe's choices:
 ``docs/detector.md`` "Training recipe") through ``experiments/train_detector.py`` (which also
 scores the held-out 10 % of the training set and the test set), then exports the weights in
 fp16 (:func:`nmr6d.train.export_checkpoint`) to ``nmr6d/assets/detector_demo.pt`` and copies
@@ -28,8 +27,8 @@ from nmr6d.synth import generate_dataset
 from nmr6d.train import export_checkpoint
 
 IMAGES = 3000
-TRAIN_ARGS = ["--images", str(IMAGES), "--data-seed", "7", "--epochs", "7", "--lr", "1.5e-3",
-              "--seed", "0", "--threads", "2", "--shape-weight", "2.0"]
+TRAIN_ARGS = ["--images", str(IMAGES), "--data-seed", "7", "--epochs", "6", "--lr", "1.5e-3",
+              "--seed", "0", "--threads", "2"]
 
 
 def main(argv: list[str] | None = None) -> int:
