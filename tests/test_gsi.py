@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scene import R_TRUE, T_TRUE, K
 
-from nmr6d.corpus import builtin_corpus
-from nmr6d.geometry import Intrinsics, euler_to_matrix
+from nmr6d.geometry import Intrinsics
 from nmr6d.refine import CarInput, mask_box
 from nmr6d.refine.gsi import (
     G_BEHIND,
@@ -22,23 +22,6 @@ from nmr6d.refine.gsi import (
     geometric_state_init,
     gsi_accept,
 )
-from nmr6d.render import MeshBatch, ViewSet, hard_rasterize
-
-K = Intrinsics.kaggle(0.25)
-R_TRUE = euler_to_matrix([0.15, 0.4, np.pi])
-T_TRUE = np.array([1.0, 1.6, 15.0])
-
-
-@pytest.fixture(scope="module")
-def car():
-    m = builtin_corpus()[20]
-    return m.pose_vertices(), m.faces
-
-
-@pytest.fixture(scope="module")
-def mask(car):
-    hr = hard_rasterize(MeshBatch.pack([car]), [R_TRUE], [T_TRUE], ViewSet([K]))
-    return hr.instance[0] == 0
 
 
 def test_hand_computed_candidate() -> None:

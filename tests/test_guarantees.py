@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import warp as wp
+from scene import R_TRUE, T_TRUE, K
 
 from nmr6d.corpus import builtin_corpus
 from nmr6d.detections import (
@@ -35,17 +36,6 @@ from nmr6d.refine.fusion import FusionCalibration
 from nmr6d.refine.prior import PriorCalibration, size_bin
 from nmr6d.refine.settings import StageConfig
 from nmr6d.render import MeshBatch, RasterSettings, SoftRasterizer, ViewSet, hard_rasterize
-
-K = Intrinsics.kaggle(0.25)
-R_TRUE = euler_to_matrix([0.15, 0.4, np.pi])
-T_TRUE = np.array([1.0, 1.6, 15.0])
-
-
-@pytest.fixture(scope="module")
-def car():
-    m = builtin_corpus()[20]
-    return m.pose_vertices(), m.faces
-
 
 # --- the refiner returns a pose only when it beats the start ---------------------------------
 

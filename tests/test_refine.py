@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scene import R_TRUE, T_TRUE, K, render_masks
 
 from nmr6d.corpus import builtin_corpus
-from nmr6d.geometry import Intrinsics, euler_to_matrix, so3_exp
+from nmr6d.geometry import euler_to_matrix, so3_exp
 from nmr6d.refine import (
     R_BEHIND,
     R_CONVERGED,
@@ -33,29 +34,9 @@ from nmr6d.refine import (
     resample_to_window,
 )
 from nmr6d.refine.windows import targets
-from nmr6d.render import MeshBatch, RasterSettings, ViewSet, hard_rasterize
+from nmr6d.render import RasterSettings
 
-K = Intrinsics.kaggle(0.25)
-R_TRUE = euler_to_matrix([0.15, 0.4, np.pi])
-T_TRUE = np.array([1.0, 1.6, 15.0])
 DELTA = np.array([0.2, 0.0, 1.05])  # x off by 0.2 m, z off by 7 %
-
-
-@pytest.fixture(scope="module")
-def car():
-    m = builtin_corpus()[20]
-    return m.pose_vertices(), m.faces
-
-
-def render_masks(meshes, Rs, ts, K_=K) -> list[np.ndarray]:
-    """Hard masks of all cars rendered together into the image (they occlude each other)."""
-    hr = hard_rasterize(MeshBatch.pack(meshes), Rs, ts, ViewSet([K_]))
-    return [hr.instance[0] == i for i in range(len(meshes))]
-
-
-@pytest.fixture(scope="module")
-def mask(car):
-    return render_masks([car], [R_TRUE], [T_TRUE])[0]
 
 
 def full_frame_iou(car, R, t, mask) -> float:

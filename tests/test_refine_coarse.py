@@ -11,30 +11,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from cli_checks import one_error
+from scene import R_TRUE, T_TRUE, K
 
 from nmr6d.cli import main
-from nmr6d.corpus import builtin_corpus
-from nmr6d.geometry import Intrinsics, euler_to_matrix
 from nmr6d.refine import CarInput, RefineConfig, core, refine_car
 from nmr6d.refine.types import COARSE_SCALE, R_CONVERGED, R_STOP_IOU
-from nmr6d.render import MeshBatch, ViewSet, hard_rasterize
 
-K = Intrinsics.kaggle(0.25)
-R_TRUE = euler_to_matrix([0.15, 0.4, np.pi])
-T_TRUE = np.array([1.0, 1.6, 15.0])
 DELTA = np.array([0.2, 0.0, 1.05])
-
-
-@pytest.fixture(scope="module")
-def car():
-    m = builtin_corpus()[20]
-    return m.pose_vertices(), m.faces
-
-
-@pytest.fixture(scope="module")
-def mask(car):
-    hr = hard_rasterize(MeshBatch.pack([car]), [R_TRUE], [T_TRUE], ViewSet([K]))
-    return hr.instance[0] == 0
 
 
 def _windows(monkeypatch) -> list[tuple[float, object]]:
