@@ -155,8 +155,8 @@ DEFAULT_PRESET = "default"
 # the pipeline's time budget (experiments/results/mesh_expected.md, docs/pipeline.md):
 # --top-k / --mesh-choice are the options.
 PRESET_MESH: dict[str, dict[str, Any]] = {
-    "paper": {"top_k": 1, "mesh_choice": "refined"},
-    "default": {"top_k": 1, "mesh_choice": "refined"},
+    "paper": {"top_k": 1, "mesh_choice": "refined", "mesh_size": "model"},
+    "default": {"top_k": 1, "mesh_choice": "refined", "mesh_size": "model"},
 }
 
 
