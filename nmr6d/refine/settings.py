@@ -148,15 +148,15 @@ PRESETS: dict[str, dict[str, Any]] = {
 DEFAULT_PRESET = "default"
 
 
-# The mesh each preset refines: the predicted sub-class. On the validation set, with the
-# default settings, top-3 screened beat it on both metrics by +0.0001 A3DP-Rel (+0.1 %) and
-# +3.9 % A3DP-Abs, a difference 100 images do not resolve (ablation section 2), and top-5
-# expected by +4.9 % / +1.8 % (+4.1 % / +0.2 % on held-out), at 5-6x the refiner's time, over
-# the pipeline's time budget (experiments/results/mesh_expected.md, docs/pipeline.md):
-# --top-k / --mesh-choice are the options.
+# The mesh each preset refines. "default": the predicted sub-class scaled to the size the
+# detector's dimensions head reads (mesh_size "dims"; a detection without one keeps its model's
+# size): on the validation set (ablation section 2, the shipped detector) +6.5 % A3DP-Rel and
+# +6.1 % A3DP-Abs over the model's own size at the same cost; every top-k row refines k
+# meshes (top-5 refined: +7.2 % / +5.6 % at 3.7x the time) or loses to it (top-3 / top-5
+# screened). --top-k / --mesh-choice / --mesh-size are the options.
 PRESET_MESH: dict[str, dict[str, Any]] = {
     "paper": {"top_k": 1, "mesh_choice": "refined", "mesh_size": "model"},
-    "default": {"top_k": 1, "mesh_choice": "refined", "mesh_size": "model"},
+    "default": {"top_k": 1, "mesh_choice": "refined", "mesh_size": "dims"},
 }
 
 
