@@ -26,7 +26,7 @@ from nmr6d.gt_detections import gt_image_detections
 from nmr6d.predict import predict
 from nmr6d.refine.fusion import FusionCalibration
 from nmr6d.refine.prior import PriorCalibration
-from nmr6d.refine.settings import PRESETS, StageConfig
+from nmr6d.refine.settings import PRESET_MESH, PRESETS, StageConfig
 from nmr6d.refine.stage import refine
 from nmr6d.runner import IMAGES_DIR, map_images
 
@@ -232,7 +232,8 @@ def test_run_skip_and_refusal_read_the_identity(data, tmp_path, capsys):
             "--iterations", "2", "--fusion", fus, "--no-progress"]
     assert main(args) == 0
     capsys.readouterr()
-    cfg = StageConfig(gsi="off", refine=refine_kw, fusion=fus)
+    cfg = StageConfig(gsi="off", refine=refine_kw, fusion=fus,
+                      mesh_size=PRESET_MESH["default"]["mesh_size"])
     kw = {"data": str(data), "detections": out / "gsi_0", "config": cfg, "image_ids": None,
           "workers": 1, "ray": None, "progress": False}
     assert pipeline._run_stage("refine_0", "refine", out, refine, kw, 2).skipped
