@@ -374,12 +374,18 @@ def test_run_gsi_stage_keeps_the_predicted_mesh_with_top_k(tmp_path):
                  "--top-k", "2", "--iterations", "2", "--no-progress"]) == 0
     pred, gsi = read_detections(out / "predict_0"), read_detections(out / "gsi_0")
     assert sum(len(im.detections) for im in pred.values()) > 0
-    # the ensemble of two copies of one model keeps every refined car, where it went
+    # the ensemble of two copies of one model keeps the refined cars where they went: GWME of
+    # the refined detections twice (its NMS also merges one model's own overlapping boxes)
+    from nmr6d.ensemble import gwme
+
     ens, ref = read_detections(out / "ensemble"), read_detections(out / "refine_0")
     assert list(ens) == list(ref)
     for iid in ref:
         got = sorted(tuple(np.round(d.t, 9)) for d in ens[iid].detections)
-        assert got == sorted(tuple(np.round(d.t, 9)) for d in ref[iid].detections), iid
+        want = gwme([ref[iid], ref[iid]], votes=2)
+        assert got == sorted(tuple(np.round(d.t, 9)) for d in want.detections), iid
+        assert set(got) <= {tuple(np.round(d.t, 9)) for d in ref[iid].detections}
+        assert len(got) >= (1 if ref[iid].detections else 0)
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["refine_0"]["rel"]["mAP"] > 0
     _check_run_metrics(data, out, metrics)
