@@ -188,11 +188,10 @@ def _trained_line(report: dict[str, Any]) -> str:
     """How the ablation's detectors were made: the old seeds' recipe, or the partners given."""
     p = _partners(report)
     if p is None or set(p) == {"DHBM seed 1", "DHBM seed 2"}:
-        return ("`--seed 0 --fixed-weights` (DHBM w/o BWL, `ckpt_fixed`), `--seed 1` "
-                "(`ckpt_s1`) and `--seed 2` (`ckpt_s2`); about 20 minutes each on 2 cores.")
+        return ("GWME's partners: DHBM seed 1 and seed 2, the same recipe with `--seed 1` "
+                "(`ckpt_s1`) and `--seed 2` (`ckpt_s2`).")
     named = ", ".join(f"{n} (`{c}`)" for n, c in p.items()) or "none"
-    return ("`--seed 0 --fixed-weights` (DHBM w/o BWL, `ckpt_fixed`). GWME's partners "
-            f"(`--partner NAME=PATH`, their own recipes): {named}.")
+    return f"GWME's partners (`--partner NAME=PATH`, their own recipes): {named}."
 
 
 def _variant_cells(r: dict[str, Any]) -> str:
@@ -286,15 +285,23 @@ def _row_line(name: str, r: dict[str, Any], paper: dict[str, float]) -> str:
             f" | {_fmt(r.get('median_rel_t_error'))} | {_fmt(r.get('seconds'))} |")
 
 
+def _has_fixed(report: dict[str, Any]) -> bool:
+    """Whether the held-out section has the DHBM w/o BWL row."""
+    return "DHBM w/o BWL" in report.get("sections", {}).get("3", {}).get("rows", {})
+
+
 def ablation_markdown(report: dict[str, Any]) -> str:
     """The results as ``ablation.md``."""
     L = ["# Ablation on detector output", "", f"Command: `{report['commands']}`", "",
          "The detectors (checkpoints kept outside the repository, under `--ckpts`): DHBM is "
          "the shipped `nmr6d/assets/detector_demo.pt` (`python "
-         "experiments/make_demo_detector.py`); the others are trained the same way, "
-         "`python experiments/train_detector.py --data /tmp/nmr6d_det/synth1500 --images 1500 "
-         "--data-seed 7 --epochs 4 --lr 1.5e-3 --threads 2 --out /tmp/nmr6d_det/ckpt_X` with "
-         + _trained_line(report), "",
+         "experiments/make_demo_detector.py`); DHBM w/o BWL, when present, is trained with "
+         "its recipe (`make_demo_detector.TRAIN_ARGS`) and `--fixed-weights` into "
+         "`--ckpts/ckpt_fixed` (this run: " + ("present" if _has_fixed(report) else
+                                               "not trained, no row") + "). " + _trained_line(
+             report), "",
+         "Sections run separately accumulate in one report; the command above is the last "
+         "run's.", "",
          "Quarter-scale synthetic data; every choice made on the validation set (seed "
          f"{VAL_SEED}), the held-out set (seed {HELD_OUT_SEED}) only reported. A3DP-Abs with "
          "the data folder's own similarity matrix, ground-truth areas from its meta; median "
