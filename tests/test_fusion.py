@@ -206,7 +206,8 @@ def test_the_bin_follows_the_car_not_the_frame_resolution(monkeypatch) -> None:
     monkeypatch.setattr(fz, "native_ious", lambda cars, K, R, t: np.zeros(len(cars)))
     models = {2: type("M", (), {"pose_vertices": lambda self: np.eye(3), "faces":
                                 np.array([[0, 1, 2]])})()}
-    monkeypatch.setattr(fz, "car_input", lambda d, m, sized=False: type("C", (), {"R": np.eye(3)})())
+    monkeypatch.setattr(fz, "car_input",
+                        lambda d, m, sized=False: type("C", (), {"R": np.eye(3)})())
     for scale in (0.25, 1.0):
         K = Intrinsics.kaggle(scale)
         im = ImageDetections(int(K.width), int(K.height), K, [det(scale)])
