@@ -37,7 +37,6 @@ from nmr6d.detections import (
 )
 from nmr6d.detector import DualHeadsDetector, net_intrinsics, paste_mask, prepare_image
 from nmr6d.geometry import Intrinsics
-from nmr6d.predict_cli import register  # the command line, kept light (re-exported)
 from nmr6d.provenance import data_record
 from nmr6d.resolution import InputResolution, checkpoint_resolution, image_intrinsics
 from nmr6d.runner import file_digest, map_images, report_failures
@@ -359,5 +358,5 @@ def _folder_resolution(ds: KaggleDataset, ids: Sequence[str], ckpt: str | os.Pat
 
 __all__ = [
     "DetectionBatch", "detections_to_warp", "predict", "predict_dataset",
-    "predict_image", "predict_task", "register",
+    "predict_image", "predict_task",
 ]

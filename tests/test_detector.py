@@ -39,7 +39,7 @@ from nmr6d.detector import (
 from nmr6d.formats import CarPose
 from nmr6d.geometry import Intrinsics, euler_to_matrix, euler_to_quat, quat_to_matrix
 from nmr6d.predict import DetectionBatch, detections_to_warp
-from nmr6d.predict import register as register_predict
+from nmr6d.predict_cli import register as register_predict
 from nmr6d.train import (
     CheckpointError,
     TrainConfig,
