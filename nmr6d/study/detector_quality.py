@@ -94,11 +94,10 @@ def evaluate(ds: KaggleDataset, results: dict[str, ImageDetections], score_thres
 def _model_dims(ds: KaggleDataset) -> dict[int, np.ndarray]:
     """The data folder's models' sizes (width, height, length; metres), {} without meshes."""
     from nmr6d.corpus import load_corpus
+    from nmr6d.train.samples import model_dims
 
     folder = Path(ds.root) / "car_models_json"
-    if not folder.is_dir():
-        return {}
-    return {k: m.dimensions() for k, m in load_corpus(folder).items()}
+    return model_dims(load_corpus(folder)) if folder.is_dir() else {}
 
 
 def _match(dets, cars, gt_boxes, elig, inst, res, hit, mask_iou, rot_err, rel_t, abs_t,
