@@ -12,7 +12,7 @@ import pytest
 from scene import R_TRUE, T_TRUE, K, render_masks
 
 from nmr6d.corpus import builtin_corpus
-from nmr6d.geometry import euler_to_matrix, so3_exp
+from nmr6d.geometry import euler_to_matrix, project, so3_exp
 from nmr6d.refine import (
     R_BEHIND,
     R_CONVERGED,
@@ -297,6 +297,25 @@ def test_window_resolution_follows_car_size(car) -> None:
     pb = projected_box(car[0], R_TRUE, T_TRUE + [1.0, 0, 0], K)
     w2 = make_window([pb], K, 128)
     assert w2.u0 <= pb[0] and w2.u1 >= pb[2] and w2.v0 <= pb[1] and w2.v1 >= pb[3]
+
+
+def test_projected_box_is_the_projection_s_box(car) -> None:
+    """projected_box gives the bits of geometry.project's box over the vertices in front of
+    znear (its own copy of the expressions must not drift), also with the car half behind the
+    camera, and None with all of it behind."""
+    v = car[0]
+    rng = np.random.default_rng(3)
+    poses = [(R_TRUE, T_TRUE), (R_TRUE, np.array([0.0, 0.0, 0.5]))] + [
+        (euler_to_matrix(rng.uniform(-3, 3, 3)), rng.normal(0, 2, 3) + [0, 0, 12])
+        for _ in range(40)]  # many poses: a changed rounding shows at some box edge
+    for R, t in poses:
+        pc = v @ R.T + t
+        front = pc[pc[:, 2] > 0.1]
+        assert 0 < len(front) and (len(front) < len(v) or t[2] > 5)
+        uv, _ = project(front, K)
+        want = (uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max())
+        assert projected_box(v, R, t, K, 0.1) == tuple(float(b) for b in want)
+    assert projected_box(v, R_TRUE, np.array([0.0, 0.0, -20.0]), K, 0.1) is None
 
 
 def test_targets_cache_follows_windows(car) -> None:

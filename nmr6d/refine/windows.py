@@ -121,15 +121,20 @@ def projected_box(vertices: np.ndarray, R: np.ndarray, t: np.ndarray, K: Intrins
     None when none is."""
     pc = np.dot(np.asarray(vertices, np.float64), np.ascontiguousarray(np.asarray(R).T))
     pc += np.asarray(t, np.float64)
-    if not pc[:, 2].min() > znear:
-        pc = pc[pc[:, 2] > znear]
+    z = pc[:, 2]
+    if not z.min() > znear:
+        pc = pc[z > znear]
         if len(pc) == 0:
             return None
-    uv, _ = project(pc, K)
-    box = (uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max())
+        z = pc[:, 2]
+    # geometry.project's expressions, in its order (the same bits), without its (N, 2) stack:
+    # this runs for every car at every refiner step
+    u = K.fx * pc[:, 0] / z + K.cx
+    v = K.fy * pc[:, 1] / z + K.cy
+    box = (float(u.min()), float(v.min()), float(u.max()), float(v.max()))
     if not all(math.isfinite(b) for b in box):
         return None
-    return tuple(float(b) for b in box)
+    return box
 
 
 def make_window(boxes: list[tuple[float, float, float, float] | None], K: Intrinsics,
