@@ -62,7 +62,7 @@ def profile_case(name: str, v, f, res: int, reps: int) -> dict:
     total = br.median_ms(call, reps)
     times = rast.launch_times()
     rast.time_launches(False)
-    records = int(rast.records.face.numpy()[:, 1].sum())
+    records = int(rast.records.face.numpy()[..., 1].sum())
     span = br.pose_pair_counts(v, f, K)["span"]
     kept, needed = kept_pairs(mesh, br.POSE_R, br.POSE_T, views, settings)
     # the same calls with every launch skipped: what is left is Python and buffer fills

@@ -52,17 +52,17 @@ def _marks(scalar) -> dict:
 
     @wp.kernel(enable_backward=False)
     def trans_start(sat: wp.array(dtype=wp.int32), one: scalar, marked: scalar,
-                    parts: wp.array2d(dtype=scalar)):
-        """The default forward's starting values after a bound pass (launch: shares x
-        pixels): ``one`` (the empty product 1, or the empty log-sum 0), but ``marked`` (0, or
-        -1e30) in share 0's row where the pass marked the pixel saturated, so ``alpha_rec`` /
-        ``alpha_log`` give it A = 1 (and "product"'s ``scatter_rec`` skips it; without a bound
-        pass the rows are filled with ``one``)."""
-        s, p = wp.tid()
+                    acc: wp.array(dtype=scalar)):
+        """The default forward's starting values after a bound pass (launch: pixels): ``one``
+        (the empty product 1, or the empty log-sum 0), but ``marked`` (0, or -1e30) where the
+        pass marked the pixel saturated, so ``alpha_rec`` / ``alpha_log`` give it A = 1 (and
+        "product"'s ``scatter_rec`` skips it; without a bound pass acc is filled with
+        ``one``)."""
+        p = wp.tid()
         v = one
-        if s == 0 and sat[p] != 0:
+        if sat[p] != 0:
             v = marked
-        parts[s, p] = v
+        acc[p] = v
 
     return dict(mark_saturated=mark_saturated, trans_start=trans_start, sat_rows=sat_rows,
                 sat_cols=sat_cols)

@@ -8,8 +8,11 @@ product, or a sum of logs with atomic adds for a parallel launch: ``ACCUMULATE``
 one record per pair; ``alpha_rec`` / ``alpha_log`` take A and dA/dlogsum; ``scatter_rec_grad``,
 the hand-written adjoint of both, is one pass over the records. Work is bounded by the cut-off
 (outside pairs with D_f < eps are dropped) and the deep-interior skip (a pixel whose partial
-product falls below eps is saturated: A = 1, no gradient). One launch per thread's share of
-the faces (f = share, share + nshares, ...) writes buffers of its own.
+product falls below eps is saturated: A = 1, no gradient). Threads split the pixels, not the
+faces: one launch per thread's band of rows (a range of the flat pixel index that starts and
+ends at row starts) runs every face over its rows in that band, so no two threads touch a
+pixel, every pixel's factors are multiplied in face order whatever the number of threads (the
+silhouette is bit-identical), and the skip sees all of a pixel's faces.
 
 How the records, the skip and the accumulations work, and how the tests hold the adjoint to
 Warp's generated one: docs/rasteriser.md. Pixel buffers are flat (:class:`common.ViewLayout`).
@@ -284,8 +287,30 @@ def _face_pixels(scalar) -> dict:
         return idx, p0, p1, p2, k, face_box(idx, p0, p1, p2, depth, k, views, marks, r, znear,
                                             area_eps)
 
+    @wp.func
+    def band_rows(box: wp.vec4i, off: wp.int32, w: wp.int32, pix_lo: wp.int32,
+                  pix_hi: wp.int32) -> wp.vec4i:
+        """``box`` (i0, i1, j0, j1) of a view whose row j starts at flat pixel off + j w, with
+        its rows cut to those that start in [pix_lo, pix_hi) (a thread's band; the caller puts
+        its ends at row starts); empty (i0 > i1) when none does."""
+        none = wp.vec4i(1, 0, 1, 0)
+        if box[0] > box[1] or pix_hi <= off:
+            return none
+        j0 = box[2]
+        if pix_lo > off:
+            j0 = wp.max(j0, (pix_lo - off + w - 1) / w)  # the first row start >= pix_lo
+        j1 = wp.min(box[3], (pix_hi - off + w - 1) / w - 1)  # the last row start < pix_hi
+        if j0 > j1:
+            return none
+        return wp.vec4i(box[0], box[1], j0, j1)
+
+    @wp.func_grad(band_rows)
+    def band_rows_grad(box: wp.vec4i, off: wp.int32, w: wp.int32, pix_lo: wp.int32,
+                       pix_hi: wp.int32, adj_ret: wp.vec4i):
+        pass
+
     return dict(face_box=face_box, wide_box=wide_box, face_slopes=face_slopes,
-                row_span=row_span, face_at=face_at)
+                row_span=row_span, face_at=face_at, band_rows=band_rows)
 
 
 face_pixels = family(_face_pixels)
@@ -456,8 +481,8 @@ def _scatter_rec(scalar) -> dict:
             eps_sat: scalar,
             znear: scalar,
             area_eps: scalar,
-            share: wp.int32,
-            nshares: wp.int32,
+            pix_lo: wp.int32,
+            pix_hi: wp.int32,
             store: wp.int32,
             trans: wp.array(dtype=scalar),
             cover: wp.array(dtype=wp.int32),
@@ -466,7 +491,7 @@ def _scatter_rec(scalar) -> dict:
             face_rec: wp.array(dtype=wp.vec2i),
             rec_count: wp.array(dtype=wp.int64),
         ):
-            """Row spans in groups of ``LANES`` pixels (SIMD): trans (this share's row) gets
+            """Row spans in groups of ``LANES`` pixels (SIMD): trans (one for all bands) gets
             the product of the kept pairs' 1 - D_f (the transmittance exp(logsum), "product":
             filled with 1 before) or their log-sum ("logsum": filled with 0); eps_sat is eps, or
             0 without the interior skip. With ``store`` each face reserves as many record
@@ -475,13 +500,14 @@ def _scatter_rec(scalar) -> dict:
             ``rec``, within its memory bound, and runs again), writes the records of the pairs
             it added there and its (first slot, count) to face_rec[f]. ``scatter_rec_grad`` is
             the adjoint: one pass over the records, no recomputation; the tests hold it equal
-            to Warp's generated adjoint and to finite differences."""
-            f = wp.tid() * nshares + share
-            if f >= faces.shape[0]:
-                return
+            to Warp's generated adjoint and to finite differences. Only the rows of the band
+            [pix_lo, pix_hi) of the flat pixel index are visited (``band_rows``); face_rec is
+            this band's row."""
+            f = wp.tid()
             r = wp.sqrt(r2)
             idx, p0, p1, p2, k, box = fp.face_at(f, uv, depth, faces, face_view, views, marks, r,
                                                  znear, area_eps)
+            box = fp.band_rows(box, views.off[k], views.w[k], pix_lo, pix_hi)
             if box[0] > box[1]:
                 face_rec[f] = wp.vec2i(0, 0)
                 return
@@ -542,23 +568,20 @@ def _scatter_rec_grad(scalar) -> dict:
         face_rec: wp.array(dtype=wp.vec2i),
         rec: wp.array(dtype=vec3),
         rec_pix: wp.array(dtype=wp.int32),
-        share: wp.int32,
-        nshares: wp.int32,
         A_adj: wp.array(dtype=scalar),
         dA: wp.array(dtype=scalar),
         uv_adj: wp.array(dtype=vec2),
     ):
         """Adjoint of ``scatter_rec`` and of ``alpha_rec`` in one pass: uv_adj += dL/duv, given
-        A_adj = dL/dA and ``alpha_rec``'s dA = dA/dlogsum (every share's log-sum adjoint is
-        their product, dL/dlogsum, taken per record here instead of in a pass over the
+        A_adj = dL/dA and ``alpha_rec``'s dA = dA/dlogsum (the log-sum's adjoint is their
+        product, dL/dlogsum, taken per record here instead of in a pass over the
         pixels). From the face's records (``pair_add_lanes``): the record of pixel p (centre
         p_c) and nearest edge a-b gives the foot s* and q = p_c - a - s* (b - a),
         w = (2 v / sigma) q, and adds g (1 - s*) w to a and g s* w to b,
         g = A_adj[p] dA[p]. Pixels with dA = 0 are skipped (the saturated ones: ``alpha_rec``
-        holds A = 1 there)."""
-        f = wp.tid() * nshares + share
-        if f >= faces.shape[0]:
-            return
+        holds A = 1 there). One launch per thread's band: face_rec and rec are the band's,
+        uv_adj its own row (summed after)."""
+        f = wp.tid()
         fr = face_rec[f]
         if fr[1] <= 0:
             return
@@ -600,27 +623,25 @@ def _scatter_rec_grad(scalar) -> dict:
 
 
 def _alpha(scalar) -> dict:
-    """The production per-pixel pass: A = 1 - the shares' transmittance and dA/dlogsum."""
+    """The production per-pixel pass: A = 1 - the transmittance and dA/dlogsum."""
 
     @wp.kernel(enable_backward=False)
     def alpha_log(
-        parts: wp.array2d(dtype=scalar),
+        acc: wp.array(dtype=scalar),
         eps_sat: scalar,
-        trans: wp.array(dtype=scalar),
         A: wp.array(dtype=scalar),
         dA: wp.array(dtype=scalar),
     ):
-        """``alpha_rec`` for the "logsum" accumulation: trans = exp(the shares' log-sums
-        summed; 0 below -80, no denormals), then as ``alpha_rec``: A = 1 - trans and
-        dA = -trans, or A = 1 and dA = 0 where trans < eps_sat (saturated)."""
+        """``alpha_rec`` for the "logsum" accumulation: acc holds the log-sum and gets the
+        transmittance exp(log-sum) in its place (0 below -80, no denormals), then as
+        ``alpha_rec``: A = 1 - trans and dA = -trans, or A = 1 and dA = 0 where
+        trans < eps_sat (saturated)."""
         p = wp.tid()
-        ls = parts[0, p]
-        for s in range(1, parts.shape[0]):
-            ls += parts[s, p]
+        ls = acc[p]
         tr = scalar(0.0)
         if ls > scalar(-80.0):
             tr = wp.exp(ls)
-        trans[p] = tr
+        acc[p] = tr
         a = scalar(1.0)
         da = scalar(0.0)
         if tr >= eps_sat:
@@ -631,23 +652,19 @@ def _alpha(scalar) -> dict:
 
     @wp.kernel(enable_backward=False)
     def alpha_rec(
-        parts: wp.array2d(dtype=scalar),
+        acc: wp.array(dtype=scalar),
         eps_sat: scalar,
-        trans: wp.array(dtype=scalar),
         A: wp.array(dtype=scalar),
         dA: wp.array(dtype=scalar),
     ):
-        """The default path's per-pixel pass: trans = the product of the shares'
-        transmittances (rows of ``parts``, from ``scatter_rec``), A = 1 - trans, and
-        dA/dlogsum = -trans, which ``scatter_rec_grad`` reads (it takes this pass's adjoint
-        per record: the tests hold the result equal to the generated adjoints of ``combine``
-        and ``alpha``). Saturated pixels (trans < eps_sat, which includes those a bound pass
-        marked: ``trans_start``) get A = 1 and dA = 0, as ``alpha`` gives them."""
+        """The default path's per-pixel pass: from the transmittance acc (``scatter_rec``'s
+        product), A = 1 - trans and dA/dlogsum = -trans, which ``scatter_rec_grad`` reads (it
+        takes this pass's adjoint per record: the tests hold the result equal to the generated
+        adjoints of ``combine`` and ``alpha``). Saturated pixels (trans < eps_sat, which
+        includes those a bound pass marked: ``trans_start``) get A = 1 and dA = 0, as
+        ``alpha`` gives them."""
         p = wp.tid()
-        tr = parts[0, p]
-        for s in range(1, parts.shape[0]):
-            tr *= parts[s, p]
-        trans[p] = tr
+        tr = acc[p]
         a = scalar(1.0)
         da = scalar(0.0)
         if tr >= eps_sat:
@@ -659,8 +676,44 @@ def _alpha(scalar) -> dict:
     return dict(alpha_log=alpha_log, alpha_rec=alpha_rec)
 
 
+def _bands(scalar) -> dict:
+    """The work per row that the thread bands are balanced by."""
+    vec2 = funcs(scalar).vec2
+    fp = face_pixels(scalar)
+
+    @wp.kernel(enable_backward=False)
+    def row_work(
+        uv: wp.array(dtype=vec2),
+        depth: wp.array(dtype=scalar),
+        faces: wp.array(dtype=wp.vec3i),
+        face_view: wp.array(dtype=wp.int32),
+        views: ViewLayout,
+        marks: SatMarks,
+        r: scalar,
+        znear: scalar,
+        area_eps: scalar,
+        row_base: wp.array(dtype=wp.int32),
+        work: wp.array(dtype=wp.int32),
+    ):
+        """Each face's box width added to the rows its box spans, as differences: work[row]
+        += width at its first row, -= width past its last (a running sum gives the work per
+        row; row = row_base[view] + j, rows in flat pixel order). One add per face, so the
+        count costs a fraction of the scatter it balances; atomic, so it runs in parallel."""
+        f = wp.tid()
+        idx, p0, p1, p2, k, box = fp.face_at(f, uv, depth, faces, face_view, views, marks, r,
+                                             znear, area_eps)
+        if box[0] > box[1]:
+            return
+        wd = box[1] - box[0] + 1
+        wp.atomic_add(work, row_base[k] + box[2], wd)
+        wp.atomic_add(work, row_base[k] + box[3] + 1, -wd)
+
+    return dict(row_work=row_work)
+
+
 def _production(scalar) -> dict:
-    return {**_scatter_rec(scalar), **_scatter_rec_grad(scalar), **_alpha(scalar)}
+    return {**_scatter_rec(scalar), **_scatter_rec_grad(scalar), **_alpha(scalar),
+            **_bands(scalar)}
 
 
 kernels = family(_production)

@@ -104,7 +104,7 @@ def test_record_reservation_never_writes_past_the_buffer(car):
         rec_all = wp.zeros(cap + pad, dtype=rast.kp.vec3)
         count = wp.array(np.array([first], np.int64), dtype=wp.int64)
         rast.records.face.fill_(wp.vec2i(-7, -7))
-        rast.px.parts_k[0].fill_(1.0)
+        rast.px.trans.fill_(1.0)
         outs = rast.scatter_outputs(0)
         outs[2], outs[3], outs[5] = rec_all[:cap], pix_all[:cap], count
         wp.launch(rast.ks.scatter_rec["product"], dim=len(f),
@@ -112,7 +112,7 @@ def test_record_reservation_never_writes_past_the_buffer(car):
         pix = pix_all.numpy()
         assert int(count.numpy()[0]) > first + 10 * cap  # far more wanted than there is
         assert (pix[cap:] == -1).all(), f"a record was written past the buffer ({first=})"
-        fr = rast.records.face.numpy()
+        fr = rast.records.face.numpy()[0]
         stored = fr[fr[:, 1] > 0]
         assert (stored[:, 0] >= first).all() and (stored.sum(1) <= cap).all()
         assert len(stored) > 3 if first == 0 else True

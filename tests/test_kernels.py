@@ -26,6 +26,7 @@ from nmr6d.render import (
     silhouette_image,
 )
 from nmr6d.render.launch import run_bands
+from nmr6d.render.soft import row_bands
 from nmr6d.render.variants import rasterizer
 
 
@@ -123,14 +124,13 @@ kernels.load("cpu")
 from kernels import soft
 ks = soft.kernels(wp.float32)
 n = 1 << 16
-parts = wp.ones((2, n), dtype=wp.float32)  # transmittance 1: nothing covered, A = 0
-sat = wp.zeros(n, dtype=wp.int32)
-outs = [[wp.zeros(n, dtype=wp.float32) for _ in range(3)] for _ in range(2)]
+trans = wp.ones(n, dtype=wp.float32)  # transmittance 1: nothing covered, A = 0
+outs = [[wp.zeros(n, dtype=wp.float32) for _ in range(2)] for _ in range(2)]
 barrier = threading.Barrier(2)
 
 def first_launch(k):
     barrier.wait()
-    wp.launch(ks.alpha_rec, dim=n, inputs=[parts, sat, 1e-4], outputs=outs[k],
+    wp.launch(ks.alpha_rec, dim=n, inputs=[trans, 1e-4], outputs=outs[k],
               record_cmd=True).launch()
 
 threads = [threading.Thread(target=first_launch, args=(k,)) for k in range(2)]
@@ -138,7 +138,7 @@ for th in threads:
     th.start()
 for th in threads:
     th.join()
-print("ok", float(outs[0][1].numpy().sum() + outs[1][1].numpy().sum()))
+print("ok", float(outs[0][0].numpy().sum() + outs[1][0].numpy().sum()))
 """
 
 
@@ -171,10 +171,48 @@ def test_threads_give_identical_results():
         gt, go = rast.backward(out, np.linspace(-1, 1, views.n_pixels))
         rs.append((A, gt.numpy().copy(), go.numpy().copy()))
     for A, gt, go in rs[1:]:
-        # the shares' sums are added in another order: equal to float32 rounding
-        np.testing.assert_allclose(A, rs[0][0], atol=2e-6)
+        # each pixel is one band's, its factors multiplied in face order: the same bits;
+        # a face's gradient is summed per band, then the bands: equal to float32 rounding
+        np.testing.assert_array_equal(A, rs[0][0])
         np.testing.assert_allclose(gt, rs[0][1], rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(go, rs[0][2], rtol=1e-5, atol=1e-6)
+
+
+def test_row_bands_cut_the_pixels_at_row_starts():
+    """The threads' bands: consecutive, covering every pixel once, each end a row start (of
+    some view) or the end, of near-equal sizes; more bands than rows leaves some empty."""
+    views = ViewSet([Intrinsics(100.0, 100.0, 32.0, 32.0, 64, 64),
+                     Intrinsics(100.0, 100.0, 16.0, 10.0, 30, 20)])
+    starts = set()
+    for o, w, h in zip(views.off, views.w, views.h, strict=True):
+        starts |= {int(o + j * w) for j in range(h)}
+    n = views.n_pixels
+    for nb in (1, 2, 3, 7):
+        bands = row_bands(views, nb)
+        assert len(bands) == nb and bands[0][0] == 0 and bands[-1][1] == n
+        assert all(a[1] == b[0] for a, b in zip(bands, bands[1:], strict=False))
+        assert all(lo in starts | {n} for lo, _ in bands)
+        sizes = [hi - lo for lo, hi in bands]
+        assert max(sizes) - min(sizes) <= 2 * 64  # within a row of the even cut, each side
+    one_row = ViewSet([Intrinsics(10.0, 10.0, 4.0, 0.5, 8, 1)])
+    assert row_bands(one_row, 3) == [(0, 0), (0, 8), (8, 8)]
+    # by work: all of it in the second view's last 5 rows puts the cut among them
+    work = np.zeros(64 + 20)
+    work[-5:] = 1.0
+    lo, hi = row_bands(views, 2, work)[1]
+    assert hi == n and lo in {int(views.off[1] + j * 30) for j in (17, 18)}
+
+
+def test_thread_bands_balance_the_records():
+    """Two threads' bands are cut by the faces' work per row (``row_work``), not by pixel
+    count: the bench car's two bands store near-equal numbers of pair records (cut by pixels,
+    its lower band stores about twice its upper one's)."""
+    v, f = car_mesh(50)
+    views = ViewSet([CAR_K])
+    rast = rasterizer(MeshBatch.pack([(v, f)]), RasterSettings(threads=2))
+    rast.forward([CAR_R], None, [CAR_T], views)
+    counts = rast.records.count.numpy()[::8].astype(float)
+    assert counts.min() > 0.85 * counts.max(), counts
 
 
 def test_interior_skip_saturates_big_faces():
@@ -330,7 +368,8 @@ def test_backward_takes_numpy_or_warp_grad_of_the_right_shape():
 
 def test_launch_times_cover_every_launch_of_a_call():
     """time_launches records one wall time per launch site and call (forward and backward,
-    each thread share apart) until it is switched off; it changes no result."""
+    each thread band apart, and the bands' row work) until it is switched off; it changes no
+    result."""
     v, f = car_mesh(60)
     views = ViewSet([CAR_K])
     rast = rasterizer(MeshBatch.pack([(v, f)]), RasterSettings(threads=2))
@@ -344,7 +383,7 @@ def test_launch_times_cover_every_launch_of_a_call():
         got = np.concatenate([a.numpy()[0] for a in rast.backward(out, g)])
     np.testing.assert_array_equal(got, want)
     times = rast.launch_times()
-    sites = {"rotations", "project", "scatter[0]", "scatter[1]", "alpha",
+    sites = {"rotations", "project", "row work", "scatter[0]", "scatter[1]", "alpha",
              "scatter'[0]", "scatter'[1]", "uv'", "project'", "rotations'"}
     assert set(times) == sites
     assert all(len(t) == 2 and min(t) > 0 for t in times.values())

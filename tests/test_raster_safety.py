@@ -178,7 +178,7 @@ def test_record_slots_count_in_int64():
     total = int(count.numpy()[0])
     assert total > 2**31  # (an int32 count would be negative here)
     assert (recs.pix.numpy() == -1).all()
-    fr = recs.face.numpy()
+    fr = recs.face.numpy()[0]  # band 0's row
     assert (fr[:, 1] == 0).all()
 
 

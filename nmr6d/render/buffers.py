@@ -18,9 +18,9 @@ class Pixels:
     beyond the need), or shrink back when a call needs under a quarter of what is held, so a
     refiner whose windows change size by a pixel a step does not reallocate every step.
 
-    parts [shares, cap]: each thread share's accumulator (a transmittance with the "product"
-    accumulation, a log-sum with "logsum" and in the generated variants); trans [n]: the
-    shares' transmittance (row 0 of parts with one share); alpha [n]: the shared output;
+    trans [n]: the production scatter's accumulator, one for all thread bands (a
+    transmittance with the "product" accumulation; a log-sum with "logsum", which the
+    per-pixel pass turns into the transmittance in place); alpha [n]: the shared output;
     dA [cap]: dA/dlogsum; sat [n] int32: saturation marks (a bound pass's, variants only);
     satsum [n_sat] int32: summed-area tables of the unsaturated pixels; cover [n] int32;
     mask, weight [n]: the IoU targets."""
@@ -45,25 +45,20 @@ class Pixels:
         return change(n, self.cap), change(ns, self.sat_cap)
 
     def ensure(self, n: int, ns: int) -> None:
-        d, sc, nb = self.device, self.scalar, self.nb
+        d, sc = self.device, self.scalar
         grow, grow_sat = self.needs(n, ns)
         if grow:
             cap = n + n // 4
-            self._parts = wp.zeros((nb, cap), dtype=sc, device=d, requires_grad=True)
-            self._total = None if nb == 1 else wp.zeros(cap, dtype=sc, device=d,
-                                                          requires_grad=True)
+            self._trans = wp.zeros(cap, dtype=sc, device=d, requires_grad=True)
             self._alpha = wp.zeros(cap, dtype=sc, device=d, requires_grad=True)
             self._base = {name: wp.zeros(cap, dtype=dt, device=d)
                           for name, dt in (("dA", sc), ("sat", wp.int32), ("cover", wp.int32),
                                            ("mask", sc), ("weight", sc))}
-            self.parts = self._parts
-            self.parts_k = [self._parts[k] for k in range(nb)]
             self.cap = cap
         if grow_sat:
             self._satsum = wp.zeros(ns + ns // 4, dtype=wp.int32, device=d)
             self.sat_cap = ns + ns // 4
-        # the rows of the per-share buffers stay whole (the kernels index below n)
-        self.trans = (self._parts[0] if nb == 1 else self._total)[:n]
+        self.trans = self._trans[:n]
         self.alpha = self._alpha[:n]
         self.dA = self._base["dA"]  # (the kernels index below n)
         self.sat = self._base["sat"][:n]
@@ -76,15 +71,17 @@ class Pixels:
 
 class Records:
     """The production forward's pair records (``kernels.soft.scatter_rec``), one buffer row
-    per thread share: rec [shares, cap] vec3 and pix [shares, cap] int32, face [F] vec2i (each
-    face's first slot and count), count: one int64 counter per share, each on a cache line of
+    per thread's band: rec [bands, cap] vec3 and pix [bands, cap] int32, face [bands, F] vec2i
+    (each face's first slot and count in the band), count: one int64 counter per band, each
+    on a cache line of
     its own (8 int64 = 64 bytes apart: counters sharing a line would bounce it between the
     cores). Each face reserves its grown box's pixels; 128 a face covers a car's faces in a
     256 px window. Allocated uninitialised: the system commits only the pages written."""
 
     def __init__(self, device, vec3, n_faces: int, nb: int):
         self.device, self.vec3, self.nb = device, vec3, nb
-        self.face = wp.zeros(n_faces, dtype=wp.vec2i, device=device)
+        self.face = wp.zeros((nb, n_faces), dtype=wp.vec2i, device=device)
+        self.face_k = [self.face[k] for k in range(nb)]
         self.count = wp.zeros(nb * 8, dtype=wp.int64, device=device)
         self.count_k = [self.count[8 * k : 8 * k + 1] for k in range(nb)]
         self.base_cap = 128 * (n_faces // nb + 1)

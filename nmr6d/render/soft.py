@@ -16,6 +16,7 @@ RuntimeError, not the later call's gradient.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from typing import NamedTuple
 
@@ -386,8 +387,8 @@ class SoftRasterizer:
         """A step before the scatter (the variants' bound pass); none here."""
 
     def _start_parts(self, one: float) -> None:
-        """Every share's accumulator starts empty: 1 (a product) or 0 (a log-sum)."""
-        self.px.parts.fill_(one)
+        """The accumulator starts empty: 1 (a product) or 0 (a log-sum)."""
+        self.px.trans.fill_(one)
 
     def face_inputs(self, share: int) -> list:
         """The arguments every scatter kernel starts with: the projection (row 0 when every
@@ -396,26 +397,30 @@ class SoftRasterizer:
         uv = self.uv_k[0 if self._shared_uv else share]
         return [uv, self.depth, self.geo.faces, self.face_view, self.layout, self.marks]
 
-    def scatter_inputs(self, share: int, store: bool) -> list:
-        """``scatter_rec``'s inputs for one thread's share of the faces."""
+    def scatter_inputs(self, band: int, store: bool) -> list:
+        """``scatter_rec``'s inputs for one thread's band of the pixels (``self.bands``, set
+        by the forward)."""
         s, sc = self.settings, self.scalar
-        return self.face_inputs(share) + [
-            sc(1.0 / s.sigma), sc(s.r2), sc(self.eps_sat), sc(s.znear), sc(s.area_eps), share,
-            self.nb, int(store)]
+        lo, hi = self.bands[band]
+        return self.face_inputs(band) + [
+            sc(1.0 / s.sigma), sc(s.r2), sc(self.eps_sat), sc(s.znear), sc(s.area_eps), lo, hi,
+            int(store)]
 
-    def scatter_outputs(self, share: int) -> list:
-        """``scatter_rec``'s outputs for one thread's share of the faces."""
-        rec, rec_pix = self.records.k[share]
-        return [self.px.parts_k[share], self.px.cover, rec, rec_pix, self.records.face,
-                self.records.count_k[share]]
+    def scatter_outputs(self, band: int) -> list:
+        """``scatter_rec``'s outputs for one thread's band of the pixels."""
+        rec, rec_pix = self.records.k[band]
+        return [self.px.trans, self.px.cover, rec, rec_pix, self.records.face_k[band],
+                self.records.count_k[band]]
 
     def _scatter(self, call: SoftCall, alpha: wp.array, n_share: int) -> None:
-        """The production scatter, one launch per thread's share of the faces, and its adjoint
-        on each band's tape (``scatter_rec_grad`` over the pair records the forward stored;
-        without ``requires_grad`` nothing is stored). When the records do not fit, the
-        buffers grow to what was needed and the scatter runs again (the first call, or larger
-        views)."""
+        """The production scatter, one launch per thread's band of the pixels (every face,
+        over its rows in the band: :func:`row_bands`), and its adjoint on each band's tape
+        (``scatter_rec_grad`` over the pair records the forward stored; without
+        ``requires_grad`` nothing is stored). When the records do not fit, the buffers grow
+        to what was needed and the scatter runs again (the first call, or larger views)."""
         d, ks, nb, recs = self.device, self.ks, self.nb, self.records
+        n_faces = len(self.mesh.faces)
+        self.bands = row_bands(call.views, nb, self._row_work(call.views) if nb > 1 else None)
         store = call.requires_grad
         if recs.shrink:  # the last call needed under a quarter of the records held
             recs.grow(recs.shrink)
@@ -424,7 +429,7 @@ class SoftRasterizer:
             self.px.cover.zero_()
             recs.count.zero_()
             cmds = [self._launch.prepare(("scatter", k), ks.scatter_rec[self.accumulate],
-                                         n_share, self.scatter_inputs(k, store),
+                                         n_faces, self.scatter_inputs(k, store),
                                          self.scatter_outputs(k)) for k in range(nb)]
 
             def scatter(k: int, cmds=cmds) -> None:
@@ -448,18 +453,31 @@ class SoftRasterizer:
             # launches it
             rec, rec_pix = recs.k[k]
             grad = self._launch.prepare(
-                ("scatter'", k), ks.scatter_rec_grad, n_share,
-                [self.uv_k[0], self.geo.faces, recs.face, rec, rec_pix, k, nb, alpha.grad,
+                ("scatter'", k), ks.scatter_rec_grad, n_faces,
+                [self.uv_k[0], self.geo.faces, recs.face_k[k], rec, rec_pix, alpha.grad,
                  self.px.dA], [self.uv_grad_k[k]])
             call.tapes_band[k].record_func(grad, arrays=[alpha, self.uv_k[0]])
 
+    def _row_work(self, views: ViewSet) -> np.ndarray:
+        """The scatter's work per row of the views (``kernels.soft.row_work``: the faces'
+        box widths), rows in flat pixel order: what :func:`row_bands` balances."""
+        s = self.settings
+        rows = np.concatenate([[0], np.cumsum(views.h)]).astype(np.int32)
+        base = self._up.buffer("row_base", rows[:-1], wp.int32)
+        work = self._up.buffer("row_work", np.zeros(int(rows[-1]) + 1, np.int32), wp.int32)
+        self._launch("row work", self.ks.row_work, len(self.mesh.faces),
+                     self.face_inputs(0)[:6] + [self.scalar(math.sqrt(s.r2)),
+                                                self.scalar(s.znear), self.scalar(s.area_eps),
+                                                base], [work])
+        return np.cumsum(work.numpy()[:-1], dtype=np.int64)
+
     def _alpha(self, tape: wp.Tape, alpha: wp.array) -> None:
-        """The shares' product, A and dA/dlogsum in one pass. Its adjoint (alpha.grad * dA
-        per pixel) is taken by the scatter's adjoint as it reads each record, so ``tape``
-        stays empty."""
+        """A and dA/dlogsum from the transmittance in one pass. Its adjoint
+        (alpha.grad * dA per pixel) is taken by the scatter's adjoint as it reads each record,
+        so ``tape`` stays empty."""
         ks, px = self.ks, self.px
         self._launch("alpha", ks.alpha_log if self.accumulate == "logsum" else ks.alpha_rec,
-                     px.n, [px.parts, self.scalar(self.eps_sat)], [px.trans, alpha, px.dA])
+                     px.n, [px.trans, self.scalar(self.eps_sat)], [alpha, px.dA])
 
     def _before_backward(self) -> None:
         """A step before the tapes run (the variants reset and mark their buffers)."""
@@ -588,3 +606,26 @@ class SoftRasterizer:
         self._up.fill(buf, a.astype(self.np_dtype, copy=False))
         return buf
 
+
+
+def row_bands(views: ViewSet, n: int,
+              row_work: np.ndarray | None = None) -> list[tuple[int, int]]:
+    """The flat pixels [0, views.n_pixels) cut into ``n`` ranges that start and end at row
+    starts (of any view), each thread's band of the production scatter: of as equal
+    ``row_work`` (per row, rows in flat pixel order; by default each row's pixel count) as
+    the rows allow, each cut at the row start nearest its even share. Where the work lies in
+    fewer rows than ``n``, some bands are empty."""
+    total = int(views.n_pixels)
+    if n == 1:
+        return [(0, total)]
+    rows = zip(views.off, views.w, views.h, strict=True)
+    starts = np.concatenate([o + np.arange(h, dtype=np.int64) * w for o, w, h in rows]
+                            + [[total]])
+    work = np.repeat(views.w, views.h) if row_work is None else row_work
+    cum = np.concatenate([[0], np.cumsum(work, dtype=np.float64)])  # the work before row r
+    want = cum[-1] * np.arange(1, n) / n
+    hi = np.minimum(np.searchsorted(cum, want), len(cum) - 1)
+    lo = np.maximum(hi - 1, 0)  # the rows on either side of each even cut: the nearer
+    row = np.where(want - cum[lo] < cum[hi] - want, lo, hi)
+    cuts = np.maximum.accumulate(np.concatenate([[0], starts[row], [total]]))
+    return [(int(cuts[k]), int(cuts[k + 1])) for k in range(n)]

@@ -146,9 +146,9 @@ class VariantRasterizer(SoftRasterizer):
         if not self._sat_dirty:
             return super()._start_parts(one)
         logs = self.accumulate == "logsum"
-        wp.launch(self.kt.trans_start, dim=(self.nb, self.px.n),
+        wp.launch(self.kt.trans_start, dim=self.px.n,
                   inputs=[self.px.sat, self.scalar(one), self.scalar(-1e30 if logs else 0)],
-                  outputs=[self.px.parts], device=self.device, record_tape=False)
+                  outputs=[self.px.trans], device=self.device, record_tape=False)
 
     def _scatter(self, call: SoftCall, alpha: wp.array, n_share: int) -> None:
         if not self._generated:
