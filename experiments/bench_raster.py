@@ -21,7 +21,7 @@ with other tenants, and one quick run measured the two-thread 256^2 case at 4.22
     partial product is saturated; saturated pixels have a zero adjoint, so their records are
     skipped): the DEFAULT settings;
   - ``custom+skip+bound``: + the forward bound pass (skip_radius 0.75 px);
-  - ``custom+skip x2``: the default settings with two threads (interleaved face shares);
+  - ``custom+skip x2``: the default settings with two threads (row bands of the pixels);
   - ``numpy``: the dense float64 reference (every pixel against every face);
   - ``torch``: the same formula dense in torch autograd (float32, face chunks checkpointed);
 * a corpus car (5,000 faces) framed to cover 40% of 128^2, 256^2, 512^2 windows, and in the
@@ -312,6 +312,10 @@ def main(argv: list[str] | None = None) -> int:
         ("5k-face car at 256^2 (40%), fwd+bwd <= 10 ms, one thread", c256 <= 10, f"{c256:.2f} ms"),
         ("stretch: <= 5 ms", min(c256, x2) <= 5, f"1 thread {c256:.2f} ms, 2 threads {x2:.2f} ms"),
         ("same at 128^2 <= 4 ms", c128 <= 4, f"{c128:.2f} ms"),
+        # issue 30's targets
+        ("256^2 fwd+bwd <= 4 ms, one thread", c256 <= 4, f"{c256:.2f} ms"),
+        ("128^2 fwd+bwd <= 2.5 ms, one thread", c128 <= 2.5, f"{c128:.2f} ms"),
+        ("two threads >= 1.6x one thread at 256^2", c256 / x2 >= 1.6, f"{c256 / x2:.2f}x"),
     ]
     for res in (128, 256):
         case = f"car {res}^2"
