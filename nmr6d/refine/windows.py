@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from nmr6d.geometry import KAGGLE_FX, Intrinsics, project
+from nmr6d.geometry import KAGGLE_FX, Intrinsics
 from nmr6d.render import HardCover, MeshBatch, ViewSet
 
 from .types import CarInput
