@@ -139,8 +139,11 @@ def _zbuffer(scalar) -> dict:
                 xs = fn.strip_xrange(p0, p1, p2, sl, py, py)
                 span = fn.pixel_range(xs[0], xs[1], w)
             for i in range(span[0], span[1] + 1):
-                if fn.tri_inside(vec2(scalar(i) + scalar(0.5), py), p0, p1, p2):
-                    covered[off + j * w + i] = 1
+                pix = off + j * w + i
+                # (a covered pixel stays covered: its inside test can be skipped)
+                if covered[pix] == 0:
+                    if fn.tri_inside(vec2(scalar(i) + scalar(0.5), py), p0, p1, p2):
+                        covered[pix] = 1
 
     @wp.kernel(enable_backward=False)
     def finish(
