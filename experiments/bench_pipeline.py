@@ -34,6 +34,9 @@ from nmr6d.study.pipeline_bench import cpu_model, help_seconds, one_pass
 
 RESULTS = Path(__file__).resolve().parent / "results"
 TARGET_S, STRETCH_S, SPEEDUP, HELP_S = 0.5, 0.33, 1.8, 1.0
+# issue 30 ("twice as fast"): the whole pipeline (--workers 2) and the refine stage's work on
+# one process, seconds per image
+FAST_PIPELINE_S, FAST_REFINE_S = 0.15, 0.20
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -90,6 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(f"| {kind} | {'-' if np.isnan(work1) else f'{work1:.3f}'} | {w1:.3f} | "
                      f"{w2:.3f} | {w1 / w2:.2f}x |")
     pipe2 = best(2, "pipeline", "wall")
+    refine1 = best(1, "refine", "total")
     speed = best(1, "pipeline", "wall") / pipe2
     spread = {w: [round(r["pipeline"]["wall"], 3) for r in passes[w]] for w in (1, 2)}
     lines += ["", f"Whole pipeline, one model (predict + GSI + NMR, writing included): "
@@ -101,7 +105,11 @@ def main(argv: list[str] | None = None) -> int:
               f"| stretch <= {STRETCH_S} s / image | {pipe2:.3f} s | "
               f"{'met' if pipe2 <= STRETCH_S else 'missed'} |",
               f"| --workers 2 >= {SPEEDUP}x --workers 1 | {speed:.2f}x | "
-              f"{'met' if speed >= SPEEDUP else 'missed'} |"]
+              f"{'met' if speed >= SPEEDUP else 'missed'} |",
+              f"| twice as fast: pipeline <= {FAST_PIPELINE_S} s / image (--workers 2) | "
+              f"{pipe2:.3f} s | {'met' if pipe2 <= FAST_PIPELINE_S else 'missed'} |",
+              f"| twice as fast: refine work <= {FAST_REFINE_S} s / image (--workers 1) | "
+              f"{refine1:.3f} s | {'met' if refine1 <= FAST_REFINE_S else 'missed'} |"]
     for name, ts in helps.items():
         med = float(np.median(ts))
         lines.append(f"| `{name}` <= {HELP_S} s | {med:.2f} s (median of {len(ts)}, max "

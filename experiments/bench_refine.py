@@ -7,7 +7,8 @@
 On a subset of the ablation's VALIDATION set (``--images`` images of seed
 :data:`nmr6d.study.ablation.VAL_SEED`: the shipped detector's predictions, then GSI, made once
 under ``--work``; never the held-out set) it runs the default refiner (NMR after GSI, as the
-ablation runs it: ``PRESETS["default"]``, top-1, the mask head's probabilities) for each
+ablation runs it: ``PRESETS["default"]`` and ``PRESET_MESH["default"]``, the predicted
+sub-class's mesh at the predicted size, top-1, the mask head's probabilities) for each
 variant: ``baseline`` (the package at ``--baseline``, the default settings), ``this`` (this
 checkout, the default settings) and each ``--try NAME=JSON`` (this checkout, the default
 settings updated with the JSON's refiner keywords).
@@ -42,6 +43,7 @@ HERE = Path(__file__).resolve().parent.parent
 
 def serve(args: argparse.Namespace) -> int:
     """A worker: per line of stdin (an image id), refine it and answer one JSON line."""
+    from nmr6d.refine import settings as stage_settings
     from nmr6d.refine.settings import DEFAULT_PRESET, PRESETS, StageConfig
     from nmr6d.refine.stage import refine_task
     from nmr6d.runner import file_digest
@@ -49,9 +51,12 @@ def serve(args: argparse.Namespace) -> int:
     work = Path(args.work)
     src = work / "val" / "gsi" / "detections.json"
     settings = dict(PRESETS[DEFAULT_PRESET], **json.loads(args.settings))
+    # the default's mesh (the predicted sub-class at the predicted size), where the checkout
+    # has the setting
+    mesh = getattr(stage_settings, "PRESET_MESH", {}).get(DEFAULT_PRESET, {})
     context = {"data": str(work / "val" / "data"), "detections": str(src),
                "digest": file_digest(src),
-               "config": StageConfig(gsi="off", nmr=True, refine=settings).to_json()}
+               "config": StageConfig(gsi="off", nmr=True, refine=settings, **mesh).to_json()}
     for line in sys.stdin:
         iid = line.strip()
         t0 = time.perf_counter()
