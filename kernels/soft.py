@@ -444,7 +444,33 @@ def _pairs(scalar) -> dict:
                     cover[pix] = 1
         return out
 
-    return dict(pair_add_lanes=pair_add_lanes, pair_add_lanes_log=pair_add_lanes_log)
+    @wp.func
+    def trim_span(
+        span: wp.vec2i,
+        row0: wp.int32,
+        trans: wp.array(dtype=scalar),
+        cover: wp.array(dtype=wp.int32),
+        eps_sat: scalar,
+    ) -> wp.vec2i:
+        """``span`` [lo, hi) of a row whose pixel i is row0 + i, without its leading and
+        trailing pixels that are saturated (partial product below eps_sat) and covered: the
+        "product" scatter would change none of them (no factor, no record, the coverage
+        already set), so the lane groups start at the first pixel that can change. The same
+        pairs are added in the same order; their distances can differ in the last bit from
+        an untrimmed span's (``seg_lanes`` counts a pixel from its group's first), but not
+        with the thread count: the trim depends only on the pixel's earlier faces, all of them
+        in its own band."""
+        lo = span[0]
+        hi = span[1]
+        while lo < hi and trans[nonneg(row0 + lo)] < eps_sat and cover[nonneg(row0 + lo)] != 0:
+            lo += 1
+        while hi > lo and trans[nonneg(row0 + hi - 1)] < eps_sat and cover[
+                nonneg(row0 + hi - 1)] != 0:
+            hi -= 1
+        return wp.vec2i(lo, hi)
+
+    return dict(pair_add_lanes=pair_add_lanes, pair_add_lanes_log=pair_add_lanes_log,
+                trim_span=trim_span)
 
 
 def _scatter_rec(scalar) -> dict:
@@ -456,6 +482,7 @@ def _scatter_rec(scalar) -> dict:
     edge_frames = lanes(scalar).edge_frames
     pa = _pairs(scalar)
     pair_add_lanes, pair_add_lanes_log = pa["pair_add_lanes"], pa["pair_add_lanes_log"]
+    trim_span = pa["trim_span"]
 
     def make_scatter_rec(accumulate: str):
         """The default ("custom") forward, for one way of accumulating a pixel's factors
@@ -529,6 +556,8 @@ def _scatter_rec(scalar) -> dict:
             j = box[2]
             py = scalar(j) + scalar(0.5)
             span = fp.row_span(p0, p1, p2, sl, py, r, box, w)
+            if wp.static(accumulate == "product"):
+                span = trim_span(span, off + j * w, trans, cover, eps_sat)
             i = span[0]
             while j <= box[3]:
                 if i < span[1]:
@@ -546,6 +575,8 @@ def _scatter_rec(scalar) -> dict:
                     j += 1
                     py = scalar(j) + scalar(0.5)
                     span = fp.row_span(p0, p1, p2, sl, py, r, box, w)
+                    if wp.static(accumulate == "product"):
+                        span = trim_span(span, off + j * w, trans, cover, eps_sat)
                     i = span[0]
             face_rec[f] = wp.vec2i(base, cur - base)
 
