@@ -1,8 +1,8 @@
 """An external CPU differentiable renderer on the rasteriser benchmark's car and view: Mitsuba 3
 (Dr.Jit's LLVM backend, projective sampling for the silhouette's visibility gradient).
 
-Optional: ``pip install "mitsuba==3.5.*"`` (3.5.x runs with the system's LLVM 15; not a
-dependency of the package). ``experiments/bench_raster.py`` adds its row when mitsuba imports
+Optional: the package's ``bench`` extra (``pip install -e '.[bench]'``, i.e.
+``mitsuba==3.5.*``; 3.5.x runs with the system's LLVM 15; not a dependency of the package). ``experiments/bench_raster.py`` adds its row when mitsuba imports
 and says so when it does not; ``python experiments/mitsuba_baseline.py`` runs it alone at
 256^2 and prints the row.
 
