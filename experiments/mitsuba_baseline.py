@@ -2,9 +2,9 @@
 (Dr.Jit's LLVM backend, projective sampling for the silhouette's visibility gradient).
 
 Optional: the package's ``bench`` extra (``pip install -e '.[bench]'``, i.e.
-``mitsuba==3.5.*``; 3.5.x runs with the system's LLVM 15; not a dependency of the package). ``experiments/bench_raster.py`` adds its row when mitsuba imports
-and says so when it does not; ``python experiments/mitsuba_baseline.py`` runs it alone at
-256^2 and prints the row.
+``mitsuba==3.5.*``; 3.5.x runs with the system's LLVM 15; not a dependency of the package).
+``experiments/bench_raster.py`` adds its row when mitsuba imports and says so when it does
+not; ``python experiments/mitsuba_baseline.py`` runs it alone at 256^2 and prints the row.
 
 What it does, for the same car, pose, window and target as the Warp rows: the car is an area
 emitter of radiance 1 and nothing else is in the scene, so the rendered image (box pixel

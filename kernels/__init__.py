@@ -7,6 +7,8 @@ Modules
 ``project``   transform model vertices by (R0, omega, t) and project with per-view intrinsics.
 ``soft``      the production soft silhouette: per-face scatter with pair records, its
               hand-written adjoint, the per-pixel pass.
+``lanes``     the scatter's lane group: a face against a row of ``LANES`` pixels at once
+              (``seg_lanes``, native SIMD or pure Warp) and the face's edge frames.
 ``variants``  the baseline scatters with Warp's generated adjoints (benchmarks and tests).
 ``sat``       saturated-pixel marks and summed-area tables (bound pass, variants).
 ``hard``      z-buffer rasteriser: depth, face id and instance id for many instances at once.

@@ -510,10 +510,10 @@ def test_g_table_matches_exact():
     assert np.abs(d.numpy() + 1.0 / (1.0 + np.exp(x32))).max() < 3e-6
 
 
-_S32 = kernels.soft.lanes(wp.float32)
+_S32 = kernels.lanes.lanes(wp.float32)
 
 
-@wp.func_native("#define NMR6D_SCALAR_SEG\n" + kernels.soft.seg_lanes_snippet(wp.float32))
+@wp.func_native("#define NMR6D_SCALAR_SEG\n" + kernels.lanes.seg_lanes_snippet(wp.float32))
 def _seg_lanes_scalar(x0: float, py: float, p0: wp.vec2, p1: wp.vec2, p2: wp.vec2,
                       fr: _S32.mat35, inv_sigma: float) -> _S32.mat5L: ...
 
@@ -566,11 +566,11 @@ def test_seg_lanes_simd_and_plain_match_numpy():
                                                wp.array(pix, dtype=wp.vec2), 1.0 / sigma],
               outputs=[simd, plain, pure])
     simd, plain, pure = simd.numpy(), plain.numpy(), pure.numpy()
-    assert simd.shape == (n, 5, kernels.soft.LANES)
+    assert simd.shape == (n, 5, kernels.lanes.LANES)
     t64 = tri.astype(np.float64)
     n_in = 0
     for i in range(n):
-        p = np.stack([pix[i, 0] + np.arange(kernels.soft.LANES), np.full(kernels.soft.LANES,
+        p = np.stack([pix[i, 0] + np.arange(kernels.lanes.LANES), np.full(kernels.lanes.LANES,
                                                                           pix[i, 1])], 1)
         a, b, c = t64[i]
         o = np.sign(_cross2(b - a, c - a))

@@ -1,5 +1,5 @@
 // exp(-x) for x in [0, 80] on all lanes (float32): Cephes' expf, within 2 ulp.
-// Pasted into seg_lanes.h by kernels/soft.py (the lane count replaced as there).
+// Pasted into seg_lanes.h by kernels/lanes.py (the lane count replaced as there).
 {
     typedef int VI __attribute__((ext_vector_type(LANE_COUNT)));
     const V z = -x;

@@ -1,6 +1,6 @@
-// seg_lanes: the default scatter's per-lane-group distances and factors (kernels/soft.py).
-// Read by kernels/soft.py at import and pasted into a wp.func_native body (no include guard:
-// it is a function body, not a declaration). At import, kernels/soft.py replaces two
+// seg_lanes: the default scatter's per-lane-group distances and factors (kernels/lanes.py).
+// Read by kernels/lanes.py at import and pasted into a wp.func_native body (no include guard:
+// it is a function body, not a declaration). At import, kernels/lanes.py replaces two
 // placeholders: the lane count, and the exp line by exp_neg_f32.h or exp_neg_f64.h (so this
 // comment names neither). clang's vector extensions on the
 // CPU; CUDA, and a build with NMR6D_SCALAR_SEG defined, take the plain loop at the end.
