@@ -3,17 +3,16 @@
 For pixel centre p and an active face f (``common.face_active``): d2 = the squared distance
 from p to f's boundary, ``D_f = sigmoid(+-d2 / sigma)`` (+ inside), and
 ``A(p) = 1 - prod_f (1 - D_f)``. ``scatter_rec`` visits each face's row spans in groups of
-``LANES`` pixels (``kernels.lanes.seg_lanes``: SIMD distances and factors), gathers a
-pixel's factors (a product, or a sum of logs with atomic adds for a parallel launch:
-``ACCUMULATE``) and stores one record per pair; ``alpha_rec`` / ``alpha_log`` take A and
-dA/dlogsum; ``scatter_rec_grad``, the hand-written adjoint of both, is one pass over the
-records. Work is bounded by the cut-off
-(outside pairs with D_f < eps are dropped) and the deep-interior skip (a pixel whose partial
-product falls below eps is saturated: A = 1, no gradient). Threads split the pixels, not the
-faces: one launch per thread's band of rows (a range of the flat pixel index that starts and
-ends at row starts) runs every face over its rows in that band, so no two threads touch a
-pixel, every pixel's factors are multiplied in face order whatever the number of threads (the
-silhouette is bit-identical), and the skip sees all of a pixel's faces.
+``LANES`` pixels (``kernels.lanes.seg_lanes``: SIMD distances and factors), gathers a pixel's
+factors (a product, or a sum of logs with atomic adds for a parallel launch: ``ACCUMULATE``)
+and stores one record per pair; ``alpha_rec`` / ``alpha_log`` take A and dA/dlogsum;
+``scatter_rec_grad``, the hand-written adjoint of both, is one pass over the records. Work is
+bounded by the cut-off (outside pairs with D_f < eps are dropped) and the deep-interior skip (a
+pixel whose partial product falls below eps is saturated: A = 1, no gradient). Threads split
+the pixels, not the faces: one launch per thread's band of rows (a range of the flat pixel
+index that starts and ends at row starts) runs every face over its rows in that band, so no two
+threads touch a pixel, every pixel's factors are multiplied in face order whatever the number
+of threads (the silhouette is bit-identical), and the skip sees all of a pixel's faces.
 
 How the records, the skip and the accumulations work, and how the tests hold the adjoint to
 Warp's generated one: docs/rasteriser.md. Pixel buffers are flat (:class:`common.ViewLayout`).
@@ -320,6 +319,14 @@ def _pairs(scalar) -> dict:
         return out
 
     @wp.func
+    def settled(trans: wp.array(dtype=scalar), cover: wp.array(dtype=wp.int32), p: wp.int32,
+                eps_sat: scalar) -> bool:
+        """Whether pixel p is saturated (partial product below eps_sat) and covered: no
+        further face can change it in the "product" scatter."""
+        q = nonneg(p)
+        return trans[q] < eps_sat and cover[q] != 0
+
+    @wp.func
     def trim_span(
         span: wp.vec2i,
         row0: wp.int32,
@@ -337,10 +344,9 @@ def _pairs(scalar) -> dict:
         in its own band."""
         lo = span[0]
         hi = span[1]
-        while lo < hi and trans[nonneg(row0 + lo)] < eps_sat and cover[nonneg(row0 + lo)] != 0:
+        while lo < hi and settled(trans, cover, row0 + lo, eps_sat):
             lo += 1
-        while hi > lo and trans[nonneg(row0 + hi - 1)] < eps_sat and cover[
-                nonneg(row0 + hi - 1)] != 0:
+        while hi > lo and settled(trans, cover, row0 + hi - 1, eps_sat):
             hi -= 1
         return wp.vec2i(lo, hi)
 

@@ -70,12 +70,11 @@ class Pixels:
 
 
 class Records:
-    """The production forward's pair records (``kernels.soft.scatter_rec``), one buffer row
-    per thread's band: rec [bands, cap] vec3 and pix [bands, cap] int32, face [bands, F] vec2i
-    (each face's first slot and count in the band), count: one int64 counter per band, each
-    on a cache line of
-    its own (8 int64 = 64 bytes apart: counters sharing a line would bounce it between the
-    cores). Each face reserves its grown box's pixels; 128 a face covers a car's faces in a
+    """The production forward's pair records (``kernels.soft.scatter_rec``), one buffer row per
+    thread's band: rec [bands, cap] vec3 and pix [bands, cap] int32, face [bands, F] vec2i (each
+    face's first slot and count in the band), count: one int64 counter per band, each on a cache
+    line of its own (8 int64 = 64 bytes apart: counters sharing a line would bounce it between
+    the cores). Each face reserves its grown box's pixels; 128 a face covers a car's faces in a
     256 px window. Allocated uninitialised: the system commits only the pages written."""
 
     def __init__(self, device, vec3, n_faces: int, nb: int):

@@ -386,7 +386,7 @@ class SoftRasterizer:
     def _before_scatter(self, views: ViewSet, n_share: int) -> None:
         """A step before the scatter (the variants' bound pass); none here."""
 
-    def _start_parts(self, one: float) -> None:
+    def _start_trans(self, one: float) -> None:
         """The accumulator starts empty: 1 (a product) or 0 (a log-sum)."""
         self.px.trans.fill_(one)
 
@@ -425,7 +425,7 @@ class SoftRasterizer:
         if recs.shrink:  # the last call needed under a quarter of the records held
             recs.grow(recs.shrink)
         while True:
-            self._start_parts(0.0 if self.accumulate == "logsum" else 1.0)
+            self._start_trans(0.0 if self.accumulate == "logsum" else 1.0)
             self.px.cover.zero_()
             recs.count.zero_()
             cmds = [self._launch.prepare(("scatter", k), ks.scatter_rec[self.accumulate],
@@ -605,7 +605,6 @@ class SoftRasterizer:
         a = mask_values(name, a.reshape(-1), weight=name == "weight")
         self._up.fill(buf, a.astype(self.np_dtype, copy=False))
         return buf
-
 
 
 def row_bands(views: ViewSet, n: int,

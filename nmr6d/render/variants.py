@@ -141,10 +141,10 @@ class VariantRasterizer(SoftRasterizer):
         self._mark_saturated(self.bound)
         self.use_skip.fill_(1)
 
-    def _start_parts(self, one: float) -> None:
+    def _start_trans(self, one: float) -> None:
         """After a bound pass the pixels it marked start saturated (``trans_start``)."""
         if not self._sat_dirty:
-            return super()._start_parts(one)
+            return super()._start_trans(one)
         logs = self.accumulate == "logsum"
         wp.launch(self.kt.trans_start, dim=self.px.n,
                   inputs=[self.px.sat, self.scalar(one), self.scalar(-1e30 if logs else 0)],
