@@ -91,13 +91,17 @@ def export_checkpoint(src: str | os.PathLike, dst: str | os.PathLike,
                       half: bool = True) -> Path:
     """A checkpoint for inference only: the model's weights (fp16 with ``half``; loaded back
     into fp32 by :func:`load_detector`), its config, input resolution record
-    (:mod:`nmr6d.resolution`), step and training settings, without the
+    (:mod:`nmr6d.resolution`), step and training settings (and an identity head's settings
+    and log), without the
     optimiser or the loss weights' state (what ships in ``nmr6d/assets``). Written atomically."""
     ck = load_checkpoint(src)
     model = {k: (v.half() if half and v.is_floating_point() else v)
              for k, v in ck["model"].items()}
     keep = {k: ck[k] for k in ("format", "version", "config", "train_config", "data_ids",
                                "input", "step", "epoch", "iteration") if k in ck}
+    if "identity_train" in ck:  # the identity head's settings and log, not its optimiser
+        keep["identity_train"] = {k: v for k, v in ck["identity_train"].items()
+                                  if k != "optimizer"}
     atomic_torch_save({**keep, "model": model, "exported": {"half": bool(half)}}, dst)
     return Path(dst)
 

@@ -31,6 +31,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("nmr6d.synth.cli", "write a synthetic Kaggle-format data set"),
     "prepare": ("nmr6d.prepare", "render instance masks of a real Kaggle / ApolloScape set"),
     "train": ("nmr6d.train.cli", "train the dual-heads detector on a Kaggle-format folder"),
+    "train-identity": ("nmr6d.train.identity_cli", "train an identity (sub-class) head on "
+                       "a trained detector"),
     "predict": ("nmr6d.predict_cli", "detect cars with a trained detector"),
     "refine": ("nmr6d.refine.cli", "GSI + NMR: refine detections' translations against "
                "their masks"),

@@ -42,6 +42,12 @@ class DetectorConfig:
             regressed too small or too large (occluded cars) snaps to the car's visible pixels.
         dims_head: the car-dimensions head (the car's width, height and length in metres,
             regressed as log ratios to :data:`DIMS_PRIOR`); off in checkpoints made before it.
+        identity_head: the sub-class logits come from the identity head
+            (:class:`nmr6d.detector.identity.IdentityHead`: a ``mask_size`` RoI, the mask
+            logits, the 6-DoF head's features), trained on its own on a frozen detector
+            (:mod:`nmr6d.train.identity`); off: the 6-DoF head's ``cls`` layer.
+        identity_channels / identity_fc / identity_dropout: the identity head's conv width,
+            FC width and dropout (training only).
     """
 
     widths: tuple[int, ...] = (16, 32, 64, 96, 128)
@@ -65,6 +71,10 @@ class DetectorConfig:
     box_refine: int = 1
     box_refine_grow: float = 1.25
     dims_head: bool = False
+    identity_head: bool = False
+    identity_channels: int = 64
+    identity_fc: int = 192
+    identity_dropout: float = 0.2
 
     def __post_init__(self) -> None:
         if len(self.widths) != 5 or len(self.blocks) != 4:

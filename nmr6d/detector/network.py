@@ -16,6 +16,7 @@ from torch import nn
 from nmr6d.detections import TOP_MODELS
 
 from .config import DetectorConfig
+from .identity import IdentityHead, identity_features
 from .pose import box_features, box_world, decode_dims, decode_rotation, decode_translation
 from .roi import roi_align, rois_from_boxes
 
@@ -162,6 +163,7 @@ class RoIHeads(nn.Module):
                                       nn.ReLU(inplace=True), nn.Linear(cfg.pose_fc // 2, 3))
             nn.init.normal_(self.dims[-1].weight, std=0.01)
             nn.init.zeros_(self.dims[-1].bias)
+        self.identity: IdentityHead | None = IdentityHead(cfg) if cfg.identity_head else None
 
     def features(self, dense: DenseOutput, rois: torch.Tensor) -> torch.Tensor:
         """The RoI features (K, fpn_channels + widths[0], roi_size, roi_size) of ``rois``."""
@@ -183,7 +185,17 @@ class RoIHeads(nn.Module):
         bw = box_world(rois[:, 1:].to(f.dtype), K.to(f.dtype))
         hb = torch.cat([h, box_features(bw)], 1)
         log_dims = None if self.dims is None else self.dims(hb)
-        return RoIOutput(self.cls(h), self.rot(h), self.trans(hb), mask, bw, log_dims)
+        return RoIOutput(self.class_logits(dense, rois, mask, h, hb), self.rot(h), self.trans(hb),
+                         mask, bw, log_dims)
+
+    def class_logits(self, dense: DenseOutput, rois: torch.Tensor, mask: torch.Tensor,
+                     h: torch.Tensor, hb: torch.Tensor) -> torch.Tensor:
+        """The sub-class logits (K, num_classes): the identity head's when the model has one
+        (it reads the finer RoI, the mask logits and the 6-DoF features), else ``cls(h)``."""
+        if self.identity is None:
+            return self.cls(h)
+        feats = identity_features(dense.p2, dense.c1, rois, self.cfg, dense.stride)
+        return self.identity(feats, mask, h, hb[:, -6:])
 
 
 class DualHeadsDetector(nn.Module):
