@@ -148,15 +148,15 @@ PRESETS: dict[str, dict[str, Any]] = {
 DEFAULT_PRESET = "default"
 
 
-# The mesh each preset refines. "default": the predicted sub-class scaled to the size the
-# detector's dimensions head reads (mesh_size "dims"; a detection without one keeps its model's
-# size): on the validation set (ablation section 2, the shipped detector) +6.5 % A3DP-Rel and
-# +6.1 % A3DP-Abs over the model's own size at the same cost; every top-k row refines k
-# meshes (top-5 refined: +7.2 % / +5.6 % at 3.7x the time) or loses to it (top-3 / top-5
-# screened). --top-k / --mesh-choice / --mesh-size are the options.
+# The mesh each preset refines. "default": the predicted sub-class (the identity head's top-1)
+# at its own size: on the validation set (ablation section 2, the shipped detector) the best
+# A3DP-Rel of the top-1 rows, 0.2721 against 0.2603 scaled to the dimensions head's size
+# (which is +2.2 % on A3DP-Abs); the one row above it, top-5 every candidate refined, is
+# 0.2724 at about 3.7x the refiner's time. --top-k / --mesh-choice / --mesh-size are the
+# options ("dims" was the default with the base detector's weaker sub-class: docs/pipeline.md).
 PRESET_MESH: dict[str, dict[str, Any]] = {
     "paper": {"top_k": 1, "mesh_choice": "refined", "mesh_size": "model"},
-    "default": {"top_k": 1, "mesh_choice": "refined", "mesh_size": "dims"},
+    "default": {"top_k": 1, "mesh_choice": "refined", "mesh_size": "model"},
 }
 
 
