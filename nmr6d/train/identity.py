@@ -37,6 +37,7 @@ from nmr6d import fsutil, outdir
 from nmr6d.data import load_kaggle
 
 from .config import VAL_IDS_NAME, VAL_METRICS_NAME
+from .loop import warmup_cosine
 from .samples import load_sample
 
 if TYPE_CHECKING:
@@ -83,10 +84,7 @@ class IdentityConfig:
 
 
 def _lr(step: int, total: int, cfg: IdentityConfig) -> float:
-    if step < cfg.warmup:
-        return cfg.lr * (step + 1) / cfg.warmup
-    p = min(1.0, (step - cfg.warmup) / max(1, total - cfg.warmup))
-    return cfg.lr * (0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * p)))
+    return warmup_cosine(step, total, cfg.lr, cfg.warmup)
 
 
 def with_identity_head(src: dict[str, Any]) -> DualHeadsDetector:

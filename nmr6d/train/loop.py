@@ -54,11 +54,17 @@ if TYPE_CHECKING:
     from nmr6d.detector import DetectorConfig, Targets
 
 
+def warmup_cosine(step: int, total: int, lr: float, warmup: int) -> float:
+    """The learning rate of step ``step`` of ``total``: linear warm-up to ``lr`` over ``warmup``
+    steps, then cosine decay to 2 % of it (training and the identity head share it)."""
+    if step < warmup:
+        return lr * (step + 1) / warmup
+    p = min(1.0, (step - warmup) / max(1, total - warmup))
+    return lr * (0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * p)))
+
+
 def _lr_at(step: int, total: int, cfg: TrainConfig) -> float:
-    if step < cfg.warmup:
-        return cfg.lr * (step + 1) / cfg.warmup
-    p = min(1.0, (step - cfg.warmup) / max(1, total - cfg.warmup))
-    return cfg.lr * (0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * p)))
+    return warmup_cosine(step, total, cfg.lr, cfg.warmup)
 
 
 def _param_groups(module: torch.nn.Module, wd: float) -> list[dict[str, Any]]:
