@@ -88,6 +88,14 @@ def test_seeded_resumed_and_refused(folder, source, tmp_path):
     train_identity(_icfg(source, folder, c, epochs=2))
     pa, pc = load_checkpoint(a)["model"], load_checkpoint(c)["model"]
     assert all(torch.equal(pa[k], pc[k]) for k in pa)
+    # another source detector or another folder is refused too, naming which
+    other_src = tmp_path / "src2"
+    train(_cfg(folder, other_src, epochs=1, seed=5))
+    with pytest.raises(ValueError, match="another --detector"):
+        train_identity(_icfg(other_src, folder, b, epochs=1))
+    other_data = _make_folder(tmp_path / "data2", n=3)
+    with pytest.raises(ValueError, match="another --data"):
+        train_identity(_icfg(source, other_data, b, epochs=1))
     other = train_identity(_icfg(source, folder, tmp_path / "d", epochs=2, seed=2))
     pd = load_checkpoint(other["checkpoint"])["model"]
     assert not all(torch.equal(pa[k], pd[k]) for k in pa)

@@ -24,6 +24,7 @@ for the shipped recipe's 34,758, filled in place).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import time
@@ -181,6 +182,17 @@ def build_cache(model: DualHeadsDetector, ds: Any, ids: list[str], cfg: Identity
     return IdentityCache(*(getattr(cache, f.name)[:n] for f in fields(IdentityCache)))
 
 
+def weights_digest(state: dict[str, Any]) -> str:
+    """SHA-256 of a state dict's names and values (as fp32: an fp16 export of the same weights
+    digests alike), what a resume checks the source detector by."""
+    h = hashlib.sha256()
+    for k in sorted(state):
+        v = state[k]
+        h.update(k.encode())
+        h.update((v.float() if v.is_floating_point() else v).cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
 def _split(ds: Any, src: dict[str, Any]) -> tuple[list[str], list[str]]:
     """(train ids, held-out ids): the source detector's split on its own folder, else all."""
     from nmr6d.checkpoint import image_ids_record
@@ -199,7 +211,12 @@ def train_identity(cfg: IdentityConfig) -> dict[str, Any]:
     import torch
     import torch.nn.functional as F
 
-    from nmr6d.checkpoint import CHECKPOINT_NAME, atomic_torch_save, load_checkpoint
+    from nmr6d.checkpoint import (
+        CHECKPOINT_NAME,
+        atomic_torch_save,
+        image_ids_record,
+        load_checkpoint,
+    )
     from nmr6d.progress import progress_bar
 
     if cfg.epochs < 1 or cfg.draws < 1 or cfg.batch_size < 1:
@@ -218,11 +235,18 @@ def train_identity(cfg: IdentityConfig) -> dict[str, Any]:
     opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     ck_path = out / CHECKPOINT_NAME
     epoch, history = 0, []
+    ds = load_kaggle(cfg.data)
+    inputs = {"source_weights": weights_digest(src["model"]),
+              "data_ids": image_ids_record(ds.image_ids)}
     if ck_path.exists() and not cfg.restart:
         ck = load_checkpoint(ck_path)
-        old = ck.get("identity_train", {}).get("config", {})
+        rec = ck.get("identity_train", {})
+        old = rec.get("config", {})
         diff = [f"{k} {old.get(k)!r} -> {getattr(cfg, k)!r}" for k in IdentityConfig.RESUME_KEYS
                 if old.get(k) != getattr(cfg, k)]
+        diff += [{"source_weights": "another --detector (its weights differ)",
+                  "data_ids": "another --data (its images differ)"}[k]
+                 for k, v in inputs.items() if rec.get(k) != v]
         if diff:
             raise ValueError(f"{ck_path}: cannot resume, made with other settings "
                              f"({'; '.join(diff)}); use the same ones, another --out or "
@@ -231,7 +255,6 @@ def train_identity(cfg: IdentityConfig) -> dict[str, Any]:
         opt.load_state_dict(ck["identity_train"]["optimizer"])
         epoch = int(ck["identity_train"]["epoch"])
         history = list(ck["identity_train"]["history"])
-    ds = load_kaggle(cfg.data)
     train_ids, val_ids = _split(ds, src)
     t0 = time.perf_counter()
     stop = cfg.epochs if cfg.stop_after is None else min(cfg.epochs, int(cfg.stop_after))
@@ -246,7 +269,7 @@ def train_identity(cfg: IdentityConfig) -> dict[str, Any]:
         atomic_torch_save({
             **keep, "config": model.cfg.to_dict(),
             "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-            "identity_train": {"config": _cfg_dict(cfg), "source": str(cfg.detector),
+            "identity_train": {"config": _cfg_dict(cfg), "source": str(cfg.detector), **inputs,
                                "epoch": epoch, "history": history,
                                "optimizer": opt.state_dict()}}, ck_path)
         fsutil.atomic_write_text(out / IDENTITY_LOG_NAME, json.dumps(history, indent=1) + "\n")
