@@ -10,10 +10,12 @@ Modules, one job each, in the order they build on each other: :mod:`.config`
 (:class:`TrainConfig`, the model presets, the names of the files written), :mod:`.samples`
 (one image and its targets at network resolution), :mod:`.logs` (the per-step logs and the
 weight plot), :mod:`.validation` (scoring the held-out images), :mod:`.loop` (the optimiser,
-the training loop, checkpoints and resuming, DistributedDataParallel), :mod:`.cli` (the
-``nmr6d train`` command). The names below load their module on first use (``nmr6d train
---help`` imports neither torch nor OpenCV); the checkpoint names (``load_checkpoint``,
-``load_detector``, ``export_checkpoint``, ...) are :mod:`nmr6d.checkpoint`'s.
+the training loop, checkpoints and resuming, DistributedDataParallel), :mod:`.identity` (the
+identity head trained on a frozen detector), :mod:`.cli` / :mod:`.identity_cli` (the ``nmr6d
+train`` and ``nmr6d train-identity`` commands). The names below load their module on first
+use (``nmr6d train --help`` imports neither torch nor OpenCV); the checkpoint names
+(``load_checkpoint``, ``load_detector``, ``export_checkpoint``, ...) are
+:mod:`nmr6d.checkpoint`'s.
 """
 
 from __future__ import annotations
@@ -32,10 +34,13 @@ _WHERE = {
     "box_iou": ".validation", "instance_boxes": ".validation",
     "score_validation": ".validation",
     "rendezvous_file": ".loop", "rendezvous_url": ".loop", "train": ".loop",
+    "warmup_cosine": ".loop",
+    "IdentityConfig": ".identity", "train_identity": ".identity",
     "add_arguments": ".cli", "config_from_args": ".cli", "register": ".cli",
     **{name: "nmr6d.checkpoint" for name in _CHECKPOINT_NAMES},
 }
-_SUBMODULES = ("cli", "config", "logs", "loop", "samples", "validation")
+_SUBMODULES = ("cli", "config", "identity", "identity_cli", "logs", "loop", "samples",
+               "validation")
 
 
 __getattr__, __dir__ = lazy_exports(__name__, _WHERE, _SUBMODULES)
