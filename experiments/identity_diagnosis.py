@@ -46,8 +46,9 @@ from nmr6d.study.identity_gap import gap_section
 from nmr6d.study.identity_report import identity_markdown
 
 RESULTS = Path(__file__).resolve().parent / "results"
-# the shipped detector's training set (experiments/make_demo_detector.py): 1,500 images, seed 7
-TRAIN_SET = {"images": 1500, "data_seed": 7}
+# the shipped detector's training set (experiments/make_demo_detector.py): data seed 7; its
+# size is the checkpoint's own record (data_ids["n"]: 3,000 now), which the split depends on
+TRAIN_SET = {"data_seed": 7}
 TRAIN_LOG = DEMO_CHECKPOINT.with_name("detector_demo_log.csv")
 
 
@@ -63,16 +64,20 @@ def training_check(work: Path, n: int, W: int) -> dict[str, Any]:
     """Section 2: the head on the first ``n`` images of its own training set."""
     from nmr6d.checkpoint import load_checkpoint
 
-    tc = load_checkpoint(DEMO_CHECKPOINT)["train_config"]
+    ck = load_checkpoint(DEMO_CHECKPOINT)
+    tc, total = ck["train_config"], int(ck["data_ids"]["n"])
     data = synth.generate_dataset(work / "train7" / "data", n, TRAIN_SET["data_seed"], 0.25,
                                   progress=False)
-    trained, held = split_of(TRAIN_SET["images"], TRAIN_SET["data_seed"],
-                             float(tc["val_fraction"]), int(tc["seed"]))
+    trained, held = split_of(total, TRAIN_SET["data_seed"], float(tc["val_fraction"]),
+                             int(tc["seed"]))
     ids = load_kaggle(data).image_ids
-    out: dict[str, Any] = {"images": n, "images_total": TRAIN_SET["images"],
+    out: dict[str, Any] = {"images": n, "images_total": total,
                            "data_seed": TRAIN_SET["data_seed"],
                            "val_fraction": tc["val_fraction"], "split_seed": tc["seed"],
                            "training_log": training_log(TRAIN_LOG, len(KAGGLE_TRAIN_IDS))}
+    if "identity_train" in ck:  # the sub-class is the identity head's: its own log, not the base's
+        out["training_log"] = None
+        out["identity_log"] = list(ck["identity_train"]["history"])
     pred = predict(data, DEMO_CHECKPOINT, work / "train7" / "predict", workers=W,
                    progress=False)
     for name, keep in (("trained on", trained), ("its own held-out", held)):
@@ -103,6 +108,10 @@ def main(argv: list[str] | None = None) -> int:
         report = {"commands": old.get("commands", []), "sections": old.get("sections", {})}
     cmd = " ".join(["python", *sys.argv])
     report["commands"] = [c for c in report["commands"] if c != cmd] + [cmd]
+    from nmr6d.checkpoint import load_checkpoint
+
+    cfg = load_checkpoint(DEMO_CHECKPOINT)["config"]  # which heads the shipped detector has
+    report["detector"] = {k: bool(cfg.get(k, False)) for k in ("dims_head", "identity_head")}
     vdata, vds, vsc, _ = validation_start(work, args.val_images, DEMO_CHECKPOINT, W)
     if 1 in sections:
         pred = read_detections(work / "val" / "predict_dhbm")

@@ -183,6 +183,13 @@ def findings(report: dict[str, Any]) -> list[str]:
                f"the head's top-1 is {_p(tr['top1'])} (top-5 {_p(tr['top5'])}, "
                f"{tr['n']} cars) against {_p(va['top1'])} (top-5 {_p(va['top5'])}) on the "
                "validation set")
+        ilog = s2.get("identity_log") or []
+        if ilog:
+            txt += (f"; it is an identity head trained alone on the frozen detector (`nmr6d "
+                    f"train-identity`), whose training loss fell from {_f(ilog[0]['loss'], 2)} "
+                    f"to {_f(ilog[-1]['loss'], 2)} nats over its {len(ilog)} epochs (training "
+                    f"top-1 {_p(ilog[0]['train_top1'])} -> {_p(ilog[-1]['train_top1'])}, on "
+                    "jittered boxes)")
         if log:
             txt += (f"; its training loss fell from {_f(log['shape_first'], 2)} to "
                     f"{_f(log['shape_last'], 2)} nats over the run (a uniform guess over the "
@@ -228,8 +235,28 @@ def findings(report: dict[str, Any]) -> list[str]:
             f"{cand[best]['abs']['AP'] - top1['abs']['AP']:+.4f}), at {s3['K']} refiner runs "
             f"per image{etxt}; the true mesh gives {_f(r['true']['rel'])}.")
         if g["gap"] > 0:
-            out.append(_first_remedy(s3, r, g, size, exp, sec.get("1")))
+            heads = report.get("detector", {})
+            out.append(_size_left(r, g, size, sec.get("1")) if heads.get("dims_head")
+                       and size >= 0.5 else _first_remedy(s3, r, g, size, exp, sec.get("1")))
     return out
+
+
+def _size_left(r: dict[str, Any], g: dict[str, float], size: float,
+               s1: dict[str, Any] | None) -> str:
+    """What is left of the gap when the detector already reads the car's size (a dimensions
+    head) and the size still carries most of it."""
+    true_size = r["predicted shape, true size"]["rel"]
+    de = (s1 or {}).get("dimension_errors", {}).get("predicted", {})
+    dtxt = "" if not de else (
+        f" (the predicted mesh's box is off by a median {_p(de.get('width'))} in width, "
+        f"{_p(de.get('height'))} in height, {_p(de.get('length'))} in length)")
+    return (f"- **What is left is mostly the size.** It carries {100 * size:.0f} % of the "
+            f"oracle gap{dtxt}: the predicted mesh at the true size reaches {_f(true_size)}, "
+            f"{100 * true_size / r['true']['rel']:.0f} % of the true mesh's "
+            f"{_f(r['true']['rel'])}, the true shape at the predicted size adds "
+            f"{g['shape (size predicted)']:+.4f}. The detector already has a dimensions head; "
+            "a size read more closely than the predicted mesh's own is what would close it "
+            "(whether scaling to the head's size pays: the ablation's section 2).")
 
 
 def _first_remedy(s3: dict[str, Any], r: dict[str, Any], g: dict[str, float], size: float,
@@ -298,6 +325,14 @@ def identity_markdown(report: dict[str, Any]) -> str:
               "regenerated); which of them it trained on is its run's split (val fraction "
               f"{s2['val_fraction']}, seed {s2['split_seed']}).", ""] + _sets_table(s1, s2)
         log = s2.get("training_log")
+        ilog = s2.get("identity_log") or []
+        if ilog:
+            L += ["", "The sub-class is the identity head's (trained alone on the frozen "
+                  "detector, `nmr6d train-identity`); its log per epoch (the checkpoint's "
+                  "`identity_train` record):", "", "| epoch | loss (nats) | training top-1 |",
+                  "|---|---|---|"]
+            L += [f"| {r['epoch']} | {_f(r['loss'], 3)} | {_p(r['train_top1'])} |"
+                  for r in ilog]
         if log:
             L += ["", "Its training log (`nmr6d/assets/detector_demo_log.csv`), the sub-class "
                   "cross-entropy (nats, mean over each tenth of the run) and its learnt "
