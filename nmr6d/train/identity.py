@@ -314,8 +314,7 @@ def train_identity(cfg: IdentityConfig) -> dict[str, Any]:
         from nmr6d.train.validation import score_validation
 
         model.eval()
-        val = ds.split(float(src["train_config"]["val_fraction"]),
-                       int(src["train_config"]["seed"]))[1]
+        val = ds.subset(val_ids)
         fsutil.atomic_write_text(out / VAL_IDS_NAME, json.dumps(val.image_ids) + "\n")
         scores = score_validation(model, val, progress=cfg.progress)
         fsutil.atomic_write_text(out / VAL_METRICS_NAME, json.dumps(scores, indent=1) + "\n")
