@@ -177,25 +177,34 @@ class RoIHeads(nn.Module):
         """The mask head alone: logits (K, M, M) of ``rois``, equal to ``forward``'s."""
         return self.mask(self.features(dense, rois))[:, 0]
 
-    def forward(self, dense: DenseOutput, rois: torch.Tensor, K: torch.Tensor) -> RoIOutput:
-        """rois (K, 5) (batch, u0, v0, u1, v1) network px; K (K, 4) per-RoI (fx, fy, cx, cy)."""
+    def shared(self, dense: DenseOutput, rois: torch.Tensor, K: torch.Tensor
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """What the output layers read: mask logits (K, M, M), the 6-DoF head's FC features
+        (K, pose_fc), the world-unit boxes (K, 4) and their features (K, 6) (the identity
+        head's training cache reads the same, :mod:`nmr6d.train.identity`)."""
         f = self.features(dense, rois)
         mask = self.mask(f)[:, 0]
         h = self.pose_fc(self.pose_conv(f).flatten(1))
         bw = box_world(rois[:, 1:].to(f.dtype), K.to(f.dtype))
-        hb = torch.cat([h, box_features(bw)], 1)
+        return mask, h, bw, box_features(bw)
+
+    def forward(self, dense: DenseOutput, rois: torch.Tensor, K: torch.Tensor) -> RoIOutput:
+        """rois (K, 5) (batch, u0, v0, u1, v1) network px; K (K, 4) per-RoI (fx, fy, cx, cy)."""
+        mask, h, bw, bf = self.shared(dense, rois, K)
+        hb = torch.cat([h, bf], 1)
         log_dims = None if self.dims is None else self.dims(hb)
-        return RoIOutput(self.class_logits(dense, rois, mask, h, hb), self.rot(h), self.trans(hb),
+        return RoIOutput(self.class_logits(dense, rois, mask, h, bf), self.rot(h), self.trans(hb),
                          mask, bw, log_dims)
 
     def class_logits(self, dense: DenseOutput, rois: torch.Tensor, mask: torch.Tensor,
-                     h: torch.Tensor, hb: torch.Tensor) -> torch.Tensor:
+                     h: torch.Tensor, bf: torch.Tensor) -> torch.Tensor:
         """The sub-class logits (K, num_classes): the identity head's when the model has one
-        (it reads the finer RoI, the mask logits and the 6-DoF features), else ``cls(h)``."""
+        (it reads the finer RoI, the mask logits, the 6-DoF features and the box features
+        ``bf``), else ``cls(h)``."""
         if self.identity is None:
             return self.cls(h)
         feats = identity_features(dense.p2, dense.c1, rois, self.cfg, dense.stride)
-        return self.identity(feats, mask, h, hb[:, -6:])
+        return self.identity(feats, mask, h, bf)
 
 
 class DualHeadsDetector(nn.Module):

@@ -141,7 +141,6 @@ def build_cache(model: DualHeadsDetector, ds: Any, ids: list[str], cfg: Identity
 
     from nmr6d.detector import jitter_boxes, rois_from_boxes
     from nmr6d.detector.identity import identity_features
-    from nmr6d.detector.pose import box_features, box_world
     from nmr6d.progress import progress_bar
 
     rh = model.roi_heads
@@ -167,13 +166,13 @@ def build_cache(model: DualHeadsDetector, ds: Any, ids: list[str], cfg: Identity
                 gen = torch.Generator().manual_seed(int(cfg.seed) * 1_000_003 + k * 16 + d)
                 b = jitter_boxes(s.targets.boxes.float(), gen)
                 rois = rois_from_boxes([b])
-                f14 = rh.features(dense, rois)
+                mask, h, _, bf = rh.shared(dense, rois, s.targets.K[None].expand(len(b), 4))
                 sl = slice(n, n + len(b))
                 n += len(b)
                 cache.feats[sl] = identity_features(dense.p2, dense.c1, rois, dcfg, dense.stride)
-                cache.masks[sl] = rh.mask(f14)[:, 0]
-                cache.pose_h[sl] = rh.pose_fc(rh.pose_conv(f14).flatten(1))
-                cache.box[sl] = box_features(box_world(b, s.targets.K[None].expand(len(b), 4)))
+                cache.masks[sl] = mask
+                cache.pose_h[sl] = h
+                cache.box[sl] = bf
                 cache.labels[sl] = s.targets.model_ids.long()
     bar.close()
     if n == 0:
