@@ -60,11 +60,9 @@ def classification(data: Path, res: dict, ckpt_models: list[int]) -> dict[str, A
     return diagnose(car_ids(ds, res, sim, ckpt_models), sim, ckpt_models, dims)
 
 
-def training_check(work: Path, n: int, W: int) -> dict[str, Any]:
-    """Section 2: the head on the first ``n`` images of its own training set."""
-    from nmr6d.checkpoint import load_checkpoint
-
-    ck = load_checkpoint(DEMO_CHECKPOINT)
+def training_check(work: Path, n: int, W: int, ck: dict[str, Any]) -> dict[str, Any]:
+    """Section 2: the head on the first ``n`` images of its own training set (``ck``: the
+    shipped checkpoint, read once)."""
     tc, total = ck["train_config"], int(ck["data_ids"]["n"])
     data = synth.generate_dataset(work / "train7" / "data", n, TRAIN_SET["data_seed"], 0.25,
                                   progress=False)
@@ -110,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     report["commands"] = [c for c in report["commands"] if c != cmd] + [cmd]
     from nmr6d.checkpoint import load_checkpoint
 
-    cfg = load_checkpoint(DEMO_CHECKPOINT)["config"]  # which heads the shipped detector has
+    ck = load_checkpoint(DEMO_CHECKPOINT)
+    cfg = ck["config"]  # which heads the shipped detector has
     report["detector"] = {k: bool(cfg.get(k, False)) for k in ("dims_head", "identity_head")}
     vdata, vds, vsc, _ = validation_start(work, args.val_images, DEMO_CHECKPOINT, W)
     if 1 in sections:
@@ -119,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
                                    **classification(vdata, pred, list(KAGGLE_TRAIN_IDS))}
         save(report, out_json)
     if 2 in sections:
-        report["sections"]["2"] = training_check(work, args.train_images, W)
+        report["sections"]["2"] = training_check(work, args.train_images, W, ck)
         save(report, out_json)
     if 3 in sections:
         gsi = read_detections(work / "val" / "gsi")

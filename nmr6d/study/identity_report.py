@@ -241,15 +241,20 @@ def findings(report: dict[str, Any]) -> list[str]:
     return out
 
 
+def _box_error_text(s1: dict[str, Any] | None) -> str:
+    """" (the predicted mesh's box is off by ...)" from section 1's median box errors, or ""."""
+    de = (s1 or {}).get("dimension_errors", {}).get("predicted", {})
+    return "" if not de else (
+        f" (the predicted mesh's box is off by a median {_p(de.get('width'))} in width, "
+        f"{_p(de.get('height'))} in height, {_p(de.get('length'))} in length)")
+
+
 def _size_left(r: dict[str, Any], g: dict[str, float], size: float,
                s1: dict[str, Any] | None) -> str:
     """What is left of the gap when the detector already reads the car's size (a dimensions
     head) and the size still carries most of it."""
     true_size = r["predicted shape, true size"]["rel"]
-    de = (s1 or {}).get("dimension_errors", {}).get("predicted", {})
-    dtxt = "" if not de else (
-        f" (the predicted mesh's box is off by a median {_p(de.get('width'))} in width, "
-        f"{_p(de.get('height'))} in height, {_p(de.get('length'))} in length)")
+    dtxt = _box_error_text(s1)
     return (f"- **What is left is mostly the size.** It carries {100 * size:.0f} % of the "
             f"oracle gap{dtxt}: the predicted mesh at the true size reaches {_f(true_size)}, "
             f"{100 * true_size / r['true']['rel']:.0f} % of the true mesh's "
@@ -264,10 +269,7 @@ def _first_remedy(s3: dict[str, Any], r: dict[str, Any], g: dict[str, float], si
     """Which remedy of issue 29's item 2 to try first, and why, from the size / shape split."""
     true_size = r["predicted shape, true size"]["rel"]
     frac = true_size / r["true"]["rel"]
-    de = (s1 or {}).get("dimension_errors", {}).get("predicted", {})
-    dtxt = "" if not de else (
-        f" (the predicted mesh's box is off by a median {_p(de.get('width'))} in width, "
-        f"{_p(de.get('height'))} in height, {_p(de.get('length'))} in length)")
+    dtxt = _box_error_text(s1)
     if size >= 0.5:
         why = (f"- **Try first: a car-dimensions head whose output rescales the chosen mesh "
                f"before NMR.** The size carries {100 * size:.0f} % of the oracle gap"
