@@ -121,6 +121,11 @@ def test_cli_trains_and_names_a_missing_detector(folder, source, tmp_path, capsy
     assert cli_main(["train-identity", "--detector", str(tmp_path / "none.pt"), "--data",
                      str(folder), "--out", str(tmp_path / "x"), "--no-progress"]) == 2
     assert "none.pt" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()  # a bad input claims no output folder
+    assert cli_main(["train-identity", "--detector", str(out), "--data", str(folder), "--out",
+                     str(tmp_path / "y"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert str(out) in err and "already has an identity head" in err
 
 
 def test_config_round_trip_keeps_the_head():

@@ -221,20 +221,25 @@ def train_identity(cfg: IdentityConfig) -> dict[str, Any]:
     if cfg.epochs < 1 or cfg.draws < 1 or cfg.batch_size < 1:
         raise ValueError("epochs, draws and batch_size must be >= 1")
     out = Path(cfg.out)
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    # the inputs are read and checked before the output folder is claimed (a bad one leaves
+    # no folder behind)
+    src = load_checkpoint(cfg.detector)
+    torch.manual_seed(cfg.seed)
+    try:
+        model = with_identity_head(src)
+    except ValueError as e:  # the message names the file
+        raise ValueError(f"{cfg.detector}: {e}") from None
+    ds = load_kaggle(cfg.data)
     outdir.claim(out, None, {"data": cfg.data, "detector": cfg.detector},
                  command="train-identity",
                  adopt=lambda folder, names: (folder / CHECKPOINT_NAME).is_file())
-    if cfg.threads:
-        torch.set_num_threads(int(cfg.threads))
-    src = load_checkpoint(cfg.detector)
-    torch.manual_seed(cfg.seed)
-    model = with_identity_head(src)
     head = model.roi_heads.identity
     assert head is not None
     opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     ck_path = out / CHECKPOINT_NAME
     epoch, history = 0, []
-    ds = load_kaggle(cfg.data)
     inputs = {"source_weights": weights_digest(src["model"]),
               "data_ids": image_ids_record(ds.image_ids)}
     if ck_path.exists() and not cfg.restart:
