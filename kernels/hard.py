@@ -81,13 +81,16 @@ def _zbuffer(scalar) -> dict:
         if not narrow:
             sl = fn.edge_slopes(p0, p1, p2)
         dz = face_depth_coeffs(p0, p1, p2, z0, z1, z2)
-        for j in range(fn.first_row(jr[0], band, nbands), jr[1] + 1, nbands):
+        # (while loops: Warp's stepped range() costs a seventh of this kernel on small faces)
+        j = fn.first_row(jr[0], band, nbands)
+        while j <= jr[1]:
             py = scalar(j) + scalar(0.5)
             span = ir
             if not narrow:
                 xs = fn.strip_xrange(p0, p1, p2, sl, py, py)  # the triangle's span on this row
                 span = fn.pixel_range(xs[0], xs[1], w)
-            for i in range(span[0], span[1] + 1):
+            i = span[0]
+            while i <= span[1]:
                 p = vec2(scalar(i) + scalar(0.5), py)
                 if fn.tri_inside(p, p0, p1, p2):
                     pix = off + j * w + i
@@ -97,6 +100,8 @@ def _zbuffer(scalar) -> dict:
                         wp.atomic_min(zbuf, pix, zp)
                     elif zp == zbuf[pix]:
                         wp.atomic_min(fid, pix, f)
+                i += 1
+            j += nbands
 
     @wp.kernel(enable_backward=False)
     def cover(
@@ -132,18 +137,22 @@ def _zbuffer(scalar) -> dict:
         sl = vec3()
         if not narrow:
             sl = fn.edge_slopes(p0, p1, p2)
-        for j in range(fn.first_row(jr[0], band, nbands), jr[1] + 1, nbands):
+        j = fn.first_row(jr[0], band, nbands)
+        while j <= jr[1]:  # (while loops, as in zpass)
             py = scalar(j) + scalar(0.5)
             span = ir
             if not narrow:
                 xs = fn.strip_xrange(p0, p1, p2, sl, py, py)
                 span = fn.pixel_range(xs[0], xs[1], w)
-            for i in range(span[0], span[1] + 1):
+            i = span[0]
+            while i <= span[1]:
                 pix = off + j * w + i
                 # (a covered pixel stays covered: its inside test can be skipped)
                 if covered[pix] == 0:
                     if fn.tri_inside(vec2(scalar(i) + scalar(0.5), py), p0, p1, p2):
                         covered[pix] = 1
+                i += 1
+            j += nbands
 
     @wp.kernel(enable_backward=False)
     def finish(

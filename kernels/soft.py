@@ -507,7 +507,10 @@ def _scatter_rec_grad(scalar) -> dict:
         # a coin flip per record (branching on it cost a quarter of this kernel, measured)
         verts = mat32(p0[0], p0[1], p1[0], p1[1], p2[0], p2[1])
         acc = mat32()
-        for qq in range(fr[0], fr[0] + fr[1]):
+        # (a while loop: Warp's range() loop cost a seventh of this kernel, measured)
+        qq = fr[0]
+        q_end = fr[0] + fr[1]
+        while qq < q_end:
             q = nonneg(qq)
             pk = rec_pix[q]
             pp = nonneg(pk >> 2)
@@ -524,6 +527,7 @@ def _scatter_rec_grad(scalar) -> dict:
                 wv = (pa - sf * ed) * (g * rv[0])
                 acc[ka] = acc[ka] + (scalar(1.0) - sf) * wv
                 acc[kb] = acc[kb] + sf * wv
+            qq += 1
         a0 = acc[0]
         a1 = acc[1]
         a2 = acc[2]

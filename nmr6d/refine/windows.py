@@ -119,22 +119,36 @@ def projected_box(vertices: np.ndarray, R: np.ndarray, t: np.ndarray, K: Intrins
                   znear: float = 0.1) -> tuple[float, float, float, float] | None:
     """Image box (u0, v0, u1, v1) px of the vertices R @ v + t in front of znear (metres);
     None when none is."""
-    pc = np.dot(np.asarray(vertices, np.float64), np.ascontiguousarray(np.asarray(R).T))
-    pc += np.asarray(t, np.float64)
-    z = pc[:, 2]
-    if not z.min() > znear:
-        pc = pc[z > znear]
-        if len(pc) == 0:
-            return None
-        z = pc[:, 2]
-    # geometry.project's expressions, in its order (the same bits), without its (N, 2) stack:
-    # this runs for every car at every refiner step
-    u = K.fx * pc[:, 0] / z + K.cx
-    v = K.fy * pc[:, 1] / z + K.cy
-    box = (float(u.min()), float(v.min()), float(u.max()), float(v.max()))
-    if not all(math.isfinite(b) for b in box):
-        return None
-    return box
+    return projected_boxes(vertices, R, np.asarray(t, np.float64)[None], K, znear)[0]
+
+
+def projected_boxes(vertices: np.ndarray, R: np.ndarray, ts: np.ndarray, K: Intrinsics,
+                    znear: float = 0.1) -> list[tuple[float, float, float, float] | None]:
+    """:func:`projected_box` of one rotation R (3, 3) at each translation ts (S, 3) m, camera
+    frame (the depth search's poses): R @ v once for all S, the same bits as S calls."""
+    rv = np.dot(np.asarray(vertices, np.float64), np.ascontiguousarray(np.asarray(R).T))
+    # coordinates as rows (x, y, z): the adds and divisions below run on contiguous arrays
+    # (a broadcast add to an (N, 3) array costs 3x the product); elementwise, the same bits
+    rv = np.ascontiguousarray(rv.T)
+    out = []
+    for t in np.asarray(ts, np.float64).reshape(-1, 3):
+        pc = rv + t[:, None]
+        z = pc[2]
+        if not z.min() > znear:
+            pc = pc[:, z > znear]
+            if pc.shape[1] == 0:
+                out.append(None)
+                continue
+            z = pc[2]
+        # geometry.project's expressions, in its order (the same bits), without its (N, 2)
+        # stack; the principal point is added to the extremes only: rounding is monotone, so
+        # min(fl(a_i + cx)) = fl(min(a_i) + cx), bit for bit
+        u = K.fx * pc[0] / z
+        v = K.fy * pc[1] / z
+        box = (float(u.min() + K.cx), float(v.min() + K.cy), float(u.max() + K.cx),
+               float(v.max() + K.cy))
+        out.append(box if all(math.isfinite(b) for b in box) else None)
+    return out
 
 
 def make_window(boxes: list[tuple[float, float, float, float] | None], K: Intrinsics,
@@ -239,13 +253,35 @@ def targets(cars: list[CarInput], wins: list[Window], z: np.ndarray, occlusion: 
     return masks, weights
 
 
+class IouTarget:
+    """A target m with weights w (flat (n_pixels,), views starting at ``off``, each view
+    non-empty) made ready for the weighted hard IoUs of many silhouettes
+    (:meth:`ious`): the per-pixel terms of :func:`hard_ious` for h = 0 and h = 1, computed
+    once (the depth search scores 13 poses against one target)."""
+
+    def __init__(self, m: np.ndarray, w: np.ndarray, off: np.ndarray):
+        m, w = (np.asarray(a, np.float64) for a in (m, w))
+        self.off = off
+        # hard_ious' expressions at h = 1 and h = 0 (w * h * m, w * (h + m - h * m)), in its
+        # order, so that picking per pixel gives its bits
+        self.wm = w * m
+        self.wu = w * ((1.0 + m) - m)
+
+    def ious(self, h: np.ndarray) -> np.ndarray:
+        """Weighted IoU per view of the hard silhouette h (0/1, flat)."""
+        on = np.asarray(h, np.float64)
+        # a select by arithmetic (x * 1 = x, x * 0 + y = y: exact), not np.where, whose
+        # branch on a random mask costs 10x a multiply
+        inter = np.add.reduceat(self.wm * on, self.off)
+        union = np.add.reduceat(self.wm * (1.0 - on) + self.wu * on, self.off)
+        return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+
+
 def hard_ious(h: np.ndarray, m: np.ndarray, w: np.ndarray, off: np.ndarray) -> np.ndarray:
     """Weighted IoU per view of a hard silhouette h (0/1) and the target m with weights w, all
-    flat (n_pixels,) in views starting at ``off`` (each view non-empty)."""
-    h, m, w = (np.asarray(a, np.float64) for a in (h, m, w))
-    inter = np.add.reduceat(w * h * m, off)
-    union = np.add.reduceat(w * (h + m - h * m), off)
-    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+    flat (n_pixels,) in views starting at ``off`` (each view non-empty):
+    sum(w h m) / sum(w (h + m - h m)) per view (0 where the union is empty)."""
+    return IouTarget(m, w, off).ious(h)
 
 
 class CoverCache:
@@ -322,13 +358,16 @@ def native_ious(cars: list[CarInput], K: Intrinsics, R: np.ndarray, t: np.ndarra
     mboxes = mboxes if mboxes is not None else [union_mask_box(c) for c in cars]
     wins = []
     for i, c in enumerate(cars):
-        boxes = [mboxes[i]] + [projected_box(c.vertices, Rs[i], ts[i], K, znear)
-                               for Rs, ts in zip(RS, T, strict=True)]
-        wins.append(make_window(boxes, K, None, 0.0, 2.0))
+        if all(np.array_equal(Rs[i], RS[0, i]) for Rs in RS[1:]):  # one rotation, S places
+            pboxes = projected_boxes(c.vertices, RS[0, i], T[:, i], K, znear)
+        else:
+            pboxes = [projected_box(c.vertices, Rs[i], ts[i], K, znear)
+                      for Rs, ts in zip(RS, T, strict=True)]
+        wins.append(make_window([mboxes[i]] + pboxes, K, None, 0.0, 2.0))
     z = T[0, :, 2] if z_order is None else np.asarray(z_order)
     masks, weights = targets(cars, wins, z, occlusion, mboxes, groups)
     views = ViewSet([w.K for w in wins])
-    M, W = views.pack(masks, "masks"), views.pack(weights, "weights")
+    target = IouTarget(views.pack(masks, "masks"), views.pack(weights, "weights"), views.off)
     out = []
     cover = None
     for Rs, ts in zip(RS, T, strict=True):
@@ -340,7 +379,7 @@ def native_ious(cars: list[CarInput], K: Intrinsics, R: np.ndarray, t: np.ndarra
             cov = cover(Rs, ts, views, np.arange(B))
             if renders is not None:
                 renders.put(cars, Rs, ts, wins, znear, cov, views.off)
-        out.append(hard_ious(cov, M, W, views.off))
+        out.append(target.ious(cov))
     return np.stack(out) if t.ndim == 3 else out[0]
 
 
