@@ -81,8 +81,11 @@ def _zbuffer(scalar) -> dict:
         if not narrow:
             sl = fn.edge_slopes(p0, p1, p2)
         dz = face_depth_coeffs(p0, p1, p2, z0, z1, z2)
-        # (while loops: Warp's stepped range() costs a seventh of this kernel on small faces)
-        j = fn.first_row(jr[0], band, nbands)
+        # (while loops: Warp's stepped range() costs a seventh of this kernel on small faces;
+        # one band needs no integer modulo, which costs as much as a small face's test)
+        j = jr[0]
+        if nbands > 1:
+            j = fn.first_row(jr[0], band, nbands)
         while j <= jr[1]:
             py = scalar(j) + scalar(0.5)
             span = ir
@@ -123,22 +126,29 @@ def _zbuffer(scalar) -> dict:
         p0 = uv[idx[0]]
         p1 = uv[idx[1]]
         p2 = uv[idx[2]]
+        k = face_view[f]
+        w = views.w[k]
+        # the box first: most of a car's faces at its native resolution hold no pixel centre
+        # (six in ten in the refiner's windows), and this test is the cheapest; the same
+        # faces pass all three tests in any order
+        ir = fn.axis_range(p0[0], p1[0], p2[0], scalar(0.0), w)
+        if ir[0] > ir[1]:
+            return
+        jr = fn.axis_range(p0[1], p1[1], p2[1], scalar(0.0), views.h[k])
+        if jr[0] > jr[1]:
+            return
         if not fn.face_active(depth[idx[0]], depth[idx[1]], depth[idx[2]], p0, p1, p2, znear,
                               area_eps):
             return
-        k = face_view[f]
-        w = views.w[k]
         off = views.off[k]
-        jr = fn.axis_range(p0[1], p1[1], p2[1], scalar(0.0), views.h[k])
-        ir = fn.axis_range(p0[0], p1[0], p2[0], scalar(0.0), w)
-        if jr[0] > jr[1] or ir[0] > ir[1]:
-            return
         narrow = ir[1] - ir[0] < 4
         sl = vec3()
         if not narrow:
             sl = fn.edge_slopes(p0, p1, p2)
-        j = fn.first_row(jr[0], band, nbands)
-        while j <= jr[1]:  # (while loops, as in zpass)
+        j = jr[0]
+        if nbands > 1:  # (as in zpass)
+            j = fn.first_row(jr[0], band, nbands)
+        while j <= jr[1]:
             py = scalar(j) + scalar(0.5)
             span = ir
             if not narrow:
