@@ -33,7 +33,7 @@ from nmr6d.refine import (
     refine_image,
     resample_to_window,
 )
-from nmr6d.refine.windows import targets
+from nmr6d.refine.windows import IouTarget, hard_ious, projected_boxes, targets
 from nmr6d.render import RasterSettings
 
 DELTA = np.array([0.2, 0.0, 1.05])  # x off by 0.2 m, z off by 7 %
@@ -316,6 +316,53 @@ def test_projected_box_is_the_projection_s_box(car) -> None:
         want = (uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max())
         assert projected_box(v, R, t, K, 0.1) == tuple(float(b) for b in want)
     assert projected_box(v, R_TRUE, np.array([0.0, 0.0, -20.0]), K, 0.1) is None
+
+
+def test_projected_boxes_are_projected_box_per_translation(car) -> None:
+    """projected_boxes (one R @ v for the depth search's translations) gives each
+    translation's projected_box bits, None where the car is behind znear."""
+    v = car[0]
+    rng = np.random.default_rng(4)
+    for _ in range(10):
+        R = euler_to_matrix(rng.uniform(-3, 3, 3))
+        t0 = rng.normal(0, 2, 3) + [0, 0, 12]
+        ts = np.exp(np.linspace(-0.12, 0.12, 13))[:, None] * t0
+        ts = np.concatenate([ts, [[0.0, 0.0, -20.0], [0.0, 0.0, 0.5]]])
+        got = projected_boxes(v, R, ts, K, 0.1)
+        assert got == [projected_box(v, R, t, K, 0.1) for t in ts]
+        assert got[-2] is None and got[-1] is not None
+
+
+def _iou_formula(h, m, w, off):
+    h, m, w = (np.asarray(a, np.float64) for a in (h, m, w))
+    inter = np.add.reduceat(w * h * m, off)
+    union = np.add.reduceat(w * (h + m - h * m), off)
+    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+
+
+def test_iou_target_gives_the_formula_s_bits() -> None:
+    """hard_ious and IouTarget.ious (the per-pixel terms made once for many silhouettes)
+    give the bits of sum(w h m) / sum(w (h + m - h m)) per view, with soft, binary and tiny
+    mask values, zero weights and an empty union (IoU 0)."""
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        n = int(rng.integers(20, 2000))
+        m = rng.random(n).astype(np.float32)
+        m[rng.random(n) < 0.2] = 0.0
+        m[rng.random(n) < 0.2] = 1.0
+        m[rng.random(n) < 0.1] *= np.float32(1e-12)
+        w = rng.random(n).astype(np.float32)
+        w[rng.random(n) < 0.3] = 1.0
+        w[rng.random(n) < 0.1] = 0.0
+        off = np.unique(np.concatenate([[0], rng.integers(1, n, 3)]))
+        target = IouTarget(m, w, off)
+        for _ in range(3):
+            h = (rng.random(n) > 0.5).astype(np.int32)
+            want = _iou_formula(h, m, w, off)
+            assert hard_ious(h, m, w, off).tobytes() == want.tobytes()
+            assert target.ious(h).tobytes() == want.tobytes()
+    empty = IouTarget(np.zeros(4, np.float32), np.ones(4, np.float32), np.array([0, 2]))
+    assert empty.ious(np.array([0, 0, 1, 0])).tolist() == [0.0, 0.0]
 
 
 def test_targets_cache_follows_windows(car) -> None:
