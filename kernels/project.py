@@ -97,8 +97,7 @@ def _projection(scalar) -> dict:
         b = vert_inst[v0]
         gR = mat33()
         gt = vec3()
-        v = v0
-        while v < v1:  # (a while loop: cheaper than Warp's range() on the CPU)
+        for v in range(v0, v1):
             bv = vert_inst[v]
             if bv != b:
                 wp.atomic_add(R_adj, b, gR)
@@ -119,7 +118,6 @@ def _projection(scalar) -> dict:
             gp = vec3(gu, gv, gz)
             gt += gp
             gR += wp.outer(gp, x)
-            v += 1
         wp.atomic_add(R_adj, b, gR)
         wp.atomic_add(t_adj, b, gt)
 
