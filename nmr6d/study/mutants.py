@@ -80,6 +80,8 @@ DETECTIONS = ("tests/test_detections.py", _P + "test_detections_round_trip",
               "tests/test_data.py::test_writers_read_back_equal")
 METRICS = ("tests/test_metrics.py",)
 ABLATION = (_G + "test_ablation_choose_takes_the_best_eligible_setting",)
+NATIVE = (_K + "test_hard_cover_equals_hard_mask",
+          _K + "test_hard_cover_reused_for_new_poses_and_views", "tests/test_refine.py")
 SAFETY = (_G + "test_record_reservation_never_writes_past_the_buffer",
           "tests/test_raster_safety.py",
           _K + "test_pair_records_grow_when_they_do_not_fit")
@@ -329,6 +331,28 @@ MUTATIONS: tuple[Mutation, ...] = (
              "average_precision(flags[t], scores) * n_tp / n_gt_total",
              "average_precision(flags[t], scores)",
              "A3DP-Rel: the AP is not scaled by the recall n_TP / n_GT", METRICS),
+    # -- native IoUs: the coverage pass, the windows' boxes, the IoU's per-pixel terms -----------
+    Mutation("cover-no-active-test", "native-iou", "kernels/hard.py",
+             "area_eps):\n            return\n        off = views.off[k]",
+             "area_eps):\n            pass\n        off = views.off[k]",
+             "the coverage pass forgets the active-face test (faces behind znear cover pixels)",
+             NATIVE),
+    Mutation("cover-band-start", "native-iou", "kernels/hard.py",
+             "if nbands > 1:  # (as in zpass)", "if nbands > 2:  # (as in zpass)",
+             "the coverage pass's second band starts at the face's first row, not its own",
+             NATIVE),
+    Mutation("box-principal-point", "native-iou", "nmr6d/refine/windows.py",
+             "box = (float(u.min() + K.cx), float(v.min() + K.cy)",
+             "box = (float(u.min() + K.cy), float(v.min() + K.cy)",
+             "the projected box's left edge is offset by cy instead of cx", NATIVE),
+    Mutation("boxes-first-translation", "native-iou", "nmr6d/refine/windows.py",
+             "pc = rv + t[:, None]",
+             "pc = rv + np.asarray(ts, np.float64).reshape(-1, 3)[0][:, None]",
+             "the depth search's projected boxes all take the first translation's", NATIVE),
+    Mutation("iou-target-union", "native-iou", "nmr6d/refine/windows.py",
+             "self.wm * (1.0 - on) + self.wu * on", "self.wm + self.wu * on",
+             "the hard IoU's union keeps the mask-only term where the silhouette covers the "
+             "pixel (counted twice)", NATIVE),
     # -- the ablation's choice, the soft kernel's record bound ---------------------------------
     Mutation("ablation-choose-worst", "ablation", "nmr6d/study/ablation.py",
              'best = max(pool, key=lambda n: det[n]["rel"])',
