@@ -81,8 +81,8 @@ def _zbuffer(scalar) -> dict:
         if not narrow:
             sl = fn.edge_slopes(p0, p1, p2)
         dz = face_depth_coeffs(p0, p1, p2, z0, z1, z2)
-        # (while loops: Warp's stepped range() costs a seventh of this kernel on small faces;
-        # one band needs no integer modulo, which costs as much as a small face's test)
+        # (while loops: Warp's stepped range() cost up to a seventh of this kernel on the
+        # CPU, measured; and with one band no integer modulo per face)
         j = jr[0]
         if nbands > 1:
             j = fn.first_row(jr[0], band, nbands)
