@@ -272,6 +272,34 @@ def test_roi_align_matches_bruteforce(sampling_ratio, aligned):
     np.testing.assert_allclose(out, ref, atol=1e-12)
 
 
+def test_roi_align_fast_paths_give_the_general_paths_bits():
+    """One image, its RoIs inside the map, sampling 2 (the detector's case): roi_align skips
+    the reorder and the validity product and pools by four strided sums; the bits are those
+    of avg_pool2d over the same samples, in float32 and float64, for RoIs in any order and
+    with one off the map (which takes the validity product; test_roi_align_matches_bruteforce
+    holds that product)."""
+    import torch.nn.functional as F
+
+    def general(f, rois, M, scale):
+        # roi_align's grid with its samples pooled by avg_pool2d, every RoI through the
+        # validity product
+        s = 2
+        out = roi_align(f, rois, M * s, scale, 1)  # the same samples, unpooled
+        return F.avg_pool2d(out, s)
+
+    g = torch.Generator().manual_seed(2)
+    for dtype in (torch.float32, torch.float64):
+        f = torch.randn((1, 8, 40, 52), generator=g, dtype=dtype)
+        inside = torch.tensor([[0, 20.0, 16.0, 90.0, 60.0], [0, 100.0, 40.0, 180.0, 120.0],
+                               [0, 4.0, 4.0, 30.0, 20.0]], dtype=dtype)
+        for rois in (inside, inside[[2, 0, 1]],
+                     torch.cat([inside, torch.tensor([[0, -40.0, -9.0, 60.0, 50.0]],
+                                                     dtype=dtype)])):
+            got = roi_align(f, rois, 7, 0.25, 2)
+            assert torch.equal(got, general(f, rois, 7, 0.25))
+            assert got.is_contiguous()
+
+
 def test_roi_align_gradient_and_empty():
     f = torch.randn((1, 2, 5, 6), dtype=torch.float64, requires_grad=True)
     rois = torch.tensor([[0, 1.0, 2.0, 15.0, 13.0]], dtype=torch.float64)

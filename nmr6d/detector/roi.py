@@ -65,15 +65,22 @@ def roi_align(features: torch.Tensor, rois: torch.Tensor, output_size: int | tup
                           align_corners=False)  # (1, C, n*ph*s, pw*s)
         pieces.append((sel, v.reshape(C, len(sel), ph * s, pw * s).transpose(0, 1)))
     if len(pieces) == 1 and len(pieces[0][0]) == rois.shape[0]:
-        sel, v = pieces[0]
-        out = v.index_select(0, torch.argsort(sel))
+        # one image: sel is 0..K-1 (nonzero lists in order), no reorder (the copy would be of
+        # the largest tensor here)
+        out = pieces[0][1]
     else:
         order = torch.cat([p[0] for p in pieces])
         out = torch.cat([p[1] for p in pieces]).index_select(0, torch.argsort(order))
-    out = out * valid[:, None]
-    if s > 1:
+    if not bool(valid.all()):  # (times 1 changes nothing: most RoIs lie inside the map)
+        out = out * valid[:, None]
+    if s == 2:
+        # avg_pool2d's window sum in its order, (x00 + x01) + x10 + x11, then / 4: the same
+        # bits at half its time on the CPU (tests/test_detector.py)
+        out = (((out[:, :, 0::2, 0::2] + out[:, :, 0::2, 1::2]) + out[:, :, 1::2, 0::2])
+               + out[:, :, 1::2, 1::2]) / 4
+    elif s > 1:
         out = F.avg_pool2d(out, s)
-    return out
+    return out.contiguous()
 
 
 def rois_from_boxes(boxes: Sequence[torch.Tensor]) -> torch.Tensor:
