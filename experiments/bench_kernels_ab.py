@@ -56,7 +56,7 @@ class Case:
         self.cmds, self.reset, self.outputs = cmds, reset, outputs
 
 
-def soft_cases(rast, kb, wp, sigma: float) -> dict[str, Case]:
+def soft_cases(rast, kb, wp) -> dict[str, Case]:
     """The scatter, its adjoint and the projection's adjoint of ``rast``'s last forward."""
 
     sc = rast.scalar
@@ -215,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
             out = rast.forward([POSE_R], None, [POSE_T], views)
             g = np.random.default_rng(0).normal(size=views.n_pixels)
             rast.backward(out, g)
-            for name, case in soft_cases(rast, kb, wp, sigma).items():
+            for name, case in soft_cases(rast, kb, wp).items():
                 r = measure(case, args.rounds, args.reps)
                 rows.append({"kernel": name, "res": res, "sigma": sigma, **r})
                 print(f"{name} {res}^2 sigma {sigma}: {r['ratio_median']:.2f}x", flush=True)

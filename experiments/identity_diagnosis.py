@@ -34,7 +34,7 @@ from typing import Any
 from nmr6d import synth
 from nmr6d.corpus import KAGGLE_TRAIN_IDS
 from nmr6d.data import load_kaggle
-from nmr6d.demo import DEMO_CHECKPOINT
+from nmr6d.demo import DEMO_CHECKPOINT, DEMO_TRAIN_SEED
 from nmr6d.detections import read_detections, write_stage_outputs
 from nmr6d.predict import predict
 from nmr6d.refine.settings import DEFAULT_PRESET, PRESETS
@@ -46,9 +46,9 @@ from nmr6d.study.identity_gap import gap_section
 from nmr6d.study.identity_report import identity_markdown
 
 RESULTS = Path(__file__).resolve().parent / "results"
-# the shipped detector's training set (experiments/make_demo_detector.py): data seed 7; its
-# size is the checkpoint's own record (data_ids["n"]: 3,000 now), which the split depends on
-TRAIN_SET = {"data_seed": 7}
+# the shipped detector's training set (nmr6d.demo.DEMO_TRAIN_SEED); its size is the
+# checkpoint's own record (data_ids["n"]), which the split depends on
+TRAIN_SET = {"data_seed": DEMO_TRAIN_SEED}
 TRAIN_LOG = DEMO_CHECKPOINT.with_name("detector_demo_log.csv")
 
 

@@ -31,6 +31,7 @@ import torch
 
 from nmr6d.checkpoint import load_detector
 from nmr6d.data import load_kaggle
+from nmr6d.demo import DEMO_TRAIN_IMAGES, DEMO_TRAIN_SEED
 from nmr6d.predict import predict_dataset
 from nmr6d.study.ablation import HELD_OUT_SEED, VAL_SEED
 from nmr6d.study.detector_quality import evaluate
@@ -107,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     torch.set_num_threads(args.threads)
     work = Path(args.work)
-    train_data = generate_dataset(work / "synth3000", 3000, 7, 0.25, progress=False)
+    train_data = generate_dataset(work / f"synth{DEMO_TRAIN_IMAGES}", DEMO_TRAIN_IMAGES,
+                                  DEMO_TRAIN_SEED, 0.25, progress=False)
     val = generate_dataset(work / f"val{VAL_SEED}", 100, VAL_SEED, 0.25, progress=False)
     test = generate_dataset(work / f"test{HELD_OUT_SEED}", 300, HELD_OUT_SEED, 0.25,
                             progress=False)

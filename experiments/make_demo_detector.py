@@ -25,14 +25,14 @@ import subprocess
 import sys
 from pathlib import Path
 
-from nmr6d.demo import ASSETS, DEMO_CHECKPOINT
+from nmr6d.demo import ASSETS, DEMO_CHECKPOINT, DEMO_TRAIN_IMAGES, DEMO_TRAIN_SEED
 from nmr6d.study.ablation import HELD_OUT_SEED
 from nmr6d.synth import generate_dataset
 from nmr6d.train import export_checkpoint
 
-IMAGES = 3000
-TRAIN_ARGS = ["--images", str(IMAGES), "--data-seed", "7", "--epochs", "6", "--lr", "1.5e-3",
-              "--seed", "0", "--threads", "2"]
+IMAGES = DEMO_TRAIN_IMAGES
+TRAIN_ARGS = ["--images", str(IMAGES), "--data-seed", str(DEMO_TRAIN_SEED), "--epochs", "6",
+              "--lr", "1.5e-3", "--seed", "0", "--threads", "2"]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,6 +21,10 @@ from nmr6d.errors import DefaultsHelpFormatter
 ASSETS = Path(__file__).resolve().parent / "assets"
 DEMO_CHECKPOINT = ASSETS / "detector_demo.pt"
 DEMO_SEED = 424242  # the demo's held-out set: used for nothing else
+# the shipped detector's training set (experiments/make_demo_detector.py; the identity head's
+# training and the identity diagnosis regenerate it): images and data seed
+DEMO_TRAIN_IMAGES = 3000
+DEMO_TRAIN_SEED = 7
 DEMO_SCALE = 0.25
 
 

@@ -256,9 +256,9 @@ def train_identity(cfg: IdentityConfig) -> dict[str, Any]:
                              f"({'; '.join(diff)}); use the same ones, another --out or "
                              "--restart")
         model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["identity_train"]["optimizer"])
-        epoch = int(ck["identity_train"]["epoch"])
-        history = list(ck["identity_train"]["history"])
+        opt.load_state_dict(rec["optimizer"])
+        epoch = int(rec["epoch"])
+        history = list(rec["history"])
     train_ids, val_ids = _split(ds, src)
     t0 = time.perf_counter()
     stop = cfg.epochs if cfg.stop_after is None else min(cfg.epochs, int(cfg.stop_after))
@@ -273,7 +273,7 @@ def train_identity(cfg: IdentityConfig) -> dict[str, Any]:
         atomic_torch_save({
             **keep, "config": model.cfg.to_dict(),
             "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-            "identity_train": {"config": _cfg_dict(cfg), "source": str(cfg.detector), **inputs,
+            "identity_train": {"config": asdict(cfg), "source": str(cfg.detector), **inputs,
                                "epoch": epoch, "history": history,
                                "optimizer": opt.state_dict()}}, ck_path)
         fsutil.atomic_write_text(out / IDENTITY_LOG_NAME, json.dumps(history, indent=1) + "\n")
@@ -324,7 +324,3 @@ def train_identity(cfg: IdentityConfig) -> dict[str, Any]:
         fsutil.atomic_write_text(out / VAL_METRICS_NAME, json.dumps(scores, indent=1) + "\n")
         summary["val"] = scores
     return summary
-
-
-def _cfg_dict(cfg: IdentityConfig) -> dict[str, Any]:
-    return dict(asdict(cfg))
