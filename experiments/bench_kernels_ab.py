@@ -38,8 +38,6 @@ RESULTS = Path(__file__).resolve().parent / "results"
 def load_baseline_kernels(root: Path):
     """The ``kernels`` package of the checkout at ``root``, imported as ``kernels_base``."""
     pkg = root / "kernels"
-    if not (pkg / "__init__.py").is_file():
-        raise SystemExit(f"bench_kernels_ab.py: error: --baseline {root}: no kernels/ package")
     spec = importlib.util.spec_from_file_location(
         "kernels_base", pkg / "__init__.py", submodule_search_locations=[str(pkg)])
     mod = importlib.util.module_from_spec(spec)
@@ -181,6 +179,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.baseline.resolve() == Path(__file__).resolve().parent.parent:
         ap.error("--baseline must be another checkout than this one")
+    if not (args.baseline / "kernels" / "__init__.py").is_file():
+        ap.error(f"--baseline {args.baseline}: no kernels/ package there")
 
     import kernels
     from nmr6d.corpus import generate_model
