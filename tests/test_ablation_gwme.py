@@ -273,3 +273,64 @@ def test_section_3_with_a_single_member_chosen_adds_no_ensemble(tmp_path, monkey
     assert s3["score_thresholds"]["rows_of"] == "B + GSI + NMR (w. R)"
     assert s3["score_thresholds"]["by_threshold"] == {"src": "nmr_r_p_b"}
     assert s3["gwme"]["seconds"]["total"] == pytest.approx(2.22)
+
+
+# --- the partners' remake command (experiments/make_demo_detector.py --seed N --export PATH) ----
+
+def _make_demo():
+    path = _PATH.with_name("make_demo_detector.py")
+    spec = importlib.util.spec_from_file_location("make_demo_script", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_a_partner_seed_changes_only_the_bases_seed_and_never_the_shipped_asset(
+        tmp_path, monkeypatch, capsys) -> None:
+    mod = _make_demo()
+    assert mod.train_args(0) == mod.TRAIN_ARGS
+    one = mod.train_args(1)
+    i = one.index("--seed")
+    base = mod.TRAIN_ARGS
+    assert one[i + 1] == "1" and one[:i] + one[i + 2:] == base[:i] + base[i + 2:]
+    # the shipped asset's side files keep their names; a partner's sit beside its export
+    assert {p.name for p in mod.side_files(mod.DEMO_CHECKPOINT).values()} == {
+        "detector_demo_log.csv", "detector_demo_log.png", "detector_demo_quality.md",
+        "detector_demo_identity.md"}
+    side = mod.side_files(tmp_path / "detector_s1.pt")
+    assert all(p.parent == tmp_path and p.name.startswith("detector_s1_") for p in side.values())
+
+    def no_work(*a, **k):
+        raise AssertionError("work started")
+
+    monkeypatch.setattr(mod, "generate_dataset", no_work)
+    monkeypatch.setattr(mod.subprocess, "run", no_work)
+    for argv in (["--seed", "1"], ["--seed", "1", "--export", str(mod.DEMO_CHECKPOINT)],
+                 ["--seed", "-1", "--export", str(tmp_path / "d.pt")]):
+        with pytest.raises(SystemExit) as e:
+            mod.main(["--work", str(tmp_path), *argv])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert e.value.code == 2 and "error: --seed" in err[-1]
+
+
+def test_a_partner_trains_in_its_own_folders_and_exports_where_asked(tmp_path,
+                                                                      monkeypatch) -> None:
+    mod = _make_demo()
+    runs, exports = [], []
+    monkeypatch.setattr(mod, "generate_dataset", lambda out, *a, **k: out)
+    monkeypatch.setattr(mod.subprocess, "run", lambda cmd, check: runs.append(cmd))
+
+    def export(src, dst, half):
+        exports.append((Path(src), Path(dst)))
+        Path(dst).write_bytes(b"x")
+
+    monkeypatch.setattr(mod, "export_checkpoint", export)
+    out = tmp_path / "p" / "detector_s1.pt"
+    assert mod.main(["--work", str(tmp_path), "--seed", "1", "--export", str(out)]) == 0
+    train, ident = runs
+    assert train[train.index("--out") + 1] == str(tmp_path / "ckpt_demo_s1")
+    assert train[train.index("--seed") + 1] == "1"
+    assert ident[ident.index("--out") + 1] == str(tmp_path / "ckpt_identity_s1")
+    assert exports == [(tmp_path / "ckpt_demo_s1", tmp_path / "detector_base_s1.pt"),
+                       (tmp_path / "ckpt_identity_s1", out)]
+    assert mod.DEMO_CHECKPOINT.resolve() not in {d.resolve() for _, d in exports}
