@@ -11,6 +11,8 @@ import pytest
 
 from nmr6d import reference as ref
 from nmr6d.geometry import Intrinsics, euler_to_matrix, project, so3_exp, transform
+from nmr6d.reference import common as ref_common
+from nmr6d.reference.pose import _hat
 
 W, H = 24, 20
 K = Intrinsics(30.0, 32.0, 12.3, 9.7, W, H)
@@ -135,7 +137,7 @@ def test_so3_exp_derivative_fd(omega):
         np.testing.assert_allclose(dR[k], fd, rtol=0, atol=1e-8)
     if not np.any(w):
         for k in range(3):
-            np.testing.assert_array_equal(dR[k], ref._hat(np.eye(3)[k]))
+            np.testing.assert_array_equal(dR[k], _hat(np.eye(3)[k]))
 
 
 # ------------------------------------------------------------------------------------------
@@ -150,7 +152,7 @@ def test_soft_matches_scalar_transcription(seed, sigma, eps, monkeypatch):
     A_ref = _scalar_soft(uv, z, faces, W, H, sigma, eps)
     A = ref.soft_silhouette_ref(uv, z, faces, W, H, sigma=sigma, eps=eps)
     np.testing.assert_allclose(A, A_ref, rtol=0, atol=1e-13)
-    monkeypatch.setattr(ref, "_PAIR_BUDGET", 37)  # force many pixel and face chunks
+    monkeypatch.setattr(ref_common, "_PAIR_BUDGET", 37)  # force many pixel and face chunks
     A2, L2 = ref.soft_silhouette_ref(uv, z, faces, W, H, sigma=sigma, eps=eps, return_logsum=True)
     np.testing.assert_allclose(A2, A, rtol=0, atol=1e-15)
     np.testing.assert_allclose(A2, -np.expm1(L2), rtol=0, atol=0)
@@ -297,7 +299,7 @@ def test_soft_vjp_chunking_invariant(monkeypatch):
     uv, z, faces = _random_2d_mesh(4)
     g = np.random.default_rng(7).normal(size=(H, W))
     g1 = ref.soft_silhouette_ref_vjp(uv, z, faces, W, H, g)
-    monkeypatch.setattr(ref, "_PAIR_BUDGET", 53)
+    monkeypatch.setattr(ref_common, "_PAIR_BUDGET", 53)
     g2 = ref.soft_silhouette_ref_vjp(uv, z, faces, W, H, g)
     np.testing.assert_allclose(g1, g2, rtol=1e-12, atol=1e-13)
 
