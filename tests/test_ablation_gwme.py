@@ -23,11 +23,12 @@ from nmr6d.study.gwme_choice import (
     variants,
 )
 
-_PATH = Path(__file__).resolve().parents[1] / "experiments" / "ablation.py"
+_EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
 
 
-def _script():
-    spec = importlib.util.spec_from_file_location("ablation_script", _PATH)
+def _script(name: str = "ablation"):
+    """``experiments/<name>.py``, imported as a module of its own."""
+    spec = importlib.util.spec_from_file_location(f"{name}_script", _EXPERIMENTS / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -277,17 +278,9 @@ def test_section_3_with_a_single_member_chosen_adds_no_ensemble(tmp_path, monkey
 
 # --- the partners' remake command (experiments/make_demo_detector.py --seed N --export PATH) ----
 
-def _make_demo():
-    path = _PATH.with_name("make_demo_detector.py")
-    spec = importlib.util.spec_from_file_location("make_demo_script", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_a_partner_seed_changes_only_the_bases_seed_and_never_the_shipped_asset(
         tmp_path, monkeypatch, capsys) -> None:
-    mod = _make_demo()
+    mod = _script("make_demo_detector")
     assert mod.train_args(0) == mod.TRAIN_ARGS
     one = mod.train_args(1)
     i = one.index("--seed")
@@ -315,7 +308,7 @@ def test_a_partner_seed_changes_only_the_bases_seed_and_never_the_shipped_asset(
 
 def test_a_partner_trains_in_its_own_folders_and_exports_where_asked(tmp_path,
                                                                       monkeypatch) -> None:
-    mod = _make_demo()
+    mod = _script("make_demo_detector")
     runs, exports = [], []
     monkeypatch.setattr(mod, "generate_dataset", lambda out, *a, **k: out)
     monkeypatch.setattr(mod.subprocess, "run", lambda cmd, check: runs.append(cmd))
