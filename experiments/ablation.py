@@ -49,9 +49,11 @@ from nmr6d.demo import DEMO_CHECKPOINT
 from nmr6d.errors import UsageError
 from nmr6d.refine.settings import DEFAULT_PRESET, PRESETS
 from nmr6d.study.ablation import (
+    ensure_fusion,
     fusion_file,
     gwme_section,
     held_out,
+    held_out_settings,
     mesh_section,
     save,
     settings_section,
@@ -123,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
         save(report, out_json)
     if "3" in sections:
         chosen = check_choice(report["sections"].get("2b"), members)
+        for st in held_out_settings():  # its fusion rows read section 1's calibrations
+            ensure_fusion(vdata, vds, vgsi, work, st, W)
         report["sections"]["3"] = held_out(args.images, Path(args.out).parent, work, ckpts, W,
                                            partners, chosen)
         save(report, out_json)

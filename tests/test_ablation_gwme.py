@@ -6,6 +6,7 @@ bad --partner is one line before any work. The heavy runs are replaced by fakes.
 from __future__ import annotations
 
 import importlib.util
+import json
 import types
 from pathlib import Path
 
@@ -150,6 +151,53 @@ def test_section_3_refuses_without_section_2bs_choice_over_the_same_members(
                    "--out", str(tmp_path / "r")])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "section 2b" in err[0]
+
+
+def test_section_3_on_a_fresh_work_folder_calibrates_the_fusion_it_reads(tmp_path,
+                                                                         monkeypatch) -> None:
+    runs, saved = [], []
+
+    def run_refine(data, src, out, st, *a, **k):
+        runs.append((Path(src).name, Path(out).name))
+        return {"f": Path(out).name}, 0
+
+    class Cal:
+        def __init__(self, st):
+            self.st = st
+
+        def save(self, path):
+            saved.append((self.st, Path(path)))
+            Path(path).write_text("{}")
+
+    monkeypatch.setattr(ab, "run_refine", run_refine)
+    monkeypatch.setattr(ab, "calibrate", lambda vds, vgsi, r, st: Cal(st))
+    (tmp_path / "val").mkdir()
+    rot, fixed = ab.held_out_settings()
+    paths = [ab.ensure_fusion(tmp_path / "d", None, {}, tmp_path, st, 1) for st in (rot, fixed)]
+    # the files section 3 reads, made from section 1's validation runs of those settings
+    assert paths == [ab.fusion_file(tmp_path, rot), ab.fusion_file(tmp_path, fixed)]
+    assert runs == [("gsi", "nmr_p_depth_search_w_R"), ("gsi", "nmr_p_depth_search")]
+    assert saved == [(ab.SETTINGS["+ depth search, w. R"], paths[0]),
+                     (ab.SETTINGS["+ depth search"], paths[1])]
+    runs.clear()
+    saved.clear()
+    assert ab.ensure_fusion(tmp_path / "d", None, {}, tmp_path, rot, 1) == paths[0]
+    assert runs == [] and saved == []  # a calibration already there is neither rerun nor rewritten
+    # the script makes them before section 3 runs
+    mod = _script()
+    order = []
+    monkeypatch.setattr(mod, "validation_start", lambda *a, **k: ("vd", "vds", "vsc", "vgsi"))
+    monkeypatch.setattr(mod, "ensure_fusion",
+                        lambda vd, vds, vgsi, work, st, W: order.append(("fusion", vd, st)))
+    monkeypatch.setattr(mod, "held_out", lambda *a, **k: order.append(("held out",)) or {})
+    monkeypatch.setattr(mod, "ablation_markdown", lambda report: "")
+    out = tmp_path / "r"
+    out.with_suffix(".json").write_text(json.dumps({"sections": {"2b": {
+        "members": {"DHBM": {"checkpoint": str(mod.DEMO_CHECKPOINT.resolve())}},
+        "chosen": {"name": "DHBM alone", "kind": "single", "members": ["DHBM"]}}}}))
+    assert mod.main(["--sections", "3", "--work", str(tmp_path / "w"), "--out", str(out),
+                     "--ckpts", str(tmp_path / "none")]) == 0
+    assert order == [("fusion", "vd", rot), ("fusion", "vd", fixed), ("held out",)]
 
 
 # --- sections 2b and 3 with fake stages ---------------------------------------------------------

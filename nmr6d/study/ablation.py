@@ -372,8 +372,7 @@ def held_out(images: int, figs: Path, work: Path, ckpts: dict[str, Path], W: int
     hdata = synth.generate_dataset(held / "data", images, HELD_OUT_SEED, 0.25, progress=False)
     hds, hsc = load_kaggle(hdata), Scorer(hdata)
     chosen = PRESETS[DEFAULT_PRESET]  # section 1's choice, as the package's default holds it
-    rot = dict(chosen, rotation=True)
-    fixed = dict(chosen, rotation=False)
+    rot, fixed = held_out_settings()
     have = {n: p for n, p in ckpts.items() if checkpoint_file(p).is_file()}
     secs: dict[str, float] = {}
     for name, ck in have.items():
@@ -448,8 +447,7 @@ def settings_section(vdata: Path, vds: Any, vsc: Scorer, vgsi: dict[str, ImageDe
     models = load_models(str(vdata))
     for name, st in SETTINGS.items():
         tag = setting_tag(name)
-        r, s = run_refine(vdata, work / "val" / "gsi", work / "val" / f"nmr_{tag}", st, "off",
-                          True, W)
+        r, s = _validation_run(vdata, work, name, W)
         sec1["detector masks"][name] = summary(vsc, vds, r, s)
         # fusion, 2-fold cross-fitted; the weights of all images for the held-out set
         sec1["fused"][name] = summary(vsc, vds, cross_fitted(vds, vgsi, r, st, models), s)
@@ -469,15 +467,47 @@ def settings_section(vdata: Path, vds: Any, vsc: Scorer, vgsi: dict[str, ImageDe
     return sec1
 
 
-def fusion_file(work: Path, settings: dict[str, Any]) -> Path:
-    """The validation set's fusion calibration (section 1) of the setting ``settings``."""
+def _setting_name(settings: dict[str, Any]) -> str:
+    """The :data:`SETTINGS` name whose refiner configuration equals ``settings``."""
     from nmr6d.refine import RefineConfig
 
     want = RefineConfig(**settings)
     for name, st in SETTINGS.items():
         if RefineConfig(**st) == want:
-            return work / "val" / f"fusion_{setting_tag(name)}.json"
+            return name
     raise KeyError(f"no section 1 setting equals {settings}")
+
+
+def fusion_file(work: Path, settings: dict[str, Any]) -> Path:
+    """The validation set's fusion calibration (section 1) of the setting ``settings``."""
+    return work / "val" / f"fusion_{setting_tag(_setting_name(settings))}.json"
+
+
+def ensure_fusion(vdata: Path, vds: Any, vgsi: dict[str, ImageDetections], work: Path,
+                  settings: dict[str, Any], W: int) -> Path:
+    """:func:`fusion_file` of ``settings``, calibrated as section 1 calibrates it (on section
+    1's validation run of that setting, resumed where it exists) when the work folder has no
+    section 1 yet: ``--sections 2b,3`` on a fresh ``--work``, which section 3's fusion rows
+    read."""
+    path = fusion_file(work, settings)
+    if not path.is_file():
+        name = _setting_name(settings)
+        r, _ = _validation_run(vdata, work, name, W)
+        calibrate(vds, vgsi, r, SETTINGS[name]).save(path)
+    return path
+
+
+def _validation_run(vdata: Path, work: Path, name: str, W: int) -> tuple[Any, Any]:
+    """Section 1's run of the setting ``name`` on the validation set's GSI output."""
+    return run_refine(vdata, work / "val" / "gsi", work / "val" / f"nmr_{setting_tag(name)}",
+                      SETTINGS[name], "off", True, W)
+
+
+def held_out_settings() -> tuple[dict[str, Any], dict[str, Any]]:
+    """Section 3's two NMR settings: section 1's choice (the package's default preset) with
+    the rotation refined and with it fixed."""
+    chosen = PRESETS[DEFAULT_PRESET]
+    return dict(chosen, rotation=True), dict(chosen, rotation=False)
 
 
 def mesh_section(vdata: Path, vds: Any, vsc: Scorer, work: Path, base: dict[str, Any],
